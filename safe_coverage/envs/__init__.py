@@ -1,0 +1,17 @@
+"""The multi-UAV dynamic coverage task (Section III of the paper)."""
+
+from __future__ import annotations
+
+from .config import SCENARIOS, ConfigError, CoverageConfig, make_config, scenario_names
+from .coverage_env import CoverageEnv
+from .observation import ObservationLayout
+
+__all__ = [
+    "SCENARIOS",
+    "ConfigError",
+    "CoverageConfig",
+    "CoverageEnv",
+    "ObservationLayout",
+    "make_config",
+    "scenario_names",
+]

@@ -1,0 +1,317 @@
+"""The batched multi-UAV dynamic coverage task as a TorchRL ``EnvBase``."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .config import CoverageConfig, make_config
+from .graph import adjacency, algebraic_connectivity, reachability, squared_distance
+from .layout import obstacle_clearance, sample_obstacles, sample_pois, sample_uavs, spawn_center
+from .model import (
+    clip_norm,
+    collision_flags,
+    collision_penalty,
+    compensated_position,
+    connectivity_penalty,
+    coverage_error,
+    coverage_reward,
+    double_integrator_step,
+    sensing_quality,
+)
+from .observation import ObservationLayout, build_observation, others_index
+
+__all__ = ["CoverageEnv"]
+
+AGENTS = "agents"
+
+
+class CoverageEnv(EnvBase):
+    """N double-integrator UAVs cover M points of interest (Ma et al., Sections III-IV).
+
+    Each step every UAV applies an acceleration ``u_i``; positions and velocities follow
+    eq. (4) with ``||v_i|| <= v_max``; every PoI accumulates the sensing quality eq. (5)
+    of all UAVs (eq. 6); the episode terminates when every PoI has reached ``C*``
+    (e = 0, eq. 7) and truncates after ``max_steps``. Rewards are eq. (24)-(25).
+
+    The env knows nothing about safety filters: it reports the true state and the
+    safety flags, and a shield (:class:`~safe_coverage.shield.CBFShield`) can be put in
+    front of it as a transform.
+
+    Args:
+        config: a :class:`CoverageConfig`; default: scenario ``"a"``.
+
+    Keyword Args:
+        scenario: a preset name (``"a"``, ``"b"``, ``"c"``, ``"d"``, ``"lab"``) used when
+            ``config`` is ``None``.
+        num_envs: batch size ``B`` of independent episodes.
+        device: torch device of every tensor.
+        dtype: floating dtype of the state (default ``torch.float32``).
+        seed: optional seed of the env's generator.
+        **overrides: config fields to override (unknown names fail).
+
+    Keys (``B = num_envs``, ``N`` UAVs, ``M`` PoIs, ``K`` obstacles):
+        ``("agents", "observation") [B, N, obs_dim]``, ``("agents", "action") [B, N, 2]``
+        (discrete variant: ``[B, N]`` indices), ``("agents", "reward") [B, N, 1]``,
+        ``("agents", "position"|"velocity") [B, N, 2]``, ``obstacle_position [B, K, 2]``,
+        ``poi_position [B, M, 2]``, ``poi_coverage [B, M]``, ``lambda2``, ``connected``,
+        ``collision``, ``coverage_error``, ``step_count`` (all ``[B, 1]``) and
+        ``done``/``terminated``/``truncated [B, 1]``.
+
+    Examples:
+        >>> env = CoverageEnv(scenario="a", num_envs=8, seed=0)
+        >>> td = env.rollout(5)
+        >>> td["agents", "observation"].shape
+        torch.Size([8, 5, 4, 76])
+        >>> td["next", "agents", "reward"].shape
+        torch.Size([8, 5, 4, 1])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        config: CoverageConfig | None = None,
+        *,
+        scenario: str | None = None,
+        num_envs: int = 1,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        seed: int | None = None,
+        **overrides: Any,
+    ) -> None:
+        if config is not None and scenario is not None:
+            raise ValueError("pass either config or scenario, not both")
+        if config is None:
+            config = make_config(scenario or "a", **overrides)
+        elif overrides:
+            config = config.replace(**overrides)
+        if not isinstance(config, CoverageConfig):
+            raise TypeError(f"config must be a CoverageConfig, got {type(config).__name__}")
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r}: must be a positive integer")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype={dtype}: accepted values: torch.float32, torch.float64")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.config = config
+        self.dtype = dtype
+        self.layout = ObservationLayout.from_config(config)
+        self._check_fixed_obstacles()
+        self.register_buffer("_others", others_index(config.n_agents, self.device), persistent=False)
+        n_dir = config.n_action_directions
+        ang = torch.arange(n_dir, dtype=torch.float64) * (2 * math.pi / n_dir)
+        table = torch.cat([torch.zeros(1, 2, dtype=torch.float64),
+                           torch.stack([ang.cos(), ang.sin()], -1) * config.action_magnitude])
+        self.register_buffer("action_table", table.to(device=self.device, dtype=dtype), persistent=False)
+        self._generator = torch.Generator(device=self.device)
+        self._generator.manual_seed(
+            int(torch.empty((), dtype=torch.int64).random_().item()) if seed is None else seed
+        )
+        self._make_specs()
+        self._state: dict[str, torch.Tensor] = {}
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        cfg, dev, dt = self.config, self.device, self.dtype
+        N, M, K = cfg.n_agents, cfg.n_pois, cfg.n_obstacles
+        if cfg.action_type == "continuous":
+            action = Bounded(-cfg.u_max, cfg.u_max, shape=(N, 2), device=dev, dtype=dt)
+        else:
+            action = Categorical(cfg.n_discrete_actions, shape=(N,), device=dev, dtype=torch.int64)
+        self.full_action_spec_unbatched = Composite(
+            {AGENTS: Composite(action=action, shape=(N,), device=dev)}, device=dev
+        )
+        scalar_bool = Categorical(2, shape=(1,), dtype=torch.bool, device=dev)
+        self.full_observation_spec_unbatched = Composite(
+            {
+                AGENTS: Composite(
+                    observation=Unbounded(shape=(N, self.layout.dim), device=dev, dtype=dt),
+                    position=Unbounded(shape=(N, 2), device=dev, dtype=dt),
+                    velocity=Unbounded(shape=(N, 2), device=dev, dtype=dt),
+                    shape=(N,),
+                    device=dev,
+                ),
+                "obstacle_position": Unbounded(shape=(K, 2), device=dev, dtype=dt),
+                "poi_position": Unbounded(shape=(M, 2), device=dev, dtype=dt),
+                "poi_coverage": Unbounded(shape=(M,), device=dev, dtype=dt),
+                "lambda2": Unbounded(shape=(1,), device=dev, dtype=dt),
+                "coverage_error": Unbounded(shape=(1,), device=dev, dtype=dt),
+                "connected": scalar_bool.clone(),
+                "collision": scalar_bool.clone(),
+                "step_count": Unbounded(shape=(1,), device=dev, dtype=torch.int64),
+            },
+            device=dev,
+        )
+        self.full_reward_spec_unbatched = Composite(
+            {AGENTS: Composite(reward=Unbounded(shape=(N, 1), device=dev, dtype=dt), shape=(N,))},
+            device=dev,
+        )
+        self.full_done_spec_unbatched = Composite(
+            done=scalar_bool.clone(), terminated=scalar_bool.clone(), truncated=scalar_bool.clone(),
+            device=dev,
+        )
+
+    def _check_fixed_obstacles(self) -> None:
+        cfg = self.config
+        if cfg.obstacle_positions is None:
+            return
+        cx, cy = spawn_center(cfg)
+        for p in cfg.obstacle_positions:
+            qx = max(abs(p[0] - cx) - cfg.spawn_size / 2, 0.0)
+            qy = max(abs(p[1] - cy) - cfg.spawn_size / 2, 0.0)
+            if math.hypot(qx, qy) < obstacle_clearance(cfg):
+                raise ValueError(
+                    f"CoverageConfig.obstacle_positions: obstacle {tuple(p)} is closer than "
+                    f"R_o + spawn_margin = {obstacle_clearance(cfg):g} to the start square"
+                )
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self._generator.manual_seed(int(seed))
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        cfg, B = self.config, self.batch_size[0]
+        gen, dev, dt = self._generator, self.device, self.dtype
+        pos = sample_uavs(cfg, B, gen, dev, dt)
+        obst = sample_obstacles(cfg, B, gen, dev, dt)
+        poi = sample_pois(cfg, B, gen, dev, dt)
+        vel = torch.zeros_like(pos)
+        cov = sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius).sum(-2)  # eq. (6), t0
+        fresh = {
+            "position": pos, "velocity": vel, "obstacles": obst, "poi": poi, "coverage": cov,
+            "step": torch.zeros(B, dtype=torch.int64, device=dev),
+        }
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys() and self._state:
+            mask = tensordict.get("_reset").reshape(B)
+        if mask is None:
+            self._state = fresh
+        else:
+            for k, v in fresh.items():
+                m = mask.view(B, *([1] * (v.dim() - 1)))
+                self._state[k] = torch.where(m, v, self._state[k])
+        s = self._state
+        zero_done = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+        out = self._observe(s["position"], s["velocity"])
+        out.update(done=zero_done, terminated=zero_done.clone(), truncated=zero_done.clone())
+        if mask is not None:
+            # envs that were not reset keep their done state
+            for key in ("done", "terminated", "truncated"):
+                prev = tensordict.get(key, None)
+                if prev is not None:
+                    out[key] = torch.where(mask.view(B, 1), zero_done, prev.reshape(B, 1))
+        return TensorDict(out, batch_size=self.batch_size, device=dev)
+
+    # ------------------------------------------------------------------ step
+    def _action_to_acceleration(self, action: torch.Tensor) -> torch.Tensor:
+        cfg, B = self.config, self.batch_size[0]
+        key = "('agents', 'action')"
+        if cfg.action_type == "discrete":
+            if action.shape != (B, cfg.n_agents) or action.is_floating_point():
+                raise ValueError(
+                    f"{key}: expected integer indices of shape {(B, cfg.n_agents)} in "
+                    f"[0, {cfg.n_discrete_actions}), got {action.dtype} {tuple(action.shape)}"
+                )
+            if bool(((action < 0) | (action >= cfg.n_discrete_actions)).any()):
+                raise ValueError(f"{key}: indices must lie in [0, {cfg.n_discrete_actions})")
+            return self.action_table[action]
+        if action.shape != (B, cfg.n_agents, 2):
+            raise ValueError(
+                f"{key}: expected shape {(B, cfg.n_agents, 2)} (accelerations in m/s^2), "
+                f"got {tuple(action.shape)}"
+            )
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError(f"{key}: contains NaN or inf; the env never integrates them")
+        return clip_norm(action.to(self.dtype), cfg.u_max)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg, s = self.config, self._state
+        u = self._action_to_acceleration(tensordict.get((AGENTS, "action")))
+        pos, vel = double_integrator_step(s["position"], s["velocity"], u, cfg.dt, cfg.v_max)
+        poi, obst = s["poi"], s["obstacles"]
+        d2_poi = squared_distance(pos, poi)  # [B,N,M]
+        covered_before = s["coverage"] >= cfg.coverage_target
+        gain = sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius, sqdist=d2_poi)
+        cov = s["coverage"] + gain.sum(-2)  # eq. (6)
+        covered = cov >= cfg.coverage_target
+        newly = (covered & ~covered_before).sum(-1)
+        step = s["step"] + 1
+        s.update(position=pos, velocity=vel, coverage=cov, step=step)
+
+        xi = compensated_position(pos, vel, cfg.dt)
+        d2_xi = squared_distance(xi)
+        r_cov = coverage_reward(cfg, d2_poi, covered, newly)  # [B]
+        r_con, _ = connectivity_penalty(cfg, xi, sqdist=d2_xi)  # [B]
+        r_col = collision_penalty(cfg, d2_xi, squared_distance(xi, obst))  # [B,N]
+        reward = (r_cov + r_con).unsqueeze(-1) + r_col  # [B,N]
+
+        terminated = covered.all(-1, keepdim=True)
+        truncated = (step >= cfg.max_steps).unsqueeze(-1) & ~terminated
+        out = self._observe(pos, vel)
+        out[AGENTS].set("reward", reward.unsqueeze(-1))
+        out.update(done=terminated | truncated, terminated=terminated, truncated=truncated)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _observe(self, pos: torch.Tensor, vel: torch.Tensor) -> dict:
+        cfg, s = self.config, self._state
+        d2 = squared_distance(pos)
+        adj = adjacency(pos, cfg.comm_radius, cfg.laplacian_weights, sqdist=d2)
+        lam2 = algebraic_connectivity(adj)
+        reach = reachability(adj)
+        connected = reach[:, 0, :].all(-1, keepdim=True)
+        d2_ob = squared_distance(pos, s["obstacles"])
+        obs = build_observation(
+            cfg, self._others, pos, vel, s["obstacles"], s["poi"], s["coverage"], reach, d2_ob
+        )
+        return {
+            AGENTS: TensorDict(
+                {"observation": obs, "position": pos, "velocity": vel},
+                batch_size=pos.shape[:2],
+                device=self.device,
+            ),
+            "obstacle_position": s["obstacles"],
+            "poi_position": s["poi"],
+            "poi_coverage": s["coverage"],
+            "lambda2": lam2.unsqueeze(-1),
+            "coverage_error": coverage_error(s["coverage"], cfg.coverage_target).unsqueeze(-1),
+            "connected": connected,
+            "collision": collision_flags(cfg, d2, d2_ob).unsqueeze(-1),
+            "step_count": s["step"].unsqueeze(-1),
+        }
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def n_agents(self) -> int:
+        return self.config.n_agents
+
+    def set_state(self, **state: torch.Tensor) -> TensorDictBase:
+        """Overwrite parts of the true state (``position``, ``velocity``, ``obstacles``,
+        ``poi``, ``coverage``, ``step``) for hand-made test states; returns the observation.
+
+        Shapes must match the batch; no safety check is made (shields flag unsafe states).
+        """
+        valid = {"position", "velocity", "obstacles", "poi", "coverage", "step"}
+        unknown = set(state) - valid
+        if unknown:
+            raise KeyError(f"unknown state field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+        if not self._state:
+            self.reset()
+        for k, v in state.items():
+            ref = self._state[k]
+            v = torch.as_tensor(v, device=self.device, dtype=ref.dtype)
+            if v.shape != ref.shape:
+                raise ValueError(f"state field {k!r}: expected shape {tuple(ref.shape)}, got {tuple(v.shape)}")
+            self._state[k] = v.clone()
+        s = self._state
+        out = self._observe(s["position"], s["velocity"])
+        zero = torch.zeros(self.batch_size[0], 1, dtype=torch.bool, device=self.device)
+        out.update(done=zero, terminated=zero.clone(), truncated=zero.clone())
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)

@@ -1,0 +1,169 @@
+"""The per-agent observation s_i (Section IV-A): layout, builder and splitter.
+
+Layout of ``("agents", "observation")[..., i, :]`` (K obstacles, M PoIs, N UAVs):
+
+==========================  =========  ===============================================
+part                        dims       content
+==========================  =========  ===============================================
+``own_position``            2          x_i
+``own_velocity``            2          v_i
+``obstacle_position``       2K         p_l^ob if ``||x_i - p_l|| <= R_s`` else 0
+``other_position``          2(N-1)     x_j, j != i in index order, if j is in i's
+                                       connected component, else 0
+``other_velocity``          2(N-1)     v_j, same rule
+``poi``                     3M         (p_m, C* - Gamma_N(p_m)) clipped at 0, per PoI
+``other_known``             N-1        1 where x_j, v_j are known (same component)
+``obstacle_visible``        K          1 where obstacle l is within sensing range
+==========================  =========  ===============================================
+
+The first ``4N + 3M + 2K`` dims are the paper's input layer (Section V-C); the last
+``N - 1 + K`` are masks that tell a zero from an unknown. With
+``normalize_observations`` positions are divided by ``area_size``, velocities by
+``v_max`` and remaining coverage by ``C*``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .config import CoverageConfig
+
+__all__ = ["ObservationLayout"]
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Offsets of every part of the observation vector for one config."""
+
+    n_agents: int
+    n_pois: int
+    n_obstacles: int
+
+    @classmethod
+    def from_config(cls, config: CoverageConfig) -> ObservationLayout:
+        return cls(config.n_agents, config.n_pois, config.n_obstacles)
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        n, m, k = self.n_agents, self.n_pois, self.n_obstacles
+        return {
+            "own_position": 2,
+            "own_velocity": 2,
+            "obstacle_position": 2 * k,
+            "other_position": 2 * (n - 1),
+            "other_velocity": 2 * (n - 1),
+            "poi": 3 * m,
+            "other_known": n - 1,
+            "obstacle_visible": k,
+        }
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, size in self.sizes.items():
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    @property
+    def dim(self) -> int:
+        return sum(self.sizes.values())
+
+    @property
+    def core_dim(self) -> int:
+        """4N + 3M + 2K."""
+        return 4 * self.n_agents + 3 * self.n_pois + 2 * self.n_obstacles
+
+    def split(self, obs: Tensor) -> dict[str, Tensor]:
+        """Split ``obs [..., dim]`` into named, shaped parts (views, no copy).
+
+        Returns ``own_position [...,2]``, ``own_velocity [...,2]``,
+        ``obstacle_position [...,K,2]``, ``other_position [...,N-1,2]``,
+        ``other_velocity [...,N-1,2]``, ``poi_position [...,M,2]``,
+        ``poi_remaining [...,M]``, ``other_known [...,N-1]``, ``obstacle_visible [...,K]``.
+
+        Examples:
+            >>> layout = ObservationLayout(n_agents=4, n_pois=20, n_obstacles=0)
+            >>> parts = layout.split(torch.zeros(8, 4, layout.dim))
+            >>> parts["poi_position"].shape
+            torch.Size([8, 4, 20, 2])
+        """
+        if obs.shape[-1] != self.dim:
+            raise ValueError(f"observation has {obs.shape[-1]} dims, layout expects {self.dim}")
+        s = self.slices
+        lead = obs.shape[:-1]
+        poi = obs[..., s["poi"]].reshape(*lead, self.n_pois, 3)
+        return {
+            "own_position": obs[..., s["own_position"]],
+            "own_velocity": obs[..., s["own_velocity"]],
+            "obstacle_position": obs[..., s["obstacle_position"]].reshape(*lead, self.n_obstacles, 2),
+            "other_position": obs[..., s["other_position"]].reshape(*lead, self.n_agents - 1, 2),
+            "other_velocity": obs[..., s["other_velocity"]].reshape(*lead, self.n_agents - 1, 2),
+            "poi_position": poi[..., :2],
+            "poi_remaining": poi[..., 2],
+            "other_known": obs[..., s["other_known"]],
+            "obstacle_visible": obs[..., s["obstacle_visible"]],
+        }
+
+
+def others_index(n: int, device: torch.device | str = "cpu") -> Tensor:
+    """``[n, n-1]`` index of the other agents j != i, in index order."""
+    idx = torch.arange(n, device=device).expand(n, n)
+    keep = ~torch.eye(n, dtype=torch.bool, device=device)
+    return idx[keep].view(n, n - 1)
+
+
+def build_observation(
+    config: CoverageConfig,
+    others: Tensor,
+    position: Tensor,
+    velocity: Tensor,
+    obstacles: Tensor,
+    poi_position: Tensor,
+    poi_coverage: Tensor,
+    reach: Tensor,
+    obstacle_sqdist: Tensor,
+) -> Tensor:
+    """Observation ``[B, N, dim]`` from the true state (see the module docstring).
+
+    Args:
+        others: ``[N, N-1]`` from :func:`others_index`.
+        reach: ``[B, N, N]`` bool, j in i's connected component (communication graph).
+        obstacle_sqdist: ``[B, N, K]`` squared UAV-obstacle distances.
+    """
+    B, N, _ = position.shape
+    M, K = poi_position.shape[1], obstacles.shape[1]
+    if config.normalize_observations:
+        ps, vs, cs = 1.0 / config.area_size, 1.0 / config.v_max, 1.0 / config.coverage_target
+    else:
+        ps = vs = cs = 1.0
+    # write every part into one preallocated buffer (cat of expanded parts is ~3x slower)
+    obs = position.new_empty(B, N, 4 * N + 3 * M + 3 * K + N - 1)
+    c = 0
+
+    def put(part: Tensor, width: int) -> None:
+        nonlocal c
+        obs[..., c : c + width] = part
+        c += width
+
+    put(position * ps, 2)
+    put(velocity * vs, 2)
+    if K:
+        visible = obstacle_sqdist <= config.sensing_radius**2  # [B,N,K]
+        ob = torch.where(visible.unsqueeze(-1), obstacles.unsqueeze(1) * ps, 0.0)
+        put(ob.reshape(B, N, 2 * K), 2 * K)
+    known = torch.gather(reach, 2, others.expand(B, N, N - 1))  # [B,N,N-1]
+    # one gather for positions and velocities of the others: [B, N, N-1, (x, v), 2]
+    pv = torch.stack([position * ps, velocity * vs], -2)[:, others]
+    pv = pv.masked_fill_(~known.view(B, N, N - 1, 1, 1), 0.0)
+    put(pv.transpose(2, 3).reshape(B, N, 4 * (N - 1)), 4 * (N - 1))
+    remaining = (config.coverage_target - poi_coverage).clamp_min(0.0) * cs
+    poi = torch.cat([poi_position * ps, remaining.unsqueeze(-1)], -1).reshape(B, 1, 3 * M)
+    put(poi, 3 * M)
+    put(known, N - 1)
+    if K:
+        put(visible, K)
+    return obs
