@@ -1,0 +1,160 @@
+"""The ``safe-coverage`` command line.
+
+Subcommands:
+    rollout   run a controller on a scenario, print the metrics table, write JSON and
+              a trajectory picture.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+__all__ = ["main", "build_parser"]
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    """``["max_steps=200", "n_pois=10"]`` -> typed dict (ints, floats, bools, None)."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--set expects FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        for cast in (int, float):
+            try:
+                out[k] = cast(v)
+                break
+            except ValueError:
+                continue
+        else:
+            out[k] = {"true": True, "false": False, "none": None}.get(v.lower(), v)
+    return out
+
+
+def format_table(rows: dict[str, dict[str, dict[str, float]]], metrics: list[str]) -> str:
+    """A plain-text table: one row per name, ``mean ± ci95`` per metric."""
+    head = ["name", *metrics]
+    body = [
+        [name] + [f"{agg[m]['mean']:.3f} ± {agg[m]['ci95']:.3f}" if m in agg else "-" for m in metrics]
+        for name, agg in rows.items()
+    ]
+    widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
+    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths))  # noqa: E731
+    return "\n".join([line(head), line(["-" * w for w in widths]), *map(line, body)])
+
+
+def _make_policy(name: str, env):
+    from .policies import GradientCoveragePolicy
+
+    if name == "gradient":
+        return GradientCoveragePolicy(env.config)
+    if name == "random":
+        return None
+    if name == "zero":
+        zero = env.full_action_spec.zero()
+
+        def policy(td):
+            return td.update(zero)
+
+        return policy
+    raise SystemExit(f"unknown policy {name!r}; choose from gradient, random, zero")
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .envs import CoverageEnv, make_config
+    from .evaluation import aggregate, episode_metrics
+    from .viz import animate_trajectory, plot_trajectory
+
+    overrides = _parse_overrides(args.set)
+    if args.max_steps is not None:
+        overrides["max_steps"] = args.max_steps
+    config = make_config(args.scenario, **overrides)
+    env = CoverageEnv(config, num_envs=args.episodes, device=args.device, seed=args.seed)
+    if args.shield != "none":
+        from torchrl.envs import TransformedEnv
+
+        from .shield import CBFShield
+
+        env = TransformedEnv(env, CBFShield.for_env(env, mode=args.shield, backend=args.backend))
+    policy = _make_policy(args.policy, env)
+    bar = tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
+               disable=args.quiet)
+    t0 = time.perf_counter()
+
+    class _Progress:
+        def __call__(self, env_, td):
+            bar.update(1)
+
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(config.max_steps, policy, break_when_any_done=False,
+                              callback=_Progress())
+    bar.close()
+    per_episode = episode_metrics(rollout, config.coverage_target)
+    agg = aggregate(per_episode)
+    elapsed = time.perf_counter() - t0
+    names = list(per_episode)
+    print(format_table({f"{args.policy} ({args.scenario})": agg}, names[:4]))
+    print(format_table({f"{args.policy} ({args.scenario})": agg}, names[4:]))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {
+        "command": " ".join(sys.argv),
+        "scenario": args.scenario,
+        "policy": args.policy,
+        "shield": args.shield,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "config": config.to_dict(),
+        "metrics": agg,
+        "per_episode": {k: v.tolist() for k, v in per_episode.items()},
+        "wall_time_s": elapsed,
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    pic = plot_trajectory(rollout, config, out / "trajectory.png",
+                          title=f"{args.policy}, scenario ({args.scenario}), episode 0")
+    written = [out / "metrics.json", pic]
+    if args.gif:
+        written.append(animate_trajectory(rollout, config, out / "trajectory.gif"))
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .envs import scenario_names
+
+    p = argparse.ArgumentParser(prog="safe-coverage", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("rollout", help="run a controller and report the metrics")
+    r.add_argument("--scenario", default="a", choices=scenario_names())
+    r.add_argument("--policy", default="gradient", choices=["gradient", "random", "zero"])
+    r.add_argument("--episodes", type=int, default=100, help="episodes, run as one batched env")
+    r.add_argument("--max-steps", type=int, default=None, help="horizon T (default: the scenario's)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--device", default="cpu")
+    r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"])
+    r.add_argument("--backend", default="torch", help="QP backend of the shield")
+    r.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="override CoverageConfig fields")
+    r.add_argument("--out", default="out/rollout")
+    r.add_argument("--gif", action="store_true", help="also write an animated GIF")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_rollout)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

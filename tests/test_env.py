@@ -1,0 +1,385 @@
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from safe_coverage.envs import (
+    ConfigError,
+    CoverageConfig,
+    CoverageEnv,
+    ObservationLayout,
+    make_config,
+)
+from safe_coverage.envs.graph import (
+    adjacency,
+    algebraic_connectivity,
+    is_connected,
+    min_connected_lambda2,
+    reachability,
+)
+from safe_coverage.envs.model import sensing_quality
+
+DT = torch.float64
+
+
+def make(n_envs=1, **kw):
+    return CoverageEnv(num_envs=n_envs, seed=0, dtype=DT, **kw)
+
+
+def zero_action(env):
+    return env.full_action_spec.zero()
+
+
+# ----------------------------------------------------------------------------- equations
+def test_sensing_quality_eq5():
+    uav = torch.tensor([[0.0, 0.0]], dtype=DT)
+    poi = torch.tensor([[0.0, 0.0], [2.5, 0.0], [2.6, 0.0], [1.0, 1.0]], dtype=DT)
+    q = sensing_quality(uav, poi, peak=2.0, radius=2.5)[0]
+    assert q[0] == pytest.approx(2.0)
+    assert q[1] == pytest.approx(2.0 * math.exp(-1.0))  # d = R_s is inside
+    assert q[2] == 0.0
+    assert q[3] == pytest.approx(2.0 * math.exp(-2.0 / 6.25))
+
+
+def test_lambda2_path_graph_and_components():
+    x = torch.tensor([[[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [15.0, 0.0]]], dtype=DT)
+    adj = adjacency(x, 6.0)
+    assert algebraic_connectivity(adj).item() == pytest.approx(2 - math.sqrt(2), abs=1e-12)
+    assert bool(is_connected(adj))
+    assert min_connected_lambda2(4) == pytest.approx(2 - math.sqrt(2))
+    x2 = x.clone()
+    x2[0, 3, 0] = 30.0
+    adj2 = adjacency(x2, 6.0)
+    assert algebraic_connectivity(adj2).item() == pytest.approx(0.0, abs=1e-12)
+    assert not bool(is_connected(adj2))
+    reach = reachability(adj2)[0]
+    assert reach[0, :3].all() and not reach[0, 3] and reach[3, 3]
+    # complete graph K4: lambda_2 = N
+    k4 = adjacency(torch.tensor([[[0.0, 0], [1, 0], [0, 1], [1, 1]]], dtype=DT), 6.0)
+    assert algebraic_connectivity(k4).item() == pytest.approx(4.0)
+
+
+def test_linear_weights():
+    x = torch.tensor([[[0.0, 0.0], [3.0, 0.0]]], dtype=DT)
+    a = adjacency(x, 6.0, "linear")
+    assert a[0, 0, 1].item() == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="binary"):
+        adjacency(x, 6.0, "nope")
+
+
+def test_dynamics_and_coverage_accumulation():
+    env = make(n_pois=2, max_steps=10)
+    env.reset()
+    pos = torch.tensor([[[5.0, 5.0], [5.0, 6.0], [6.0, 5.0], [6.0, 6.0]]], dtype=DT)
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]], dtype=DT)
+    poi = torch.tensor([[[15.5, 5.0], [19.0, 19.0]]], dtype=DT)
+    env.set_state(position=pos, velocity=vel, poi=poi, coverage=torch.zeros(1, 2, dtype=DT))
+    td = TensorDict({}, [1])
+    u = torch.zeros(1, 4, 2, dtype=DT)
+    u[0, 0] = torch.tensor([2.0, 0.0])  # would give v = 2 > v_max -> clipped to 1
+    u[0, 1] = torch.tensor([0.0, 1.0])
+    td.set(("agents", "action"), u)
+    out = env.step(td)["next"]
+    p1 = out["agents", "position"][0]
+    v1 = out["agents", "velocity"][0]
+    assert torch.allclose(p1[0], torch.tensor([5.5, 5.0], dtype=DT))  # x + dt v (old v)
+    assert torch.allclose(v1[0], torch.tensor([1.0, 0.0], dtype=DT))  # ||v|| <= v_max
+    assert torch.allclose(v1[1], torch.tensor([0.0, 0.5], dtype=DT))  # v + dt u
+    # coverage adds P at the new positions; PoI 0 is 10 m away from UAV 0 -> 0
+    assert out["poi_coverage"][0].tolist() == [0.0, 0.0]
+    # move a UAV on top of PoI 0: two steps at S_c=2 reach C*=4 -> covered
+    env.set_state(position=torch.tensor([[[15.5, 5.0], [14.0, 6.0], [14.0, 4.0], [13.0, 5.0]]], dtype=DT),
+                  velocity=torch.zeros(1, 4, 2, dtype=DT))
+    td.set(("agents", "action"), torch.zeros(1, 4, 2, dtype=DT))
+    out = env.step(td)["next"]
+    expected = 2.0 + sum(2.0 * math.exp(-d2 / 6.25) for d2 in (1.5**2 + 1, 1.5**2 + 1, 2.5**2))
+    assert out["poi_coverage"][0, 0].item() == pytest.approx(expected)
+    assert out["coverage_error"][0, 0].item() == pytest.approx(max(0.0, 4.0 - expected) + 4.0)
+
+
+def test_reward_eq25_and_termination():
+    cfg = dict(n_pois=2, max_steps=50)
+    env = make(**cfg)
+    env.reset()
+    pos = torch.tensor([[[10.0, 10.0], [10.0, 11.0], [11.0, 10.0], [11.0, 11.0]]], dtype=DT)
+    poi = torch.tensor([[[10.0, 10.0], [10.0, 16.0]]], dtype=DT)
+    cov = torch.tensor([[3.5, 0.0]], dtype=DT)  # PoI 0 completes this step, PoI 1 stays open
+    env.set_state(position=pos, velocity=torch.zeros(1, 4, 2, dtype=DT), poi=poi, coverage=cov)
+    td = TensorDict({("agents", "action"): torch.zeros(1, 4, 2, dtype=DT)}, [1])
+    out = env.step(td)["next"]
+    # R^s for one new PoI, minus R^d * distance of the nearest UAV (10,11)->(10,16) = 5
+    # neighbours are 1 m apart: no collision buffer hit (2 R_m + psi = 0.6)
+    r = out["agents", "reward"][0, :, 0]
+    assert torch.allclose(r, torch.full((4,), 75.0 - 5.0, dtype=DT))
+    assert not out["terminated"].item()
+    # complete the last PoI: R^a + R^s, and the episode terminates
+    env.set_state(position=torch.tensor([[[10.0, 16.0], [10.0, 15.0], [11.0, 16.0], [11.0, 15.0]]], dtype=DT),
+                  coverage=torch.tensor([[4.0, 3.9]], dtype=DT))
+    out = env.step(td)["next"]
+    assert torch.allclose(out["agents", "reward"][0, :, 0], torch.full((4,), 1500.0 + 75.0, dtype=DT))
+    assert out["terminated"].item() and out["done"].item() and not out["truncated"].item()
+
+
+def test_collision_and_connectivity_penalties_at_buffer_edges():
+    env = make(n_pois=1, max_steps=50)
+    env.reset()
+    cfgv = env.config
+    edge = 2 * cfgv.uav_radius + cfgv.collision_buffer  # 0.6
+    poi = torch.tensor([[[10.0, 10.0]]], dtype=DT)
+    cov = torch.tensor([[4.0]], dtype=DT)  # already covered: no distance term, no R^s
+
+    def reward_for(pos):
+        env.set_state(position=pos, velocity=torch.zeros(1, 4, 2, dtype=DT), poi=poi, coverage=cov)
+        td = TensorDict({("agents", "action"): torch.zeros(1, 4, 2, dtype=DT)}, [1])
+        return env.step(td)["next", "agents", "reward"][0, :, 0] - 1500.0  # all covered -> R^a
+
+    base = torch.tensor([[5.0, 5.0], [5.0, 8.0], [8.0, 5.0], [8.0, 8.0]], dtype=DT)
+    inside = base.clone()
+    inside[1] = inside[0] + torch.tensor([edge - 1e-6, 0.0], dtype=DT)
+    r = reward_for(inside.unsqueeze(0))
+    assert r.tolist() == pytest.approx([-30.0, -30.0, 0.0, 0.0])
+    outside = base.clone()
+    outside[1] = outside[0] + torch.tensor([edge + 1e-6, 0.0], dtype=DT)
+    assert reward_for(outside.unsqueeze(0)).tolist() == pytest.approx([0.0] * 4)
+    # a UAV beyond R_c from everyone on xi: the whole team pays R^c
+    apart = base.clone()
+    apart[3] = torch.tensor([18.0, 18.0], dtype=DT)
+    assert reward_for(apart.unsqueeze(0)).tolist() == pytest.approx([-50.0] * 4)
+
+
+def test_obstacle_penalty_and_collision_flag():
+    env = make(n_pois=1, n_obstacles=1, obstacle_positions=((2.0, 2.0),))
+    env.reset()
+    pos = torch.tensor([[[2.0, 2.5 + 0.1], [10.0, 10.0], [10.0, 11.0], [11.0, 10.0]]], dtype=DT)
+    env.set_state(position=pos, velocity=torch.zeros(1, 4, 2, dtype=DT),
+                  poi=torch.tensor([[[10.0, 10.0]]], dtype=DT), coverage=torch.tensor([[4.0]], dtype=DT))
+    td = TensorDict({("agents", "action"): torch.zeros(1, 4, 2, dtype=DT)}, [1])
+    out = env.step(td)["next"]
+    r = out["agents", "reward"][0, :, 0] - 1500.0
+    # UAV 0 is 0.6 from the obstacle: inside R_o + psi = 0.7, and disconnected from the team
+    assert r.tolist() == pytest.approx([-30.0 - 50.0, -50.0, -50.0, -50.0])
+    assert not out["collision"].item()
+    env.set_state(position=torch.tensor([[[2.0, 2.4], [10.0, 10.0], [10.0, 10.3], [11.0, 10.0]]], dtype=DT))
+    out = env.step(td)["next"]
+    assert out["collision"].item()  # obstacle closer than R_o and UAVs 1, 2 closer than 2 R_m
+
+
+# ----------------------------------------------------------------------------- observation
+def test_observation_layout_and_component_masking():
+    env = make(n_pois=3, n_obstacles=1, obstacle_positions=((3.0, 3.0),), normalize_observations=False)
+    env.reset()
+    pos = torch.tensor([[[3.0, 4.0], [5.0, 4.0], [7.0, 4.0], [18.0, 18.0]]], dtype=DT)
+    vel = torch.tensor([[[0.1, 0.0], [0.2, 0.0], [0.3, 0.0], [0.4, 0.0]]], dtype=DT)
+    poi = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]], dtype=DT)
+    cov = torch.tensor([[0.0, 1.0, 5.0]], dtype=DT)
+    td = env.set_state(position=pos, velocity=vel, poi=poi, coverage=cov)
+    obs = td["agents", "observation"]
+    layout = env.layout
+    assert obs.shape == (1, 4, layout.dim)
+    assert layout.core_dim == 4 * 4 + 3 * 3 + 2 * 1
+    parts = layout.split(obs)
+    assert torch.allclose(parts["own_position"][0], pos[0])
+    assert torch.allclose(parts["own_velocity"][0], vel[0])
+    # agent 0 sees the obstacle (1 m away), agent 2 does not (4.1 m > R_s)
+    assert parts["obstacle_visible"][0, :, 0].tolist() == [1.0, 1.0, 0.0, 0.0]
+    assert torch.allclose(parts["obstacle_position"][0, 0, 0], torch.tensor([3.0, 3.0], dtype=DT))
+    assert parts["obstacle_position"][0, 2].abs().sum() == 0
+    # agent 0's others are 1, 2, 3; 3 is in another component
+    assert parts["other_known"][0, 0].tolist() == [1.0, 1.0, 0.0]
+    assert torch.allclose(parts["other_position"][0, 0, :2], pos[0, 1:3])
+    assert parts["other_position"][0, 0, 2].abs().sum() == 0
+    assert torch.allclose(parts["other_velocity"][0, 0, :2], vel[0, 1:3])
+    # agent 3 knows nobody
+    assert parts["other_known"][0, 3].tolist() == [0.0, 0.0, 0.0]
+    assert torch.allclose(parts["poi_position"][0, 1], poi[0])
+    assert parts["poi_remaining"][0, 0].tolist() == [4.0, 3.0, 0.0]
+    # normalised variant scales by area, v_max and C*
+    env_n = make(n_pois=3, n_obstacles=1, obstacle_positions=((3.0, 3.0),))
+    env_n.reset()
+    tdn = env_n.set_state(position=pos, velocity=vel, poi=poi, coverage=cov)
+    pn = env_n.layout.split(tdn["agents", "observation"])
+    assert torch.allclose(pn["own_position"][0], pos[0] / 20.0)
+    assert pn["poi_remaining"][0, 0].tolist() == pytest.approx([1.0, 0.75, 0.0])
+    with pytest.raises(ValueError, match="dims"):
+        layout.split(obs[..., :-1])
+
+
+# ----------------------------------------------------------------------------- TorchRL
+@pytest.mark.parametrize("scenario", ["a", "b", "c", "d", "lab"])
+def test_specs(scenario):
+    env = CoverageEnv(scenario=scenario, num_envs=3, seed=0)
+    check_env_specs(env)
+    td = env.rollout(4)
+    N, M, K = env.config.n_agents, env.config.n_pois, env.config.n_obstacles
+    assert td["agents", "observation"].shape == (3, 4, N, env.config.obs_dim)
+    assert td["next", "agents", "reward"].shape == (3, 4, N, 1)
+    assert td["poi_position"].shape == (3, 4, M, 2)
+    assert td["obstacle_position"].shape == (3, 4, K, 2)
+    for key in ("lambda2", "connected", "collision", "done", "terminated", "truncated"):
+        assert td["next", key].shape == (3, 4, 1)
+
+
+def test_discrete_variant():
+    env = CoverageEnv(num_envs=2, seed=0, action_type="discrete", n_action_directions=4)
+    check_env_specs(env)
+    assert env.action_table.shape == (5, 2)
+    assert torch.allclose(env.action_table[1], torch.tensor([2.0, 0.0]))
+    td = env.reset()
+    td.set(("agents", "action"), torch.tensor([[1, 0, 0, 0], [0, 0, 0, 3]]))
+    out = env.step(td)["next"]
+    assert torch.allclose(out["agents", "velocity"][0, 0], torch.tensor([1.0, 0.0]))
+    assert torch.allclose(out["agents", "velocity"][1, 3], torch.tensor([-1.0, 0.0]), atol=1e-6)
+    td.set(("agents", "action"), torch.full((2, 4), 5))
+    with pytest.raises(ValueError, match="agents.*action"):
+        env.step(td)
+
+
+def test_serial_and_parallel_envs():
+    make_env = functools.partial(CoverageEnv, num_envs=2, seed=0)
+    for penv in (SerialEnv(2, make_env), ParallelEnv(2, make_env, mp_start_method="spawn")):
+        try:
+            check_env_specs(penv)
+            td = penv.rollout(3)
+            assert td["next", "agents", "reward"].shape == (2, 2, 3, 4, 1)
+        finally:
+            penv.close()
+
+
+def test_partial_reset():
+    env = make(n_envs=3)
+    td = env.reset()
+    td.set(("agents", "action"), env.full_action_spec.rand()["agents", "action"])
+    td = env.step(td)["next"]
+    before = td["agents", "position"].clone()
+    mask = torch.tensor([[False], [True], [False]])
+    td.set("_reset", mask)
+    out = env.reset(td)
+    after = out["agents", "position"]
+    assert torch.equal(after[0], before[0]) and torch.equal(after[2], before[2])
+    assert not torch.equal(after[1], before[1])
+    assert (out["agents", "velocity"][1] == 0).all()
+    assert out["step_count"][:, 0].tolist() == [1, 0, 1]
+
+
+def test_seeding_reproducible():
+    def roll(seed):
+        env = CoverageEnv(num_envs=4, seed=seed)
+        torch.manual_seed(0)
+        return env.rollout(5)
+
+    a, b, c = roll(1), roll(1), roll(2)
+    assert torch.equal(a["poi_position"], b["poi_position"])
+    assert torch.equal(a["next", "agents", "observation"], b["next", "agents", "observation"])
+    assert not torch.equal(a["poi_position"], c["poi_position"])
+    env = CoverageEnv(num_envs=2)
+    env.set_seed(7)
+    p1 = env.reset()["poi_position"]
+    env.set_seed(7)
+    assert torch.equal(p1, env.reset()["poi_position"])
+
+
+@pytest.mark.parametrize("scenario", ["a", "c", "d", "lab"])
+def test_initial_state_satisfies_constraints(scenario):
+    env = CoverageEnv(scenario=scenario, num_envs=2000, seed=3)
+    td = env.reset()
+    cfg = env.config
+    x = td["agents", "position"]
+    assert td["connected"].all() and not td["collision"].any()
+    assert (td["agents", "velocity"] == 0).all()
+    d = (x.unsqueeze(2) - x.unsqueeze(1)).norm(dim=-1) + torch.eye(cfg.n_agents) * 1e9
+    assert d.min() >= 2 * cfg.uav_radius
+    if cfg.n_obstacles:
+        d_ob = (x.unsqueeze(2) - td["obstacle_position"].unsqueeze(1)).norm(dim=-1)
+        assert d_ob.min() >= cfg.obstacle_safe_distance
+    assert (td["lambda2"] > 0).all()
+
+
+@pytest.mark.parametrize("layout", ["uniform", "clustered", "scattered", "boundary"])
+def test_poi_layouts_inside_area(layout):
+    env = CoverageEnv(num_envs=200, seed=0, poi_layout=layout)
+    p = env.reset()["poi_position"]
+    assert (p >= 0).all() and (p <= env.config.area_size).all()
+    if layout == "boundary":
+        L = env.config.area_size
+        edge = torch.minimum(p, L - p).amin(-1)
+        assert (edge <= 1.0 + 1e-6).all()
+
+
+def test_truncation_at_horizon():
+    env = make(n_envs=2, max_steps=3)
+    td = env.rollout(10, break_when_any_done=True)
+    assert td.shape == (2, 3)
+    assert td["next", "truncated"][:, -1].all() and not td["next", "terminated"].any()
+
+
+# ----------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("sensing_radius", 0.0, "sensing_radius"),
+        ("uav_radius", -1.0, "uav_radius"),
+        ("near_radius", 6.0, "near_radius"),
+        ("u_max", 1.0, "u_max"),
+        ("n_agents", 40, "too many UAVs"),
+        ("laplacian_weights", "cubic", "laplacian_weights"),
+        ("dt", float("nan"), "dt"),
+        ("spawn_size", 5.0, "spawn_size"),
+    ],
+)
+def test_invalid_config(field, value, match):
+    with pytest.raises(ConfigError, match=match):
+        make_config("a", **{field: value})
+
+
+def test_unknown_field_and_scenario():
+    with pytest.raises(ConfigError, match="valid fields"):
+        CoverageEnv(sensing_radus=2.0)
+    with pytest.raises(ConfigError, match="available"):
+        make_config("z")
+
+
+def test_lemma2_warning():
+    with pytest.warns(UserWarning, match="Lemma 2"):
+        CoverageConfig(v_max=1.5, u_max=3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        CoverageConfig()
+
+
+def test_bad_actions_raise_with_key():
+    env = make(n_envs=2)
+    env.reset()
+    td = TensorDict({("agents", "action"): torch.zeros(2, 3, 2, dtype=DT)}, [2])
+    with pytest.raises(ValueError, match=r"agents.*action.*shape"):
+        env.step(td)
+    a = torch.zeros(2, 4, 2, dtype=DT)
+    a[1, 2, 0] = float("nan")
+    td = TensorDict({("agents", "action"): a}, [2])
+    with pytest.raises(ValueError, match=r"agents.*action.*NaN"):
+        env.step(td)
+
+
+def test_fixed_obstacle_in_start_square_fails():
+    with pytest.raises(ValueError, match="obstacle_positions"):
+        CoverageEnv(n_obstacles=1, obstacle_positions=((10.0, 10.0),))
+
+
+def test_layout_helper_standalone():
+    layout = ObservationLayout(n_agents=3, n_pois=2, n_obstacles=0)
+    assert layout.dim == 4 * 3 + 3 * 2 + 2
+    assert list(layout.slices)[0] == "own_position"
+
+
+def test_device_float64_and_cuda_if_available():
+    env = CoverageEnv(num_envs=2, dtype=torch.float64, seed=0)
+    assert env.rollout(2)["agents", "position"].dtype == torch.float64
+    if torch.cuda.is_available():
+        env = CoverageEnv(num_envs=2, device="cuda", seed=0)
+        check_env_specs(env)

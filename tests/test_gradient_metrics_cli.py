@@ -1,0 +1,121 @@
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from safe_coverage.cli import main
+from safe_coverage.envs import CoverageEnv
+from safe_coverage.evaluation import aggregate, episode_metrics, run_episodes
+from safe_coverage.policies import GradientCoveragePolicy
+
+DT = torch.float64
+
+
+def test_gradient_direction_matches_eq28_by_autograd():
+    """-de/dx_i and the repulsion term against torch.autograd on the paper's formulas."""
+    env = CoverageEnv(num_envs=1, seed=0, n_pois=3, dtype=DT)
+    cfg = env.config
+    pol = GradientCoveragePolicy(cfg, k_cov=1.0, k_col=0.1)
+    x = torch.tensor([[[5.0, 5.0], [5.8, 5.3], [9.0, 9.0], [12.0, 5.0]]], dtype=DT, requires_grad=True)
+    poi = torch.tensor([[[6.0, 6.0], [4.0, 5.5], [9.5, 9.0]]], dtype=DT)
+    cov = torch.tensor([[0.0, 1.0, 4.5]], dtype=DT)  # PoI 2 is covered: no pull
+    d2 = (x.unsqueeze(2) - poi.unsqueeze(1)).square().sum(-1)
+    P = cfg.peak_sensing * torch.exp(-d2 / cfg.sensing_radius**2) * (d2 <= cfg.sensing_radius**2)
+    e = (cfg.coverage_target - (cov + P.sum(1))).clamp_min(0).sum()
+    dd = (x.unsqueeze(2) - x.unsqueeze(1)).square().sum(-1)
+    ratio = (dd - cfg.sensing_radius**2) / (dd - (2 * cfg.uav_radius) ** 2 + torch.eye(4) * 1e9)
+    pot = (ratio.clamp_max(0.0) ** 2 * (1 - torch.eye(4, dtype=DT))).sum()
+    # sum_i sum_j P_ij counts each pair twice; dP_ij/dx_i = 0.5 d(sum)/dx_i
+    v_ref = -(torch.autograd.grad(e, x, retain_graph=True)[0]) - 0.1 * 0.5 * torch.autograd.grad(pot, x)[0]
+    v = pol.velocity_command(x.detach(), poi, cov)
+    assert torch.allclose(v[0, :2], v_ref[0, :2].renorm(2, 0, cfg.v_max), atol=1e-9)
+    # UAVs 2 and 3 sense no uncovered PoI: they head for the nearest one (PoI 0) at v_max
+    for i in (2, 3):
+        heading = poi[0, 0] - x[0, i].detach()
+        assert torch.allclose(v[0, i], heading / heading.norm() * cfg.v_max, atol=1e-9)
+
+
+def test_gradient_policy_outputs_bounded_acceleration():
+    env = CoverageEnv(num_envs=16, seed=0)
+    pol = GradientCoveragePolicy(env.config)
+    td = pol(env.reset())
+    u = td["agents", "action"]
+    assert u.shape == (16, 4, 2) and torch.isfinite(u).all()
+    assert (u.norm(dim=-1) <= env.config.u_max + 1e-6).all()
+    with pytest.raises(ValueError, match="k_col"):
+        GradientCoveragePolicy(env.config, k_col=-1.0)
+    with pytest.raises(ValueError, match="continuous"):
+        GradientCoveragePolicy(CoverageEnv(action_type="discrete").config)
+
+
+def test_gradient_baseline_covers_scenario_a():
+    """The paper: the gradient law always completes coverage (in 62 steps on average)."""
+    env = CoverageEnv(num_envs=100, seed=0, max_steps=250)
+    metrics, _ = run_episodes(env, GradientCoveragePolicy(env.config))
+    assert metrics["completed"].mean() >= 0.95
+    assert metrics["coverage_rate"].mean() >= 0.99
+    assert metrics["steps"].mean() < 150
+
+
+def _fake_rollout(done_at, connected, collision, T=5, M=2):
+    B = len(done_at)
+    done = torch.zeros(B, T, 1, dtype=torch.bool)
+    for b, t in enumerate(done_at):
+        if t is not None:
+            done[b, t] = True
+    cov = torch.zeros(B, T, M)
+    cov[0, :, :] = 5.0
+    nxt = TensorDict(
+        {
+            "done": done, "terminated": done.clone(),
+            "poi_coverage": cov,
+            "connected": torch.tensor(connected).view(B, T, 1),
+            "collision": torch.tensor(collision).view(B, T, 1),
+            ("agents", "reward"): torch.ones(B, T, 3, 1),
+        },
+        [B, T],
+    )
+    return TensorDict({"next": nxt}, [B, T])
+
+
+def test_episode_metrics_definitions():
+    td = _fake_rollout(
+        done_at=[1, None],
+        connected=[[True, True, False, False, False], [True, False, True, True, True]],
+        collision=[[False, False, True, True, True], [False, True, False, False, False]],
+    )
+    m = episode_metrics(td, coverage_target=4.0)
+    assert m["steps"].tolist() == [2.0, 5.0]
+    assert m["completed"].tolist() == [1.0, 0.0]
+    assert m["coverage_rate"].tolist() == [1.0, 0.0]
+    # env 0's episode ends at t=1: later steps belong to the next episode and are ignored
+    assert m["connectivity_episode"].tolist() == [1.0, 0.0]
+    assert m["connectivity_step_rate"].tolist() == pytest.approx([1.0, 0.8])
+    assert m["collision_episode"].tolist() == [0.0, 1.0]
+    assert m["collision_step_rate"].tolist() == pytest.approx([0.0, 0.2])
+    assert m["episode_reward"].tolist() == [2.0, 5.0]
+    agg = aggregate(m)
+    assert agg["steps"]["mean"] == 3.5
+    assert agg["steps"]["ci95"] == pytest.approx(1.96 * math.sqrt(4.5) / math.sqrt(2))
+
+
+def test_cli_rollout_writes_metrics_and_picture(tmp_path):
+    out = tmp_path / "run"
+    rc = main(["rollout", "--scenario", "c", "--policy", "gradient", "--episodes", "8",
+               "--max-steps", "30", "--out", str(out), "--quiet"])
+    assert rc == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["episodes"] == 8 and res["config"]["n_obstacles"] == 5
+    assert len(res["per_episode"]["steps"]) == 8
+    assert 0.0 <= res["metrics"]["coverage_rate"]["mean"] <= 1.0
+    png = (out / "trajectory.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_rejects_unknown_override(tmp_path):
+    with pytest.raises(Exception, match="valid fields"):
+        main(["rollout", "--episodes", "2", "--set", "sensing_radus=2", "--out", str(tmp_path)])
