@@ -3,6 +3,8 @@
 Subcommands:
     rollout   run a controller on a scenario, print the metrics table, write JSON and
               a trajectory picture.
+    train     train MARLSP, MADDPG or IQL (presets, overrides, TensorBoard/CSV logs,
+              checkpoints, --resume).
 """
 
 from __future__ import annotations
@@ -128,6 +130,32 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from .training import Trainer, load_config, parse_override_items
+
+    overrides = parse_override_items(args.set)
+    overrides.update(algo=args.algo, scenario=args.scenario, seed=args.seed, logdir=args.logdir)
+    if args.device:
+        overrides["device"] = args.device
+    if args.quiet:
+        overrides["progress_bar"] = False
+    cfg = load_config(args.preset, overrides)
+    t0 = time.perf_counter()
+    result = Trainer(cfg).train(resume=args.resume)
+    last = result.get("last", {})
+    summary = {
+        "command": " ".join(sys.argv),
+        "counters": result["counters"],
+        "wall_time_s": time.perf_counter() - t0,
+        "final": {k: v for k, v in last.items() if k.startswith(("eval/", "train/"))},
+    }
+    Path(cfg.logdir, "summary.json").write_text(json.dumps(summary, indent=2))
+    for k, v in sorted(summary["final"].items()):
+        print(f"{k:40s} {v:.4g}")
+    print(f"checkpoints in {Path(cfg.logdir, 'checkpoints')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .envs import scenario_names
 
@@ -148,6 +176,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gif", action="store_true", help="also write an animated GIF")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_rollout)
+
+    from .algorithms import ALGORITHMS
+
+    t = sub.add_parser("train", help="train MARLSP / MADDPG / IQL")
+    t.add_argument("--algo", default="marlsp", choices=sorted(ALGORITHMS))
+    t.add_argument("--scenario", default="a", choices=scenario_names())
+    t.add_argument("--preset", default="fast", help="preset name (fast, paper) or a YAML file")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--logdir", default="runs/default")
+    t.add_argument("--device", default=None)
+    t.add_argument("--resume", action="store_true", help="continue from LOGDIR/checkpoints/last.pt")
+    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="override TrainConfig keys (env.FIELD=VALUE for the env config)")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
     return p
 
 

@@ -383,3 +383,20 @@ def test_device_float64_and_cuda_if_available():
     if torch.cuda.is_available():
         env = CoverageEnv(num_envs=2, device="cuda", seed=0)
         check_env_specs(env)
+
+
+def test_relative_observation_frame():
+    kw = dict(n_pois=3, n_obstacles=1, obstacle_positions=((3.0, 3.0),), normalize_observations=False)
+    env = make(observation_frame="relative", **kw)
+    env.reset()
+    pos = torch.tensor([[[3.0, 4.0], [5.0, 4.0], [7.0, 4.0], [18.0, 18.0]]], dtype=DT)
+    vel = torch.tensor([[[0.1, 0.0], [0.2, 0.0], [0.3, 0.0], [0.4, 0.0]]], dtype=DT)
+    poi = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]], dtype=DT)
+    td = env.set_state(position=pos, velocity=vel, poi=poi, coverage=torch.zeros(1, 3, dtype=DT))
+    parts = env.layout.split(td["agents", "observation"])
+    assert torch.allclose(parts["own_position"][0, 1], pos[0, 1])
+    assert torch.allclose(parts["poi_position"][0, 1], poi[0] - pos[0, 1])
+    assert torch.allclose(parts["other_position"][0, 1, 0], pos[0, 0] - pos[0, 1])
+    assert torch.allclose(parts["other_velocity"][0, 1, 0], vel[0, 0])
+    assert torch.allclose(parts["obstacle_position"][0, 0, 0], torch.tensor([0.0, -1.0], dtype=DT))
+    assert parts["other_position"][0, 0, 2].abs().sum() == 0  # unknown stays 0

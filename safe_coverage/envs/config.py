@@ -101,6 +101,9 @@ class CoverageConfig:
     # --- observation and actions ------------------------------------------------------
     normalize_observations: bool = True
     """Scale positions by area_size, velocities by v_max, remaining coverage by C*."""
+    observation_frame: Literal["absolute", "relative"] = "absolute"
+    """``absolute`` positions (the paper), or ``relative``: obstacles, other UAVs and PoIs
+    as offsets from the observing UAV (its own position stays absolute)."""
     action_type: Literal["continuous", "discrete"] = "continuous"
     """``continuous`` accelerations, or ``discrete`` (zero + n_action_directions) for IQL."""
     n_action_directions: int = 8
@@ -154,6 +157,8 @@ class CoverageConfig:
             fail("laplacian_weights", "accepted values: 'binary', 'linear'")
         if self.poi_layout not in ("uniform", "clustered", "scattered", "boundary"):
             fail("poi_layout", "accepted values: 'uniform', 'clustered', 'scattered', 'boundary'")
+        if self.observation_frame not in ("absolute", "relative"):
+            fail("observation_frame", "accepted values: 'absolute', 'relative'")
         if self.action_type not in ("continuous", "discrete"):
             fail("action_type", "accepted values: 'continuous', 'discrete'")
         if self.discrete_action_magnitude is not None and not (

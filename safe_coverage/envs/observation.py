@@ -16,6 +16,9 @@ part                        dims       content
 ``obstacle_visible``        K          1 where obstacle l is within sensing range
 ==========================  =========  ===============================================
 
+With ``observation_frame="relative"`` obstacle, other-UAV and PoI positions are offsets
+from the observing UAV (``p - x_i``); its own position stays absolute.
+
 The first ``4N + 3M + 2K`` dims are the paper's input layer (Section V-C); the last
 ``N - 1 + K`` are masks that tell a zero from an unknown. With
 ``normalize_observations`` positions are divided by ``area_size``, velocities by
@@ -151,18 +154,27 @@ def build_observation(
 
     put(position * ps, 2)
     put(velocity * vs, 2)
+    # origin of every other position: 0 (absolute frame) or the observing UAV (relative)
+    origin = position.unsqueeze(2) if config.observation_frame == "relative" else 0.0  # [B,N,1,2]
     if K:
         visible = obstacle_sqdist <= config.sensing_radius**2  # [B,N,K]
-        ob = torch.where(visible.unsqueeze(-1), obstacles.unsqueeze(1) * ps, 0.0)
+        ob = torch.where(visible.unsqueeze(-1), (obstacles.unsqueeze(1) - origin) * ps, 0.0)
         put(ob.reshape(B, N, 2 * K), 2 * K)
     known = torch.gather(reach, 2, others.expand(B, N, N - 1))  # [B,N,N-1]
     # one gather for positions and velocities of the others: [B, N, N-1, (x, v), 2]
-    pv = torch.stack([position * ps, velocity * vs], -2)[:, others]
-    pv = pv.masked_fill_(~known.view(B, N, N - 1, 1, 1), 0.0)
+    pv = torch.stack([position, velocity * (vs / ps)], -2)[:, others]  # [B,N,N-1,2,2]
+    if config.observation_frame == "relative":
+        pv[..., 0, :] -= position.unsqueeze(2)
+    pv = pv.mul_(ps).masked_fill_(~known.view(B, N, N - 1, 1, 1), 0.0)
     put(pv.transpose(2, 3).reshape(B, N, 4 * (N - 1)), 4 * (N - 1))
     remaining = (config.coverage_target - poi_coverage).clamp_min(0.0) * cs
-    poi = torch.cat([poi_position * ps, remaining.unsqueeze(-1)], -1).reshape(B, 1, 3 * M)
-    put(poi, 3 * M)
+    if config.observation_frame == "relative":
+        rel = (poi_position.unsqueeze(1) - origin) * ps  # [B,N,M,2]
+        rem = remaining.unsqueeze(1).unsqueeze(-1).expand(B, N, M, 1)
+        put(torch.cat([rel, rem], -1).reshape(B, N, 3 * M), 3 * M)
+    else:
+        poi = torch.cat([poi_position * ps, remaining.unsqueeze(-1)], -1).reshape(B, 1, 3 * M)
+        put(poi, 3 * M)
     put(known, N - 1)
     if K:
         put(visible, K)

@@ -1,0 +1,120 @@
+"""MADDPG (Lowe et al., 2017) from TorchRL's multi-agent parts.
+
+Decentralised actors ``pi_i(o_i)`` (``MultiAgentMLP``, ``centralized=False``) and
+centralised critics ``Q_i(o_1..o_N, a_1..a_N)`` (``centralized=True``), trained with
+``DDPGLoss`` (eq. 26-27) and target networks updated by ``SoftUpdate``
+(``theta' <- tau theta' + (1 - tau) theta`` every ``target_update_interval`` steps).
+Exploration is TorchRL's ``AdditiveGaussianModule`` with a linearly annealed sigma.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import EnvBase
+from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+__all__ = ["MADDPG", "AlgorithmParts", "GROUP"]
+
+GROUP = "agents"
+
+
+@dataclass
+class AlgorithmParts:
+    """What a trainer needs from an algorithm."""
+
+    policy: TensorDictModule
+    """Deterministic policy (evaluation / deployment)."""
+    exploration_policy: TensorDictModule
+    """Policy with exploration noise (collection)."""
+    exploration_module: nn.Module
+    """The annealed noise / epsilon module (``.step(frames)``)."""
+    loss: nn.Module
+    optimizers: dict[str, torch.optim.Optimizer]
+    target_updater: SoftUpdate
+    loss_keys: dict[str, str]
+    """Loss-output key per optimizer, e.g. ``{"actor": "loss_actor", "critic": "loss_value"}``."""
+
+
+class MADDPG:
+    """Builds MADDPG for a multi-agent continuous-action env (group ``"agents"``)."""
+
+    name = "maddpg"
+    uses_shield = False
+
+    @staticmethod
+    def supports_continuous_actions() -> bool:
+        return True
+
+    @staticmethod
+    def supports_discrete_actions() -> bool:
+        return False
+
+    @staticmethod
+    def has_centralized_critic() -> bool:
+        return True
+
+    @classmethod
+    def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
+        """Actor, critic, DDPG loss, optimisers and target updater for ``env``'s specs."""
+        obs_spec = env.full_observation_spec_unbatched[GROUP, "observation"]
+        act_spec = env.full_action_spec_unbatched[GROUP, "action"]
+        n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]
+        act_dim = act_spec.shape[-1]
+        device = torch.device(cfg.device)
+        actor_net = MultiAgentMLP(
+            n_agent_inputs=obs_dim, n_agent_outputs=act_dim, n_agents=n_agents,
+            centralized=False, share_params=cfg.share_params, device=device,
+            depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.ReLU,
+        )
+        policy = TensorDictSequential(
+            TensorDictModule(actor_net, in_keys=[(GROUP, "observation")],
+                             out_keys=[(GROUP, "param")]),
+            TanhModule(in_keys=[(GROUP, "param")], out_keys=[(GROUP, "action")],
+                       spec=act_spec),
+        )
+        u_max = float(act_spec.space.high.max())
+        noise = AdditiveGaussianModule(
+            spec=act_spec, sigma_init=cfg.sigma_init * u_max, sigma_end=cfg.sigma_end * u_max,
+            annealing_num_steps=cfg.exploration_frames, action_key=(GROUP, "action"),
+            device=device,
+        )
+        exploration_policy = TensorDictSequential(policy, noise)
+        critic_net = MultiAgentMLP(
+            n_agent_inputs=obs_dim + act_dim, n_agent_outputs=1, n_agents=n_agents,
+            centralized=True, share_params=cfg.share_params, device=device,
+            depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.ReLU,
+        )
+        critic = TensorDictSequential(
+            TensorDictModule(
+                lambda obs, act: torch.cat([obs, act], dim=-1),
+                in_keys=[(GROUP, "observation"), (GROUP, "action")],
+                out_keys=[(GROUP, "obs_action")],
+            ),
+            TensorDictModule(critic_net, in_keys=[(GROUP, "obs_action")],
+                             out_keys=[(GROUP, "state_action_value")]),
+        )
+        loss = DDPGLoss(actor_network=policy, value_network=critic, delay_value=True,
+                        loss_function="l2")
+        loss.set_keys(
+            state_action_value=(GROUP, "state_action_value"),
+            reward=(GROUP, "reward"),
+            done=(GROUP, "done"),
+            terminated=(GROUP, "terminated"),
+        )
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+        optimizers = {
+            "actor": torch.optim.Adam(loss.actor_network_params.flatten_keys().values(),
+                                      lr=cfg.lr_actor),
+            "critic": torch.optim.Adam(loss.value_network_params.flatten_keys().values(),
+                                       lr=cfg.lr_critic),
+        }
+        return AlgorithmParts(
+            policy=policy, exploration_policy=exploration_policy, exploration_module=noise,
+            loss=loss, optimizers=optimizers, target_updater=SoftUpdate(loss, eps=cfg.tau),
+            loss_keys={"actor": "loss_actor", "critic": "loss_value"},
+        )

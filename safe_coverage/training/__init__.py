@@ -1,0 +1,20 @@
+"""Training: configs and presets, the trainer loop, logging and checkpoints."""
+
+from __future__ import annotations
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .config import TrainConfig, TrainConfigError, load_config, parse_override_items, preset_names
+from .trainer import Trainer, make_env
+
+__all__ = [
+    "CheckpointError",
+    "TrainConfig",
+    "TrainConfigError",
+    "Trainer",
+    "load_checkpoint",
+    "load_config",
+    "make_env",
+    "parse_override_items",
+    "preset_names",
+    "save_checkpoint",
+]

@@ -1,0 +1,203 @@
+"""Training configuration: one dataclass, YAML presets, strict overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+__all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError", "ALGOS"]
+
+ALGOS = ("marlsp", "maddpg", "iql")
+
+
+class TrainConfigError(ValueError):
+    """An invalid training configuration; the message names the key."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs. Every field can be set from YAML or ``--set``."""
+
+    algo: Literal["marlsp", "maddpg", "iql"] = "marlsp"
+    """Algorithm: MARLSP (MADDPG + CBF shield), MADDPG (reward-only safety) or IQL."""
+    scenario: str = "a"
+    """Coverage scenario preset (a, b, c, d, lab)."""
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    """CoverageConfig fields to override (e.g. ``{observation_frame: relative}``)."""
+    seed: int = 0
+    """Seed of torch, numpy, python and the env generators."""
+    device: str = "cpu"
+    """Device of the networks and the envs."""
+
+    # --- data -------------------------------------------------------------------------
+    num_envs: int = 32
+    """Parallel episodes in the batched training env."""
+    total_frames: int = 1_000_000
+    """Env steps (num_envs x steps) to train for."""
+    frames_per_batch: int = 1024
+    """Env steps collected between rounds of updates."""
+    init_random_frames: int = 4096
+    """Warm-up frames with uniformly random actions (shielded for MARLSP)."""
+    buffer_size: int = 61_440
+    """Replay-buffer capacity in transitions (paper: 1024 * 60)."""
+    batch_size: int = 1024
+    """Minibatch size (paper: 1024)."""
+    updates_per_batch: int = 16
+    """Gradient steps per collected batch."""
+
+    # --- networks and optimisation ----------------------------------------------------
+    hidden: int = 512
+    """Hidden units per layer (paper: 512)."""
+    depth: int = 2
+    """Hidden layers; depth 2 = three fully connected layers (the paper's)."""
+    share_params: bool = False
+    """Share actor / critic parameters across the homogeneous UAVs."""
+    lr_actor: float = 1e-3
+    lr_critic: float = 1e-3
+    max_grad_norm: float = 10.0
+    gamma: float = 0.95
+    """Discount factor (paper: 0.95)."""
+    tau: float = 0.75
+    """Target update theta' <- tau theta' + (1 - tau) theta (paper: 0.75)."""
+    target_update_interval: int = 100
+    """Gradient steps between target updates (paper: 100)."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this before learning (logged rewards are unscaled)."""
+
+    # --- exploration ----------------------------------------------------------------------
+    sigma_init: float = 0.5
+    """Initial std of the additive Gaussian noise, as a fraction of u_max (MADDPG, MARLSP)."""
+    sigma_end: float = 0.05
+    eps_init: float = 1.0
+    """Initial epsilon of epsilon-greedy (IQL)."""
+    eps_end: float = 0.05
+    exploration_frames: int = 500_000
+    """Frames over which sigma / epsilon anneal linearly."""
+
+    # --- shield (MARLSP) ---------------------------------------------------------------------
+    shield_mode: Literal["joint", "decentralized"] = "joint"
+    shield_backend: str = "torch"
+    critic_actions: Literal["safe", "nominal", "both"] = "both"
+    """Which action(s) the critic learns from: the executed safe action, the policy's
+    nominal action, or both tuples of Algorithm 1 (the batch holds each transition twice)."""
+    intervention_penalty: float = 0.0
+    """Shield intervention penalty added to the reward (per unit correction norm)."""
+
+    # --- evaluation, logging, checkpoints ------------------------------------------------------
+    eval_every_frames: int = 100_000
+    eval_episodes: int = 32
+    eval_seed: int = 12345
+    checkpoint_every_frames: int = 100_000
+    save_replay_buffer: bool = False
+    """Also write the replay buffer with checkpoints (large; makes --resume exact)."""
+    logdir: str = "runs/default"
+    progress_bar: bool = True
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        def fail(name: str, msg: str) -> None:
+            raise TrainConfigError(f"TrainConfig.{name}={getattr(self, name)!r}: {msg}")
+
+        if self.algo not in ALGOS:
+            fail("algo", f"accepted values: {list(ALGOS)}")
+        if self.shield_mode not in ("joint", "decentralized"):
+            fail("shield_mode", "accepted values: 'joint', 'decentralized'")
+        if self.critic_actions not in ("safe", "nominal", "both"):
+            fail("critic_actions", "accepted values: 'safe', 'nominal', 'both'")
+        for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",
+                     "updates_per_batch", "hidden", "depth", "target_update_interval",
+                     "eval_every_frames", "eval_episodes", "checkpoint_every_frames",
+                     "exploration_frames"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                fail(name, "must be a positive integer")
+        if self.init_random_frames < 0:
+            fail("init_random_frames", "must be >= 0")
+        if self.frames_per_batch % self.num_envs:
+            fail("frames_per_batch", f"must be a multiple of num_envs = {self.num_envs}")
+        if not 0 < self.gamma <= 1:
+            fail("gamma", "must be in (0, 1]")
+        if not 0 <= self.tau < 1:
+            fail("tau", "must be in [0, 1)")
+        for name in ("lr_actor", "lr_critic", "max_grad_norm", "reward_scale"):
+            if not getattr(self, name) > 0:
+                fail(name, "must be > 0")
+        if not isinstance(self.env_overrides, dict):
+            fail("env_overrides", "must be a mapping of CoverageConfig fields")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _valid_keys() -> list[str]:
+    return sorted(f.name for f in dataclasses.fields(TrainConfig))
+
+
+def _check_keys(d: dict[str, Any], where: str) -> None:
+    unknown = sorted(set(d) - set(_valid_keys()))
+    if unknown:
+        raise TrainConfigError(f"unknown key(s) {unknown} in {where}; valid keys: {_valid_keys()}")
+
+
+def preset_names() -> list[str]:
+    root = resources.files("safe_coverage.training") / "presets"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+
+
+def _read_yaml(path_or_preset: str) -> tuple[dict[str, Any], str]:
+    p = Path(path_or_preset)
+    if p.suffix in (".yaml", ".yml") and p.exists():
+        text, where = p.read_text(), str(p)
+    else:
+        root = resources.files("safe_coverage.training") / "presets"
+        f = root / f"{path_or_preset}.yaml"
+        if not f.is_file():
+            raise TrainConfigError(
+                f"unknown preset {path_or_preset!r}; available: {preset_names()} (or a .yaml path)"
+            )
+        text, where = f.read_text(), f"preset {path_or_preset!r}"
+    data = yaml.safe_load(text) or {}
+    if not isinstance(data, dict):
+        raise TrainConfigError(f"{where} must hold a mapping of TrainConfig keys")
+    _check_keys(data, where)
+    return data, where
+
+
+def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """A preset (name or YAML path) with ``overrides`` applied; unknown keys fail.
+
+    ``env_overrides`` merge key by key (an override adds to the preset's).
+    """
+    data, _ = _read_yaml(preset)
+    overrides = dict(overrides or {})
+    _check_keys(overrides, "overrides")
+    env = dict(data.get("env_overrides") or {})
+    env.update(overrides.pop("env_overrides", None) or {})
+    data.update(overrides)
+    data["env_overrides"] = env
+    return TrainConfig(**data)
+
+
+def parse_override_items(items: list[str]) -> dict[str, Any]:
+    """``["batch_size=256", "env.observation_frame=relative"]`` -> typed overrides.
+
+    Values are parsed as YAML scalars; ``env.FIELD`` goes to ``env_overrides``.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise TrainConfigError(f"override {item!r} must look like KEY=VALUE")
+        k, v = item.split("=", 1)
+        val = yaml.safe_load(v)
+        if k.startswith("env."):
+            out.setdefault("env_overrides", {})[k[4:]] = val
+        else:
+            out[k] = val
+    return out

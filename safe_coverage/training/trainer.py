@@ -1,0 +1,271 @@
+"""The training loop: TorchRL collector -> replay buffer -> loss updates, with logging,
+periodic evaluation, atomic checkpoints and exact resume of counters."""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.utils import ExplorationType
+
+from ..algorithms import get_algorithm
+from ..envs import CoverageEnv, make_config
+from ..evaluation import aggregate, run_episodes
+from .checkpoint import (
+    CheckpointError,
+    git_commit,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from .config import TrainConfig
+from .logging import EpisodeTracker, RunLogger
+
+__all__ = ["Trainer", "make_env"]
+
+G = "agents"
+SAFE_KEY = ("next", G, "action_safe")
+
+
+def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
+    """The training (or evaluation) env of ``cfg``: the coverage env, shielded for MARLSP."""
+    algo = get_algorithm(cfg.algo)
+    overrides = dict(cfg.env_overrides)
+    if algo.supports_discrete_actions() and not algo.supports_continuous_actions():
+        overrides["action_type"] = "discrete"
+    env_cfg = make_config(cfg.scenario, **overrides)
+    env = CoverageEnv(env_cfg, num_envs=num_envs or cfg.num_envs, device=cfg.device,
+                      seed=cfg.seed if seed is None else seed)
+    if algo.uses_shield:
+        from ..shield import CBFShield
+
+        env = TransformedEnv(env, CBFShield.for_env(
+            env, mode=cfg.shield_mode, backend=cfg.shield_backend,
+            intervention_penalty=cfg.intervention_penalty,
+        ))
+    return env
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+class Trainer:
+    """Train one algorithm on one scenario as configured by a :class:`TrainConfig`.
+
+    Examples:
+        >>> cfg = load_config("fast", {"total_frames": 2048, "logdir": "runs/tiny"})  # doctest: +SKIP
+        >>> Trainer(cfg).train()  # doctest: +SKIP
+    """
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.logdir = Path(cfg.logdir)
+        _seed_everything(cfg.seed)
+        self.env = make_env(cfg)
+        self.env_config = self._base(self.env).config
+        self.algo = get_algorithm(cfg.algo)
+        self.parts = self.algo.build(self.env, cfg)
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(cfg.buffer_size, device=cfg.device),
+            sampler=RandomSampler(), batch_size=cfg.batch_size,
+        )
+        self.counters = {"frames": 0, "updates": 0, "iterations": 0, "episodes": 0}
+        self._eval_env: EnvBase | None = None
+        self.history: list[dict[str, float]] = []
+
+    @staticmethod
+    def _base(env: EnvBase) -> CoverageEnv:
+        return env.base_env if isinstance(env, TransformedEnv) else env
+
+    # ------------------------------------------------------------------ checkpoints
+    def state(self) -> dict[str, Any]:
+        p = self.parts
+        return {
+            "config": self.cfg.to_dict(),
+            "env_config": self.env_config.to_dict(),
+            "algo": self.cfg.algo,
+            "policy": p.policy.state_dict(),
+            "loss": p.loss.state_dict(),
+            "exploration": p.exploration_module.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in p.optimizers.items()},
+            "counters": dict(self.counters),
+            "rng": rng_state(),
+            "env_generator": self._base(self.env)._generator.get_state(),
+            "git_commit": git_commit(),
+        }
+
+    def save(self, name: str = "last.pt") -> Path:
+        path = save_checkpoint(self.logdir / "checkpoints" / name, self.state())
+        if self.cfg.save_replay_buffer:
+            self.buffer.dumps(self.logdir / "checkpoints" / "replay_buffer")
+        return path
+
+    def load(self, path: str | Path) -> None:
+        """Restore a checkpoint of the *same* run configuration (algo, scenario, sizes)."""
+        expect = {k: getattr(self.cfg, k) for k in ("algo", "scenario", "hidden", "depth",
+                                                    "share_params", "num_envs")}
+        data = load_checkpoint(path, expect=expect)
+        p = self.parts
+        try:
+            p.loss.load_state_dict(data["loss"])
+            p.policy.load_state_dict(data["policy"])
+            p.exploration_module.load_state_dict(data["exploration"])
+            for k, o in p.optimizers.items():
+                o.load_state_dict(data["optimizers"][k])
+        except (RuntimeError, KeyError) as exc:
+            raise CheckpointError(f"checkpoint {path} does not fit this model: {exc}") from exc
+        self.counters = dict(data["counters"])
+        set_rng_state(data["rng"])
+        self._base(self.env)._generator.set_state(data["env_generator"])
+        rb = Path(path).parent / "replay_buffer"
+        if self.cfg.save_replay_buffer and rb.exists():
+            self.buffer.loads(rb)
+
+    # ------------------------------------------------------------------ data
+    def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """Collected ``[B, T]`` batch -> flat transitions for the replay buffer.
+
+        Expands ``done``/``terminated`` to the agents' reward shape (one place), scales
+        the reward, and for MARLSP selects the critic's action(s) (Algorithm 1).
+        """
+        nxt = batch.get("next")
+        shape = nxt.get((G, "reward")).shape
+        for key in ("done", "terminated"):
+            nxt.set((G, key), nxt.get(key).unsqueeze(-2).expand(shape))
+        nxt.set((G, "reward"), nxt.get((G, "reward")) * self.cfg.reward_scale)
+        keep = [(G, "observation"), (G, "action"), ("next", G, "observation"),
+                ("next", G, "reward"), ("next", G, "done"), ("next", G, "terminated"),
+                ("next", "done"), ("next", "terminated")]
+        if self.algo.uses_shield and SAFE_KEY in batch.keys(include_nested=True):
+            safe = batch.get(SAFE_KEY)
+            mode = self.cfg.critic_actions
+            out = batch.select(*keep)
+            if mode == "safe":
+                out.set((G, "action"), safe)
+            elif mode == "both":
+                safe_td = out.clone()
+                safe_td.set((G, "action"), safe)
+                out = torch.cat([out.reshape(-1), safe_td.reshape(-1)], 0)
+            return out.reshape(-1)
+        return batch.select(*keep).reshape(-1)
+
+    def update(self) -> dict[str, float]:
+        """``updates_per_batch`` gradient steps; returns the mean of each loss."""
+        p, cfg = self.parts, self.cfg
+        sums: dict[str, float] = {}
+        for _ in range(cfg.updates_per_batch):
+            sample = self.buffer.sample()
+            losses = p.loss(sample)
+            for opt_name, loss_key in p.loss_keys.items():
+                loss = losses.get(loss_key)
+                opt = p.optimizers[opt_name]
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                params = [q for g in opt.param_groups for q in g["params"]]
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                opt.step()
+                sums[loss_key] = sums.get(loss_key, 0.0) + float(loss.detach())
+            self.counters["updates"] += 1
+            if self.counters["updates"] % cfg.target_update_interval == 0:
+                p.target_updater.step()
+        return {k: v / cfg.updates_per_batch for k, v in sums.items()}
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self) -> dict[str, float]:
+        """Deterministic episodes on fixed seeds (the same layouts at every evaluation)."""
+        if self._eval_env is None:
+            self._eval_env = make_env(self.cfg, num_envs=self.cfg.eval_episodes,
+                                      seed=self.cfg.eval_seed)
+        self._eval_env.set_seed(self.cfg.eval_seed)
+        metrics, _ = run_episodes(self._eval_env, self.parts.policy, deterministic=True)
+        return {k: v["mean"] for k, v in aggregate(metrics).items()}
+
+    # ------------------------------------------------------------------ loop
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        cfg, p = self.cfg, self.parts
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        if resume:
+            last = self.logdir / "checkpoints" / "last.pt"
+            self.load(last)
+        (self.logdir / "config.json").write_text(json.dumps(
+            {"train": cfg.to_dict(), "env": self.env_config.to_dict(), "git_commit": git_commit()},
+            indent=2))
+        logger = RunLogger(self.logdir)
+        remaining = cfg.total_frames - self.counters["frames"]
+        if remaining <= 0:
+            return {"counters": self.counters, "history": self.history}
+        collector = Collector(
+            self.env, p.exploration_policy, frames_per_batch=cfg.frames_per_batch,
+            total_frames=remaining, device=cfg.device,
+            init_random_frames=max(0, cfg.init_random_frames - self.counters["frames"]),
+            exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
+        )
+        tracker = EpisodeTracker(cfg.num_envs, self.env_config.coverage_target)
+        bar = None
+        if cfg.progress_bar:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.total_frames, initial=self.counters["frames"], desc=cfg.algo,
+                       dynamic_ncols=True)
+        next_eval = (self.counters["frames"] // cfg.eval_every_frames + 1) * cfg.eval_every_frames
+        next_ckpt = (self.counters["frames"] // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
+        t_start, last = time.perf_counter(), {}
+        try:
+            for batch in collector:
+                t0 = time.perf_counter()
+                frames = batch.numel()
+                self.counters["frames"] += frames
+                self.counters["iterations"] += 1
+                episodes = tracker.update(batch)
+                self.counters["episodes"] += episodes.get("n", 0)
+                self.buffer.extend(self.process_batch(batch))
+                losses = {}
+                if self.counters["frames"] >= cfg.init_random_frames and len(self.buffer) >= cfg.batch_size:
+                    losses = self.update()
+                p.exploration_module.step(frames)
+                collector.update_policy_weights_()
+                step = self.counters["frames"]
+                row = {f"train/{k}": v for k, v in episodes.items() if k != "n"}
+                row.update({f"loss/{k}": v for k, v in losses.items()})
+                now = time.perf_counter()
+                row["time/fps"] = frames / max(now - t_start, 1e-9)  # collection + updates
+                row["time/update_s"] = now - t0
+                t_start = now
+                if step >= next_eval or step >= cfg.total_frames:
+                    row.update({f"eval/{k}": v for k, v in self.evaluate().items()})
+                    next_eval += cfg.eval_every_frames
+                logger.log(row, step)
+                if row:
+                    last.update(row)
+                    self.history.append({"frames": step, **row})
+                if bar is not None:
+                    bar.update(frames)
+                    show = {k.split("/")[-1]: f"{v:.3g}" for k, v in last.items()
+                            if k in ("train/coverage_rate", "train/collision_episode",
+                                     "eval/coverage_rate", "loss/loss_value", "loss/loss")}
+                    bar.set_postfix(show)
+                if step >= next_ckpt:
+                    self.save("last.pt")
+                    next_ckpt += cfg.checkpoint_every_frames
+        finally:
+            collector.shutdown()
+            if bar is not None:
+                bar.close()
+        self.save("last.pt")
+        self.save("final.pt")
+        logger.close()
+        return {"counters": self.counters, "history": self.history, "last": last}

@@ -1,0 +1,157 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from safe_coverage.cli import main
+from safe_coverage.training import (
+    CheckpointError,
+    TrainConfigError,
+    Trainer,
+    load_checkpoint,
+    load_config,
+    parse_override_items,
+)
+from safe_coverage.training.trainer import SAFE_KEY
+
+TINY = {
+    "num_envs": 4, "frames_per_batch": 64, "total_frames": 256, "init_random_frames": 64,
+    "batch_size": 32, "updates_per_batch": 2, "hidden": 32, "buffer_size": 2048,
+    "eval_every_frames": 256, "eval_episodes": 2, "checkpoint_every_frames": 128,
+    "progress_bar": False, "env_overrides": {"max_steps": 20},
+}
+
+
+def tiny(algo: str, tmp_path, **kw):
+    return load_config("fast", {**TINY, "algo": algo, "logdir": str(tmp_path / algo), **kw})
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "iql", "marlsp"])
+def test_tiny_run_finite_losses_logs_and_checkpoint(algo, tmp_path):
+    cfg = tiny(algo, tmp_path)
+    out = Trainer(cfg).train()
+    last = out["last"]
+    losses = [v for k, v in last.items() if k.startswith("loss/")]
+    assert losses and all(torch.isfinite(torch.tensor(losses)))
+    assert "eval/coverage_rate" in last and 0 <= last["eval/coverage_rate"] <= 1
+    assert out["counters"]["frames"] == 256
+    logdir = tmp_path / algo
+    assert json.loads((logdir / "config.json").read_text())["train"]["algo"] == algo
+    assert list(logdir.rglob("events.out.tfevents*")), "TensorBoard events missing"
+    assert list(logdir.rglob("*.csv")), "CSV logs missing"
+    ck = load_checkpoint(logdir / "checkpoints" / "final.pt")  # weights_only=True inside
+    assert ck["counters"]["frames"] == 256 and ck["config"]["algo"] == algo
+
+
+def test_critic_loss_falls_on_fixed_batch(tmp_path):
+    cfg = tiny("maddpg", tmp_path, total_frames=128, lr_critic=3e-3)
+    tr = Trainer(cfg)
+    tr.train()
+    batch = tr.buffer.sample()
+    p = tr.parts
+    first = None
+    for _ in range(60):
+        loss = p.loss(batch).get("loss_value")
+        first = float(loss) if first is None else first
+        p.optimizers["critic"].zero_grad()
+        loss.backward()
+        p.optimizers["critic"].step()
+    assert float(p.loss(batch).get("loss_value")) < 0.5 * first
+
+
+def test_marlsp_stores_both_tuples_and_shield_is_active(tmp_path):
+    cfg = tiny("marlsp", tmp_path, total_frames=64, critic_actions="both", init_random_frames=64)
+    tr = Trainer(cfg)
+    collected = []
+    orig = tr.process_batch
+
+    def spy(batch):
+        collected.append(batch.clone())
+        return orig(batch)
+
+    tr.process_batch = spy
+    tr.train()
+    batch = collected[0]
+    # the warm-up's random actions went through the shield: it reports on every step
+    assert SAFE_KEY in batch.keys(include_nested=True)
+    assert batch["next", "agents", "shield_intervened"].any()
+    assert not batch["next", "collision"].any() and batch["next", "connected"].all()
+    # both tuples of Algorithm 1: each transition twice, nominal then safe action
+    n = batch.numel()
+    assert len(tr.buffer) == 2 * n
+    stored = tr.buffer[:]["agents", "action"]
+    nominal = batch["agents", "action"].reshape(n, *batch["agents", "action"].shape[2:])
+    safe = batch[SAFE_KEY].reshape(n, *batch[SAFE_KEY].shape[2:])
+    assert torch.equal(stored[:n], nominal) and torch.equal(stored[n:], safe)
+    assert not torch.equal(nominal, safe)  # the shield changed some random actions
+
+
+def test_resume_continues_counters_exactly(tmp_path):
+    cfg = tiny("maddpg", tmp_path, total_frames=128)
+    Trainer(cfg).train()
+    ck1 = load_checkpoint(tmp_path / "maddpg" / "checkpoints" / "last.pt")
+    assert ck1["counters"]["frames"] == 128
+    cfg2 = tiny("maddpg", tmp_path, total_frames=256)
+    tr = Trainer(cfg2)
+    out = tr.train(resume=True)
+    c = out["counters"]
+    assert c["frames"] == 256
+    assert c["iterations"] == ck1["counters"]["iterations"] + 2
+    assert c["updates"] == ck1["counters"]["updates"] + 2 * cfg2.updates_per_batch
+    # the restored weights were the saved ones: a fresh trainer loads the same state
+    fresh = Trainer(cfg2)
+    fresh.load(tmp_path / "maddpg" / "checkpoints" / "last.pt")
+    for (k, a), (_, b) in zip(fresh.parts.policy.state_dict().items(),
+                              tr.parts.policy.state_dict().items()):
+        assert torch.equal(a, b), k
+
+
+def test_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path):
+    cfg = tiny("maddpg", tmp_path, total_frames=64)
+    Trainer(cfg).train()
+    path = tmp_path / "maddpg" / "checkpoints" / "last.pt"
+    with pytest.raises(CheckpointError, match="hidden"):
+        Trainer(tiny("maddpg", tmp_path, hidden=16)).load(path)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_bad_config_keys_fail_clearly(tmp_path):
+    with pytest.raises(TrainConfigError, match="valid keys"):
+        load_config("fast", {"batchsize": 3})
+    with pytest.raises(TrainConfigError, match="available"):
+        load_config("nope")
+    with pytest.raises(TrainConfigError, match="critic_actions"):
+        load_config("fast", {"critic_actions": "neither"})
+    with pytest.raises(TrainConfigError, match="frames_per_batch"):
+        load_config("fast", {"num_envs": 3, "frames_per_batch": 64})
+    assert parse_override_items(["batch_size=8", "env.observation_frame=absolute"]) == {
+        "batch_size": 8, "env_overrides": {"observation_frame": "absolute"}}
+    yaml_file = tmp_path / "mine.yaml"
+    yaml_file.write_text("algo: iql\nhidden: 8\n")
+    assert load_config(str(yaml_file)).hidden == 8
+
+
+def test_paper_preset_matches_the_paper():
+    cfg = load_config("paper")
+    assert (cfg.hidden, cfg.depth, cfg.batch_size, cfg.gamma) == (512, 2, 1024, 0.95)
+    assert (cfg.buffer_size, cfg.tau, cfg.target_update_interval) == (1024 * 60, 0.75, 100)
+
+
+def test_cli_train_and_resume(tmp_path):
+    logdir = tmp_path / "cli"
+    args = ["train", "--algo", "maddpg", "--scenario", "d", "--logdir", str(logdir), "--quiet",
+            "--set"] + [f"{k}={v}" for k, v in TINY.items() if k != "env_overrides"] + [
+            "total_frames=128", "env.max_steps=20"]
+    assert main(args) == 0
+    summary = json.loads((logdir / "summary.json").read_text())
+    assert summary["counters"]["frames"] == 128
+    args = [a if a != "total_frames=128" else "total_frames=192" for a in args]
+    assert main(args + ["--resume"]) == 0
+    assert json.loads((logdir / "summary.json").read_text())["counters"]["frames"] == 192
