@@ -5,6 +5,9 @@ Subcommands:
               a trajectory picture.
     train     train MARLSP, MADDPG or IQL (presets, overrides, TensorBoard/CSV logs,
               checkpoints, --resume).
+    evaluate  Table I: every algorithm on every scenario, with 95% confidence intervals,
+              next to the paper's values (Markdown, CSV, JSON).
+    demo      the shipped MARLSP policy on scenario (a): metrics, picture, animation.
 """
 
 from __future__ import annotations
@@ -156,6 +159,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation.table import evaluate_cell, write_table
+
+    algos = [a for a in args.algos.split(",") if a]
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    ckpt = {}
+    if args.checkpoint_dir:
+        for a in algos:
+            for sc in scenarios:
+                f = Path(args.checkpoint_dir) / f"{a}_{sc}.pt"
+                if f.is_file():
+                    ckpt[(a, sc)] = f
+    t0 = time.perf_counter()
+    cells = []
+    for sc in scenarios:
+        for a in algos:
+            if not args.quiet:
+                print(f"evaluating {a} on ({sc}) ...", flush=True)
+            cells.append(evaluate_cell(a, sc, episodes=args.episodes, seed=args.seed,
+                                       checkpoint=ckpt.get((a, sc)), device=args.device,
+                                       gradient_max_steps=args.gradient_max_steps))
+    md = write_table(cells, args.out, meta={
+        "command": " ".join(sys.argv), "episodes": args.episodes, "seed": args.seed,
+        "wall_time_s": time.perf_counter() - t0})
+    print(md)
+    print(f"wrote {args.out}/table1.md, table1.csv, table1.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .envs import scenario_names
 
@@ -191,6 +223,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override TrainConfig keys (env.FIELD=VALUE for the env config)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="reproduce Table I")
+    e.add_argument("--scenarios", default="a,b,c,d")
+    e.add_argument("--algos", default="marlsp,maddpg,iql,gradient")
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--checkpoint-dir", default=None,
+                   help="folder with ALGO_SCENARIO.pt files (default: the shipped ones)")
+    e.add_argument("--gradient-max-steps", type=int, default=200)
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--out", default="out/table1")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
     return p
 
 

@@ -5,6 +5,13 @@ centralised critics ``Q_i(o_1..o_N, a_1..a_N)`` (``centralized=True``), trained 
 ``DDPGLoss`` (eq. 26-27) and target networks updated by ``SoftUpdate``
 (``theta' <- tau theta' + (1 - tau) theta`` every ``target_update_interval`` steps).
 Exploration is TorchRL's ``AdditiveGaussianModule`` with a linearly annealed sigma.
+
+``TrainConfig.actor_output`` picks the actor's output layer: ``"velocity"`` (the paper,
+Section V-C: "the output layer is the desired velocity of the UAV") is a tanh-bounded
+desired velocity turned into the acceleration that tracks it in one step,
+``u = clip((v_des - v) / dt, u_max)`` - a differentiable, deterministic part of the
+policy, so the env's action, the shield and the critic all see accelerations;
+``"acceleration"`` outputs the acceleration directly.
 """
 
 from __future__ import annotations
@@ -17,6 +24,8 @@ from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+from ..envs.model import velocity_tracking_acceleration
 
 __all__ = ["MADDPG", "AlgorithmParts", "GROUP"]
 
@@ -38,6 +47,17 @@ class AlgorithmParts:
     target_updater: SoftUpdate
     loss_keys: dict[str, str]
     """Loss-output key per optimizer, e.g. ``{"actor": "loss_actor", "critic": "loss_value"}``."""
+
+
+class VelocityHead(nn.Module):
+    """Desired velocity -> the acceleration that tracks it in one step (norm-clipped)."""
+
+    def __init__(self, dt: float, v_max: float, u_max: float) -> None:
+        super().__init__()
+        self.dt, self.v_max, self.u_max = dt, v_max, u_max
+
+    def forward(self, v_cmd: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return velocity_tracking_acceleration(v_cmd, v, self.dt, self.v_max, self.u_max)
 
 
 class MADDPG:
@@ -71,13 +91,24 @@ class MADDPG:
             centralized=False, share_params=cfg.share_params, device=device,
             depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.ReLU,
         )
-        policy = TensorDictSequential(
-            TensorDictModule(actor_net, in_keys=[(GROUP, "observation")],
-                             out_keys=[(GROUP, "param")]),
-            TanhModule(in_keys=[(GROUP, "param")], out_keys=[(GROUP, "action")],
-                       spec=act_spec),
-        )
         u_max = float(act_spec.space.high.max())
+        head = [TensorDictModule(actor_net, in_keys=[(GROUP, "observation")],
+                                 out_keys=[(GROUP, "param")])]
+        if cfg.actor_output == "velocity":
+            env_cfg = env.config
+            head += [
+                TanhModule(in_keys=[(GROUP, "param")], out_keys=[(GROUP, "velocity_command")],
+                           low=-env_cfg.v_max, high=env_cfg.v_max),
+                TensorDictModule(
+                    VelocityHead(env_cfg.dt, env_cfg.v_max, env_cfg.u_max),
+                    in_keys=[(GROUP, "velocity_command"), (GROUP, "velocity")],
+                    out_keys=[(GROUP, "action")],
+                ),
+            ]
+        else:
+            head.append(TanhModule(in_keys=[(GROUP, "param")], out_keys=[(GROUP, "action")],
+                                   spec=act_spec))
+        policy = TensorDictSequential(*head)
         noise = AdditiveGaussianModule(
             spec=act_spec, sigma_init=cfg.sigma_init * u_max, sigma_end=cfg.sigma_end * u_max,
             annealing_num_steps=cfg.exploration_frames, action_key=(GROUP, "action"),

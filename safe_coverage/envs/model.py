@@ -22,6 +22,7 @@ from .graph import (
 
 __all__ = [
     "clip_norm",
+    "velocity_tracking_acceleration",
     "double_integrator_step",
     "compensated_position",
     "sensing_quality",
@@ -37,6 +38,18 @@ def clip_norm(x: Tensor, max_norm: float) -> Tensor:
     """Scale every ``[..., 2]`` vector down to ``||x|| <= max_norm`` (unchanged if inside)."""
     n = x.norm(dim=-1, keepdim=True)
     return x * (max_norm / n.clamp_min(max_norm))
+
+
+def velocity_tracking_acceleration(
+    v_cmd: Tensor, v: Tensor, dt: float, v_max: float, u_max: float
+) -> Tensor:
+    """The acceleration that tracks a velocity command in one step.
+
+    ``u = clip(clip(v_cmd, v_max) - v) / dt, u_max)`` (norm clips): with ``u_max >= v_max/dt``
+    and a reachable command, ``v + dt u = v_cmd`` exactly. Used by the gradient baseline
+    and by actors that output a desired velocity (the paper's Section V-C).
+    """
+    return clip_norm((clip_norm(v_cmd, v_max) - v) / dt, u_max)
 
 
 def double_integrator_step(

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from ..envs.config import CoverageConfig
 from ..envs.graph import squared_distance
-from ..envs.model import clip_norm, sensing_quality
+from ..envs.model import clip_norm, sensing_quality, velocity_tracking_acceleration
 
 __all__ = ["GradientCoveragePolicy"]
 
@@ -127,6 +127,7 @@ class GradientCoveragePolicy(TensorDictModuleBase):
         obst = tensordict.get("obstacle_position", None)
         v_cmd = self.velocity_command(x, tensordict.get("poi_position"),
                                       tensordict.get("poi_coverage"), obst)
-        u = clip_norm((v_cmd - v) / self.config.dt, self.config.u_max)
+        cfg = self.config
+        u = velocity_tracking_acceleration(v_cmd, v, cfg.dt, cfg.v_max, cfg.u_max)
         tensordict.set(self.action_key, u)
         return tensordict

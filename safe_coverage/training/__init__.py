@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import TrainConfig, TrainConfigError, load_config, parse_override_items, preset_names
+from .loading import TrainedPolicy, load_trained
 from .trainer import Trainer, make_env
 
 __all__ = [
     "CheckpointError",
     "TrainConfig",
     "TrainConfigError",
+    "TrainedPolicy",
     "Trainer",
+    "load_trained",
     "load_checkpoint",
     "load_config",
     "make_env",

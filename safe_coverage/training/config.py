@@ -55,6 +55,9 @@ class TrainConfig:
     """Hidden units per layer (paper: 512)."""
     depth: int = 2
     """Hidden layers; depth 2 = three fully connected layers (the paper's)."""
+    actor_output: Literal["velocity", "acceleration"] = "velocity"
+    """Actor output layer: a desired velocity tracked by the acceleration (paper V-C), or
+    the acceleration itself (MADDPG / MARLSP)."""
     share_params: bool = False
     """Share actor / critic parameters across the homogeneous UAVs."""
     lr_actor: float = 1e-3
@@ -109,6 +112,8 @@ class TrainConfig:
             fail("algo", f"accepted values: {list(ALGOS)}")
         if self.shield_mode not in ("joint", "decentralized"):
             fail("shield_mode", "accepted values: 'joint', 'decentralized'")
+        if self.actor_output not in ("velocity", "acceleration"):
+            fail("actor_output", "accepted values: 'velocity', 'acceleration'")
         if self.critic_actions not in ("safe", "nominal", "both"):
             fail("critic_actions", "accepted values: 'safe', 'nominal', 'both'")
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",

@@ -147,7 +147,8 @@ class Trainer:
         for key in ("done", "terminated"):
             nxt.set((G, key), nxt.get(key).unsqueeze(-2).expand(shape))
         nxt.set((G, "reward"), nxt.get((G, "reward")) * self.cfg.reward_scale)
-        keep = [(G, "observation"), (G, "action"), ("next", G, "observation"),
+        keep = [(G, "observation"), (G, "velocity"), (G, "action"), ("next", G, "observation"),
+                ("next", G, "velocity"),
                 ("next", G, "reward"), ("next", G, "done"), ("next", G, "terminated"),
                 ("next", "done"), ("next", "terminated")]
         if self.algo.uses_shield and SAFE_KEY in batch.keys(include_nested=True):
