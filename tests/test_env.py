@@ -400,3 +400,18 @@ def test_relative_observation_frame():
     assert torch.allclose(parts["other_velocity"][0, 1, 0], vel[0, 0])
     assert torch.allclose(parts["obstacle_position"][0, 0, 0], torch.tensor([0.0, -1.0], dtype=DT))
     assert parts["other_position"][0, 0, 2].abs().sum() == 0  # unknown stays 0
+
+
+def test_nearest_poi_order():
+    env = make(n_pois=3, normalize_observations=False, poi_order="nearest", observation_frame="relative")
+    env.reset()
+    pos = torch.tensor([[[3.0, 4.0], [5.0, 4.0], [7.0, 4.0], [6.0, 6.0]]], dtype=DT)
+    poi = torch.tensor([[[1.0, 4.0], [8.0, 4.0], [3.0, 5.0]]], dtype=DT)
+    cov = torch.tensor([[0.0, 1.0, 5.0]], dtype=DT)  # PoI 2 is covered
+    td = env.set_state(position=pos, velocity=torch.zeros(1, 4, 2, dtype=DT), poi=poi, coverage=cov)
+    parts = env.layout.split(td["agents", "observation"])
+    # UAV 0 at (3,4): uncovered PoI 0 (d=2) before PoI 1 (d=5); covered PoI 2 last (d=1)
+    assert torch.allclose(parts["poi_position"][0, 0], (poi[0, [0, 1, 2]] - pos[0, 0]))
+    assert parts["poi_remaining"][0, 0].tolist() == [4.0, 3.0, 0.0]
+    # UAV 2 at (7,4): PoI 1 (d=1) first
+    assert torch.allclose(parts["poi_position"][0, 2, 0], poi[0, 1] - pos[0, 2])

@@ -104,6 +104,9 @@ class CoverageConfig:
     observation_frame: Literal["absolute", "relative"] = "absolute"
     """``absolute`` positions (the paper), or ``relative``: obstacles, other UAVs and PoIs
     as offsets from the observing UAV (its own position stays absolute)."""
+    poi_order: Literal["index", "nearest"] = "index"
+    """PoI slots in the observation: fixed ``index`` order (the paper), or per observer
+    ``nearest`` first with uncovered PoIs before covered ones."""
     action_type: Literal["continuous", "discrete"] = "continuous"
     """``continuous`` accelerations, or ``discrete`` (zero + n_action_directions) for IQL."""
     n_action_directions: int = 8
@@ -159,6 +162,8 @@ class CoverageConfig:
             fail("poi_layout", "accepted values: 'uniform', 'clustered', 'scattered', 'boundary'")
         if self.observation_frame not in ("absolute", "relative"):
             fail("observation_frame", "accepted values: 'absolute', 'relative'")
+        if self.poi_order not in ("index", "nearest"):
+            fail("poi_order", "accepted values: 'index', 'nearest'")
         if self.action_type not in ("continuous", "discrete"):
             fail("action_type", "accepted values: 'continuous', 'discrete'")
         if self.discrete_action_magnitude is not None and not (

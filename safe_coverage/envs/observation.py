@@ -17,7 +17,10 @@ part                        dims       content
 ==========================  =========  ===============================================
 
 With ``observation_frame="relative"`` obstacle, other-UAV and PoI positions are offsets
-from the observing UAV (``p - x_i``); its own position stays absolute.
+from the observing UAV (``p - x_i``); its own position stays absolute. With
+``poi_order="nearest"`` every UAV sees the PoIs sorted for itself: uncovered ones first,
+nearest first within each group (a permutation-invariant encoding an MLP can use; the
+slot no longer names a fixed PoI).
 
 The first ``4N + 3M + 2K`` dims are the paper's input layer (Section V-C); the last
 ``N - 1 + K`` are masks that tell a zero from an unknown. With
@@ -168,10 +171,17 @@ def build_observation(
     pv = pv.mul_(ps).masked_fill_(~known.view(B, N, N - 1, 1, 1), 0.0)
     put(pv.transpose(2, 3).reshape(B, N, 4 * (N - 1)), 4 * (N - 1))
     remaining = (config.coverage_target - poi_coverage).clamp_min(0.0) * cs
-    if config.observation_frame == "relative":
-        rel = (poi_position.unsqueeze(1) - origin) * ps  # [B,N,M,2]
+    if config.observation_frame == "relative" or config.poi_order == "nearest":
+        rel = ((poi_position.unsqueeze(1) - origin) * ps).expand(B, N, M, 2)
         rem = remaining.unsqueeze(1).unsqueeze(-1).expand(B, N, M, 1)
-        put(torch.cat([rel, rem], -1).reshape(B, N, 3 * M), 3 * M)
+        poi = torch.cat([rel, rem], -1)  # [B,N,M,3]
+        if config.poi_order == "nearest":
+            # per observer: uncovered PoIs first, each group nearest first
+            d2 = (poi_position.unsqueeze(1) - position.unsqueeze(2)).square().sum(-1)
+            key = d2 + (remaining <= 0).unsqueeze(1) * (4.0 * config.area_size**2 + 1.0)
+            order = key.argsort(-1).unsqueeze(-1).expand(B, N, M, 3)
+            poi = torch.gather(poi, 2, order)
+        put(poi.reshape(B, N, 3 * M), 3 * M)
     else:
         poi = torch.cat([poi_position * ps, remaining.unsqueeze(-1)], -1).reshape(B, 1, 3 * M)
         put(poi, 3 * M)

@@ -25,3 +25,4 @@ eval_episodes: 32
 checkpoint_every_frames: 100000
 env_overrides:
   observation_frame: relative
+  poi_order: nearest

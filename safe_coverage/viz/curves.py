@@ -1,0 +1,73 @@
+"""Training curves like the paper's Fig. 5 and 6, read from the training command's CSV logs."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["read_scalar", "plot_training_curves", "CURVES"]
+
+CURVES = {
+    "train/coverage_rate": "coverage rate (Fig. 5)",
+    "train/episode_reward": "episode reward (Fig. 6a)",
+    "train/steps": "steps (Fig. 6b)",
+    "train/connectivity_episode": "connectivity rate (Fig. 6c)",
+    "train/collision_episode": "collision rate (Fig. 6d)",
+    "train/shield_intervention_rate": "shield intervention rate",
+}
+
+
+def read_scalar(logdir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of one scalar written by TorchRL's CSVLogger in ``logdir``."""
+    f = Path(logdir) / "csv" / "scalars" / f"{name}.csv"
+    if not f.is_file():
+        return np.zeros(0), np.zeros(0)
+    with open(f) as fh:
+        rows = [(float(a), float(b)) for a, b in csv.reader(fh)]
+    if not rows:
+        return np.zeros(0), np.zeros(0)
+    arr = np.asarray(rows)
+    return arr[:, 0], arr[:, 1]
+
+
+def _smooth(y: np.ndarray, window: int) -> np.ndarray:
+    if len(y) < 2 or window <= 1:
+        return y
+    w = min(window, len(y))
+    kernel = np.ones(w) / w
+    pad = np.concatenate([np.full(w - 1, y[0]), y])
+    return np.convolve(pad, kernel, mode="valid")
+
+
+def plot_training_curves(
+    runs: dict[str, str | Path], path: str | Path, *, smooth: int = 10
+) -> Path:
+    """One panel per curve of Fig. 5/6, one line per run (label -> logdir)."""
+    names = [n for n in CURVES if any(len(read_scalar(d, n)[0]) for d in runs.values())]
+    cols = 3
+    rows = max(1, (len(names) + cols - 1) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        for label, logdir in runs.items():
+            x, y = read_scalar(logdir, name)
+            if len(x):
+                ax.plot(x, _smooth(y, smooth), label=label)
+        ax.set_title(CURVES[name], fontsize=10)
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    if names:
+        axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
