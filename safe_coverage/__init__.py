@@ -1,5 +1,25 @@
-"""safe-coverage: safe multi-agent RL for multi-UAV dynamic coverage on TorchRL."""
+"""safe-coverage: safe multi-agent RL for multi-UAV dynamic coverage on TorchRL.
+
+Public API:
+
+- :class:`CoverageEnv`, :class:`CoverageConfig`, :func:`make_config` -- the coverage task.
+- :class:`CBFShield`, :class:`DoubleIntegrator` -- the discrete-time CBF shield transform.
+- :class:`GradientCoveragePolicy` -- the gradient baseline (eq. 28).
+"""
 
 from __future__ import annotations
 
+from .envs import CoverageConfig, CoverageEnv, make_config
+from .policies import GradientCoveragePolicy
+from .shield import CBFShield, DoubleIntegrator
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "CBFShield",
+    "CoverageConfig",
+    "CoverageEnv",
+    "DoubleIntegrator",
+    "GradientCoveragePolicy",
+    "make_config",
+]

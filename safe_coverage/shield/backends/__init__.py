@@ -1,0 +1,154 @@
+"""Registry of batched QP backends.
+
+Every backend is a :class:`QPBackend` subclass in its own module. The built-in ones are
+listed once in :data:`_BUILTIN` (``name -> "module:Class"``) and registered by one loop
+the first time the registry is consulted. A backend whose module or native solver fails
+to import is *not* an error: it is recorded in :func:`unavailable_backends` with the
+import error's text, and :func:`get_backend` reports that text if you ask for it.
+
+Examples:
+    >>> from safe_coverage.shield.backends import available_backends, get_backend
+    >>> "torch" in available_backends()
+    True
+    >>> backend = get_backend("daqp")
+    >>> backend.name
+    'daqp'
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from safe_coverage.shield.backends.base import QPBackend, RawSolution
+
+__all__ = [
+    "QPBackend",
+    "RawSolution",
+    "register_backend",
+    "get_backend",
+    "available_backends",
+    "unavailable_backends",
+]
+
+#: Built-in backends: registry name -> ``"module:Class"`` (module relative to this package).
+_BUILTIN: dict[str, str] = {
+    "torch": ".torch_backend:TorchBackend",
+    "proxqp-batch": ".proxqp_batch:ProxQPBatchBackend",
+    "daqp": ".qpsolvers_backend:DAQPBackend",
+    "proxqp": ".qpsolvers_backend:ProxQPBackend",
+    "piqp": ".qpsolvers_backend:PIQPBackend",
+    "osqp": ".qpsolvers_backend:OSQPBackend",
+    "clarabel": ".qpsolvers_backend:ClarabelBackend",
+}
+
+_REGISTRY: dict[str, type[QPBackend]] = {}
+_UNAVAILABLE: dict[str, str] = {}
+_loaded = False
+
+
+def _load_builtins() -> None:
+    """Import every built-in backend once, keeping the reason of each failure."""
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    for name, target in _BUILTIN.items():
+        module_name, _, class_name = target.partition(":")
+        try:
+            cls = getattr(importlib.import_module(module_name, __name__), class_name)
+            cls.check_available()
+        except ImportError as exc:  # a missing optional solver: remember why
+            _UNAVAILABLE[name] = f"{type(exc).__name__}: {exc}"
+            continue
+        _REGISTRY.setdefault(name, cls)
+
+
+def register_backend(name: str, cls: type[QPBackend], *, overwrite: bool = False) -> None:
+    """Add a backend class to the registry.
+
+    Args:
+        name: registry name (what :func:`get_backend` takes).
+        cls: a :class:`QPBackend` subclass; its ``name`` is set to ``name`` if empty.
+        overwrite: replace an existing entry of that name instead of raising.
+
+    Raises:
+        TypeError: if ``cls`` is not a :class:`QPBackend` subclass.
+        ValueError: if ``name`` is taken and ``overwrite`` is false.
+
+    Examples:
+        >>> from safe_coverage.shield.backends import register_backend, get_backend
+        >>> from safe_coverage.shield.backends.torch_backend import TorchBackend
+        >>> class MyTorch(TorchBackend):
+        ...     name = "my-torch"
+        >>> register_backend("my-torch", MyTorch)
+        >>> get_backend("my-torch").name
+        'my-torch'
+    """
+    _load_builtins()
+    if not (isinstance(cls, type) and issubclass(cls, QPBackend)):
+        raise TypeError(f"register_backend({name!r}, ...) needs a QPBackend subclass, got {cls!r}")
+    if name in _REGISTRY and _REGISTRY[name] is not cls and not overwrite:
+        raise ValueError(
+            f"QP backend {name!r} is already registered ({_REGISTRY[name].__qualname__}); "
+            "pass overwrite=True to replace it"
+        )
+    if not getattr(cls, "name", ""):
+        cls.name = name
+    _REGISTRY[name] = cls
+    _UNAVAILABLE.pop(name, None)
+
+
+def available_backends() -> list[str]:
+    """Names of the backends that imported and can run here, in registry order.
+
+    Returns:
+        A list of names accepted by :func:`get_backend`.
+    """
+    _load_builtins()
+    return list(_REGISTRY)
+
+
+def unavailable_backends() -> dict[str, str]:
+    """Backends that failed to import, with the import error's text.
+
+    Returns:
+        ``{name: "ImportError: ..."}``; empty when everything imported.
+    """
+    _load_builtins()
+    return dict(_UNAVAILABLE)
+
+
+def get_backend(name: str, **settings: Any) -> QPBackend:
+    """Instantiate a registered backend.
+
+    Args:
+        name: a name from :func:`available_backends`.
+        **settings: backend settings (see each backend's ``default_settings``).
+
+    Returns:
+        A ready :class:`QPBackend`.
+
+    Raises:
+        ValueError: if ``name`` is unknown or its solver did not import (the message
+            lists the available backends and why the others are missing), or if a
+            setting is unknown (the message lists the valid ones).
+
+    Examples:
+        >>> from safe_coverage.shield.backends import get_backend
+        >>> get_backend("torch", compile=False).settings["compile"]
+        False
+    """
+    _load_builtins()
+    cls = _REGISTRY.get(name)
+    if cls is None:
+        msg = f"unknown QP backend {name!r}; available backends: {', '.join(_REGISTRY) or '(none)'}"
+        if name in _UNAVAILABLE:
+            msg = f"QP backend {name!r} is not available here: {_UNAVAILABLE[name]}; available backends: {', '.join(_REGISTRY)}"
+        elif _UNAVAILABLE:
+            why = "; ".join(f"{k}: {v}" for k, v in _UNAVAILABLE.items())
+            msg += f"; not importable here: {why}"
+        else:
+            msg += " (every built-in backend imported)"
+        raise ValueError(msg)
+    return cls(**settings)

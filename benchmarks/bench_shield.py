@@ -1,0 +1,353 @@
+"""CBF shield benchmark: time per env step, QPs/s, exact violations, backend agreement, fallbacks.
+
+Run:
+    python benchmarks/bench_shield.py                          # 1, 64, 1024, 4096 envs, every backend
+    python benchmarks/bench_shield.py --num-envs 1024 --backends torch daqp --repeats 7
+
+For every mode (``joint``, ``decentralized``), available QP backend and batch size, the
+shield filters the same batches of (state, nominal action): states are snapshots of a
+shielded random-action rollout of the coverage env (so velocities and spreads are
+realistic), nominals are fresh uniform random actions (a random policy, the hardest
+case: most agents need a correction). Reported per cell: the median wall time of one
+shield call (= one env step of the whole batch), the QP solver's share, QPs/s of the
+solver, the max violation of the exact CBF conditions of the executed action (joint
+evaluation, whatever the mode), how often the predicted graph disconnects, the max
+disagreement with the reference backend's executed action, and the fallback rate.
+Then env + shield env-steps/s at ``--throughput-envs`` and the decentralized rollout
+safety rates. Writes ``benchmarks/results/bench_shield.json`` and ``bench_shield.png``.
+
+Backends run side by side in one process, interleaved per repeat, so machine noise
+hits them alike. ``--threads`` sets torch's intra-op threads (default 1: on a shared
+2-core machine more threads make these small batched ops slower, not faster).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from torchrl.envs import TransformedEnv
+
+from safe_coverage.envs import CoverageEnv, make_config
+from safe_coverage.shield import CBFShield
+from safe_coverage.shield.backends import available_backends, unavailable_backends
+
+PAPER_MS_PER_QP = 2.0  # Section V-C: 0.002 s of each 0.006 s training step is the QP
+GOALS = {
+    "decentralized_torch_1024_ms": 5.0,
+    "decentralized_torch_vs_daqp_speedup": 5.0,
+    "joint_1024_ms": 10.0,
+    "env_plus_shield_steps_per_s_1024": 1e5,
+}
+
+
+def snapshot_batches(scenario: str, num_envs: int, n_batches: int, seed: int):
+    """``n_batches`` of ``(u_nominal, x, v, obstacles)`` from a shielded random rollout."""
+    base = CoverageEnv(
+        config=make_config(scenario), num_envs=num_envs, seed=seed, dtype=torch.float64
+    )
+    env = TransformedEnv(base, CBFShield.for_env(base, mode="joint", backend="daqp"))
+    td = env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    with torch.no_grad():
+        for k in range(6 * n_batches):
+            spec = env.full_action_spec[("agents", "action")]
+            u = (
+                torch.rand(spec.shape, generator=gen, dtype=torch.float64) * 2 - 1
+            ) * base.config.u_max
+            if k % 6 == 5:
+                out.append(
+                    (
+                        u.clone(),
+                        td["agents", "position"].clone(),
+                        td["agents", "velocity"].clone(),
+                        td["obstacle_position"].clone(),
+                    )
+                )
+            td["agents", "action"] = u
+            td = env.step(td)["next"]
+    return out, base
+
+
+def time_cell(shield: CBFShield, batches, repeats: int, max_seconds: float):
+    """Median seconds per call, plus the outputs and infos of the first repeat."""
+    u, x, v, o = batches[0]
+    t0 = time.perf_counter()
+    shield.filter(u, x, v, o)  # warm-up (also lazy compilation, if any)
+    warm = time.perf_counter() - t0
+    reps = max(1, repeats if warm * repeats * len(batches) < max_seconds else 1)
+    times, solve, n_qp, outs = [], [], [], []
+    for r in range(reps):
+        for b in batches:
+            t0 = time.perf_counter()
+            res = shield.filter(*b)
+            times.append(time.perf_counter() - t0)
+            solve.append(res.info["solve_time"])
+            n_qp.append(res.info["n_qp"])
+            if r == 0:
+                outs.append(res)
+    return times, solve, n_qp, outs
+
+
+def bench_filter(args, modes, backends, table):
+    rows = []
+    for B in args.num_envs:
+        batches, base = snapshot_batches(args.scenario, B, args.batches, args.seed)
+        N = base.config.n_agents
+        for mode in modes:
+            shields = {}
+            for name in backends:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    shields[name] = CBFShield.for_env(base, mode=mode, backend=name)
+            ref_out = (
+                time_cell(shields[args.reference], batches, 1, 0.0)[3]
+                if args.reference in shields
+                else None
+            )
+            for name, sh in shields.items():
+                times, solve, n_qp, outs = time_cell(sh, batches, args.repeats, args.max_seconds)
+                viol, broken, fb, interv, disagree = 0.0, 0, 0, 0, 0.0
+                for k, (b, res) in enumerate(zip(batches, outs)):
+                    w, br = sh.violations(res.action, b[1], b[2], b[3])
+                    viol = max(viol, w.max().item())
+                    broken += int(br.sum())
+                    fb += int(res.fallback.sum())
+                    interv += int(res.intervened.sum())
+                    if ref_out is not None:
+                        disagree = max(
+                            disagree, (res.action - ref_out[k].action).abs().max().item()
+                        )
+                med = statistics.median(times)
+                med_solve = statistics.median(solve)
+                qp_count = statistics.median(n_qp)
+                n_problems = B * (N if mode == "decentralized" else 1)
+                row = {
+                    "mode": mode,
+                    "backend": name,
+                    "num_envs": B,
+                    "n_agents": N,
+                    "median_ms_per_step": 1e3 * med,
+                    "median_solve_ms": 1e3 * med_solve,
+                    "qps_solved_per_step": qp_count,
+                    "qp_per_s": (qp_count / med_solve) if med_solve > 0 else None,
+                    "ms_per_qp_amortised": 1e3 * med / n_problems,
+                    "ratio_to_paper_2ms_per_qp": (1e3 * med / n_problems) / PAPER_MS_PER_QP,
+                    "max_exact_violation": viol,
+                    "graph_disconnected_rate": broken / (B * len(batches)),
+                    "max_disagreement_vs_reference": disagree if ref_out is not None else None,
+                    "fallback_rate": fb / (B * len(batches)),
+                    "intervened_rate": interv / (B * N * len(batches)),
+                    "samples": len(times),
+                }
+                rows.append(row)
+                table(row)
+    return rows
+
+
+def bench_rollout(args):
+    """env + shield env-steps/s (torch backend) and the safety rates of long rollouts."""
+    B = args.throughput_envs
+    out = {}
+    raw = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
+    with torch.no_grad():
+        raw.rollout(3, break_when_any_done=False)
+        t0 = time.perf_counter()
+        raw.rollout(args.rollout_steps, break_when_any_done=False)
+        out["env_only_steps_per_s"] = B * args.rollout_steps / (time.perf_counter() - t0)
+    for mode in ("joint", "decentralized"):
+        base = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
+        env = TransformedEnv(base, CBFShield.for_env(base, mode=mode, backend="torch"))
+        with torch.no_grad():
+            env.rollout(3, break_when_any_done=False)
+            t0 = time.perf_counter()
+            td = env.rollout(args.rollout_steps, break_when_any_done=False)
+            el = time.perf_counter() - t0
+        out[mode] = {
+            "steps_per_s": B * args.rollout_steps / el,
+            "env_steps": B * args.rollout_steps,
+            "collision_rate": td["next", "collision"].float().mean().item(),
+            "disconnected_rate": (~td["next", "connected"]).float().mean().item(),
+            "max_speed": td["next", "agents", "velocity"].norm(dim=-1).max().item(),
+            "fallback_rate": td["next", "shield_fallback"].float().mean().item(),
+            "intervened_rate": td["next", "agents", "shield_intervened"].float().mean().item(),
+        }
+        print(
+            f"  env + shield ({mode:13s}, torch, {B} envs): {out[mode]['steps_per_s']:10.0f} env-steps/s   "
+            f"collisions {out[mode]['collision_rate']:.2e}  disconnected {out[mode]['disconnected_rate']:.2e}  "
+            f"fallback {out[mode]['fallback_rate']:.3f}"
+        )
+    print(f"  env only ({B} envs): {out['env_only_steps_per_s']:10.0f} env-steps/s")
+    return out
+
+
+def plot(rows, goals, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, mode in zip(axes, ("joint", "decentralized")):
+        for name in sorted({r["backend"] for r in rows}):
+            pts = sorted(
+                (r["num_envs"], r["median_ms_per_step"])
+                for r in rows
+                if r["mode"] == mode and r["backend"] == name
+            )
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=name)
+        goal = goals["joint_1024_ms"] if mode == "joint" else goals["decentralized_torch_1024_ms"]
+        ax.axhline(goal, color="gray", ls="--", lw=0.8)
+        ax.annotate(f"goal {goal:g} ms @1024", (1, goal), fontsize=8, color="gray", va="bottom")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("num_envs (batch size)")
+        ax.set_title(f"{mode} shield, time per env step")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("median ms per step (whole batch)")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--num-envs", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    p.add_argument("--modes", nargs="+", default=["joint", "decentralized"])
+    p.add_argument("--backends", nargs="+", default=None, help="default: every available backend")
+    p.add_argument("--reference", default="daqp", help="backend the others are compared with")
+    p.add_argument("--scenario", default="a")
+    p.add_argument("--batches", type=int, default=3, help="state snapshots per cell")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument(
+        "--max-seconds", type=float, default=20.0, help="no repeats for a cell slower than this"
+    )
+    p.add_argument("--throughput-envs", type=int, default=1024)
+    p.add_argument("--rollout-steps", type=int, default=50)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="benchmarks/results/bench_shield.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    backends = args.backends or available_backends()
+    missing = unavailable_backends()
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {platform.processor() or platform.machine()}"
+    )
+    print(f"backends: {backends}" + (f"; unavailable: {missing}" if missing else ""))
+    hdr = (
+        f"{'mode':13s} {'backend':12s} {'envs':>5s} {'ms/step':>9s} {'solve ms':>9s} {'QPs':>6s} "
+        f"{'QP/s':>9s} {'x paper':>8s} {'max viol':>9s} {'disconn':>8s} {'vs ref':>9s} {'fallback':>8s}"
+    )
+    print(hdr)
+    print("-" * len(hdr))
+
+    def table(r):
+        qps = f"{r['qp_per_s']:9.0f}" if r["qp_per_s"] else f"{'-':>9s}"
+        ref = (
+            f"{r['max_disagreement_vs_reference']:9.1e}"
+            if r["max_disagreement_vs_reference"] is not None
+            else f"{'-':>9s}"
+        )
+        print(
+            f"{r['mode']:13s} {r['backend']:12s} {r['num_envs']:5d} {r['median_ms_per_step']:9.2f} "
+            f"{r['median_solve_ms']:9.2f} {int(r['qps_solved_per_step']):6d} {qps} "
+            f"{r['ratio_to_paper_2ms_per_qp']:8.3f} {r['max_exact_violation']:9.1e} "
+            f"{r['graph_disconnected_rate']:8.4f} {ref} {r['fallback_rate']:8.3f}",
+            flush=True,
+        )
+
+    rows = bench_filter(args, args.modes, backends, table)
+    print("\nenv + shield rollouts (random actions):")
+    rollout = bench_rollout(args)
+
+    def cell(mode, backend, B):
+        for r in rows:
+            if (r["mode"], r["backend"], r["num_envs"]) == (mode, backend, B):
+                return r
+        return None
+
+    measured = {}
+    dt = cell("decentralized", "torch", 1024)
+    dd = cell("decentralized", "daqp", 1024)
+    jt = cell("joint", "torch", 1024)
+    if dt:
+        measured["decentralized_torch_1024_ms"] = dt["median_ms_per_step"]
+    if dt and dd:
+        measured["decentralized_torch_vs_daqp_speedup"] = (
+            dd["median_ms_per_step"] / dt["median_ms_per_step"]
+        )
+    if jt:
+        measured["joint_1024_ms"] = jt["median_ms_per_step"]
+    best_joint = min(
+        (r for r in rows if r["mode"] == "joint" and r["num_envs"] == 1024),
+        key=lambda r: r["median_ms_per_step"],
+        default=None,
+    )
+    if best_joint:
+        measured["joint_1024_best_backend"] = best_joint["backend"]
+        measured["joint_1024_best_ms"] = best_joint["median_ms_per_step"]
+    if args.throughput_envs == 1024:
+        measured["env_plus_shield_steps_per_s_1024"] = max(
+            rollout["joint"]["steps_per_s"], rollout["decentralized"]["steps_per_s"]
+        )
+    print("\ngoals (measured side by side in this run):")
+    verdict = {}
+    for k, goal in GOALS.items():
+        if k not in measured:
+            continue
+        ok = measured[k] >= goal if ("speedup" in k or "steps_per_s" in k) else measured[k] <= goal
+        verdict[k] = ok
+        print(
+            f"  {k:40s} goal {goal:>10g}  measured {measured[k]:>12.3f}  {'MET' if ok else 'NOT MET'}"
+        )
+    if "joint_1024_best_ms" in measured:
+        print(
+            f"  (fastest joint backend at 1024 envs: {measured['joint_1024_best_backend']}, "
+            f"{measured['joint_1024_best_ms']:.2f} ms)"
+        )
+    for r in rows:
+        if r["backend"] == "torch" and r["num_envs"] == 1024:
+            print(
+                f"  paper: 2 ms per QP; ours ({r['mode']}, torch, 1024 envs): {r['ms_per_qp_amortised']:.4f} ms "
+                f"per QP amortised = {r['ratio_to_paper_2ms_per_qp']:.4f} x the paper's"
+            )
+    result = {
+        "meta": {
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "machine": platform.machine(),
+            "processor": platform.processor(),
+            "python": platform.python_version(),
+            "scenario": args.scenario,
+            "reference_backend": args.reference,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "command": "python benchmarks/bench_shield.py " + " ".join(argv or []),
+            "unavailable_backends": missing,
+        },
+        "rows": rows,
+        "rollout": rollout,
+        "goals": GOALS,
+        "measured": measured,
+        "goals_met": verdict,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    plot(rows, GOALS, out.with_suffix(".png"))
+    print(f"\nwrote {out} and {out.with_suffix('.png')}")
+    return result
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])

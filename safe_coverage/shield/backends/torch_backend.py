@@ -1,0 +1,658 @@
+"""``torch``: a torch-native batched QP solver (no Python loop per QP; CPU and CUDA).
+
+Two methods, both vectorised over the batch and kept on the problem's device:
+
+- **Active-set enumeration** (``n <= 2``, the decentralized shield QP; used by
+  ``method="auto"`` up to ``enumerate_max_rows`` rows). The QP is first turned into a
+  Euclidean projection, ``y = L' x`` with ``P = L L'`` (skipped when ``P = I``), and
+  the rows are normalised. For ``n <= 2`` the optimum has at most two linearly
+  independent active rows, so it is one of: the unconstrained optimum, the projection
+  onto one row's hyperplane, or the vertex of two rows. Every candidate is checked
+  against every row and the feasible one closest to ``y0`` is the exact solution.
+  Row pairs are processed in chunks so memory stays bounded (``chunk_elements``).
+- **Primal-dual interior point** (general ``n``, the joint shield QP): Mehrotra
+  predictor-corrector on ``G x + s = h, s, z >= 0`` with the normal equations
+  ``(P + G' diag(z/s) G) dx = r`` solved by a batched Cholesky factorisation, a fixed
+  iteration cap, per-problem convergence and infeasibility detection (a problem that
+  has converged is frozen while the rest continue), then an active-set *polish*: the
+  equality-constrained QP on the IPM's active set is solved exactly and kept where it
+  passes the KKT check, which brings the answer from ~1e-7 to round-off. The IPM
+  works in float64 by default (float32 problems are upcast and cast back).
+
+Inactive rows arrive neutralised (``0 u <= 1``, see :class:`QPBackend`).
+
+``compile=True`` wraps the hot kernels (one enumeration chunk, one IPM iteration) in
+:func:`torch.compile` lazily on first use, cached per process; if compilation fails
+the backend warns once and stays eager.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from safe_coverage.shield.backends.base import QPBackend, RawSolution
+from safe_coverage.shield.qp import QPProblem, QPStatus
+
+__all__ = ["TorchBackend", "enumerate_projection", "interior_point"]
+
+_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (int(s) for s in QPStatus)
+
+
+def _default_tol(dtype: torch.dtype, f64: float, f32: float) -> float:
+    return f64 if dtype == torch.float64 else f32
+
+
+# --------------------------------------------------------------------------------------
+# Active-set enumeration (n <= 2)
+# --------------------------------------------------------------------------------------
+
+
+def _enum_chunk(
+    y0: Tensor,
+    Ap: Tensor,
+    b: Tensor,
+    r0: Tensor,
+    valid: Tensor,
+    tol: Tensor,
+    rows_i: Tensor,
+    rows_j: Tensor,
+    best: tuple[Tensor, ...],
+    det_tol: float,
+) -> tuple[Tensor, ...]:
+    """Score the candidates ``(rows_i[k], rows_j[k])`` and fold them into the running best.
+
+    Rows are unit-norm. Index ``m`` is a padding row (``a = 0``, ``r0_m = 0``), so the
+    pair ``(i, m)`` is the projection onto row ``i``'s hyperplane alone and ``(i, j)``
+    with ``j < m`` the vertex of rows ``i`` and ``j``.
+
+    Args:
+        y0: ``[B, n]`` point to project.
+        Ap: ``[B, m+1, n]`` unit-norm rows plus the zero pad row.
+        b: ``[B, m]`` bounds of the unit-norm rows.
+        r0: ``[B, m+1]`` residual ``A y0 - b`` (0 on the pad).
+        valid: ``[B, m+1]`` rows that may be active (non-zero; pad is valid).
+        tol: ``[B, 1]`` feasibility tolerance.
+        rows_i, rows_j: ``[K]`` candidate row pairs, ``rows_i < rows_j``.
+        best: running ``(obj, li, lj, i, j, viol_min, vli, vlj, vi, vj)``.
+        det_tol: pairs with ``1 - (a_i . a_j)^2 <= det_tol`` (near parallel) are skipped.
+
+    Returns:
+        The updated ``best`` tuple.
+    """
+    m = b.shape[1]
+    ai, aj = Ap[:, rows_i], Ap[:, rows_j]  # [B, K, n]
+    ri, rj = r0[:, rows_i], r0[:, rows_j]
+    cij = (ai * aj).sum(-1)
+    det = 1.0 - cij * cij
+    ok = valid[:, rows_i] & valid[:, rows_j] & (det > det_tol)
+    sdet = torch.where(ok, det, torch.ones_like(det))
+    li = (ri - cij * rj) / sdet
+    lj = (rj - cij * ri) / sdet
+    step = ai * li.unsqueeze(-1) + aj * lj.unsqueeze(-1)  # y0 - y
+    y = y0.unsqueeze(1) - step
+    resid = torch.baddbmm(-b.unsqueeze(1), y, Ap[:, :m].transpose(1, 2))  # [B, K, m]
+    viol = resid.amax(-1)
+    inf = torch.full_like(li, math.inf)
+    feas = ok & (viol <= tol)
+    obj = torch.where(feas, (step * step).sum(-1), inf)
+    vsc = torch.where(ok, viol, inf)
+
+    b_obj, b_li, b_lj, b_i, b_j, b_v, v_li, v_lj, v_i, v_j = best
+    k = obj.argmin(-1, keepdim=True)
+    c_obj = obj.gather(-1, k).squeeze(-1)
+    take = c_obj < b_obj
+    b_obj = torch.where(take, c_obj, b_obj)
+    b_li = torch.where(take, li.gather(-1, k).squeeze(-1), b_li)
+    b_lj = torch.where(take, lj.gather(-1, k).squeeze(-1), b_lj)
+    b_i = torch.where(take, rows_i[k.squeeze(-1)], b_i)
+    b_j = torch.where(take, rows_j[k.squeeze(-1)], b_j)
+    k = vsc.argmin(-1, keepdim=True)
+    c_v = vsc.gather(-1, k).squeeze(-1)
+    take = c_v < b_v
+    b_v = torch.where(take, c_v, b_v)
+    v_li = torch.where(take, li.gather(-1, k).squeeze(-1), v_li)
+    v_lj = torch.where(take, lj.gather(-1, k).squeeze(-1), v_lj)
+    v_i = torch.where(take, rows_i[k.squeeze(-1)], v_i)
+    v_j = torch.where(take, rows_j[k.squeeze(-1)], v_j)
+    return b_obj, b_li, b_lj, b_i, b_j, b_v, v_li, v_lj, v_i, v_j
+
+
+def enumerate_projection(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    *,
+    feas_tol: float | None = None,
+    chunk_elements: int = 1 << 22,
+    chunk_fn: Callable[..., tuple[Tensor, ...]] | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact batched projection ``argmin_y |y - y0|^2 s.t. A y <= b`` for ``n <= 2``.
+
+    Rows with ``A_i = 0`` must have ``b_i > 0`` to be neutral; an all-zero row with
+    ``b_i < 0`` makes the problem infeasible.
+
+    Args:
+        y0: ``[B, n]`` point to project (``n <= 2``).
+        A: ``[B, m, n]`` constraint rows.
+        b: ``[B, m]`` bounds.
+        feas_tol: feasibility tolerance on unit-norm rows, relative to
+            ``1 + |y0| + max|b|``; ``None`` picks 1e-9 (float64) or 1e-5 (float32).
+        chunk_elements: cap on the ``B * K * m`` elements of one candidate chunk.
+        chunk_fn: replacement for the chunk kernel (e.g. a compiled one).
+
+    Returns:
+        ``(y, mu, feasible)``: ``[B, n]`` the projection (least-violating candidate if
+        infeasible), ``[B, m]`` multipliers of ``A y <= b``, ``[B]`` bool.
+
+    Examples:
+        >>> import torch
+        >>> y0 = torch.tensor([[2.0, 2.0]], dtype=torch.float64)
+        >>> A = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+        >>> b = torch.ones(1, 2, dtype=torch.float64)
+        >>> y, mu, ok = enumerate_projection(y0, A, b)
+        >>> y.tolist(), mu.tolist(), ok.tolist()
+        ([[1.0, 1.0]], [[1.0, 1.0]], [True])
+    """
+    B, m, n = A.shape
+    if n > 2:
+        raise ValueError(f"enumerate_projection is exact only for n <= 2 variables, got n={n}")
+    dtype, dev = y0.dtype, y0.device
+    tol_rel = feas_tol if feas_tol is not None else _default_tol(dtype, 1e-9, 1e-5)
+    det_tol = _default_tol(dtype, 1e-10, 1e-5)
+    chunk_fn = chunk_fn or _enum_chunk
+
+    norm = A.norm(dim=-1)
+    tiny = torch.finfo(dtype).tiny ** 0.5
+    nonzero = norm > tiny
+    const_infeasible = (~nonzero & (b < 0)).any(-1)
+    inv = torch.where(
+        nonzero, 1.0 / torch.where(nonzero, norm, torch.ones_like(norm)), torch.zeros_like(norm)
+    )
+    An = A * inv.unsqueeze(-1)
+    bn = torch.where(nonzero, b * inv, torch.ones_like(b))  # zero rows: neutral 0 <= 1
+    r0 = torch.einsum("bmn,bn->bm", An, y0) - bn
+    scale = 1.0 + y0.abs().amax(-1, keepdim=True)
+    if m > 0:
+        scale = scale + bn.abs().where(nonzero, torch.zeros_like(bn)).amax(-1, keepdim=True)
+    tol = tol_rel * scale
+
+    # Pad with row m: a = 0, r0_m = 0, so the pair (i, m) is "row i alone".
+    Ap = torch.cat([An, torch.zeros(B, 1, n, dtype=dtype, device=dev)], 1)
+    r0p = torch.cat([r0, torch.zeros(B, 1, dtype=dtype, device=dev)], 1)
+    valid = torch.cat([nonzero, torch.ones(B, 1, dtype=torch.bool, device=dev)], 1)
+
+    zero = torch.zeros(B, dtype=dtype, device=dev)
+    pad = torch.full((B,), m, dtype=torch.long, device=dev)
+    viol0 = r0.amax(-1) if m > 0 else zero
+    feas0 = viol0 <= tol.squeeze(-1)
+    best = (
+        torch.where(feas0, zero, torch.full_like(zero, math.inf)),
+        zero,
+        zero,
+        pad,
+        pad,
+        viol0,
+        zero,
+        zero,
+        pad,
+        pad,
+    )
+    if m > 0:
+        rows_i, rows_j = torch.triu_indices(m + 1, m + 1, offset=1, device=dev)
+        K = rows_i.numel()
+        step = max(1, min(K, chunk_elements // max(1, B * m)))
+        for start in range(0, K, step):
+            sl = slice(start, start + step)
+            best = chunk_fn(y0, Ap, bn, r0p, valid, tol, rows_i[sl], rows_j[sl], best, det_tol)
+    b_obj, b_li, b_lj, b_i, b_j, _, v_li, v_lj, v_i, v_j = best
+    feasible = torch.isfinite(b_obj) & ~const_infeasible
+    li = torch.where(feasible, b_li, v_li)
+    lj = torch.where(feasible, b_lj, v_lj)
+    i = torch.where(feasible, b_i, v_i)
+    j = torch.where(feasible, b_j, v_j)
+    ar = torch.arange(B, device=dev)
+    y = y0 - Ap[ar, i] * li.unsqueeze(-1) - Ap[ar, j] * lj.unsqueeze(-1)
+    mu = torch.zeros(B, m + 1, dtype=dtype, device=dev)
+    mu[ar, i] += li
+    mu[ar, j] += lj
+    mu = (mu[:, :m] * inv).clamp_min(0.0)  # back to the unnormalised rows
+    return y, mu, feasible
+
+
+# --------------------------------------------------------------------------------------
+# Primal-dual interior point (general n)
+# --------------------------------------------------------------------------------------
+
+
+def _max_step(v: Tensor, dv: Tensor) -> Tensor:
+    """Largest ``a <= 1`` with ``v + a dv >= 0`` per problem (``v > 0``)."""
+    ratio = torch.where(
+        dv < 0, -v / torch.where(dv < 0, dv, -torch.ones_like(dv)), torch.full_like(v, math.inf)
+    )
+    return ratio.amin(-1).clamp(max=1.0) if v.shape[-1] > 0 else torch.ones_like(v[..., 0])
+
+
+def _ipm_iteration(
+    P: Tensor,
+    q: Tensor,
+    G: Tensor,
+    h: Tensor,
+    x: Tensor,
+    s: Tensor,
+    z: Tensor,
+    frozen: Tensor,
+    reg: float,
+    mu_min: float,
+    floor: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """One Mehrotra predictor-corrector step for every problem not ``frozen``.
+
+    Returns:
+        ``(x, s, z, chol_failed)``.
+    """
+    m = G.shape[1]
+    Gt = G.transpose(1, 2)
+    rd = (P @ x.unsqueeze(-1)).squeeze(-1) + q + (Gt @ z.unsqueeze(-1)).squeeze(-1)
+    rp = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
+    mu = (s * z).sum(-1, keepdim=True) / m
+    w = z / s
+    M = P + torch.einsum("bmi,bm,bmj->bij", G, w, G)
+    eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
+    M = M + reg * (1.0 + M.diagonal(dim1=-2, dim2=-1).abs().amax(-1)).view(-1, 1, 1) * eye
+    L, info = torch.linalg.cholesky_ex(M)
+    failed = info > 0
+    L = torch.where(failed.view(-1, 1, 1), eye.expand_as(L), L)
+
+    def direction(rc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        rhs = -rd + (Gt @ (rc / s - w * rp).unsqueeze(-1)).squeeze(-1)
+        dx = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+        Gdx = (G @ dx.unsqueeze(-1)).squeeze(-1)
+        ds = -rp - Gdx
+        dz = w * (rp + Gdx) - rc / s
+        return dx, ds, dz
+
+    sz = s * z
+    dx, ds, dz = direction(sz)
+    a = torch.minimum(_max_step(s, ds), _max_step(z, dz)).unsqueeze(-1)
+    mu_aff = ((s + a * ds) * (z + a * dz)).sum(-1, keepdim=True) / m
+    sigma = (mu_aff / mu).clamp(0.0, 1.0) ** 3
+    dx, ds, dz = direction(sz + ds * dz - (sigma * mu).clamp_min(mu_min))
+    a = (0.99 * torch.minimum(_max_step(s, ds), _max_step(z, dz))).clamp(max=1.0).unsqueeze(-1)
+    a = torch.where((frozen | failed).unsqueeze(-1), torch.zeros_like(a), a)
+    x = x + a * dx
+    s = (s + a * ds).clamp_min(floor)
+    z = (z + a * dz).clamp_min(floor)
+    return x, s, z, failed
+
+
+def _polish(
+    P: Tensor, q: Tensor, G: Tensor, h: Tensor, x: Tensor, s: Tensor, z: Tensor, tol: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Re-solve each problem on the IPM's active set exactly; keep it where KKT holds.
+
+    The active set is guessed as the (at most ``n``) rows with the largest ``z / s``
+    among those with ``z > s``; the equality-constrained QP on it is solved through
+    the ``k x k`` system ``(G_A P^-1 G_A') lam = G_A P^-1 (-q) - h_A``. The polished
+    point is accepted only if it is primal feasible and ``lam >= 0`` (within ``tol``),
+    i.e. only if it satisfies the KKT conditions of the full problem.
+
+    Returns:
+        ``(x, z, accepted)``.
+    """
+    B, m, n = G.shape
+    k = min(n, m)
+    vals, idx = (z / s).topk(k, dim=-1)
+    act = vals > 1.0
+    GK = G.gather(1, idx.unsqueeze(-1).expand(B, k, n))
+    hK = h.gather(1, idx)
+    LP, info_p = torch.linalg.cholesky_ex(P)
+    Y = torch.cholesky_solve(GK.transpose(1, 2), LP)  # P^-1 G_K'   [B, n, k]
+    xu = torch.cholesky_solve(-q.unsqueeze(-1), LP).squeeze(-1)
+    both = act.unsqueeze(-1) & act.unsqueeze(-2)
+    eye = torch.eye(k, dtype=P.dtype, device=P.device)
+    S = torch.where(both, GK @ Y, torch.zeros_like(both, dtype=P.dtype)) + torch.diag_embed(
+        (~act).to(P.dtype)
+    )
+    rhs = torch.where(act, (GK @ xu.unsqueeze(-1)).squeeze(-1) - hK, torch.zeros_like(hK))
+    LS, info_s = torch.linalg.cholesky_ex(S)
+    LS = torch.where((info_s > 0).view(B, 1, 1), eye.expand(B, k, k), LS)
+    lam = torch.cholesky_solve(rhs.unsqueeze(-1), LS).squeeze(-1)
+    lam = torch.where(act, lam, torch.zeros_like(lam))
+    xp = xu - (Y @ lam.unsqueeze(-1)).squeeze(-1)
+    scale = 1.0 + h.abs().amax(-1) + xp.abs().amax(-1)
+    viol = ((G @ xp.unsqueeze(-1)).squeeze(-1) - h).amax(-1)
+    ok = (
+        (info_p == 0)
+        & (info_s == 0)
+        & torch.isfinite(xp).all(-1)
+        & (viol <= tol * scale)
+        & (lam >= -tol * (1.0 + lam.abs().amax(-1, keepdim=True))).all(-1)
+    )
+    zp = torch.zeros_like(z).scatter(1, idx, lam.clamp_min(0.0))
+    x = torch.where(ok.unsqueeze(-1), xp, x)
+    z = torch.where(ok.unsqueeze(-1), zp, z)
+    return x, z, ok
+
+
+def interior_point(
+    P: Tensor,
+    q: Tensor,
+    G: Tensor,
+    h: Tensor,
+    *,
+    max_iter: int = 50,
+    eps: float | None = None,
+    eps_inf: float | None = None,
+    polish: bool = True,
+    step_fn: Callable[..., tuple[Tensor, ...]] | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Batched primal-dual interior point for ``min 0.5 x'Px + q'x s.t. G x <= h``.
+
+    Args:
+        P: ``[B, n, n]`` SPD Hessians.
+        q: ``[B, n]``.
+        G: ``[B, m, n]`` (``m >= 1``; neutral rows ``0 x <= 1`` are fine).
+        h: ``[B, m]``.
+        max_iter: iteration cap.
+        eps: tolerance on the scaled primal residual, dual residual and largest
+            complementarity product; ``None``: 1e-10 (float64) or 1e-6 (float32).
+        eps_inf: primal infeasibility certificate tolerance; ``None``: 1e-9 / 1e-5.
+        polish: re-solve on the final active set (see :func:`_polish`).
+        step_fn: replacement for the iteration kernel (e.g. a compiled one).
+
+    Returns:
+        ``(x, z, status, iterations, polished)`` with ``status`` the ``[B]``
+        :class:`QPStatus` codes, ``iterations`` the ``[B]`` iteration counts and
+        ``polished`` where the active-set polish was accepted.
+
+    Examples:
+        >>> import torch
+        >>> P = torch.eye(3, dtype=torch.float64).expand(1, 3, 3)
+        >>> q = -torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+        >>> G = torch.ones(1, 1, 3, dtype=torch.float64)
+        >>> h = torch.zeros(1, 1, dtype=torch.float64)
+        >>> x, z, status, _, _ = interior_point(P, q, G, h)
+        >>> [round(v, 9) + 0.0 for v in x[0].tolist()], round(z.item(), 9), status.tolist()
+        ([-1.0, 0.0, 1.0], 2.0, [0])
+    """
+    B, m, n = G.shape
+    dtype, dev = P.dtype, P.device
+    eps = eps if eps is not None else _default_tol(dtype, 1e-10, 1e-6)
+    eps_inf = eps_inf if eps_inf is not None else _default_tol(dtype, 1e-9, 1e-5)
+    reg = _default_tol(dtype, 1e-14, 1e-9)
+    step_fn = step_fn or _ipm_iteration
+
+    # Unit-norm rows: scale-free tolerances and better conditioning.
+    norm = G.norm(dim=-1)
+    nz = norm > torch.finfo(dtype).tiny ** 0.5
+    inv = torch.where(nz, 1.0 / torch.where(nz, norm, torch.ones_like(norm)), torch.ones_like(norm))
+    G = G * inv.unsqueeze(-1)
+    h = h * inv
+
+    # CVXOPT-style start: (P + G'G) x = -q + G'h, s = h - G x, shifted to be positive.
+    Gt = G.transpose(1, 2)
+    M0 = P + Gt @ G
+    L0, info0 = torch.linalg.cholesky_ex(M0)
+    x = torch.cholesky_solve((-q + (Gt @ h.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1), L0).squeeze(
+        -1
+    )
+    x = torch.where((info0 > 0).unsqueeze(-1), torch.zeros_like(x), x)
+    s = h - (G @ x.unsqueeze(-1)).squeeze(-1)
+    z = -s
+    s = s + (1.0 - s.amin(-1, keepdim=True)).clamp_min(0.0)
+    z = z + (1.0 - z.amin(-1, keepdim=True)).clamp_min(0.0)
+
+    def merit(P: Tensor, q: Tensor, G: Tensor, h: Tensor, x: Tensor, s: Tensor, z: Tensor):
+        """Largest scaled KKT residual per problem (converged when <= eps), and G'z."""
+        Px = torch.einsum("bij,bj->bi", P, x)
+        Gtz = torch.einsum("bmn,bm->bn", G, z)
+        Gx = torch.einsum("bmn,bn->bm", G, x)
+        q_scale, h_scale = q.abs().amax(-1), h.abs().amax(-1)
+        rd = (Px + q + Gtz).abs().amax(-1)
+        rd = rd / (
+            1.0 + torch.maximum(torch.maximum(Px.abs().amax(-1), Gtz.abs().amax(-1)), q_scale)
+        )
+        rp = (Gx + s - h).abs().amax(-1) / (1.0 + torch.maximum(Gx.abs().amax(-1), h_scale))
+        gap = (s * z).amax(-1) / (1.0 + (x * (Px + q)).sum(-1).abs())
+        return torch.maximum(torch.maximum(rd, rp), gap), Gtz
+
+    floor = torch.finfo(dtype).tiny ** 0.25  # s*z, s*z*z stay normal (no denormals)
+    # Full-batch results, and the working set (problems still iterating). Once a
+    # quarter of the working set has finished, it is compacted so that converged
+    # problems stop costing work.
+    out = {
+        "x": x,
+        "s": s,
+        "z": z,
+        "best_x": x,
+        "best_z": z,
+        "best_err": torch.full((B,), math.inf, dtype=dtype, device=dev),
+        "status": torch.full((B,), _MAX_ITER, dtype=torch.long, device=dev),
+        "iters": torch.zeros(B, dtype=torch.long, device=dev),
+    }
+    data = {"P": P, "q": q, "G": G, "h": h}
+    work = dict(out)
+    idx = torch.arange(B, device=dev)
+    frozen = torch.zeros(B, dtype=torch.bool, device=dev)
+
+    def write_back() -> None:
+        for key, value in work.items():
+            out[key] = out[key].index_copy(0, idx, value)
+
+    for _ in range(max_iter + 1):
+        w, d = work, data
+        err, Gtz = merit(d["P"], d["q"], d["G"], d["h"], w["x"], w["s"], w["z"])
+        improved = (err < w["best_err"]) & ~frozen
+        w["best_x"] = torch.where(improved.unsqueeze(-1), w["x"], w["best_x"])
+        w["best_z"] = torch.where(improved.unsqueeze(-1), w["z"], w["best_z"])
+        w["best_err"] = torch.where(improved, err, w["best_err"])
+        conv = err <= eps
+        z1 = w["z"].sum(-1)
+        hz = (d["h"] * w["z"]).sum(-1) / z1
+        infeasible = (hz < -eps_inf) & (Gtz.abs().amax(-1) / z1 <= eps_inf * hz.abs())
+        finite = torch.isfinite(w["x"]).all(-1) & torch.isfinite(w["z"]).all(-1)
+        finite = finite & torch.isfinite(w["s"]).all(-1)
+        status = w["status"]
+        status = torch.where(conv & ~frozen, torch.full_like(status, _SOLVED), status)
+        status = torch.where(
+            infeasible & ~conv & ~frozen, torch.full_like(status, _INFEASIBLE), status
+        )
+        status = torch.where(~finite & ~frozen, torch.full_like(status, _ERROR), status)
+        w["status"] = status
+        frozen = frozen | conv | infeasible | ~finite
+        n_frozen = int(frozen.sum())
+        if n_frozen == frozen.numel():
+            break
+        if n_frozen * 4 >= frozen.numel():
+            write_back()
+            keep = torch.nonzero(~frozen).squeeze(-1)
+            idx = idx[keep]
+            work = {key: value[keep] for key, value in work.items()}
+            data = {key: value[keep] for key, value in data.items()}
+            frozen = frozen[keep]
+            w, d = work, data
+        w["iters"] = w["iters"] + (~frozen).long()
+        w["x"], w["s"], w["z"], failed = step_fn(
+            d["P"], d["q"], d["G"], d["h"], w["x"], w["s"], w["z"], frozen, reg, 0.1 * eps, floor
+        )
+        w["status"] = torch.where(
+            failed & ~frozen, torch.full_like(w["status"], _ERROR), w["status"]
+        )
+        frozen = frozen | failed
+    write_back()
+    s, status, iters = out["s"], out["status"], out["iters"]
+    # Converged/infeasible problems were frozen at their final iterate; the others
+    # (iteration cap, numerical trouble) return their best iterate.
+    x, z = out["best_x"], out["best_z"]
+    polished = torch.zeros(B, dtype=torch.bool, device=dev)
+    if polish:
+        # A polished point that passes the KKT check is optimal, whatever the IPM said.
+        x, z, polished = _polish(P, q, G, h, x, s, z, eps)
+        status = torch.where(polished, torch.full_like(status, _SOLVED), status)
+    z = z * inv
+    return x, z, status, iters, polished
+
+
+# --------------------------------------------------------------------------------------
+# The backend
+# --------------------------------------------------------------------------------------
+
+_COMPILED: dict[str, Callable[..., Any]] = {}
+_COMPILE_FAILED: dict[str, str] = {}
+
+
+def _compiled(key: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``torch.compile(fn)`` once per process; eager ``fn`` after a failure (warned once)."""
+    if key in _COMPILE_FAILED:
+        return fn
+    if key not in _COMPILED:
+        # torch 2.13 CPU: the vectorised C++ codegen failed on such kernels in a probe
+        # (DESIGN.md) and was slower here when it worked; scalar codegen (simdlen 1)
+        # works. Scoped to these kernels via ``options``: the process-wide inductor
+        # config is left alone.
+        _COMPILED[key] = torch.compile(fn, dynamic=True, options={"cpp.simdlen": 1})
+    compiled = _COMPILED[key]
+
+    def call(*args: Any) -> Any:
+        if key in _COMPILE_FAILED:
+            return fn(*args)
+        try:
+            return compiled(*args)
+        except Exception as exc:  # compilation errors surface on the first call
+            _COMPILE_FAILED[key] = f"{type(exc).__name__}: {exc}"
+            warnings.warn(
+                f"torch.compile of the torch QP backend's {key} kernel failed; running eager "
+                f"({_COMPILE_FAILED[key][:300]})",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return fn(*args)
+
+    return call
+
+
+class TorchBackend(QPBackend):
+    """Torch-native batched QP backend (exact enumeration for small ``n = 2``, IPM otherwise).
+
+    Args:
+        method: ``"auto"`` (enumeration if ``n <= 2`` and ``m <= enumerate_max_rows``,
+            else interior point), ``"enumerate"`` (requires ``n <= 2``) or ``"ipm"``.
+        enumerate_max_rows: above this many rows ``"auto"`` uses the IPM for ``n <= 2``
+            too: enumeration costs ``O(m^3)`` per QP, the IPM ``O(m)`` per iteration,
+            and they cross over at ``m ~ 30`` on CPU.
+        feas_tol: enumeration feasibility tolerance (``None``: 1e-9 float64, 1e-5
+            float32), relative to the problem's scale, on unit-norm rows.
+        eps: IPM convergence tolerance (``None``: 1e-10 float64, 1e-6 float32).
+        max_iter: IPM iteration cap.
+        polish: after the IPM, re-solve on its active set and keep the result where
+            it passes the KKT check (makes the IPM exact up to round-off).
+        ipm_dtype: working dtype of the IPM: ``"float64"`` (float32 problems are
+            solved in float64 and the result cast back; in float32 the normal
+            equations lose definiteness near the solution and ~1-10% of joint-shield
+            QPs end in ``ERROR`` or ~1e-2 off) or ``"input"`` (the problem's dtype).
+        chunk_elements: enumeration memory cap (elements per candidate chunk).
+        compile: wrap the kernels in :func:`torch.compile` (lazily, cached).
+
+    Examples:
+        >>> import torch
+        >>> from safe_coverage.shield.qp import QPProblem
+        >>> G = torch.tensor([[[1.0, 1.0]]])
+        >>> h = torch.tensor([[1.0]])
+        >>> sol = TorchBackend().solve(QPProblem.projection(torch.tensor([[1.0, 1.0]]), G, h))
+        >>> sol.x, sol.status
+        (tensor([[0.5000, 0.5000]]), tensor([0]))
+    """
+
+    name = "torch"
+    batched = True
+    default_settings: ClassVar[dict[str, Any]] = {
+        "method": "auto",
+        "enumerate_max_rows": 32,
+        "feas_tol": None,
+        "eps": None,
+        "max_iter": 50,
+        "polish": True,
+        "ipm_dtype": "float64",
+        "chunk_elements": 1 << 22,
+        "compile": False,
+    }
+    _methods = ("auto", "enumerate", "ipm")
+    _ipm_dtypes = ("float64", "input")
+
+    def __init__(self, **settings: Any) -> None:
+        super().__init__(**settings)
+        for key, allowed in (("method", self._methods), ("ipm_dtype", self._ipm_dtypes)):
+            if self.settings[key] not in allowed:
+                raise ValueError(
+                    f"TorchBackend {key} must be one of {allowed}, got {self.settings[key]!r}"
+                )
+
+    def _kernel(self, key: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        return _compiled(key, fn) if self.settings["compile"] else fn
+
+    def _solve(self, problem: QPProblem) -> RawSolution:
+        B, n, m = problem.batch_size, problem.n_vars, problem.n_constraints
+        method = self.settings["method"]
+        if method == "auto":
+            small = n <= 2 and m <= self.settings["enumerate_max_rows"]
+            method = "enumerate" if small else "ipm"
+        if method == "enumerate" and n > 2:
+            raise ValueError(f"TorchBackend(method='enumerate') needs n <= 2 variables, got n={n}")
+        P, q, G, h = problem.P, problem.q, problem.G, problem.h
+        if method == "ipm" and m > 0:
+            work = torch.float64 if self.settings["ipm_dtype"] == "float64" else P.dtype
+            x, z, status, iters, polished = interior_point(
+                P.to(work),
+                q.to(work),
+                G.to(work),
+                h.to(work),
+                max_iter=self.settings["max_iter"],
+                eps=self.settings["eps"],
+                polish=self.settings["polish"],
+                step_fn=self._kernel("ipm", _ipm_iteration),
+            )
+            info = {"method": "ipm", "iterations": iters, "polished": polished}
+            return RawSolution(x, status, z, info)
+        # Projection form: y = L'x with P = LL' (L = I when P = I).
+        eye = torch.eye(n, dtype=P.dtype, device=P.device)
+        identity = bool((P == eye).all())
+        chol_ok = torch.ones(B, dtype=torch.bool, device=P.device)
+        if identity:
+            y0, A = -q, G
+        else:
+            L, info = torch.linalg.cholesky_ex(P)
+            chol_ok = info == 0
+            L = torch.where(chol_ok.view(B, 1, 1), L, eye.expand(B, n, n))
+            y0 = -torch.linalg.solve_triangular(L, q.unsqueeze(-1), upper=False).squeeze(-1)
+            # A = G L^{-T}  <=>  A' = L^{-1} G'
+            A = torch.linalg.solve_triangular(L, G.transpose(1, 2), upper=False).transpose(1, 2)
+        if m == 0:
+            y, z, feasible = y0, torch.zeros(B, 0, dtype=P.dtype, device=P.device), chol_ok
+        else:
+            y, z, feasible = enumerate_projection(
+                y0,
+                A,
+                h,
+                feas_tol=self.settings["feas_tol"],
+                chunk_elements=self.settings["chunk_elements"],
+                chunk_fn=self._kernel("enumerate", _enum_chunk),
+            )
+        if identity:
+            x = y
+        else:
+            x = torch.linalg.solve_triangular(
+                L.transpose(1, 2), y.unsqueeze(-1), upper=True
+            ).squeeze(-1)
+        status = torch.where(
+            feasible,
+            torch.full((B,), _SOLVED, device=P.device),
+            torch.full((B,), _INFEASIBLE, device=P.device),
+        )
+        status = torch.where(chol_ok, status, torch.full_like(status, _ERROR))
+        return RawSolution(x, status, z, {"method": "enumerate" if m else "unconstrained"})

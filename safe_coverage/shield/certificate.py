@@ -1,0 +1,226 @@
+"""Exact check of the discrete-time CBF conditions and the line search back to safety.
+
+The QP (:mod:`safe_coverage.shield.transform`) works on rows linearised at the stop
+action :math:`u_{stop} = -v / \\Delta t`. Its answer :math:`u_{qp}` may violate an exact
+condition: the connectivity barrier is concave in ``u`` (its linearisation is not
+conservative), a backend has a tolerance, or the QP may be reported infeasible or
+unsolved. The certificate evaluates every exact condition along the segment
+
+.. math::
+
+    u(\\alpha) = u_{stop} + \\alpha\\,(u_{qp} - u_{stop}), \\qquad \\alpha \\in [0, 1],
+
+where each condition is a quadratic :math:`q(\\alpha) = a\\alpha^2 + b\\alpha + c` with
+:math:`q(0) = c \\ge 0` whenever the current state is safe (the paper's Theorem 1:
+the stop action keeps every barrier at :math:`\\eta\\, h(\\xi_k) \\ge 0`). The largest
+:math:`\\alpha` with every :math:`q \\ge 0` on :math:`[0, \\alpha]` is computed in closed
+form (:func:`~safe_coverage.shield.constraints.first_crossing`), verified, and used.
+In joint mode builders may add a global requirement (the predicted communication graph
+stays connected, :meth:`ConnectivityBuilder.joint_requirement`), which can only pull
+:math:`\\alpha` back further. So the joint output is exactly safe, whatever the QP
+backend's accuracy; ``alpha < 1`` is reported as the step's ``shield_fallback``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from safe_coverage.shield.constraints.base import ConstraintBuilder, ShieldState, first_crossing
+
+__all__ = [
+    "Certified",
+    "stack_quadratics",
+    "largest_alpha",
+    "joint_requirement",
+    "certify_joint",
+    "certify_local",
+    "joint_margins",
+    "joint_violation",
+]
+
+#: Relative step back from a computed root, so that rounding cannot land beyond it.
+ROOT_SHRINK = 1e-9
+
+
+@dataclass
+class Certified:
+    """Result of a certification.
+
+    Attributes:
+        action: ``[B, N, 2]`` the certified action.
+        alpha: ``[B]`` (joint) or ``[B, N]`` (local) the step along the segment used.
+        exact_ok: where the candidate itself satisfied every exact condition.
+        pulled_back: where ``alpha < 1``.
+    """
+
+    action: Tensor
+    alpha: Tensor
+    exact_ok: Tensor
+    pulled_back: Tensor
+
+
+def stack_quadratics(
+    builders: Sequence[ConstraintBuilder],
+    state: ShieldState,
+    direction: Tensor,
+    *,
+    local: bool = False,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Concatenate every builder's condition coefficients along ``u_stop + alpha * direction``.
+
+    Returns:
+        ``(a, b, c)``: ``[B, C]`` (joint, every condition of the batch element) or
+        ``[B, N, C]`` (``local=True``: the conditions agent ``i`` certifies alone).
+    """
+    parts_a, parts_b, parts_c = [], [], []
+    for builder in builders:
+        if local:
+            a, b, c = builder.local_quadratic(state, direction)
+            shape = (state.batch_size, state.n_agents, -1)
+        else:
+            a, b, c = builder.quadratic(state, direction)
+            shape = (state.batch_size, -1)
+        parts_a.append(a.reshape(shape))
+        parts_b.append(b.reshape(shape))
+        parts_c.append(c.reshape(shape))
+    if not parts_a:
+        z = state.xi.new_zeros(
+            (state.batch_size, state.n_agents, 0) if local else (state.batch_size, 0)
+        )
+        return z, z, z
+    return torch.cat(parts_a, -1), torch.cat(parts_b, -1), torch.cat(parts_c, -1)
+
+
+def _holds(a: Tensor, b: Tensor, c: Tensor, alpha: Tensor) -> Tensor:
+    al = alpha.unsqueeze(-1)
+    return ((a * al + b) * al + c >= 0).all(-1)
+
+
+def largest_alpha(a: Tensor, b: Tensor, c: Tensor) -> Tensor:
+    """Largest ``alpha in [0, 1]`` with every ``q_k >= 0`` on ``[0, alpha]`` (reduces the last dim).
+
+    Closed form, then verified by evaluating every ``q_k`` at the result; where the check
+    fails (rounding next to a root) a slightly smaller alpha is tried, then 0.
+    """
+    if a.shape[-1] == 0:
+        return torch.ones(a.shape[:-1], dtype=a.dtype, device=a.device)
+    root = first_crossing(a, b, c).amin(-1)
+    alpha = root.clamp(max=1.0)
+    alpha = torch.where(alpha < 1, alpha * (1 - ROOT_SHRINK), alpha)
+    backup = alpha * (1 - 1e-6)
+    return torch.where(
+        _holds(a, b, c, alpha),
+        alpha,
+        torch.where(_holds(a, b, c, backup), backup, torch.zeros_like(alpha)),
+    )
+
+
+def joint_requirement(
+    builders: Sequence[ConstraintBuilder], state: ShieldState, direction: Tensor, alpha: Tensor
+) -> Tensor:
+    """Apply every builder's :meth:`~ConstraintBuilder.joint_requirement` in turn, ``[B]``."""
+    for builder in builders:
+        alpha = builder.joint_requirement(state, direction, alpha)
+    return alpha
+
+
+def certify_joint(
+    builders: Sequence[ConstraintBuilder],
+    state: ShieldState,
+    candidate: Tensor,
+    trusted: Tensor | None = None,
+) -> Certified:
+    """Certify one joint action per batch element.
+
+    Args:
+        builders: the constraint builders.
+        state: the step's state.
+        candidate: ``[B, N, 2]`` the QP's answer (finite).
+        trusted: ``[B]`` bool, where the backend reported ``SOLVED`` (only used for the
+            report: an untrusted candidate that passes every exact check is kept).
+
+    Returns:
+        :class:`Certified` with ``alpha [B]``; ``alpha < 1`` only where a check failed.
+    """
+    direction = candidate - state.u_stop
+    a, b, c = stack_quadratics(builders, state, direction)
+    c = c.clamp_min(0.0)  # a barrier below 0 by rounding (unsafe_tol) must only not decrease
+    ones = torch.ones(state.batch_size, dtype=state.dtype, device=state.device)
+    ok_rows = _holds(a, b, c, ones)
+    alpha = torch.where(ok_rows, ones, largest_alpha(a, b, c))
+    alpha = joint_requirement(builders, state, direction, alpha)
+    # Verify: the requirement must hold at the final alpha and so must every row (rows
+    # hold on the whole interval [0, alpha_rows], so pulling back cannot break them).
+    again = joint_requirement(builders, state, direction, alpha)
+    alpha = torch.where((again < alpha) | ~_holds(a, b, c, alpha), torch.zeros_like(alpha), alpha)
+    exact_ok = ok_rows & (alpha >= 1)
+    action = torch.where(
+        (alpha >= 1).view(-1, 1, 1), candidate, state.u_stop + alpha.view(-1, 1, 1) * direction
+    )
+    if trusted is not None:
+        exact_ok = exact_ok & trusted
+    return Certified(action=action, alpha=alpha, exact_ok=exact_ok, pulled_back=alpha < 1)
+
+
+def certify_local(
+    builders: Sequence[ConstraintBuilder],
+    state: ShieldState,
+    candidate: Tensor,
+    trusted: Tensor | None = None,
+) -> Certified:
+    """Certify every agent's action on its own (decentralized mode), ``alpha [B, N]``.
+
+    Agent ``i`` checks only the conditions it is responsible for
+    (:meth:`~ConstraintBuilder.local_margin`): its agent-level conditions, half of every
+    convex pairwise row, the midpoint disc of every maintained edge. If every agent
+    satisfies its own, every exact pairwise condition holds jointly.
+    """
+    direction = candidate - state.u_stop
+    a, b, c = stack_quadratics(builders, state, direction, local=True)
+    c = c.clamp_min(0.0)
+    ones = torch.ones(state.batch_size, state.n_agents, dtype=state.dtype, device=state.device)
+    ok_rows = _holds(a, b, c, ones)
+    alpha = torch.where(ok_rows, ones, largest_alpha(a, b, c))
+    action = torch.where(
+        (alpha >= 1).unsqueeze(-1), candidate, state.u_stop + alpha.unsqueeze(-1) * direction
+    )
+    exact_ok = ok_rows if trusted is None else ok_rows & trusted
+    return Certified(action=action, alpha=alpha, exact_ok=exact_ok, pulled_back=alpha < 1)
+
+
+def joint_margins(
+    builders: Sequence[ConstraintBuilder], state: ShieldState, u: Tensor
+) -> dict[str, Tensor]:
+    """Every builder's exact margins at ``u`` (direct evaluation), ``{name: [B, C]}``."""
+    out: dict[str, Tensor] = {}
+    for builder in builders:
+        key = builder.name
+        while key in out:
+            key = key + "_"
+        out[key] = builder.margin(state, u).reshape(state.batch_size, -1)
+    return out
+
+
+def joint_violation(
+    builders: Sequence[ConstraintBuilder], state: ShieldState, u: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Diagnostics: ``(max violation [B] >= 0, predicted graph requirement broken [B])``.
+
+    The violation is ``max(0, -min margin)`` over every exact condition (direct
+    evaluation); the requirement flag is each builder's joint requirement at ``alpha = 1``.
+    """
+    margins = joint_margins(builders, state, u)
+    if margins:
+        worst = torch.cat(list(margins.values()), -1)
+        worst = (
+            worst.amin(-1) if worst.shape[-1] else torch.zeros(state.batch_size, dtype=state.dtype)
+        )
+    else:
+        worst = torch.zeros(state.batch_size, dtype=state.dtype, device=state.device)
+    ones = torch.ones(state.batch_size, dtype=state.dtype, device=state.device)
+    broken = joint_requirement(builders, state, u - state.u_stop, ones) < 1
+    return (-worst).clamp_min(0.0), broken

@@ -1,0 +1,113 @@
+"""Pairwise collision avoidance between UAVs (paper eq. 15, 19).
+
+.. math::
+
+    h^a_{ij}(\\xi) = \\|\\xi_{ij}\\|^2 - 4 R_m^2, \\qquad
+    h^a_{ij}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^a_{ij}(\\xi_k), \\quad j \\in \\tilde{\\mathcal N}_i ,
+
+with :math:`\\tilde{\\mathcal N}_i = \\{j : \\|\\xi_{ij}\\| \\le R_c\\}` the neighbours on
+the velocity-compensated positions. The condition is convex in ``u``, so its
+linearisation at the stop action is conservative.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, sqnorm
+
+__all__ = ["CollisionBuilder"]
+
+
+class CollisionBuilder(ConstraintBuilder):
+    """Keeps every pair of UAVs at least ``2 * uav_radius`` apart (on :math:`\\xi`).
+
+    Args:
+        uav_radius: :math:`R_m`, the UAV's physical radius [m].
+
+    Keyword Args:
+        neighbour_radius: only pairs with :math:`\\|\\xi_{ij}\\| \\le` this radius are
+            constrained (the paper's :math:`R_c`); ``None`` constrains every pair.
+        eta: the CBF rate in (0, 1].
+
+    Examples:
+        >>> import torch
+        >>> from safe_coverage.shield.dynamics import DoubleIntegrator
+        >>> from safe_coverage.shield.constraints import CollisionBuilder, ShieldState
+        >>> s = ShieldState(torch.tensor([[[0.0, 0.0], [1.0, 0.0]]], dtype=torch.float64),
+        ...                 torch.zeros(1, 2, 2, dtype=torch.float64),
+        ...                 torch.zeros(1, 0, 2, dtype=torch.float64), DoubleIntegrator(0.5, 1.0, 2.0))
+        >>> CollisionBuilder(0.2).barrier(s)  # ||xi_01||^2 - 4 R_m^2, [B, P]
+        tensor([[0.8400]], dtype=torch.float64)
+    """
+
+    name = "collision"
+    coupling = "pair"
+    convex = True
+
+    def __init__(
+        self, uav_radius: float, *, neighbour_radius: float | None = None, eta: float = 0.5
+    ):
+        super().__init__(eta=eta)
+        self.uav_radius = check_positive("CollisionBuilder", "uav_radius", uav_radius)
+        if neighbour_radius is not None:
+            neighbour_radius = check_positive(
+                "CollisionBuilder", "neighbour_radius", neighbour_radius
+            )
+            if neighbour_radius <= 2 * self.uav_radius:
+                raise ValueError(
+                    f"CollisionBuilder.neighbour_radius={neighbour_radius!r}: must exceed "
+                    f"2 * uav_radius = {2 * self.uav_radius:g}"
+                )
+        self.neighbour_radius = neighbour_radius
+
+    def barrier(self, state: ShieldState) -> Tensor:
+        """:math:`h^a_{ij}(\\xi_k)` for every pair, ``[B, P]``."""
+        return state.pair_dist2 - (2 * self.uav_radius) ** 2
+
+    def active(self, state: ShieldState) -> Tensor:
+        """``[B, P]`` bool: the pair is constrained this step."""
+
+        def build() -> Tensor:
+            if self.neighbour_radius is None:
+                return torch.ones_like(state.pair_dist2, dtype=torch.bool)
+            return state.pair_dist2 <= self.neighbour_radius**2
+
+        return state.memo(f"collision_active/{id(self)}", build)
+
+    def linearize(self, state: ShieldState) -> Rows:
+        d = state.pair_diff  # [B, P, 2]
+        g = (-2.0 * state.dt2) * d
+        du = state.pairwise(state.u_stop)
+        h = self.eta * self.barrier(state) + dot(g, du)
+        return Rows(
+            g=g.unsqueeze(-2),
+            h=h.unsqueeze(-1),
+            mask=self.active(state).unsqueeze(-1),
+            coupling="pair",
+        )
+
+    def margin(self, state: ShieldState, u: Tensor) -> Tensor:
+        d1 = state.pairwise(state.predict(u))
+        h1 = sqnorm(d1) - (2 * self.uav_radius) ** 2
+        m = h1 - (1 - self.eta) * self.barrier(state)
+        return torch.where(self.active(state), m, math.inf).unsqueeze(-1)
+
+    def quadratic(self, state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        dd = state.pairwise(direction)
+        act = self.active(state)
+        a = (state.dt2 * state.dt2) * sqnorm(dd)
+        b = (2.0 * state.dt2) * dot(state.pair_diff, dd)
+        c = self.eta * self.barrier(state)
+        zero = torch.zeros_like(a)
+        return (
+            torch.where(act, a, zero).unsqueeze(-1),
+            torch.where(act, b, zero).unsqueeze(-1),
+            torch.where(act, c, math.inf).unsqueeze(-1),
+        )
+
+    def extra_repr(self) -> str:
+        return f"uav_radius={self.uav_radius}, neighbour_radius={self.neighbour_radius}, eta={self.eta}"

@@ -1,0 +1,109 @@
+"""Obstacle avoidance within sensing range (paper eq. 16, 20).
+
+.. math::
+
+    h^o_{il}(\\xi) = \\|\\xi_i - p^{ob}_l\\|^2 - R_o^2, \\qquad
+    h^o_{il}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^o_{il}(\\xi_k), \\quad
+    l \\in \\check{\\mathcal N}_i = \\{l : \\|\\xi_i - p^{ob}_l\\| \\le R_s\\}.
+
+Obstacles are static point centres ``[B, K, 2]``; rows with non-finite coordinates are
+treated as absent (so a fixed ``K`` can be padded with NaN). Convex in ``u``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, sqnorm
+
+__all__ = ["ObstacleBuilder"]
+
+
+class ObstacleBuilder(ConstraintBuilder):
+    """Keeps every UAV at least ``safe_distance`` from every sensed obstacle centre.
+
+    Args:
+        safe_distance: :math:`R_o` [m].
+
+    Keyword Args:
+        sensing_radius: :math:`R_s` [m]; only obstacles within it (on :math:`\\xi`)
+            are constrained. ``None`` constrains every obstacle.
+        eta: the CBF rate in (0, 1].
+
+    Examples:
+        >>> import torch
+        >>> from safe_coverage.shield.dynamics import DoubleIntegrator
+        >>> from safe_coverage.shield.constraints import ObstacleBuilder, ShieldState
+        >>> s = ShieldState(torch.zeros(1, 2, 2, dtype=torch.float64), torch.zeros(1, 2, 2, dtype=torch.float64),
+        ...                 torch.tensor([[[1.0, 0.0]]], dtype=torch.float64), DoubleIntegrator(0.5, 1.0, 2.0))
+        >>> ObstacleBuilder(0.5, sensing_radius=2.5).barrier(s)  # [B, N, K]
+        tensor([[[0.7500],
+                 [0.7500]]], dtype=torch.float64)
+    """
+
+    name = "obstacle"
+    coupling = "agent"
+    convex = True
+
+    def __init__(
+        self, safe_distance: float, *, sensing_radius: float | None = None, eta: float = 0.5
+    ):
+        super().__init__(eta=eta)
+        self.safe_distance = check_positive("ObstacleBuilder", "safe_distance", safe_distance)
+        if sensing_radius is not None:
+            sensing_radius = check_positive("ObstacleBuilder", "sensing_radius", sensing_radius)
+        self.sensing_radius = sensing_radius
+
+    def _geometry(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
+        def build():
+            p = state.obstacles
+            valid = torch.isfinite(p).all(-1)  # [B, K]
+            p = torch.where(valid.unsqueeze(-1), p, torch.zeros_like(p))
+            e = state.xi.unsqueeze(-2) - p.unsqueeze(-3)  # [B, N, K, 2]
+            d2 = sqnorm(e)
+            act = valid.unsqueeze(-2).expand_as(d2)
+            if self.sensing_radius is not None:
+                act = act & (d2 <= self.sensing_radius**2)
+            return p, e, act
+
+        return state.memo(f"obstacle_geometry/{id(self)}", build)
+
+    def barrier(self, state: ShieldState) -> Tensor:
+        """:math:`h^o_{il}(\\xi_k)`, ``[B, N, K]`` (absent obstacles: ``+inf``)."""
+        _, e, _ = self._geometry(state)
+        h = sqnorm(e) - self.safe_distance**2
+        valid = torch.isfinite(state.obstacles).all(-1).unsqueeze(-2)
+        return torch.where(valid, h, math.inf)
+
+    def active(self, state: ShieldState) -> Tensor:
+        """``[B, N, K]`` bool: obstacle ``l`` is sensed by UAV ``i``."""
+        return self._geometry(state)[2]
+
+    def linearize(self, state: ShieldState) -> Rows:
+        _, e, act = self._geometry(state)
+        g = (-2.0 * state.dt2) * e
+        h0 = sqnorm(e) - self.safe_distance**2
+        h = self.eta * h0 + dot(g, state.u_stop.unsqueeze(-2))
+        return Rows(g=g, h=h, mask=act, coupling="agent")
+
+    def margin(self, state: ShieldState, u: Tensor) -> Tensor:
+        p, e, act = self._geometry(state)
+        e1 = state.predict(u).unsqueeze(-2) - p.unsqueeze(-3)
+        r2 = self.safe_distance**2
+        m = sqnorm(e1) - r2 - (1 - self.eta) * (sqnorm(e) - r2)
+        return torch.where(act, m, math.inf)
+
+    def quadratic(self, state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        _, e, act = self._geometry(state)
+        dd = direction.unsqueeze(-2)
+        a = (state.dt2 * state.dt2) * sqnorm(dd).expand_as(act)
+        b = (2.0 * state.dt2) * dot(e, dd)
+        c = self.eta * (sqnorm(e) - self.safe_distance**2)
+        zero = torch.zeros_like(b)
+        return torch.where(act, a, zero), torch.where(act, b, zero), torch.where(act, c, math.inf)
+
+    def extra_repr(self) -> str:
+        return f"safe_distance={self.safe_distance}, sensing_radius={self.sensing_radius}, eta={self.eta}"

@@ -1,0 +1,1076 @@
+"""The CBF shield as a TorchRL transform (paper Section IV-C, eq. 17-23).
+
+Per step, for every environment of the batch:
+
+1. **Pass-through**: if the nominal action already satisfies every exact condition
+   (and, in joint mode, keeps the predicted communication graph connected), it is
+   executed unchanged (bit-exact) and no QP is solved.
+2. **Build** (:mod:`safe_coverage.shield.constraints`): linear rows at the stop action.
+3. **Solve** the projection QP with the chosen backend
+   (:func:`safe_coverage.shield.backends.get_backend`):
+
+   .. math::
+
+       u^\\star = \\arg\\min_u \\|u - \\tilde u\\|^2 \\quad \\text{s.t.} \\quad G u \\le h .
+
+   ``mode="joint"``: one QP per environment over all ``2N`` inputs. ``mode="decentralized"``:
+   one 2-variable QP per agent, pairwise rows split by shared responsibility.
+4. **Certify** (:mod:`safe_coverage.shield.certificate`): check the exact conditions and
+   pull back towards the stop action where needed.
+
+Where the outputs land (the TorchRL rollout of a ``TransformedEnv(env, CBFShield(...))``):
+
+- ``("agents", "action")`` -- the policy's nominal action, untouched (root).
+- ``("next", "agents", "action_safe")`` -- the action the env executed at this step.
+- ``("next", "agents", "shield_correction")`` -- ``||u_safe - u_nominal||`` per agent.
+- ``("next", "agents", "shield_intervened")`` -- bool per agent.
+- ``("next", "shield_fallback")`` -- bool per env: the certificate pulled the QP's
+  answer back (or the QP was unsolved, the nominal non-finite, the state unsafe).
+
+They are observation keys: like every ``"next"`` entry, ``step_mdp`` copies them to the
+root of the following step, so the *root* entries of step ``t`` describe step ``t-1``
+(zeros/False after a reset), while ``("next", ...)`` of step ``t`` is aligned with step
+``t``'s ``("agents", "action")``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import Tensor
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from safe_coverage.shield import certificate as cert
+from safe_coverage.shield.constraints import (
+    CollisionBuilder,
+    ConnectivityBuilder,
+    ConstraintBuilder,
+    InputBound,
+    ObstacleBuilder,
+    PairIndex,
+    ShieldState,
+    VelocityLimit,
+)
+from safe_coverage.shield.constraints.base import dot, sqnorm
+from safe_coverage.shield.constraints.boundary import BoundaryBuilder
+from safe_coverage.shield.dynamics import DoubleIntegrator
+from safe_coverage.shield.qp import QPProblem, QPStatus
+
+__all__ = ["CBFShield", "ShieldOutput", "MODES"]
+
+MODES = ("joint", "decentralized")
+
+_CONFIG_FIELDS = (
+    "dt",
+    "v_max",
+    "u_max",
+    "uav_radius",
+    "comm_radius",
+    "near_radius",
+    "obstacle_safe_distance",
+    "sensing_radius",
+    "area_size",
+    "n_agents",
+)
+
+
+@dataclass
+class ShieldOutput:
+    """What :meth:`CBFShield.filter` returns (leading dims as the input's).
+
+    Attributes:
+        action: ``[..., N, 2]`` the executed (safe) action, in the nominal's dtype.
+        correction: ``[..., N, 1]`` ``||action - nominal||`` (non-finite nominal
+            entries count as 0).
+        intervened: ``[..., N, 1]`` bool, ``correction > intervention_tol`` or a
+            non-finite nominal.
+        fallback: ``[..., 1]`` bool, the certificate had to act (see module docstring).
+        info: diagnostics, flattened over the leading dims: ``pass_through`` (bool
+            ``[B]`` joint / ``[B, N]`` decentralized), ``unsafe`` ``[B]``, ``alpha`` (the
+            certificate's step, same shape as ``pass_through``), ``n_qp`` (problems
+            needing a solve), ``qp_solves`` / ``qp_calls`` / ``qp_rows`` (constraint
+            generation), ``qp_unsolved``, ``solve_time`` and ``time`` [s];
+            decentralized also ``fallback_agent`` ``[B, N]``.
+    """
+
+    action: Tensor
+    correction: Tensor
+    intervened: Tensor
+    fallback: Tensor
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _sibling(key: NestedKey, name: str) -> NestedKey:
+    key = unravel_key(key)
+    return (*key[:-1], name) if isinstance(key, tuple) else name
+
+
+def _key_list(spec) -> list:
+    return [unravel_key(k) for k in spec.keys(True, True)]
+
+
+class CBFShield(Transform):
+    """Discrete-time CBF safety filter on a (multi-agent) double-integrator action.
+
+    Works in a :class:`~torchrl.envs.TransformedEnv` (also around or inside
+    ``SerialEnv`` / ``ParallelEnv``), with collectors, for any batch size, on CPU and
+    CUDA; tensors it owns are buffers. The shield reads the state from TensorDict keys
+    and knows nothing about the task.
+
+    Args:
+        constraints: the :class:`~safe_coverage.shield.constraints.ConstraintBuilder` s.
+
+    Keyword Args:
+        dynamics: the :class:`~safe_coverage.shield.dynamics.DoubleIntegrator` (required).
+        n_agents: ``N`` (required; index tensors of the pairs are built once).
+        mode: ``"joint"`` (one QP per env over all ``2N`` inputs) or ``"decentralized"``
+            (one 2-variable QP per agent, shared responsibility).
+        backend: a registry name (``"torch"``, ``"daqp"``, ... see
+            :func:`safe_coverage.shield.backends.get_backend`) or an object with
+            ``.solve(QPProblem) -> QPSolution``.
+        backend_settings: settings passed to the registry for a named backend.
+        action_key: the nominal action ``[..., N, 2]``; also where the executed action
+            is written for the wrapped env. Default ``("agents", "action")``.
+        position_key / velocity_key: ``[..., N, 2]`` state keys.
+        obstacle_key: ``[..., K, 2]`` obstacle centres (``K`` may be 0; non-finite rows
+            are absent). ``None``: no obstacles. Only read if an obstacle builder is used.
+        safe_action_key / correction_key / intervened_key: outputs, default siblings of
+            ``action_key`` named ``action_safe``, ``shield_correction``,
+            ``shield_intervened``.
+        fallback_key: the per-env output, default ``"shield_fallback"``.
+        reward_key: where the intervention penalty is added (``[..., N, 1]`` per agent,
+            or ``[..., 1]`` for a shared reward).
+        intervention_penalty: ``>= 0``; the reward gets ``- penalty * correction``. Off by
+            default.
+        qp_tightening: rows are tightened by this much (in units of ``u``, at most half
+            their slack) so a backend's tolerance does not trip the certificate.
+        unsafe_tol: a condition below ``-unsafe_tol`` at the stop action (a barrier
+            ``h(xi_k) < 0``) marks the state unsafe: flagged, stop action, one warning.
+            Within the tolerance (rounding of the env's state) the condition is certified
+            as "does not decrease". ``None``: ``1e-9`` for a float64 state, ``1e-4`` for
+            lower precision (barrier units, m^2).
+        intervention_tol: ``shield_intervened`` is ``correction > intervention_tol``.
+        generation_rounds: rounds of constraint generation before the QP is solved with
+            every (non-redundant) row: first only the rows the nominal violates, then
+            those the answer violates. Exact; ``0`` solves with every row at once.
+        dtype: the internal computing dtype (``float64`` by default).
+
+    Examples:
+        >>> from safe_coverage.shield import CBFShield, DoubleIntegrator
+        >>> from safe_coverage.shield.constraints import CollisionBuilder, VelocityLimit
+        >>> shield = CBFShield(
+        ...     [CollisionBuilder(0.2), VelocityLimit(1.0)],
+        ...     dynamics=DoubleIntegrator(dt=0.5, v_max=1.0, u_max=2.0), n_agents=4,
+        ...     backend=my_backend,  # doctest: +SKIP
+        ... )
+        >>> env = TransformedEnv(base_env, shield)  # doctest: +SKIP
+        >>> td = env.rollout(10)  # doctest: +SKIP
+        >>> td["agents", "action"].shape, td["next", "agents", "action_safe"].shape  # doctest: +SKIP
+        (torch.Size([B, 10, 4, 2]), torch.Size([B, 10, 4, 2]))
+        >>> td["next", "shield_fallback"].shape  # doctest: +SKIP
+        torch.Size([B, 10, 1])
+    """
+
+    invertible = True
+
+    def __init__(
+        self,
+        constraints: Sequence[ConstraintBuilder],
+        *,
+        dynamics: DoubleIntegrator,
+        n_agents: int,
+        mode: str = "joint",
+        backend: str | Any = "torch",
+        backend_settings: Mapping[str, Any] | None = None,
+        action_key: NestedKey = ("agents", "action"),
+        position_key: NestedKey = ("agents", "position"),
+        velocity_key: NestedKey = ("agents", "velocity"),
+        obstacle_key: NestedKey | None = "obstacle_position",
+        safe_action_key: NestedKey | None = None,
+        correction_key: NestedKey | None = None,
+        intervened_key: NestedKey | None = None,
+        fallback_key: NestedKey = "shield_fallback",
+        reward_key: NestedKey = ("agents", "reward"),
+        intervention_penalty: float = 0.0,
+        qp_tightening: float = 1e-9,
+        unsafe_tol: float | None = None,
+        intervention_tol: float = 1e-9,
+        generation_rounds: int = 2,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"CBFShield(mode={mode!r}); accepted values: {list(MODES)}")
+        if not isinstance(dynamics, DoubleIntegrator):
+            raise TypeError(
+                f"CBFShield(dynamics=...) must be a DoubleIntegrator, got {type(dynamics).__name__}"
+            )
+        if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
+            raise ValueError(f"CBFShield(n_agents={n_agents!r}): must be a positive integer")
+        constraints = list(constraints)
+        for k, c in enumerate(constraints):
+            if not isinstance(c, ConstraintBuilder):
+                raise TypeError(
+                    f"CBFShield(constraints[{k}]) must be a ConstraintBuilder, got {type(c).__name__}"
+                )
+            if (
+                mode == "decentralized"
+                and c.coupling == "pair"
+                and not c.convex
+                and (type(c).local_margin is ConstraintBuilder.local_margin)
+            ):
+                raise ValueError(
+                    f"CBFShield(mode='decentralized'): constraint {c.name!r} ({type(c).__name__}) is a "
+                    "non-convex pairwise builder without local_margin(); implement it or use mode='joint'"
+                )
+        for name, value in (
+            ("intervention_penalty", intervention_penalty),
+            ("qp_tightening", qp_tightening),
+            ("unsafe_tol", 0.0 if unsafe_tol is None else unsafe_tol),
+            ("intervention_tol", intervention_tol),
+        ):
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (math.isfinite(value) and value >= 0)
+            ):
+                raise ValueError(f"CBFShield({name}={value!r}): must be a finite number >= 0")
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise ValueError(f"CBFShield(dtype={dtype!r}): must be a floating-point torch.dtype")
+        action_key = unravel_key(action_key)
+        super().__init__(
+            in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key]
+        )
+        self.constraints = torch.nn.ModuleList(constraints)
+        self.dynamics = dynamics
+        self.n_agents = n_agents
+        self.mode = mode
+        self.action_key = action_key
+        self.position_key = unravel_key(position_key)
+        self.velocity_key = unravel_key(velocity_key)
+        self.obstacle_key = None if obstacle_key is None else unravel_key(obstacle_key)
+        self.safe_action_key = unravel_key(safe_action_key or _sibling(action_key, "action_safe"))
+        self.correction_key = unravel_key(
+            correction_key or _sibling(action_key, "shield_correction")
+        )
+        self.intervened_key = unravel_key(
+            intervened_key or _sibling(action_key, "shield_intervened")
+        )
+        self.fallback_key = unravel_key(fallback_key)
+        self.reward_key = unravel_key(reward_key)
+        outs = [self.safe_action_key, self.correction_key, self.intervened_key, self.fallback_key]
+        if len(set(outs)) != 4 or action_key in outs:
+            raise ValueError(
+                f"CBFShield output keys must be distinct from each other and from action_key, got {outs}"
+            )
+        self.intervention_penalty = float(intervention_penalty)
+        self.qp_tightening = float(qp_tightening)
+        self.unsafe_tol = None if unsafe_tol is None else float(unsafe_tol)
+        self._tol = 1e-9
+        self.intervention_tol = float(intervention_tol)
+        if (
+            isinstance(generation_rounds, bool)
+            or not isinstance(generation_rounds, int)
+            or generation_rounds < 0
+        ):
+            raise ValueError(
+                f"CBFShield(generation_rounds={generation_rounds!r}): must be an integer >= 0"
+            )
+        self.generation_rounds = generation_rounds
+        self.compute_dtype = dtype
+        self.backend_name, self.backend = self._resolve_backend(backend, backend_settings)
+        self._needs_obstacles = self.obstacle_key is not None and any(
+            isinstance(c, ObstacleBuilder) or getattr(c, "reads_obstacles", False)
+            for c in constraints
+        )
+        pairs = PairIndex(n_agents, dtype=dtype)
+        for k, v in pairs.tensors().items():
+            self.register_buffer(f"_pairs_{k}", v)
+        self.register_buffer("_eye_agents", torch.eye(n_agents, dtype=dtype))
+        self._action_dtype: torch.dtype | None = None
+        self._warned: set[str] = set()
+        conn = [c for c in constraints if isinstance(c, ConnectivityBuilder)]
+        if (
+            conn
+            and dynamics.v_max
+            > (conn[0].comm_radius - conn[0].near_radius) / (6 * dynamics.dt) + 1e-12
+        ):
+            warnings.warn(
+                f"CBFShield: v_max={dynamics.v_max} breaks Lemma 2's bound v_max <= (R_c - R_eps)/(6 dt) = "
+                f"{(conn[0].comm_radius - conn[0].near_radius) / (6 * dynamics.dt):g}; the critical-edge "
+                "barrier is then not a sufficient proxy for connectivity (joint mode still checks the graph)",
+                stacklevel=2,
+            )
+
+    # ------------------------------------------------------------------------------------
+    # construction helpers
+    # ------------------------------------------------------------------------------------
+    @staticmethod
+    def _resolve_backend(backend, settings):
+        if isinstance(backend, str):
+            try:
+                from safe_coverage.shield.backends import get_backend
+            except ImportError as err:  # the registry module failed to import
+                raise ImportError(
+                    f"CBFShield(backend={backend!r}) needs safe_coverage.shield.backends.get_backend, "
+                    f"which failed to import: {err}"
+                ) from err
+            return backend, (
+                get_backend(backend, **dict(settings)) if settings else get_backend(backend)
+            )
+        if settings:
+            raise ValueError(
+                "CBFShield(backend_settings=...) only applies to a backend given by name"
+            )
+        if not callable(getattr(backend, "solve", None)):
+            raise TypeError(
+                "CBFShield(backend=...) must be a registry name or an object with "
+                f".solve(QPProblem) -> QPSolution, got {type(backend).__name__}"
+            )
+        return getattr(backend, "name", type(backend).__name__), backend
+
+    @classmethod
+    def for_env(
+        cls,
+        env,
+        mode: str = "joint",
+        backend: str | Any = "torch",
+        *,
+        eta: float | Mapping[str, float] = 0.5,
+        boundary: bool = False,
+        boundary_margin: float = 0.0,
+        sides: int = 8,
+        connectivity_edges: str = "critical",
+        triangle_rule: bool = True,
+        **kwargs: Any,
+    ) -> CBFShield:
+        """The paper's shield built from ``env.config`` (duck-typed).
+
+        Reads ``dt, v_max, u_max, uav_radius, comm_radius, near_radius,
+        obstacle_safe_distance, sensing_radius, area_size, n_agents`` and builds:
+        collision (eq. 19, neighbours within R_c), connectivity on critical edges
+        (eq. 18, Definition 1, Remark 2), obstacles within R_s (eq. 20, if the env has
+        the obstacle key), the speed limit and the acceleration bound, and optionally
+        the keep-inside-the-area barrier.
+
+        Args:
+            env: an env with a ``config`` attribute (a ``TransformedEnv`` is unwrapped).
+            mode: ``"joint"`` or ``"decentralized"``.
+            backend: QP backend name or object.
+
+        Keyword Args:
+            eta: one rate for every barrier, or ``{builder name: eta}`` (names:
+                ``collision``, ``connectivity``, ``obstacle``, ``boundary``; others keep 0.5).
+            boundary: add :class:`BoundaryBuilder` for ``[0, area_size]^2``.
+            boundary_margin: its wall distance [m].
+            sides: polygon rows of the speed / acceleration discs in the QP.
+            connectivity_edges: ``"critical"`` (paper) or ``"all"``.
+            triangle_rule: Remark 2's edge selection.
+            **kwargs: any other :class:`CBFShield` keyword (keys, penalty, dtype, ...).
+
+        Examples:
+            >>> shield = CBFShield.for_env(env, mode="decentralized")  # doctest: +SKIP
+            >>> env = TransformedEnv(env, shield)  # doctest: +SKIP
+        """
+        cfg = getattr(env, "config", None)
+        probe = env
+        while cfg is None and hasattr(probe, "base_env"):
+            probe = probe.base_env
+            cfg = getattr(probe, "config", None)
+        if cfg is None:
+            raise AttributeError(
+                f"CBFShield.for_env: {type(env).__name__} has no `config`; it must expose "
+                f"the fields {list(_CONFIG_FIELDS)} (or build the shield with the constructor)"
+            )
+        missing = [f for f in _CONFIG_FIELDS if not hasattr(cfg, f)]
+        if missing:
+            raise AttributeError(f"CBFShield.for_env: env.config lacks the field(s) {missing}")
+        names = ("collision", "connectivity", "obstacle", "boundary")
+        if isinstance(eta, Mapping):
+            unknown = sorted(set(eta) - set(names))
+            if unknown:
+                raise ValueError(
+                    f"CBFShield.for_env(eta=...) unknown builder name(s) {unknown}; accepted: {list(names)}"
+                )
+            etas = {n: float(eta.get(n, 0.5)) for n in names}
+        else:
+            etas = dict.fromkeys(names, eta)
+        obstacle_key = kwargs.pop("obstacle_key", "obstacle_position")
+        builders: list[ConstraintBuilder] = [
+            CollisionBuilder(
+                cfg.uav_radius, neighbour_radius=cfg.comm_radius, eta=etas["collision"]
+            ),
+            ConnectivityBuilder(
+                cfg.comm_radius,
+                cfg.near_radius,
+                edges=connectivity_edges,
+                triangle_rule=triangle_rule,
+                eta=etas["connectivity"],
+            ),
+        ]
+        has_obstacles = False
+        if obstacle_key is not None:
+            try:
+                has_obstacles = unravel_key(obstacle_key) in _key_list(env.observation_spec)
+            except Exception:  # an env without specs: trust the config
+                has_obstacles = getattr(cfg, "n_obstacles", 0) > 0
+        if has_obstacles:
+            builders.append(
+                ObstacleBuilder(
+                    cfg.obstacle_safe_distance,
+                    sensing_radius=cfg.sensing_radius,
+                    eta=etas["obstacle"],
+                )
+            )
+        else:
+            obstacle_key = None
+        builders += [VelocityLimit(cfg.v_max, sides=sides), InputBound(cfg.u_max, sides=sides)]
+        if boundary:
+            builders.append(
+                BoundaryBuilder(
+                    (0.0, 0.0),
+                    (cfg.area_size, cfg.area_size),
+                    margin=boundary_margin,
+                    eta=etas["boundary"],
+                )
+            )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the config already warned about Lemma 2
+            shield = cls(
+                builders,
+                dynamics=DoubleIntegrator(cfg.dt, cfg.v_max, cfg.u_max),
+                n_agents=cfg.n_agents,
+                mode=mode,
+                backend=backend,
+                obstacle_key=obstacle_key,
+                **kwargs,
+            )
+        device = getattr(env, "device", None)
+        if device is not None:
+            shield = shield.to(device)
+        return shield
+
+    # ------------------------------------------------------------------------------------
+    # the tensor-level API
+    # ------------------------------------------------------------------------------------
+    def _pairs(self) -> PairIndex:
+        names = ("i", "j", "incidence", "slot_pair", "slot_sign", "slot_other")
+        return PairIndex.from_tensors(
+            self.n_agents, {k: getattr(self, f"_pairs_{k}") for k in names}
+        )
+
+    def make_state(
+        self,
+        position: Tensor,
+        velocity: Tensor,
+        obstacles: Tensor | None = None,
+        nominal: Tensor | None = None,
+    ) -> ShieldState:
+        """Flatten the leading dims and build the :class:`ShieldState` (compute dtype)."""
+        N = self.n_agents
+        if position.shape[-2:] != (N, 2):
+            raise ValueError(
+                f"CBFShield: {self.position_key!r} must be [..., n_agents={N}, 2], got {tuple(position.shape)}"
+            )
+        if velocity.shape != position.shape:
+            raise ValueError(
+                f"CBFShield: {self.velocity_key!r} must have the shape of {self.position_key!r} "
+                f"{tuple(position.shape)}, got {tuple(velocity.shape)}"
+            )
+        lead = position.shape[:-2]
+        B = math.prod(lead)
+        cd, dev = self.compute_dtype, position.device
+        x = position.reshape(B, N, 2).to(cd)
+        v = velocity.reshape(B, N, 2).to(cd)
+        finite = torch.isfinite(x).all(-1).all(-1) & torch.isfinite(v).all(-1).all(-1)
+        x = torch.where(finite.view(B, 1, 1), x, torch.zeros_like(x))
+        v = torch.where(finite.view(B, 1, 1), v, torch.zeros_like(v))
+        if obstacles is None:
+            obs = x.new_zeros(B, 0, 2)
+        else:
+            if obstacles.shape[-1] != 2:
+                raise ValueError(
+                    f"CBFShield: {self.obstacle_key!r} must be [..., K, 2], got {tuple(obstacles.shape)}"
+                )
+            if obstacles.dim() == 2:
+                obstacles = obstacles.expand(*lead, *obstacles.shape)
+            obs = obstacles.reshape(B, obstacles.shape[-2], 2).to(device=dev, dtype=cd)
+        if self._pairs_i.device != dev:
+            self.to(dev)
+        state = ShieldState(x, v, obs, self.dynamics, nominal=nominal, pairs=self._pairs())
+        state.cache["finite_state"] = finite
+        return state
+
+    def filter(
+        self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
+    ) -> ShieldOutput:
+        """Shield a nominal action (no TensorDict needed).
+
+        Args:
+            action: ``[..., N, 2]`` nominal accelerations.
+            position: ``[..., N, 2]``.
+            velocity: ``[..., N, 2]``.
+            obstacles: ``[..., K, 2]`` or ``[K, 2]`` (shared), or ``None``.
+
+        Returns:
+            :class:`ShieldOutput`.
+
+        Examples:
+            >>> out = shield.filter(u, x, v, obstacles)  # doctest: +SKIP
+            >>> out.action.shape, out.fallback.shape  # doctest: +SKIP
+            (torch.Size([64, 4, 2]), torch.Size([64, 1]))
+        """
+        t0 = time.perf_counter()
+        if action.shape != position.shape:
+            raise ValueError(
+                f"CBFShield: {self.action_key!r} must have the shape of {self.position_key!r} "
+                f"{tuple(position.shape)}, got {tuple(action.shape)}"
+            )
+        lead = action.shape[:-2]
+        if self.unsafe_tol is not None:
+            self._tol = self.unsafe_tol
+        else:
+            low = position.dtype != torch.float64 or velocity.dtype != torch.float64
+            self._tol = 1e-4 if low else 1e-9
+        state = self.make_state(position, velocity, obstacles)
+        B, N = state.batch_size, state.n_agents
+        u_raw = action.reshape(B, N, 2)
+        u_in = u_raw.to(self.compute_dtype)
+        nom_ok = torch.isfinite(u_in).all(-1)  # [B, N]
+        u_nom = torch.where(nom_ok.unsqueeze(-1), u_in, state.u_stop)
+        state.nominal = u_nom
+        finite_state = state.cache["finite_state"]
+        if self.mode == "joint":
+            res = self._joint(state, u_nom, nom_ok, finite_state)
+        else:
+            res = self._decentralized(state, u_nom, nom_ok, finite_state)
+        safe, pass_agent, fallback, info = res
+        out = torch.where(pass_agent.unsqueeze(-1), u_raw, safe.to(action.dtype))
+        ref = torch.where(torch.isfinite(u_in), u_in, torch.zeros_like(u_in))
+        corr = (out.to(self.compute_dtype) - ref).norm(dim=-1, keepdim=True)
+        intervened = (corr > self.intervention_tol) | ~nom_ok.unsqueeze(-1)
+        fallback = fallback | ~nom_ok.all(-1)
+        info["time"] = time.perf_counter() - t0
+        return ShieldOutput(
+            action=out.reshape(action.shape),
+            correction=corr.to(action.dtype).reshape(*lead, N, 1),
+            intervened=intervened.reshape(*lead, N, 1),
+            fallback=fallback.reshape(*lead, 1),
+            info=info,
+        )
+
+    def _warn_once(self, kind: str, message: str) -> None:
+        if kind not in self._warned:
+            self._warned.add(kind)
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+    def _report_unsafe(self, unsafe: Tensor) -> None:
+        if bool(unsafe.any()):
+            self._warn_once(
+                "unsafe",
+                f"CBFShield: {int(unsafe.sum())} state(s) already violate a barrier (h < 0) or are "
+                "non-finite; executing the stop action there and flagging shield_fallback "
+                "(warned once per shield)",
+            )
+
+    # --- joint mode --------------------------------------------------------------------------
+    def _joint(self, state: ShieldState, u_nom: Tensor, nom_ok: Tensor, finite_state: Tensor):
+        B, N = state.batch_size, state.n_agents
+        builders = list(self.constraints)
+        d_nom = u_nom - state.u_stop
+        a, b, c = cert.stack_quadratics(builders, state, d_nom)
+        unsafe = (c < -self._tol).any(-1) | ~finite_state
+        self._report_unsafe(unsafe)
+        c = c.clamp_min(0.0)
+        ones = torch.ones(B, dtype=state.dtype, device=state.device)
+        ok_nom = ((a + b) + c >= 0).all(-1) & ~unsafe
+        if bool(ok_nom.any()):
+            ok_nom = ok_nom & (cert.joint_requirement(builders, state, d_nom, ones) >= 1)
+        pass_env = ok_nom & nom_ok.all(-1)
+        need = ~pass_env & ~unsafe
+        info: dict[str, Any] = {
+            "pass_through": pass_env,
+            "unsafe": unsafe,
+            "n_qp": 0,
+            "solve_time": 0.0,
+        }
+        alpha = ones
+        safe = u_nom
+        fallback = unsafe
+        if bool(need.any()):
+            rows = self._joint_rows(state)
+            u_qp, solved, qp_info = self._solve(u_nom, state.u_stop, *rows, need)
+            info.update(qp_info)
+            res = cert.certify_joint(builders, state, u_qp, solved)
+            safe = torch.where(need.view(B, 1, 1), res.action, u_nom)
+            alpha = torch.where(need, res.alpha, ones)
+            fallback = fallback | (need & ~res.exact_ok)
+        safe = torch.where(unsafe.view(B, 1, 1), state.u_stop, safe)
+        info["alpha"] = alpha
+        pass_agent = pass_env.unsqueeze(-1).expand(B, N)
+        return safe, pass_agent, fallback, info
+
+    def _joint_rows(self, state: ShieldState):
+        """Every builder's rows over the joint input in compact form.
+
+        Returns ``(g [B, m, 2], slack [B, m], mask [B, m], ia [m], ib [m], sb [m])``: row
+        ``r`` reads ``g_r . (d_ia + sb_r d_ib) <= slack_r`` with ``d = u - u_stop`` (a pair
+        row has ``sb = -1``, an agent row ``sb = 0``).
+        """
+        B, N = state.batch_size, state.n_agents
+        gs, ss, ms, ia, ib, sb = [], [], [], [], [], []
+        pairs = state.pairs
+        for builder in self.constraints:
+            rows = builder.rows(state)
+            r = rows.g.shape[2]
+            if rows.coupling == "pair":
+                slack = rows.h - dot(rows.g, state.pairwise(state.u_stop).unsqueeze(-2))
+                ia.append(pairs.i.repeat_interleave(r))
+                ib.append(pairs.j.repeat_interleave(r))
+                sb.append(
+                    torch.full((pairs.n_pairs * r,), -1.0, dtype=state.dtype, device=state.device)
+                )
+            else:
+                slack = rows.h - dot(rows.g, state.u_stop.unsqueeze(-2))
+                agent = torch.arange(N, device=state.device).repeat_interleave(r)
+                ia.append(agent)
+                ib.append(agent)
+                sb.append(torch.zeros(N * r, dtype=state.dtype, device=state.device))
+            gs.append(rows.g.reshape(B, -1, 2))
+            ss.append(slack.reshape(B, -1))
+            ms.append(rows.mask.reshape(B, -1))
+        if not gs:
+            z = state.xi.new_zeros(B, 0)
+            e = torch.zeros(0, dtype=torch.long, device=state.device)
+            return state.xi.new_zeros(B, 0, 2), z, z.bool(), e, e, state.xi.new_zeros(0)
+        return (
+            torch.cat(gs, 1),
+            torch.cat(ss, 1),
+            torch.cat(ms, 1),
+            torch.cat(ia),
+            torch.cat(ib),
+            torch.cat(sb),
+        )
+
+    # --- decentralized mode ----------------------------------------------------------------------
+    def _local_rows(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
+        """Per-agent rows ``g [B, N, m, 2]`` in stop-action form ``g . (u_i - u_stop_i) <= slack``."""
+        B, N = state.batch_size, state.n_agents
+        parts = [builder.local_rows(state) for builder in self.constraints]
+        if not parts:
+            z = state.xi.new_zeros(B, N, 0)
+            return state.xi.new_zeros(B, N, 0, 2), z, z.bool()
+        return (
+            torch.cat([p[0] for p in parts], 2),
+            torch.cat([p[1] for p in parts], 2),
+            torch.cat([p[2] for p in parts], 2),
+        )
+
+    def _local_as_compact(self, state: ShieldState):
+        g, slack, mask = self._local_rows(state)
+        B, N, m = slack.shape
+        zero = torch.zeros(m, dtype=torch.long, device=state.device)
+        return (
+            g.reshape(B * N, m, 2),
+            slack.reshape(B * N, m),
+            mask.reshape(B * N, m),
+            zero,
+            zero,
+            state.xi.new_zeros(m),
+        )
+
+    def _decentralized(
+        self, state: ShieldState, u_nom: Tensor, nom_ok: Tensor, finite_state: Tensor
+    ):
+        B, N = state.batch_size, state.n_agents
+        builders = list(self.constraints)
+        d_nom = u_nom - state.u_stop
+        a, b, c = cert.stack_quadratics(builders, state, d_nom, local=True)
+        unsafe_agent = (c < -self._tol).any(-1) | ~finite_state.unsqueeze(-1)
+        self._report_unsafe(unsafe_agent.any(-1))
+        c = c.clamp_min(0.0)
+        pass_agent = ((a + b) + c >= 0).all(-1) & ~unsafe_agent & nom_ok
+        need = ~pass_agent & ~unsafe_agent
+        info: dict[str, Any] = {
+            "pass_through": pass_agent,
+            "unsafe": unsafe_agent.any(-1),
+            "n_qp": 0,
+            "solve_time": 0.0,
+        }
+        alpha = torch.ones(B, N, dtype=state.dtype, device=state.device)
+        safe = u_nom
+        fallback_agent = unsafe_agent
+        if bool(need.any()):
+            rows = self._local_as_compact(state)
+            u_qp, solved, qp_info = self._solve(
+                u_nom.reshape(B * N, 1, 2),
+                state.u_stop.reshape(B * N, 1, 2),
+                *rows,
+                need.reshape(B * N),
+            )
+            info.update(qp_info)
+            res = cert.certify_local(builders, state, u_qp.reshape(B, N, 2), solved.reshape(B, N))
+            safe = torch.where(need.unsqueeze(-1), res.action, u_nom)
+            alpha = torch.where(need, res.alpha, alpha)
+            fallback_agent = fallback_agent | (need & ~res.exact_ok)
+        safe = torch.where(unsafe_agent.unsqueeze(-1), state.u_stop, safe)
+        info["alpha"] = alpha
+        info["fallback_agent"] = fallback_agent
+        return safe, pass_agent, fallback_agent.any(-1), info
+
+    # --- the QP stage -------------------------------------------------------------------------------
+    def _normalise(self, g: Tensor, slack: Tensor, mask: Tensor, sb: Tensor):
+        """Unit-norm rows (in the joint input), slack clamped at 0 and tightened."""
+        norm = sqnorm(g)
+        norm = (norm if not bool((sb != 0).any()) else norm * (1.0 + sb * sb)).sqrt()
+        valid = mask & (norm > 0)
+        scale = torch.where(valid, 1.0 / norm.clamp_min(1e-300), torch.zeros_like(norm))
+        s = (slack * scale).clamp_min(
+            0.0
+        )  # rounding-level negative slack: the stop action stays feasible
+        s = s - torch.minimum(s * 0.5, torch.full_like(s, self.qp_tightening))
+        return g * scale.unsqueeze(-1), s, valid
+
+    @staticmethod
+    def _row_values(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, z: Tensor) -> Tensor:
+        """Row values ``g_r . (z_ia + sb_r z_ib)`` for ``z [Q, N, 2]``, ``[Q, m]``."""
+        if z.shape[1] == 1:  # per-agent problems: every row acts on the one agent
+            return dot(g, z)
+        zz = z.index_select(1, ia) + sb.unsqueeze(-1) * z.index_select(1, ib)
+        return dot(g, zz)
+
+    @staticmethod
+    def _dense(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, n_agents: int) -> Tensor:
+        """Dense ``G [Q, m, 2N]`` from compact rows (``ia/ib/sb`` are ``[Q, m]`` here)."""
+        Q, m = g.shape[:2]
+        G = g.new_zeros(Q, m, n_agents, 2)
+        G.scatter_(2, ia.view(Q, m, 1, 1).expand(Q, m, 1, 2), g.unsqueeze(2))
+        G.scatter_add_(
+            2, ib.view(Q, m, 1, 1).expand(Q, m, 1, 2), (sb.unsqueeze(-1) * g).unsqueeze(2)
+        )
+        return G.reshape(Q, m, 2 * n_agents)
+
+    def build_qp(
+        self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
+    ) -> QPProblem:
+        """The full projection QP the shield solves (before its exact row pruning).
+
+        Joint mode: ``B`` problems over ``2N`` inputs; decentralized: ``B * N`` problems
+        over 2 inputs (agent-major within an env). Non-finite nominals are replaced by
+        the stop action, as in :meth:`filter`. Rows are unit-norm and tightened.
+        """
+        state = self.make_state(position, velocity, obstacles)
+        B, N = state.batch_size, state.n_agents
+        u = action.reshape(B, N, 2).to(self.compute_dtype)
+        u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, state.u_stop)
+        state.nominal = u
+        if self.mode == "joint":
+            g, slack, mask, ia, ib, sb = self._joint_rows(state)
+            u_nom, u_stop, n = u, state.u_stop, N
+        else:
+            g, slack, mask, ia, ib, sb = self._local_as_compact(state)
+            u_nom, u_stop, n = u.reshape(B * N, 1, 2), state.u_stop.reshape(B * N, 1, 2), 1
+        g, s, valid = self._normalise(g, slack, mask, sb)
+        h = s + self._row_values(g, ia, ib, sb, u_stop)
+        Q, m = s.shape
+        G = self._dense(g, ia.expand(Q, m), ib.expand(Q, m), sb.expand(Q, m), n)
+        return QPProblem.projection(
+            u_nom.reshape(Q, 2 * n), G, torch.where(valid, h, torch.ones_like(h)), valid
+        )
+
+    def _solve(
+        self,
+        u_nom: Tensor,
+        u_stop: Tensor,
+        g: Tensor,
+        slack: Tensor,
+        mask: Tensor,
+        ia: Tensor,
+        ib: Tensor,
+        sb: Tensor,
+        need: Tensor,
+    ) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Solve ``min ||u - u_nom||^2`` s.t. the compact rows, where ``need`` (``[Q]``).
+
+        ``u_nom``, ``u_stop``: ``[Q, n_agents, 2]``. Rows that cannot be active are removed
+        first, exactly: the optimum lies in the ball around ``u_nom`` through the
+        feasible point ``u_stop + a (u_nom - u_stop)`` (``a`` from a ratio test on the
+        rows), and a row that holds on the whole ball is redundant. Problems whose
+        nominal satisfies every row need no solve. Returns ``(u_qp [Q, n_agents, 2],
+        solved [Q], info)``.
+        """
+        Q = u_nom.shape[0]
+        g, s, valid = self._normalise(g, slack, mask, sb)
+        d = u_nom - u_stop
+        gd = self._row_values(g, ia, ib, sb, d)  # [Q, m]
+        viol = valid & (gd > s)
+        ratio = torch.where(
+            viol, s / torch.where(viol, gd, torch.ones_like(gd)), torch.full_like(gd, math.inf)
+        )
+        a_hat = ratio.amin(-1).clamp(0.0, 1.0) if ratio.shape[-1] else torch.ones_like(d[:, 0, 0])
+        need = need & viol.any(-1)
+        radius = (1.0 - a_hat) * sqnorm(d).sum(-1).sqrt()
+        keep = valid & (gd + radius.unsqueeze(-1) > s)
+        u_qp = u_nom.clone()
+        solved = torch.ones(Q, dtype=torch.bool, device=u_nom.device)
+        info: dict[str, Any] = {"n_qp": 0, "solve_time": 0.0}
+        if not bool(need.any()):
+            return u_qp, solved, info
+        # Constraint generation (exact for the QP): solve with the rows the nominal
+        # violates, add every kept row the answer violates, re-solve those problems; after
+        # ``generation_rounds`` the rest get every kept row. A sub-problem's optimum that
+        # satisfies all rows is the full problem's optimum (its feasible set is larger).
+        work = viol & keep
+        active = need.clone()
+        n_calls, n_solved, t_solve, m_seen = 0, 0, 0.0, 0
+        for round_ in range(self.generation_rounds + 1):
+            last = round_ == self.generation_rounds
+            idx = active.nonzero().squeeze(-1)
+            if idx.numel() == 0:
+                break
+            rows = keep[idx] if last else work[idx]
+            x, status, dt_solve, m_used = self._solve_subset(
+                u_nom, u_stop, g, s, ia, ib, sb, idx, rows
+            )
+            n_calls += 1
+            n_solved += int(idx.numel())
+            t_solve += dt_solve
+            m_seen = max(m_seen, m_used)
+            good = torch.isfinite(x).flatten(1).all(-1)
+            x = torch.where(good.view(-1, 1, 1), x, u_stop[idx])
+            u_qp[idx] = x
+            ok = (status == int(QPStatus.SOLVED)) & good
+            solved[idx] = ok
+            if last:
+                break
+            # rows the answer violates (against the untightened slack: tolerance-level
+            # misses are left to the certificate)
+            vals = self._row_values(g[idx], ia, ib, sb, x - u_stop[idx])
+            missed = keep[idx] & ~work[idx] & (vals > s[idx] + self.qp_tightening)
+            redo = ok & missed.any(-1)
+            work[idx] = work[idx] | missed
+            act = torch.zeros_like(active)
+            act[idx] = redo
+            active = act
+        info.update(
+            n_qp=int(need.sum()),
+            qp_solves=n_solved,
+            qp_calls=n_calls,
+            solve_time=t_solve,
+            qp_rows=m_seen,
+            qp_unsolved=int((~solved[need]).sum()),
+        )
+        return u_qp, solved, info
+
+    def _solve_subset(self, u_nom, u_stop, g, s, ia, ib, sb, idx, rows):
+        """Solve the problems ``idx`` with the row mask ``rows [len(idx), m]`` (compacted)."""
+        n_agents = u_nom.shape[1]
+        m_max = max(int(rows.sum(-1).max()), 1)
+        order = torch.argsort(rows.to(torch.int8), dim=-1, descending=True, stable=True)[:, :m_max]
+        ks = rows.gather(1, order)
+        gs = g[idx].gather(1, order.unsqueeze(-1).expand(-1, -1, 2))
+        ss = s[idx].gather(1, order)
+        ia_s, ib_s, sb_s = ia[order], ib[order], sb[order]
+        zs = u_stop[idx]
+        zz = zs.gather(1, ia_s.unsqueeze(-1).expand(-1, -1, 2)) + sb_s.unsqueeze(-1) * zs.gather(
+            1, ib_s.unsqueeze(-1).expand(-1, -1, 2)
+        )
+        h = torch.where(ks, ss + dot(gs, zz), torch.ones_like(ss))
+        G = self._dense(gs, ia_s, ib_s, sb_s, n_agents)
+        problem = QPProblem.projection(u_nom[idx].reshape(-1, 2 * n_agents), G, h, ks)
+        t0 = time.perf_counter()
+        try:
+            sol = self.backend.solve(problem)
+            x = sol.x.to(dtype=u_nom.dtype, device=u_nom.device).reshape(idx.numel(), n_agents, 2)
+            status = sol.status.to(u_nom.device).reshape(-1)
+        except Exception as err:  # never raise mid-rollout: fall back to the stop action
+            self._warn_once(
+                "backend",
+                f"CBFShield: QP backend {self.backend_name!r} raised {type(err).__name__}: {err}; "
+                "using the stop action for these steps (warned once per shield)",
+            )
+            x = u_stop[idx].clone()
+            status = torch.full(
+                (idx.numel(),), int(QPStatus.ERROR), dtype=torch.long, device=u_nom.device
+            )
+        return x, status, time.perf_counter() - t0, m_max
+
+    # --- diagnostics ----------------------------------------------------------------------------------
+    def violations(
+        self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Exact joint check of an executed action: ``(max violation [B], graph broken [B])``.
+
+        Evaluates every builder's exact condition jointly (whatever the mode) and the
+        joint requirement (connected predicted graph); for measuring decentralized mode.
+        """
+        state = self.make_state(position, velocity, obstacles)
+        u = action.reshape(state.batch_size, self.n_agents, 2).to(self.compute_dtype)
+        state.nominal = u
+        return cert.joint_violation(list(self.constraints), state, u)
+
+    # ------------------------------------------------------------------------------------
+    # TorchRL plumbing
+    # ------------------------------------------------------------------------------------
+    def _get(self, tensordict: TensorDictBase, key: NestedKey, what: str) -> Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"CBFShield: the {what} key {key!r} is missing from the tensordict; available keys: "
+                f"{[unravel_key(k) for k in tensordict.keys(True, True)]}"
+            )
+        return value
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self._get(tensordict, self.action_key, "action")
+        position = self._get(tensordict, self.position_key, "position")
+        velocity = self._get(tensordict, self.velocity_key, "velocity")
+        obstacles = (
+            self._get(tensordict, self.obstacle_key, "obstacle") if self._needs_obstacles else None
+        )
+        out = self.filter(action, position, velocity, obstacles)
+        tensordict.set(self.action_key, out.action)
+        tensordict.set(self.safe_action_key, out.action)
+        tensordict.set(self.correction_key, out.correction)
+        tensordict.set(self.intervened_key, out.intervened)
+        tensordict.set(self.fallback_key, out.fallback)
+        self._last_info = out.info
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # ``tensordict`` is the (shallow-cloned) input the inverse pass wrote into; move the
+        # shield's outputs to "next", where they line up with this step's action.
+        for key in (
+            self.safe_action_key,
+            self.correction_key,
+            self.intervened_key,
+            self.fallback_key,
+        ):
+            next_tensordict.set(
+                key, self._get(tensordict, key, "shield output (run the inverse pass first)")
+            )
+        if self.intervention_penalty > 0:
+            reward = self._get(next_tensordict, self.reward_key, "reward")
+            corr = tensordict.get(self.correction_key)
+            if reward.shape != corr.shape:
+                corr = corr.sum(-2)
+            if reward.shape != corr.shape:
+                raise ValueError(
+                    f"CBFShield: reward {self.reward_key!r} of shape {tuple(reward.shape)} matches neither the "
+                    f"per-agent correction {tuple(tensordict.get(self.correction_key).shape)} nor a shared [..., 1]"
+                )
+            next_tensordict.set(
+                self.reward_key, reward - self.intervention_penalty * corr.to(reward.dtype)
+            )
+        return next_tensordict
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        position = self._get(tensordict_reset, self.position_key, "position")
+        dtype = self._action_dtype or position.dtype
+        agents = position.shape[:-1]
+        dev = position.device
+        tensordict_reset.set(self.safe_action_key, torch.zeros(*agents, 2, dtype=dtype, device=dev))
+        tensordict_reset.set(self.correction_key, torch.zeros(*agents, 1, dtype=dtype, device=dev))
+        tensordict_reset.set(
+            self.intervened_key, torch.zeros(*agents, 1, dtype=torch.bool, device=dev)
+        )
+        tensordict_reset.set(
+            self.fallback_key,
+            torch.zeros(*tensordict_reset.batch_size, 1, dtype=torch.bool, device=dev),
+        )
+        return tensordict_reset
+
+    def transform_action_spec(self, action_spec):
+        # Walk the nested spec explicitly (decorator helpers skip nested action keys).
+        if isinstance(action_spec, Composite):
+            keys = _key_list(action_spec)
+            if self.action_key not in keys:
+                # ValueError, not KeyError: TorchRL's spec properties swallow KeyErrors.
+                raise ValueError(
+                    f"CBFShield: action_key {self.action_key!r} is not in the action spec; available: {keys}"
+                )
+            leaf = action_spec[self.action_key]
+        else:
+            leaf = action_spec
+        if tuple(leaf.shape[-2:]) != (self.n_agents, 2):
+            raise ValueError(
+                f"CBFShield: action {self.action_key!r} must be [..., n_agents={self.n_agents}, 2], "
+                f"got spec shape {tuple(leaf.shape)}"
+            )
+        if not leaf.dtype.is_floating_point:
+            raise ValueError(
+                f"CBFShield: action {self.action_key!r} must be continuous, got dtype {leaf.dtype}"
+            )
+        self._action_dtype = leaf.dtype
+        return action_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        keys = _key_list(observation_spec)
+        for key, what in ((self.position_key, "position_key"), (self.velocity_key, "velocity_key")):
+            if key not in keys:
+                raise KeyError(
+                    f"CBFShield: {what} {key!r} is not in the observation spec; available: {keys}"
+                )
+        if self._needs_obstacles and self.obstacle_key not in keys:
+            raise KeyError(
+                f"CBFShield: obstacle_key {self.obstacle_key!r} is not in the observation spec (pass "
+                f"obstacle_key=None for an env without obstacles); available: {keys}"
+            )
+        pos = observation_spec[self.position_key]
+        if tuple(pos.shape[-2:]) != (self.n_agents, 2):
+            raise ValueError(
+                f"CBFShield: {self.position_key!r} must be [..., n_agents={self.n_agents}, 2], got {tuple(pos.shape)}"
+            )
+        dtype = self._action_dtype
+        if dtype is None:
+            parent = self.parent
+            try:
+                dtype = (
+                    parent.full_action_spec[self.action_key].dtype if parent is not None else None
+                )
+            except KeyError:
+                dtype = None
+            dtype = dtype or pos.dtype
+            self._action_dtype = dtype
+        dev = pos.device
+        agents = tuple(pos.shape[:-1])
+        observation_spec[self.safe_action_key] = Unbounded(
+            shape=(*agents, 2), dtype=dtype, device=dev
+        )
+        observation_spec[self.correction_key] = Unbounded(
+            shape=(*agents, 1), dtype=dtype, device=dev
+        )
+        observation_spec[self.intervened_key] = Categorical(
+            2, shape=(*agents, 1), dtype=torch.bool, device=dev
+        )
+        observation_spec[self.fallback_key] = Categorical(
+            2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=dev
+        )
+        return observation_spec
+
+    def transform_reward_spec(self, reward_spec):
+        if self.intervention_penalty > 0 and isinstance(reward_spec, Composite):
+            keys = _key_list(reward_spec)
+            if self.reward_key not in keys:
+                raise KeyError(
+                    f"CBFShield: intervention_penalty > 0 but reward_key {self.reward_key!r} is not in the "
+                    f"reward spec; available: {keys}"
+                )
+        return reward_spec
+
+    def __repr__(self) -> str:
+        names = ", ".join(c.name for c in self.constraints)
+        return (
+            f"{type(self).__name__}(mode={self.mode!r}, backend={self.backend_name!r}, n_agents={self.n_agents}, "
+            f"constraints=[{names}], action_key={self.action_key!r})"
+        )

@@ -1,0 +1,412 @@
+"""QP backends: agreement with a tight reference, status contract, registry errors."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from safe_coverage.shield import backends as registry
+from safe_coverage.shield.backends import (
+    QPBackend,
+    RawSolution,
+    available_backends,
+    get_backend,
+    register_backend,
+    unavailable_backends,
+)
+from safe_coverage.shield.backends import torch_backend as tb
+from safe_coverage.shield.qp import QPProblem, QPStatus
+
+BACKENDS = available_backends()
+LOOP_BACKENDS = [b for b in BACKENDS if b != "torch"]
+#: max |x - x_ref| allowed per backend (exact / active-set / IPM+polish vs iterative).
+TOL = {"torch": 1e-6, "daqp": 1e-6}
+ITERATIVE_TOL = 1e-5
+SHAPES = [(2, 0), (2, 1), (2, 5), (2, 20), (8, 10), (8, 60)]
+
+
+def reference():
+    """DAQP at 1e-12 tolerances: the tight reference every backend must agree with."""
+    return get_backend("daqp", primal_tol=1e-12, dual_tol=1e-12)
+
+
+def make_projection(
+    B: int,
+    n: int,
+    m: int,
+    *,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float64,
+    inactive: float = 0.0,
+    margin: tuple[float, float] = (0.0, 1.0),
+) -> QPProblem:
+    """Shield-shaped projection QPs that are feasible by construction.
+
+    A known point ``u0`` (the "stop action") satisfies every row with slack drawn from
+    ``margin``; the nominal action is far away, so rows are typically active.
+    Inactive rows hold large garbage values that must be ignored.
+    """
+    g = torch.Generator().manual_seed(seed)
+    u0 = 0.5 * torch.randn(B, n, generator=g, dtype=dtype)
+    G = torch.randn(B, m, n, generator=g, dtype=dtype)
+    lo, hi = margin
+    h = (
+        (G @ u0.unsqueeze(-1)).squeeze(-1)
+        + lo
+        + (hi - lo) * torch.rand(B, m, generator=g, dtype=dtype)
+    )
+    u_nom = 2.0 * torch.randn(B, n, generator=g, dtype=dtype)
+    mask = torch.rand(B, m, generator=g) >= inactive
+    G = torch.where(mask.unsqueeze(-1), G, torch.full_like(G, 1e3))
+    h = torch.where(mask, h, torch.full_like(h, -1e3))  # would be infeasible if active
+    return QPProblem.projection(u_nom, G, h, mask)
+
+
+def infeasible_problem(B: int, n: int, dtype: torch.dtype = torch.float64) -> QPProblem:
+    """``g.u <= -1`` and ``-g.u <= -1``: no solution."""
+    g = torch.Generator().manual_seed(3)
+    row = torch.randn(B, 1, n, generator=g, dtype=dtype)
+    G = torch.cat([row, -row, torch.randn(B, 2, n, generator=g, dtype=dtype)], 1)
+    h = torch.cat([-torch.ones(B, 2, dtype=dtype), 5.0 * torch.ones(B, 2, dtype=dtype)], 1)
+    return QPProblem.projection(torch.randn(B, n, generator=g, dtype=dtype), G, h)
+
+
+def exact_projection_2d(y0: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Independent brute force for ``n = 2``: every active set of size <= 2."""
+    cands = [y0]
+    for i in range(len(b)):
+        a = A[i]
+        if a @ a > 0:
+            cands.append(y0 - a * (a @ y0 - b[i]) / (a @ a))
+    for i, j in itertools.combinations(range(len(b)), 2):
+        M = A[[i, j]]
+        if abs(np.linalg.det(M)) > 1e-12:
+            cands.append(np.linalg.solve(M, b[[i, j]]))
+    feas = [c for c in cands if len(b) == 0 or (A @ c - b).max() <= 1e-9]
+    return min(feas, key=lambda c: ((c - y0) ** 2).sum()) if feas else None
+
+
+# --------------------------------------------------------------------------------------
+# Registry
+# --------------------------------------------------------------------------------------
+
+
+def test_registry_accounts_for_every_builtin():
+    assert "torch" in BACKENDS and "daqp" in BACKENDS
+    missing = unavailable_backends()
+    assert set(BACKENDS).isdisjoint(missing)
+    assert set(registry._BUILTIN) <= set(BACKENDS) | set(missing)
+    assert all(reason for reason in missing.values())
+
+
+def test_unknown_backend_lists_available_and_why_others_failed(monkeypatch):
+    monkeypatch.setitem(registry._UNAVAILABLE, "fake-solver", "ImportError: No module named 'fake'")
+    with pytest.raises(ValueError) as exc:
+        get_backend("nope")
+    msg = str(exc.value)
+    assert "'nope'" in msg
+    for name in BACKENDS:
+        assert name in msg
+    assert "fake-solver" in msg and "No module named 'fake'" in msg
+    with pytest.raises(ValueError, match="not available here.*No module named 'fake'"):
+        get_backend("fake-solver")
+
+
+def test_missing_native_solver_is_reported_not_fatal(monkeypatch):
+    monkeypatch.setattr(registry, "_REGISTRY", {})
+    monkeypatch.setattr(registry, "_UNAVAILABLE", {})
+    monkeypatch.setattr(registry, "_loaded", False)
+    monkeypatch.setitem(sys.modules, "daqp", None)  # makes `import daqp` fail
+    names = registry.available_backends()
+    assert "torch" in names and "daqp" not in names
+    assert "daqp" in registry.unavailable_backends()
+    assert "daqp" in registry.unavailable_backends()["daqp"]
+    with pytest.raises(ValueError, match="daqp"):
+        registry.get_backend("daqp")
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_unknown_setting_names_the_valid_ones(name):
+    backend_cls = type(get_backend(name))
+    with pytest.raises(ValueError) as exc:
+        get_backend(name, definitely_not_a_setting=1)
+    msg = str(exc.value)
+    assert "definitely_not_a_setting" in msg
+    for key in backend_cls.default_settings:
+        assert key in msg
+
+
+def test_register_backend(monkeypatch):
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+
+    class Half(tb.TorchBackend):
+        name = "half-test"
+
+    register_backend("half-test", Half)
+    assert "half-test" in available_backends()
+    assert isinstance(get_backend("half-test"), Half)
+    with pytest.raises(ValueError, match="already registered"):
+        register_backend("torch", Half)
+    register_backend("torch", Half, overwrite=True)
+    with pytest.raises(TypeError):
+        register_backend("bad", dict)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------
+# Agreement with the reference
+# --------------------------------------------------------------------------------------
+
+
+def test_reference_matches_independent_brute_force():
+    p = make_projection(40, 2, 6, seed=11, inactive=0.3)
+    ref = reference().solve(p)
+    assert bool(ref.solved.all())
+    for b in range(p.batch_size):
+        rows = p.mask[b].numpy()
+        exact = exact_projection_2d(-p.q[b].numpy(), p.G[b].numpy()[rows], p.h[b].numpy()[rows])
+        np.testing.assert_allclose(ref.x[b].numpy(), exact, atol=1e-9)
+
+
+@pytest.mark.parametrize("n,m", SHAPES)
+@pytest.mark.parametrize("name", BACKENDS)
+def test_agrees_with_reference(name, n, m):
+    B = 256 if name == "torch" else 48
+    p = make_projection(B, n, m, seed=100 * n + m, inactive=0.25)
+    ref = reference().solve(p)
+    assert bool(ref.solved.all())
+    sol = get_backend(name).solve(p)
+    assert sol.backend == name
+    assert sol.x.shape == (B, n) and sol.x.dtype == p.dtype
+    assert sol.status.dtype == torch.int64
+    assert bool(sol.solved.all()), f"{name} failed on {int((~sol.solved).sum())}/{B} feasible QPs"
+    err = (sol.x - ref.x).abs().max().item()
+    assert err <= TOL.get(name, ITERATIVE_TOL), f"{name}: max |x - x_ref| = {err:.2e}"
+    assert sol.primal_residual is not None and sol.primal_residual.max().item() <= 1e-7
+    assert sol.solve_time > 0
+    assert sol.z is not None and sol.z.shape == (B, m)
+    assert bool((sol.z[~p.mask] == 0).all())
+    assert bool((sol.z >= -1e-6).all())
+    assert p.dual_residual(sol.x, sol.z).max().item() <= 1e-4
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_inactive_rows_equal_removed_rows(name):
+    p = make_projection(24, 2, 8, seed=5)
+    mask = torch.ones_like(p.mask)
+    mask[:, 5:] = False
+    masked = QPProblem(p.P, p.q, p.G, p.h, mask)
+    removed = QPProblem(p.P, p.q, p.G[:, :5].contiguous(), p.h[:, :5].contiguous())
+    backend = get_backend(name)
+    a, b = backend.solve(masked), backend.solve(removed)
+    assert bool(a.solved.all()) and bool(b.solved.all())
+    torch.testing.assert_close(a.x, b.x, atol=1e-7, rtol=0)
+
+
+@pytest.mark.parametrize("n", [2, 8])
+@pytest.mark.parametrize("name", BACKENDS)
+def test_infeasible_is_reported_with_finite_x(name, n):
+    bad = infeasible_problem(6, n)
+    good = make_projection(6, n, 4, seed=9)
+    G = torch.cat([bad.G, good.G], 0)
+    h = torch.cat([bad.h, good.h], 0)
+    p = QPProblem.projection(torch.cat([-bad.q, -good.q], 0), G, h)
+    sol = get_backend(name).solve(p)
+    assert bool(torch.isfinite(sol.x).all())
+    assert not bool(sol.solved[:6].any()), f"{name} claims an infeasible QP is solved"
+    assert bool(sol.solved[6:].all())
+    ref = reference().solve(p[6:])
+    assert (sol.x[6:] - ref.x).abs().max().item() <= TOL.get(name, ITERATIVE_TOL)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_nonfinite_data_gives_error_status_and_finite_x(name):
+    p = make_projection(4, 2, 3, seed=2)
+    G = p.G.clone()
+    G[1, 0, 0] = float("nan")
+    q = p.q.clone()
+    q[2, 1] = float("inf")
+    sol = get_backend(name).solve(QPProblem(p.P, q, G, p.h))
+    assert bool(torch.isfinite(sol.x).all())
+    assert sol.status[1].item() == QPStatus.ERROR and sol.status[2].item() == QPStatus.ERROR
+    assert bool(sol.solved[[0, 3]].all())
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_programmer_errors_raise(name):
+    p = make_projection(2, 2, 2)
+    backend = get_backend(name)
+    with pytest.raises(TypeError, match="floating point"):
+        backend.solve(QPProblem(p.P.long(), p.q.long(), p.G.long(), p.h.long()))
+    with pytest.raises(TypeError, match="dtype"):
+        backend.solve(QPProblem(p.P, p.q.float(), p.G, p.h))
+
+
+@pytest.mark.parametrize(
+    "name,key,value",
+    [
+        ("daqp", "iter_limit", 1),
+        ("proxqp", "max_iter", 1),
+        ("proxqp-batch", "max_iter", 1),
+        ("piqp", "max_iter", 1),
+        ("osqp", "max_iter", 1),
+        ("clarabel", "max_iter", 1),
+        ("torch", "max_iter", 1),
+    ],
+)
+def test_settings_reach_the_solver(name, key, value):
+    if name not in BACKENDS:
+        pytest.skip(f"{name} unavailable: {unavailable_backends().get(name)}")
+    p = make_projection(16, 8, 20, seed=4)
+    sol = get_backend(name, **{key: value}).solve(p)
+    assert not bool(sol.solved.all())
+    assert bool(torch.isfinite(sol.x).all())
+
+
+def test_base_class_makes_x_finite_and_flags_error():
+    class Broken(QPBackend):
+        name = "broken"
+
+        def _solve(self, problem):
+            x = torch.full((problem.batch_size, problem.n_vars), float("nan"), dtype=problem.dtype)
+            return RawSolution(x=x, status=torch.zeros(problem.batch_size, dtype=torch.long))
+
+    sol = Broken().solve(make_projection(3, 2, 2))
+    assert bool(torch.isfinite(sol.x).all())
+    assert bool((sol.status == QPStatus.ERROR).all())
+
+
+# --------------------------------------------------------------------------------------
+# The torch backend
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n,m", [(2, 5), (2, 20), (8, 10), (8, 60)])
+def test_torch_float32(n, m):
+    p = make_projection(128, n, m, seed=7, inactive=0.25)
+    ref = reference().solve(p)
+    sol = get_backend("torch").solve(p.to(dtype=torch.float32))
+    assert sol.x.dtype == torch.float32 and sol.z.dtype == torch.float32
+    assert bool(sol.solved.all())
+    assert (sol.x.double() - ref.x).abs().max().item() <= 1e-4
+
+
+@pytest.mark.parametrize("n", [2, 8])
+def test_torch_general_spd_hessian(n):
+    p = make_projection(64, n, 12, seed=21, inactive=0.2)
+    g = torch.Generator().manual_seed(0)
+    R = torch.randn(64, n, n, generator=g, dtype=torch.float64)
+    P = R @ R.transpose(1, 2) + 0.5 * torch.eye(n, dtype=torch.float64)
+    q = torch.randn(64, n, generator=g, dtype=torch.float64)
+    general = QPProblem(P, q, p.G, p.h, p.mask)
+    ref = reference().solve(general)
+    sol = get_backend("torch").solve(general)
+    assert bool(ref.solved.all()) and bool(sol.solved.all())
+    assert (sol.x - ref.x).abs().max().item() <= 1e-6
+    assert general.dual_residual(sol.x, sol.z).max().item() <= 1e-6
+
+
+def test_torch_ipm_matches_enumeration_on_n2():
+    p = make_projection(128, 2, 15, seed=8, inactive=0.2)
+    a = get_backend("torch", method="enumerate").solve(p)
+    b = get_backend("torch", method="ipm").solve(p)
+    assert bool(a.solved.all()) and bool(b.solved.all())
+    assert (a.x - b.x).abs().max().item() <= 1e-8
+    with pytest.raises(ValueError, match="n <= 2"):
+        get_backend("torch", method="enumerate").solve(make_projection(2, 3, 2))
+    with pytest.raises(ValueError, match="method"):
+        get_backend("torch", method="simplex")
+    with pytest.raises(ValueError, match="ipm_dtype"):
+        get_backend("torch", ipm_dtype="float16")
+
+
+def test_torch_chunking_does_not_change_the_answer():
+    p = make_projection(64, 2, 25, seed=12, inactive=0.1)
+    a = get_backend("torch").solve(p)
+    b = get_backend("torch", chunk_elements=64 * 25 * 7).solve(p)  # 7 pairs per chunk
+    torch.testing.assert_close(a.x, b.x, atol=0, rtol=0)
+    torch.testing.assert_close(a.status, b.status)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    m=st.integers(0, 12),
+    slack=st.floats(0.0, 1.0),
+    scale=st.floats(0.1, 10.0),
+)
+def test_torch_enumeration_is_exact(seed, m, slack, scale):
+    p = make_projection(1, 2, m, seed=seed, margin=(0.0, slack))
+    p = QPProblem.projection(-scale * p.q, p.G, p.h)
+    sol = get_backend("torch").solve(p)
+    exact = exact_projection_2d(-p.q[0].numpy(), p.G[0].numpy(), p.h[0].numpy())
+    assert exact is not None and sol.solved.item()
+    np.testing.assert_allclose(sol.x[0].numpy(), exact, atol=1e-8 * (1 + scale))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(3, 10), m=st.integers(1, 40))
+def test_torch_ipm_satisfies_kkt(seed, n, m):
+    p = make_projection(4, n, m, seed=seed, inactive=0.2)
+    sol = get_backend("torch").solve(p)
+    assert bool(sol.solved.all())
+    assert sol.primal_residual.max().item() <= 1e-9
+    assert p.dual_residual(sol.x, sol.z).max().item() <= 1e-8
+    slack = p.h - (p.G @ sol.x.unsqueeze(-1)).squeeze(-1)
+    assert (sol.z * slack).abs().where(p.mask, torch.zeros_like(slack)).max().item() <= 1e-8
+
+
+def test_torch_compile_failure_falls_back_to_eager(monkeypatch):
+    def broken_compile(fn, **kwargs):
+        def call(*args):
+            raise RuntimeError("C++ compile error (simulated)")
+
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    monkeypatch.setattr(tb, "_COMPILED", {})
+    monkeypatch.setattr(tb, "_COMPILE_FAILED", {})
+    p = make_projection(16, 2, 6, seed=1)
+    with pytest.warns(RuntimeWarning, match="running eager"):
+        sol = get_backend("torch", compile=True).solve(p)
+    eager = get_backend("torch").solve(p)
+    torch.testing.assert_close(sol.x, eager.x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once, then silently eager
+        get_backend("torch", compile=True).solve(p)
+
+
+@pytest.mark.skipif(
+    not os.environ.get("SAFE_COVERAGE_TEST_COMPILE"),
+    reason="real torch.compile takes ~30 s on 2 cores; set SAFE_COVERAGE_TEST_COMPILE=1",
+)
+@pytest.mark.parametrize("n,m", [(2, 12), (8, 30)])
+def test_torch_compile_matches_eager(n, m):
+    p = make_projection(64, n, m, seed=31, inactive=0.2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager fails the test
+        compiled = get_backend("torch", compile=True).solve(p)
+    eager = get_backend("torch").solve(p)
+    assert bool(compiled.solved.all())
+    assert (compiled.x - eager.x).abs().max().item() <= 1e-10
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n,m", [(2, 20), (8, 60)])
+def test_torch_cuda(dtype, n, m):
+    p = make_projection(512, n, m, seed=3, inactive=0.2)
+    ref = reference().solve(p)
+    sol = get_backend("torch").solve(p.to(dtype=dtype, device="cuda"))
+    assert sol.x.device.type == "cuda" and sol.x.dtype == dtype
+    assert sol.status.device.type == "cuda"
+    assert bool(sol.solved.all())
+    tol = 1e-6 if dtype == torch.float64 else 1e-4
+    assert (sol.x.double().cpu() - ref.x).abs().max().item() <= tol
