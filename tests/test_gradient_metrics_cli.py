@@ -119,3 +119,30 @@ def test_cli_rollout_writes_metrics_and_picture(tmp_path):
 def test_cli_rejects_unknown_override(tmp_path):
     with pytest.raises(Exception, match="valid fields"):
         main(["rollout", "--episodes", "2", "--set", "sensing_radus=2", "--out", str(tmp_path)])
+
+
+def test_table1_gradient_cells_and_files(tmp_path):
+    from safe_coverage.evaluation.table import PAPER_TABLE_I, evaluate_cell, write_table
+
+    cells = [evaluate_cell("gradient", "d", episodes=6, seed=1, gradient_max_steps=60),
+             evaluate_cell("maddpg", "d", episodes=2, checkpoint=tmp_path / "missing.pt")]
+    assert cells[0].metrics["coverage_rate"]["n"] == 6
+    assert cells[1].metrics is None and "no checkpoint" in cells[1].note
+    md = write_table(cells, tmp_path / "t")
+    assert "| (d) | gradient |" in md and "1, 121, 0, 0.03" in md
+    rows = json.loads((tmp_path / "t" / "table1.json").read_text())["rows"]
+    assert rows[0]["paper_steps"] == PAPER_TABLE_I["gradient"]["d"][1]
+    assert (tmp_path / "t" / "table1.csv").read_text().startswith("algo,")
+
+
+def test_training_curves_from_csv_logs(tmp_path):
+    from safe_coverage.viz import plot_training_curves, read_scalar
+
+    d = tmp_path / "run" / "csv" / "scalars" / "train"
+    d.mkdir(parents=True)
+    (d / "coverage_rate.csv").write_text("1024,0.2\n2048,0.4\n")
+    x, y = read_scalar(tmp_path / "run", "train/coverage_rate")
+    assert x.tolist() == [1024.0, 2048.0] and y.tolist() == [0.2, 0.4]
+    assert read_scalar(tmp_path / "run", "train/steps")[0].size == 0
+    png = plot_training_curves({"run": tmp_path / "run"}, tmp_path / "curves.png")
+    assert png.read_bytes()[:4] == b"\x89PNG"

@@ -33,6 +33,9 @@ class TrainConfig:
     """Seed of torch, numpy, python and the env generators."""
     device: str = "cpu"
     """Device of the networks and the envs."""
+    num_threads: int | None = None
+    """torch intra-op threads (``None``: torch's default). On a shared 2-core machine 1
+    avoids the oversubscription that makes small ops 10x slower."""
 
     # --- data -------------------------------------------------------------------------
     num_envs: int = 32

@@ -74,6 +74,8 @@ class Trainer:
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         self.logdir = Path(cfg.logdir)
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
         _seed_everything(cfg.seed)
         self.env = make_env(cfg)
         self.env_config = self._base(self.env).config
