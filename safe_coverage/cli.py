@@ -188,6 +188,41 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .evaluation import aggregate, run_episodes
+    from .evaluation.table import shipped_checkpoint
+    from .training import load_trained
+    from .viz import animate_trajectory, plot_trajectory
+
+    path = Path(args.checkpoint) if args.checkpoint else shipped_checkpoint("marlsp", args.scenario)
+    if path is None or not path.is_file():
+        raise SystemExit(
+            f"no MARLSP checkpoint for scenario ({args.scenario}) is shipped; train one with "
+            f"`safe-coverage train --algo marlsp --scenario {args.scenario}` and pass --checkpoint"
+        )
+    t0 = time.perf_counter()
+    trained = load_trained(path)
+    env = trained.make_env(num_envs=args.episodes, seed=args.seed)
+    with torch.no_grad():
+        metrics, rollout = run_episodes(env, trained.policy)
+    agg = aggregate(metrics)
+    cols = ["coverage_rate", "steps", "connectivity_episode", "collision_episode",
+            "shield_intervention_rate", "shield_fallback_rate"]
+    print(f"MARLSP ({path.name}) on scenario ({args.scenario}), {args.episodes} episodes, seed {args.seed}")
+    print(format_table({"marlsp": agg}, [c for c in cols if c in agg]))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = env.base_env.config if hasattr(env, "base_env") else env.config
+    written = [plot_trajectory(rollout, cfg, out / "trajectory.png",
+                               title=f"MARLSP, scenario ({args.scenario}), episode 0"),
+               animate_trajectory(rollout, cfg, out / "trajectory.gif")]
+    (out / "metrics.json").write_text(json.dumps(
+        {"checkpoint": str(path), "seed": args.seed, "metrics": agg}, indent=2))
+    print("wrote " + ", ".join(str(p) for p in [*written, out / "metrics.json"]))
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .envs import scenario_names
 
@@ -236,6 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="out/table1")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=cmd_evaluate)
+
+    d = sub.add_parser("demo", help="the shipped MARLSP policy on scenario (a)")
+    d.add_argument("--scenario", default="a", choices=scenario_names())
+    d.add_argument("--episodes", type=int, default=10)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
+    d.add_argument("--out", default="out/demo")
+    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -10,8 +10,8 @@ tau: 0.99
 target_update_interval: 1
 num_envs: 64
 frames_per_batch: 1024
-updates_per_batch: 16
-total_frames: 1000000
+updates_per_batch: 64
+total_frames: 2000000
 init_random_frames: 8192
 lr_actor: 0.0003
 lr_critic: 0.001
@@ -20,6 +20,8 @@ sigma_init: 0.5
 sigma_end: 0.05
 exploration_frames: 600000
 critic_actions: safe
+shield_backend: daqp
+num_threads: 1
 eval_every_frames: 100000
 eval_episodes: 32
 checkpoint_every_frames: 100000
