@@ -327,6 +327,18 @@ def test_torch_ipm_matches_enumeration_on_n2():
         get_backend("torch", ipm_dtype="float16")
 
 
+def test_torch_enumeration_primal_pass_agrees_with_dual_pass(monkeypatch):
+    p = make_projection(128, 2, 14, seed=13, inactive=0.2)
+    dual = get_backend("torch").solve(p)
+    # A dual pass that finds nothing leaves y0, which is infeasible for most of these
+    # problems, so they all go through the full primal check instead.
+    monkeypatch.setattr(tb, "_dual_chunk", lambda *args: args[5])
+    primal = get_backend("torch").solve(p)
+    assert bool(dual.solved.all()) and bool(primal.solved.all())
+    torch.testing.assert_close(primal.x, dual.x, atol=1e-12, rtol=0)
+    torch.testing.assert_close(primal.z, dual.z, atol=1e-10, rtol=0)
+
+
 def test_torch_chunking_does_not_change_the_answer():
     p = make_projection(64, 2, 25, seed=12, inactive=0.1)
     a = get_backend("torch").solve(p)

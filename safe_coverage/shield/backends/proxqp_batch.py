@@ -18,6 +18,7 @@ from safe_coverage.shield.backends.base import QPBackend, RawSolution
 from safe_coverage.shield.backends.qpsolvers_backend import (
     PROXQP_SETTINGS,
     ProxQPBackend,
+    _best_effort,
     _unconstrained,
     proxqp_dense_qp,
     proxqp_status,
@@ -33,8 +34,9 @@ class ProxQPBatchBackend(QPBackend):
     Args:
         **settings: the ``proxqp`` backend's settings (``eps_abs``, ``eps_rel``,
             ``eps_primal_inf``, ``eps_dual_inf``, ``check_duality_gap``,
-            ``eps_duality_gap_abs``, ``eps_duality_gap_rel``, ``max_iter``, with the
-            same defaults and reasons) plus ``num_threads`` (native threads;
+            ``eps_duality_gap_abs``, ``eps_duality_gap_rel``, ``max_iter``,
+            ``initial_guess``, with the same defaults and reasons, and any other
+            ``proxqp.dense.QP.settings`` attribute) plus ``num_threads`` (native threads;
             ``None``: ``torch.get_num_threads()``).
 
     Examples:
@@ -100,8 +102,7 @@ class ProxQPBatchBackend(QPBackend):
             if xb.shape == (n,) and np.isfinite(xb).all():
                 x[b] = xb
             else:
-                xf = _unconstrained(P[b], q[b])
-                x[b] = xf if xf is not None else 0.0
+                x[b] = _best_effort(P[b], q[b], n)
                 if st == QPStatus.SOLVED:
                     status[b] = int(QPStatus.ERROR)
             zb = np.asarray(res.z, dtype=np.float64)

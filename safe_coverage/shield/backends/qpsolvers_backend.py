@@ -1,7 +1,9 @@
 """Per-QP backends through :func:`qpsolvers.solve_problem`.
 
 Each QP of the batch is solved in a Python loop (these solvers take one problem at a
-time): its inactive rows (``mask == False``) are dropped, the data is converted to
+time). ``proxqp`` is the exception to the qpsolvers route: it drives
+``proxsuite.proxqp.dense.QP`` itself, because qpsolvers cannot pass ProxQP's
+``eps_primal_inf`` (see :class:`ProxQPBackend`). For every problem, its inactive rows (``mask == False``) are dropped, the data is converted to
 ``float64`` NumPy on the CPU, and the answer is moved back to the problem's dtype and
 device. A problem without active rows is solved directly (``x = -P^{-1} q`` via a
 Cholesky factor) instead of being handed to a solver.
@@ -138,8 +140,8 @@ class QPSolversBackend(QPBackend):
         catch = (QPError, *self._problem_errors)
         for b in range(B):
             rows = mask[b]
-            x_free = _unconstrained(P[b], q[b])
             if not rows.any():
+                x_free = _unconstrained(P[b], q[b])
                 if x_free is not None:
                     x[b], status[b] = x_free, int(QPStatus.SOLVED)
                 continue
@@ -147,16 +149,15 @@ class QPSolversBackend(QPBackend):
                 xb, zb, st, t = self._solve_one(P[b], q[b], G[b][rows], h[b][rows])
             except catch as exc:
                 errors.append(f"problem {b}: {type(exc).__name__}: {exc}")
-                if x_free is not None:
-                    x[b] = x_free
+                x[b] = _best_effort(P[b], q[b], n)
                 continue
             native_time += t
             status[b] = int(st)
             xb = None if xb is None else np.asarray(xb, dtype=np.float64)
             if xb is not None and xb.shape == (n,) and np.isfinite(xb).all():
                 x[b] = xb
-            elif x_free is not None:
-                x[b] = x_free
+            else:  # no usable iterate: the unconstrained optimum, flagged not solved
+                x[b] = _best_effort(P[b], q[b], n)
                 if status[b] == int(QPStatus.SOLVED):
                     status[b] = int(QPStatus.ERROR)
             if zb is not None and np.size(zb) == rows.sum():
@@ -181,6 +182,12 @@ def _unconstrained(P: np.ndarray, q: np.ndarray) -> np.ndarray | None:
         return None
     y = np.linalg.solve(L, -q)
     return np.linalg.solve(L.T, y)
+
+
+def _best_effort(P: np.ndarray, q: np.ndarray, n: int) -> np.ndarray:
+    """Finite stand-in when a solver returns nothing: unconstrained optimum, else 0."""
+    x = _unconstrained(P, q)
+    return x if x is not None and np.isfinite(x).all() else np.zeros(n)
 
 
 @contextlib.contextmanager
@@ -231,9 +238,11 @@ def _status_from_text(text: str) -> QPStatus:
 class DAQPBackend(QPSolversBackend):
     """DAQP, a dual active-set method with recursive LDL' updates (Arnström et al. 2022).
 
-    Exact up to round-off on small dense QPs, which makes it the reference here. The
-    defaults tighten DAQP's primal tolerance from 1e-6 to 1e-10 (a 1e-6 tolerance lets
-    solutions violate active rows by up to 1e-6).
+    Exact up to round-off on small dense QPs, which makes it the reference here (at
+    1e-12 tolerances). The defaults tighten DAQP's primal tolerance from 1e-6 to 1e-10:
+    DAQP accepts a point once no row is violated by more than ``primal_tol``, so this
+    bounds the violation the shield can inherit. At its defaults DAQP already agreed
+    with the reference to ~1e-14 on every shield shape measured.
 
     Examples:
         >>> from safe_coverage.shield.backends import get_backend
@@ -394,10 +403,11 @@ class OSQPBackend(QPSolversBackend):
     """OSQP, ADMM operator splitting with solution polishing (Stellato et al. 2020).
 
     At its defaults (``eps_abs = eps_rel = 1e-3``, no polish) OSQP is ~3e-2 off on
-    shield QPs. The defaults here tighten the tolerances to 1e-9, allow 20000
-    iterations, turn polishing on (which recovers the active set's exact solution),
-    and adapt ``rho`` every 25 iterations instead of 50: with 50, ~0.1% of shield
-    QPs stalled at the iteration cap; with 25 they solve in ~300 iterations.
+    shield QPs. The defaults here tighten the tolerances to 1e-9, turn polishing on
+    (which recovers the active set's exact solution), adapt ``rho`` every 25
+    iterations instead of 50 (with 50, ~0.1% of shield QPs stalled at the iteration
+    cap; with 25 they solve in ~300 iterations) and allow 100000 iterations (with
+    20000, 1 in 2048 joint-shield QPs of 16 variables still hit the cap).
 
     OSQP's C library prints "Polishing not needed" on stdout even when not verbose,
     so the batch loop runs with file descriptor 1 pointed at ``/dev/null``.
@@ -414,7 +424,7 @@ class OSQPBackend(QPSolversBackend):
     default_settings: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-9,
         "eps_rel": 1e-9,
-        "max_iter": 20_000,
+        "max_iter": 100_000,
         "polishing": True,
         "polish_refine_iter": 10,
         "adaptive_rho_interval": 25,

@@ -7,9 +7,12 @@ Two methods, both vectorised over the batch and kept on the problem's device:
   Euclidean projection, ``y = L' x`` with ``P = L L'`` (skipped when ``P = I``), and
   the rows are normalised. For ``n <= 2`` the optimum has at most two linearly
   independent active rows, so it is one of: the unconstrained optimum, the projection
-  onto one row's hyperplane, or the vertex of two rows. Every candidate is checked
-  against every row and the feasible one closest to ``y0`` is the exact solution.
-  Row pairs are processed in chunks so memory stays bounded (``chunk_elements``).
+  onto one row's hyperplane, or the vertex of two rows. Among the candidates whose
+  multipliers are non-negative (dual feasible) the optimum is the one with the
+  largest objective (weak duality), which needs no row checks; the winner is then
+  checked for primal feasibility, and only problems that fail (infeasible ones,
+  round-off) go through the full check of every candidate against every row.
+  Candidates are processed in chunks so memory stays bounded (``chunk_elements``).
 - **Primal-dual interior point** (general ``n``, the joint shield QP): Mehrotra
   predictor-corrector on ``G x + s = h, s, z >= 0`` with the normal equations
   ``(P + G' diag(z/s) G) dx = r`` solved by a batched Cholesky factorisation, a fixed
@@ -123,6 +126,57 @@ def _enum_chunk(
     return b_obj, b_li, b_lj, b_i, b_j, b_v, v_li, v_lj, v_i, v_j
 
 
+def _dual_chunk(
+    Cf: Tensor,
+    r0: Tensor,
+    flat: Tensor,
+    rows_i: Tensor,
+    rows_j: Tensor,
+    best: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+    det_tol: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Fold the dual-feasible candidates ``(rows_i[k], rows_j[k])`` into the running best.
+
+    A candidate whose multipliers are ``>= 0`` is dual feasible, and its dual value
+    equals its objective ``l_i r_i + l_j r_j`` (twice ``1/2 |y - y0|^2``). By weak
+    duality no dual-feasible value exceeds the optimum, and the optimal active set
+    attains it, so the optimum is the dual-feasible candidate with the *largest*
+    value; no row has to be checked. Zero rows (inactive or degenerate) have
+    ``r0 < 0`` and no coupling, so their multiplier is negative and they drop out.
+
+    Args:
+        Cf: ``[B, (m+1)^2]`` flattened Gram matrix of the unit-norm rows plus the zero
+            pad row.
+        r0: ``[B, m+1]`` residual ``A y0 - b`` (0 on the pad).
+        flat: ``[K]`` ``rows_i * (m + 1) + rows_j``.
+        rows_i, rows_j: ``[K]`` candidate row pairs, ``rows_i < rows_j``.
+        best: running ``(value, li, lj, i, j)``.
+        det_tol: pairs with ``1 - (a_i . a_j)^2 <= det_tol`` (near parallel) are skipped.
+
+    Returns:
+        The updated ``best`` tuple.
+    """
+    cij = Cf[:, flat]
+    ri, rj = r0[:, rows_i], r0[:, rows_j]
+    det = 1.0 - cij * cij
+    ok = det > det_tol
+    sdet = torch.where(ok, det, torch.ones_like(det))
+    li = (ri - cij * rj) / sdet
+    lj = (rj - cij * ri) / sdet
+    value = torch.where(ok & (li >= 0) & (lj >= 0), li * ri + lj * rj, -math.inf)
+    c_val, k = value.max(-1, keepdim=True)
+    c_val = c_val.squeeze(-1)
+    take = c_val > best[0]
+    kk = k.squeeze(-1)
+    return (
+        torch.where(take, c_val, best[0]),
+        torch.where(take, li.gather(-1, k).squeeze(-1), best[1]),
+        torch.where(take, lj.gather(-1, k).squeeze(-1), best[2]),
+        torch.where(take, rows_i[kk], best[3]),
+        torch.where(take, rows_j[kk], best[4]),
+    )
+
+
 def enumerate_projection(
     y0: Tensor,
     A: Tensor,
@@ -130,12 +184,21 @@ def enumerate_projection(
     *,
     feas_tol: float | None = None,
     chunk_elements: int = 1 << 22,
-    chunk_fn: Callable[..., tuple[Tensor, ...]] | None = None,
+    kernel: Callable[[str, Callable[..., Any]], Callable[..., Any]] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Exact batched projection ``argmin_y |y - y0|^2 s.t. A y <= b`` for ``n <= 2``.
 
-    Rows with ``A_i = 0`` must have ``b_i > 0`` to be neutral; an all-zero row with
+    Rows with ``A_i = 0`` are neutral when ``b_i >= 0``; an all-zero row with
     ``b_i < 0`` makes the problem infeasible.
+
+    Two passes over the candidates (``y0``; each row's line; each pair's vertex):
+
+    1. *dual pass*, ``O(m^2)`` per QP: the dual-feasible candidate with the largest
+       value (see :func:`_dual_chunk`), then one ``O(m)`` primal feasibility check;
+    2. *primal pass*, ``O(m^3)`` per QP, only for the problems whose dual-pass answer
+       is not primal feasible (infeasible problems, or round-off on nearly parallel
+       rows): every candidate is checked against every row and the feasible one
+       closest to ``y0`` wins (the least-violating one if none is feasible).
 
     Args:
         y0: ``[B, n]`` point to project (``n <= 2``).
@@ -143,8 +206,10 @@ def enumerate_projection(
         b: ``[B, m]`` bounds.
         feas_tol: feasibility tolerance on unit-norm rows, relative to
             ``1 + |y0| + max|b|``; ``None`` picks 1e-9 (float64) or 1e-5 (float32).
-        chunk_elements: cap on the ``B * K * m`` elements of one candidate chunk.
-        chunk_fn: replacement for the chunk kernel (e.g. a compiled one).
+        chunk_elements: cap on the elements of one candidate chunk (``B * K * m`` in
+            the primal pass, ``B * K`` in the dual pass).
+        kernel: ``kernel(name, fn)`` returns the function to run for kernel ``name``
+            (``"enumerate"``, ``"enumerate-dual"``), e.g. a compiled one.
 
     Returns:
         ``(y, mu, feasible)``: ``[B, n]`` the projection (least-violating candidate if
@@ -165,7 +230,7 @@ def enumerate_projection(
     dtype, dev = y0.dtype, y0.device
     tol_rel = feas_tol if feas_tol is not None else _default_tol(dtype, 1e-9, 1e-5)
     det_tol = _default_tol(dtype, 1e-10, 1e-5)
-    chunk_fn = chunk_fn or _enum_chunk
+    kernel = kernel or (lambda name, fn: fn)
 
     norm = A.norm(dim=-1)
     tiny = torch.finfo(dtype).tiny ** 0.5
@@ -186,10 +251,82 @@ def enumerate_projection(
     Ap = torch.cat([An, torch.zeros(B, 1, n, dtype=dtype, device=dev)], 1)
     r0p = torch.cat([r0, torch.zeros(B, 1, dtype=dtype, device=dev)], 1)
     valid = torch.cat([nonzero, torch.ones(B, 1, dtype=torch.bool, device=dev)], 1)
-
     zero = torch.zeros(B, dtype=dtype, device=dev)
     pad = torch.full((B,), m, dtype=torch.long, device=dev)
-    viol0 = r0.amax(-1) if m > 0 else zero
+    ar = torch.arange(B, device=dev)
+
+    def point(li: Tensor, lj: Tensor, i: Tensor, j: Tensor) -> Tensor:
+        return y0 - Ap[ar, i] * li.unsqueeze(-1) - Ap[ar, j] * lj.unsqueeze(-1)
+
+    if m == 0:
+        li, lj, i, j = zero, zero, pad, pad
+        feasible = ~const_infeasible
+    else:
+        rows_i, rows_j = torch.triu_indices(m + 1, m + 1, offset=1, device=dev)
+        K = rows_i.numel()
+        # 1. dual pass: y0 (value 0) and every dual-feasible line / vertex. Chunks
+        #    are kept cache-sized: this pass is a dozen elementwise ops per pair.
+        Cf = (Ap @ Ap.transpose(1, 2)).reshape(B, -1)
+        flat = rows_i * (m + 1) + rows_j
+        dual = (zero, zero, zero, pad, pad)
+        step = max(1, min(K, min(chunk_elements, 1 << 16) // max(1, B)))
+        dual_fn = kernel("enumerate-dual", _dual_chunk)
+        for start in range(0, K, step):
+            sl = slice(start, start + step)
+            dual = dual_fn(Cf, r0p, flat[sl], rows_i[sl], rows_j[sl], dual, det_tol)
+        _, li, lj, i, j = dual
+        viol = (torch.einsum("bmn,bn->bm", An, point(li, lj, i, j)) - bn).amax(-1)
+        feasible = (viol <= tol.squeeze(-1)) & ~const_infeasible
+        # 2. primal pass for the rest (a host sync; rare on feasible problems).
+        rest = torch.nonzero(~feasible).squeeze(-1)
+        if rest.numel() > 0:
+            sub = _primal_pass(
+                y0[rest],
+                Ap[rest],
+                bn[rest],
+                r0p[rest],
+                valid[rest],
+                tol[rest],
+                rows_i,
+                rows_j,
+                det_tol,
+                chunk_elements,
+                kernel("enumerate", _enum_chunk),
+            )
+            li, lj = li.index_copy(0, rest, sub[0]), lj.index_copy(0, rest, sub[1])
+            i, j = i.index_copy(0, rest, sub[2]), j.index_copy(0, rest, sub[3])
+            feasible = feasible.index_copy(0, rest, sub[4] & ~const_infeasible[rest])
+    y = point(li, lj, i, j)
+    mu = torch.zeros(B, m + 1, dtype=dtype, device=dev)
+    mu[ar, i] += li
+    mu[ar, j] += lj
+    mu = (mu[:, :m] * inv).clamp_min(0.0)  # back to the unnormalised rows
+    return y, mu, feasible
+
+
+def _primal_pass(
+    y0: Tensor,
+    Ap: Tensor,
+    bn: Tensor,
+    r0p: Tensor,
+    valid: Tensor,
+    tol: Tensor,
+    rows_i: Tensor,
+    rows_j: Tensor,
+    det_tol: float,
+    chunk_elements: int,
+    chunk_fn: Callable[..., tuple[Tensor, ...]],
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Check every candidate against every row (see :func:`_enum_chunk`).
+
+    Returns:
+        ``(li, lj, i, j, feasible)`` of the chosen candidate per problem.
+    """
+    B, m = bn.shape
+    dtype, dev = y0.dtype, y0.device
+    zero = torch.zeros(B, dtype=dtype, device=dev)
+    pad = torch.full((B,), m, dtype=torch.long, device=dev)
+    viol0 = r0p[:, :m].amax(-1)
     feas0 = viol0 <= tol.squeeze(-1)
     best = (
         torch.where(feas0, zero, torch.full_like(zero, math.inf)),
@@ -203,26 +340,20 @@ def enumerate_projection(
         pad,
         pad,
     )
-    if m > 0:
-        rows_i, rows_j = torch.triu_indices(m + 1, m + 1, offset=1, device=dev)
-        K = rows_i.numel()
-        step = max(1, min(K, chunk_elements // max(1, B * m)))
-        for start in range(0, K, step):
-            sl = slice(start, start + step)
-            best = chunk_fn(y0, Ap, bn, r0p, valid, tol, rows_i[sl], rows_j[sl], best, det_tol)
+    K = rows_i.numel()
+    step = max(1, min(K, chunk_elements // max(1, B * m)))
+    for start in range(0, K, step):
+        sl = slice(start, start + step)
+        best = chunk_fn(y0, Ap, bn, r0p, valid, tol, rows_i[sl], rows_j[sl], best, det_tol)
     b_obj, b_li, b_lj, b_i, b_j, _, v_li, v_lj, v_i, v_j = best
-    feasible = torch.isfinite(b_obj) & ~const_infeasible
-    li = torch.where(feasible, b_li, v_li)
-    lj = torch.where(feasible, b_lj, v_lj)
-    i = torch.where(feasible, b_i, v_i)
-    j = torch.where(feasible, b_j, v_j)
-    ar = torch.arange(B, device=dev)
-    y = y0 - Ap[ar, i] * li.unsqueeze(-1) - Ap[ar, j] * lj.unsqueeze(-1)
-    mu = torch.zeros(B, m + 1, dtype=dtype, device=dev)
-    mu[ar, i] += li
-    mu[ar, j] += lj
-    mu = (mu[:, :m] * inv).clamp_min(0.0)  # back to the unnormalised rows
-    return y, mu, feasible
+    feasible = torch.isfinite(b_obj)
+    return (
+        torch.where(feasible, b_li, v_li),
+        torch.where(feasible, b_lj, v_lj),
+        torch.where(feasible, b_i, v_i),
+        torch.where(feasible, b_j, v_j),
+        feasible,
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -246,6 +377,8 @@ def _ipm_iteration(
     x: Tensor,
     s: Tensor,
     z: Tensor,
+    rd: Tensor,
+    rp: Tensor,
     frozen: Tensor,
     reg: float,
     mu_min: float,
@@ -253,13 +386,14 @@ def _ipm_iteration(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One Mehrotra predictor-corrector step for every problem not ``frozen``.
 
+    ``rd = P x + q + G'z`` and ``rp = G x + s - h`` are the current residuals (the
+    caller has them from its convergence test).
+
     Returns:
         ``(x, s, z, chol_failed)``.
     """
     m = G.shape[1]
     Gt = G.transpose(1, 2)
-    rd = (P @ x.unsqueeze(-1)).squeeze(-1) + q + (Gt @ z.unsqueeze(-1)).squeeze(-1)
-    rp = (G @ x.unsqueeze(-1)).squeeze(-1) + s - h
     mu = (s * z).sum(-1, keepdim=True) / m
     w = z / s
     M = P + torch.einsum("bmi,bm,bmj->bij", G, w, G)
@@ -409,7 +543,11 @@ def interior_point(
     z = z + (1.0 - z.amin(-1, keepdim=True)).clamp_min(0.0)
 
     def merit(P: Tensor, q: Tensor, G: Tensor, h: Tensor, x: Tensor, s: Tensor, z: Tensor):
-        """Largest scaled KKT residual per problem (converged when <= eps), and G'z."""
+        """Largest scaled KKT residual per problem (converged when <= eps).
+
+        Returns:
+            ``(error, P x + q + G'z, G x + s - h, G'z)``.
+        """
         Px = torch.einsum("bij,bj->bi", P, x)
         Gtz = torch.einsum("bmn,bm->bn", G, z)
         Gx = torch.einsum("bmn,bn->bm", G, x)
@@ -420,7 +558,7 @@ def interior_point(
         )
         rp = (Gx + s - h).abs().amax(-1) / (1.0 + torch.maximum(Gx.abs().amax(-1), h_scale))
         gap = (s * z).amax(-1) / (1.0 + (x * (Px + q)).sum(-1).abs())
-        return torch.maximum(torch.maximum(rd, rp), gap), Gtz
+        return torch.maximum(torch.maximum(rd, rp), gap), Px + q + Gtz, Gx + s - h, Gtz
 
     floor = torch.finfo(dtype).tiny ** 0.25  # s*z, s*z*z stay normal (no denormals)
     # Full-batch results, and the working set (problems still iterating). Once a
@@ -447,7 +585,7 @@ def interior_point(
 
     for _ in range(max_iter + 1):
         w, d = work, data
-        err, Gtz = merit(d["P"], d["q"], d["G"], d["h"], w["x"], w["s"], w["z"])
+        err, r_dual, r_prim, Gtz = merit(d["P"], d["q"], d["G"], d["h"], w["x"], w["s"], w["z"])
         improved = (err < w["best_err"]) & ~frozen
         w["best_x"] = torch.where(improved.unsqueeze(-1), w["x"], w["best_x"])
         w["best_z"] = torch.where(improved.unsqueeze(-1), w["z"], w["best_z"])
@@ -475,11 +613,23 @@ def interior_point(
             idx = idx[keep]
             work = {key: value[keep] for key, value in work.items()}
             data = {key: value[keep] for key, value in data.items()}
-            frozen = frozen[keep]
+            frozen, r_dual, r_prim = frozen[keep], r_dual[keep], r_prim[keep]
             w, d = work, data
         w["iters"] = w["iters"] + (~frozen).long()
         w["x"], w["s"], w["z"], failed = step_fn(
-            d["P"], d["q"], d["G"], d["h"], w["x"], w["s"], w["z"], frozen, reg, 0.1 * eps, floor
+            d["P"],
+            d["q"],
+            d["G"],
+            d["h"],
+            w["x"],
+            w["s"],
+            w["z"],
+            r_dual,
+            r_prim,
+            frozen,
+            reg,
+            0.1 * eps,
+            floor,
         )
         w["status"] = torch.where(
             failed & ~frozen, torch.full_like(w["status"], _ERROR), w["status"]
@@ -544,8 +694,8 @@ class TorchBackend(QPBackend):
         method: ``"auto"`` (enumeration if ``n <= 2`` and ``m <= enumerate_max_rows``,
             else interior point), ``"enumerate"`` (requires ``n <= 2``) or ``"ipm"``.
         enumerate_max_rows: above this many rows ``"auto"`` uses the IPM for ``n <= 2``
-            too: enumeration costs ``O(m^3)`` per QP, the IPM ``O(m)`` per iteration,
-            and they cross over at ``m ~ 30`` on CPU.
+            too. Enumeration costs ``O(m^2)`` per QP (its dual pass), the IPM
+            ``O(m)`` per iteration; on CPU they cross over at ``m ~ 80``.
         feas_tol: enumeration feasibility tolerance (``None``: 1e-9 float64, 1e-5
             float32), relative to the problem's scale, on unit-norm rows.
         eps: IPM convergence tolerance (``None``: 1e-10 float64, 1e-6 float32).
@@ -554,7 +704,7 @@ class TorchBackend(QPBackend):
             it passes the KKT check (makes the IPM exact up to round-off).
         ipm_dtype: working dtype of the IPM: ``"float64"`` (float32 problems are
             solved in float64 and the result cast back; in float32 the normal
-            equations lose definiteness near the solution and ~1-10% of joint-shield
+            equations lose definiteness near the solution and 1-12% of joint-shield
             QPs end in ``ERROR`` or ~1e-2 off) or ``"input"`` (the problem's dtype).
         chunk_elements: enumeration memory cap (elements per candidate chunk).
         compile: wrap the kernels in :func:`torch.compile` (lazily, cached).
@@ -573,7 +723,7 @@ class TorchBackend(QPBackend):
     batched = True
     default_settings: ClassVar[dict[str, Any]] = {
         "method": "auto",
-        "enumerate_max_rows": 32,
+        "enumerate_max_rows": 64,
         "feas_tol": None,
         "eps": None,
         "max_iter": 50,
@@ -641,7 +791,7 @@ class TorchBackend(QPBackend):
                 h,
                 feas_tol=self.settings["feas_tol"],
                 chunk_elements=self.settings["chunk_elements"],
-                chunk_fn=self._kernel("enumerate", _enum_chunk),
+                kernel=self._kernel,
             )
         if identity:
             x = y
