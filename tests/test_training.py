@@ -155,3 +155,23 @@ def test_cli_train_and_resume(tmp_path):
     args = [a if a != "total_frames=128" else "total_frames=192" for a in args]
     assert main(args + ["--resume"]) == 0
     assert json.loads((logdir / "summary.json").read_text())["counters"]["frames"] == 192
+
+
+def test_slim_checkpoint_loads_as_trained_policy(tmp_path):
+    from safe_coverage.training import load_trained
+    from safe_coverage.training.checkpoint import slim_checkpoint
+
+    cfg = tiny("maddpg", tmp_path, total_frames=64)
+    tr = Trainer(cfg)
+    tr.train()
+    src = tmp_path / "maddpg" / "checkpoints" / "final.pt"
+    dst = slim_checkpoint(src, tmp_path / "ship" / "maddpg_a.pt", command="safe-coverage train ...")
+    assert dst.stat().st_size < src.stat().st_size / 2
+    trained = load_trained(dst)
+    assert trained.checkpoint["provenance"]["command"].startswith("safe-coverage train")
+    env = trained.make_env(num_envs=3, seed=4)
+    td = env.reset()
+    with torch.no_grad():
+        a = trained.policy(td.clone())["agents", "action"]
+        b = tr.parts.policy(td.clone())["agents", "action"]
+    assert torch.allclose(a, b)

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "CheckpointError", "rng_state", "set_rng_state",
-           "git_commit", "FORMAT"]
+__all__ = ["save_checkpoint", "load_checkpoint", "slim_checkpoint", "CheckpointError", "rng_state",
+           "set_rng_state", "git_commit", "FORMAT"]
 
 FORMAT = "safe-coverage-checkpoint"
 VERSION = 1
@@ -96,3 +96,18 @@ def load_checkpoint(path: str | Path, *, expect: dict[str, Any] | None = None) -
                 f"checkpoint {path} was made with {key}={have!r}, but this run has {key}={want!r}"
             )
     return data
+
+
+def slim_checkpoint(src: str | Path, dst: str | Path, **provenance: Any) -> Path:
+    """Copy the deployable part of a training checkpoint (config + policy weights).
+
+    Drops the critic, target networks, optimisers and RNG states, so a shipped policy
+    is small; ``provenance`` (command, seed, commit, metrics, ...) is stored with it.
+    The result loads with :func:`load_checkpoint` and
+    :func:`~safe_coverage.training.load_trained`.
+    """
+    data = load_checkpoint(src)
+    slim = {k: data[k] for k in ("config", "env_config", "algo", "policy", "counters", "git_commit")
+            if k in data}
+    slim["provenance"] = provenance
+    return save_checkpoint(dst, slim)
