@@ -19,7 +19,7 @@ reward_scale: 0.01
 sigma_init: 0.5
 sigma_end: 0.05
 exploration_frames: 600000
-critic_actions: safe
+critic_actions: both
 shield_backend: daqp
 num_threads: 1
 eval_every_frames: 100000
