@@ -3,6 +3,7 @@
 Run:
     python benchmarks/bench_shield.py                          # 1, 64, 1024, 4096 envs, every backend
     python benchmarks/bench_shield.py --num-envs 1024 --backends torch daqp --repeats 7
+    python benchmarks/bench_shield.py --no-compile --no-linearization   # skip those sections
 
 For every mode (``joint``, ``decentralized``), available QP backend and batch size, the
 shield filters the same batches of (state, nominal action): states are snapshots of a
@@ -13,8 +14,15 @@ shield call (= one env step of the whole batch), the QP solver's share, QPs/s of
 solver, the max violation of the exact CBF conditions of the executed action (joint
 evaluation, whatever the mode), how often the predicted graph disconnects, the max
 disagreement with the reference backend's executed action, and the fallback rate.
-Then env + shield env-steps/s at ``--throughput-envs`` and the decentralized rollout
-safety rates. Writes ``benchmarks/results/bench_shield.json`` and ``bench_shield.png``.
+The shield's own stages are timed too (medians): ``build`` (nominal check, rows,
+pruning), ``qp`` (the QP stage: row compaction, constraint generation, backend calls),
+of which ``solve`` is inside the backend, and ``certify``. ``torch+compile`` is the
+torch backend with ``CBFShield(compile=True)`` (the build and certify stages through
+``torch.compile``; compilation happens in the warm-up call and is reported separately).
+Then the connectivity linearisations side by side (``tangent``, the paper's, vs
+``conservative``: fallback rate, mean correction, time), env + shield env-steps/s at
+``--throughput-envs`` and the decentralized rollout safety rates. Writes
+``benchmarks/results/bench_shield.json`` and ``bench_shield.png``.
 
 Backends run side by side in one process, interleaved per repeat, so machine noise
 hits them alike. ``--threads`` sets torch's intra-op threads (default 1: on a shared
@@ -25,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -76,28 +85,40 @@ def snapshot_batches(scenario: str, num_envs: int, n_batches: int, seed: int):
     return out, base
 
 
+STAGES = ("time_build", "time_qp", "time_certify", "solve_time")
+
+
 def time_cell(shield: CBFShield, batches, repeats: int, max_seconds: float):
-    """Median seconds per call, plus the outputs and infos of the first repeat."""
+    """Seconds per call and per stage, the QP counts, the first repeat's outputs, warm-up s."""
     u, x, v, o = batches[0]
     t0 = time.perf_counter()
     shield.filter(u, x, v, o)  # warm-up (also lazy compilation, if any)
     warm = time.perf_counter() - t0
+    if shield.compile:  # a second batch size regime may recompile once (dynamic shapes)
+        shield.filter(*batches[-1])
+        t0 = time.perf_counter()
+        shield.filter(u, x, v, o)
+        warm = time.perf_counter() - t0
     reps = max(1, repeats if warm * repeats * len(batches) < max_seconds else 1)
-    times, solve, n_qp, outs = [], [], [], []
+    times, n_qp, outs = [], [], []
+    stages = {k: [] for k in STAGES}
     for r in range(reps):
         for b in batches:
             t0 = time.perf_counter()
             res = shield.filter(*b)
             times.append(time.perf_counter() - t0)
-            solve.append(res.info["solve_time"])
+            for k in STAGES:
+                stages[k].append(res.info.get(k, 0.0))
             n_qp.append(res.info["n_qp"])
             if r == 0:
                 outs.append(res)
-    return times, solve, n_qp, outs
+    return times, stages, n_qp, outs, warm
 
 
 def bench_filter(args, modes, backends, table):
     rows = []
+    compiled: dict[str, CBFShield] = {}
+    compile_s: dict[str, float] = {}
     for B in args.num_envs:
         batches, base = snapshot_batches(args.scenario, B, args.batches, args.seed)
         N = base.config.n_agents
@@ -107,13 +128,28 @@ def bench_filter(args, modes, backends, table):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     shields[name] = CBFShield.for_env(base, mode=mode, backend=name)
+            if args.compile and "torch" in backends:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    key = f"{mode}/{B}"
+                    sh = compiled.get(mode)
+                    if sh is None:  # one compiled shield per mode: compiled once, reused
+                        sh = compiled[mode] = CBFShield.for_env(
+                            base, mode=mode, backend="torch", compile=True
+                        )
+                    t0 = time.perf_counter()
+                    sh.filter(*batches[0])
+                    compile_s[key] = time.perf_counter() - t0
+                    shields["torch+compile"] = sh
             ref_out = (
                 time_cell(shields[args.reference], batches, 1, 0.0)[3]
                 if args.reference in shields
                 else None
             )
             for name, sh in shields.items():
-                times, solve, n_qp, outs = time_cell(sh, batches, args.repeats, args.max_seconds)
+                times, stages, n_qp, outs, _ = time_cell(
+                    sh, batches, args.repeats, args.max_seconds
+                )
                 viol, broken, fb, interv, disagree = 0.0, 0, 0, 0, 0.0
                 for k, (b, res) in enumerate(zip(batches, outs)):
                     w, br = sh.violations(res.action, b[1], b[2], b[3])
@@ -126,7 +162,7 @@ def bench_filter(args, modes, backends, table):
                             disagree, (res.action - ref_out[k].action).abs().max().item()
                         )
                 med = statistics.median(times)
-                med_solve = statistics.median(solve)
+                med_solve = statistics.median(stages["solve_time"])
                 qp_count = statistics.median(n_qp)
                 n_problems = B * (N if mode == "decentralized" else 1)
                 row = {
@@ -135,7 +171,13 @@ def bench_filter(args, modes, backends, table):
                     "num_envs": B,
                     "n_agents": N,
                     "median_ms_per_step": 1e3 * med,
+                    "min_ms_per_step": 1e3 * min(times),
                     "median_solve_ms": 1e3 * med_solve,
+                    "median_build_ms": 1e3 * statistics.median(stages["time_build"]),
+                    "median_qp_stage_ms": 1e3 * statistics.median(stages["time_qp"]),
+                    "median_certify_ms": 1e3 * statistics.median(stages["time_certify"]),
+                    "median_own_ms": 1e3
+                    * statistics.median([t - sv for t, sv in zip(times, stages["solve_time"])]),
                     "qps_solved_per_step": qp_count,
                     "qp_per_s": (qp_count / med_solve) if med_solve > 0 else None,
                     "ms_per_qp_amortised": 1e3 * med / n_problems,
@@ -144,11 +186,57 @@ def bench_filter(args, modes, backends, table):
                     "graph_disconnected_rate": broken / (B * len(batches)),
                     "max_disagreement_vs_reference": disagree if ref_out is not None else None,
                     "fallback_rate": fb / (B * len(batches)),
+                    "mean_correction": statistics.mean(r.correction.mean().item() for r in outs),
                     "intervened_rate": interv / (B * N * len(batches)),
                     "samples": len(times),
                 }
+                if name == "torch+compile":
+                    row["compile_s"] = compile_s.get(f"{mode}/{B}")
                 rows.append(row)
                 table(row)
+    return rows
+
+
+def bench_linearization(args, table):
+    """Connectivity rows ``tangent`` (paper) vs ``conservative``: fallbacks, correction, time."""
+    rows = []
+    for B in args.linearization_envs:
+        batches, base = snapshot_batches(args.scenario, B, args.batches, args.seed + 1)
+        for mode in args.modes:
+            for backend in ("torch", args.reference):
+                for lin in ("tangent", "conservative"):
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        sh = CBFShield.for_env(
+                            base, mode=mode, backend=backend, connectivity_linearization=lin
+                        )
+                    times, stages, _, outs, _ = time_cell(
+                        sh, batches, args.repeats, args.max_seconds
+                    )
+                    viol = max(
+                        sh.violations(r.action, *b[1:])[0].max().item()
+                        for r, b in zip(outs, batches)
+                    )
+                    row = {
+                        "mode": mode,
+                        "backend": backend,
+                        "num_envs": B,
+                        "linearization": lin,
+                        "fallback_rate": statistics.mean(
+                            r.fallback.float().mean().item() for r in outs
+                        ),
+                        "mean_correction": statistics.mean(
+                            r.correction.mean().item() for r in outs
+                        ),
+                        "intervened_rate": statistics.mean(
+                            r.intervened.float().mean().item() for r in outs
+                        ),
+                        "max_exact_violation": viol,
+                        "median_ms_per_step": 1e3 * statistics.median(times),
+                        "median_solve_ms": 1e3 * statistics.median(stages["solve_time"]),
+                    }
+                    rows.append(row)
+                    table(row)
     return rows
 
 
@@ -162,15 +250,21 @@ def bench_rollout(args):
         t0 = time.perf_counter()
         raw.rollout(args.rollout_steps, break_when_any_done=False)
         out["env_only_steps_per_s"] = B * args.rollout_steps / (time.perf_counter() - t0)
-    for mode in ("joint", "decentralized"):
+    variants = [("joint", False), ("decentralized", False)]
+    if args.compile:
+        variants += [("joint", True), ("decentralized", True)]
+    for mode, comp in variants:
         base = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
-        env = TransformedEnv(base, CBFShield.for_env(base, mode=mode, backend="torch"))
+        env = TransformedEnv(
+            base, CBFShield.for_env(base, mode=mode, backend="torch", compile=comp)
+        )
         with torch.no_grad():
             env.rollout(3, break_when_any_done=False)
             t0 = time.perf_counter()
             td = env.rollout(args.rollout_steps, break_when_any_done=False)
             el = time.perf_counter() - t0
-        out[mode] = {
+        label = mode + ("+compile" if comp else "")
+        out[label] = {
             "steps_per_s": B * args.rollout_steps / el,
             "env_steps": B * args.rollout_steps,
             "collision_rate": td["next", "collision"].float().mean().item(),
@@ -179,10 +273,11 @@ def bench_rollout(args):
             "fallback_rate": td["next", "shield_fallback"].float().mean().item(),
             "intervened_rate": td["next", "agents", "shield_intervened"].float().mean().item(),
         }
+        r = out[label]
         print(
-            f"  env + shield ({mode:13s}, torch, {B} envs): {out[mode]['steps_per_s']:10.0f} env-steps/s   "
-            f"collisions {out[mode]['collision_rate']:.2e}  disconnected {out[mode]['disconnected_rate']:.2e}  "
-            f"fallback {out[mode]['fallback_rate']:.3f}"
+            f"  env + shield ({label:21s}, torch, {B} envs): {r['steps_per_s']:10.0f} env-steps/s   "
+            f"collisions {r['collision_rate']:.2e}  disconnected {r['disconnected_rate']:.2e}  "
+            f"fallback {r['fallback_rate']:.3f}"
         )
     print(f"  env only ({B} envs): {out['env_only_steps_per_s']:10.0f} env-steps/s")
     return out
@@ -233,39 +328,69 @@ def main(argv=None) -> dict:
     p.add_argument("--throughput-envs", type=int, default=1024)
     p.add_argument("--rollout-steps", type=int, default=50)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--no-compile", dest="compile", action="store_false", help="skip the torch+compile cells"
+    )
+    p.add_argument(
+        "--no-linearization",
+        dest="linearization",
+        action="store_false",
+        help="skip the tangent-vs-conservative comparison",
+    )
+    p.add_argument("--linearization-envs", type=int, nargs="+", default=[1024])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmarks/results/bench_shield.json")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
     backends = args.backends or available_backends()
     missing = unavailable_backends()
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {platform.processor() or platform.machine()}"
+        + (f", load average {load_start[0]:.2f}" if load_start else "")
     )
     print(f"backends: {backends}" + (f"; unavailable: {missing}" if missing else ""))
     hdr = (
-        f"{'mode':13s} {'backend':12s} {'envs':>5s} {'ms/step':>9s} {'solve ms':>9s} {'QPs':>6s} "
-        f"{'QP/s':>9s} {'x paper':>8s} {'max viol':>9s} {'disconn':>8s} {'vs ref':>9s} {'fallback':>8s}"
+        f"{'mode':13s} {'backend':13s} {'envs':>5s} {'ms/step':>9s} {'build':>7s} {'qp':>8s} "
+        f"{'solve':>8s} {'certify':>7s} {'own':>7s} {'QPs':>6s} {'x paper':>8s} {'max viol':>9s} "
+        f"{'disconn':>8s} {'vs ref':>9s} {'fallback':>8s} {'corr':>6s}"
     )
     print(hdr)
     print("-" * len(hdr))
 
     def table(r):
-        qps = f"{r['qp_per_s']:9.0f}" if r["qp_per_s"] else f"{'-':>9s}"
         ref = (
             f"{r['max_disagreement_vs_reference']:9.1e}"
             if r["max_disagreement_vs_reference"] is not None
             else f"{'-':>9s}"
         )
         print(
-            f"{r['mode']:13s} {r['backend']:12s} {r['num_envs']:5d} {r['median_ms_per_step']:9.2f} "
-            f"{r['median_solve_ms']:9.2f} {int(r['qps_solved_per_step']):6d} {qps} "
+            f"{r['mode']:13s} {r['backend']:13s} {r['num_envs']:5d} {r['median_ms_per_step']:9.2f} "
+            f"{r['median_build_ms']:7.2f} {r['median_qp_stage_ms']:8.2f} {r['median_solve_ms']:8.2f} "
+            f"{r['median_certify_ms']:7.2f} {r['median_own_ms']:7.2f} {int(r['qps_solved_per_step']):6d} "
             f"{r['ratio_to_paper_2ms_per_qp']:8.3f} {r['max_exact_violation']:9.1e} "
-            f"{r['graph_disconnected_rate']:8.4f} {ref} {r['fallback_rate']:8.3f}",
+            f"{r['graph_disconnected_rate']:8.4f} {ref} {r['fallback_rate']:8.3f} {r['mean_correction']:6.3f}",
             flush=True,
         )
 
     rows = bench_filter(args, args.modes, backends, table)
+    lin_rows = []
+    if args.linearization:
+        print("\nconnectivity linearisation (same states and nominals):")
+        print(
+            f"{'mode':13s} {'backend':8s} {'envs':>5s} {'rows':12s} {'fallback':>8s} {'corr':>7s} "
+            f"{'interv':>7s} {'max viol':>9s} {'ms/step':>8s} {'solve':>8s}"
+        )
+
+        def lin_table(r):
+            print(
+                f"{r['mode']:13s} {r['backend']:8s} {r['num_envs']:5d} {r['linearization']:12s} "
+                f"{r['fallback_rate']:8.3f} {r['mean_correction']:7.4f} {r['intervened_rate']:7.3f} "
+                f"{r['max_exact_violation']:9.1e} {r['median_ms_per_step']:8.2f} {r['median_solve_ms']:8.2f}",
+                flush=True,
+            )
+
+        lin_rows = bench_linearization(args, lin_table)
     print("\nenv + shield rollouts (random actions):")
     rollout = bench_rollout(args)
 
@@ -276,17 +401,18 @@ def main(argv=None) -> dict:
         return None
 
     measured = {}
-    dt = cell("decentralized", "torch", 1024)
     dd = cell("decentralized", "daqp", 1024)
-    jt = cell("joint", "torch", 1024)
-    if dt:
-        measured["decentralized_torch_1024_ms"] = dt["median_ms_per_step"]
-    if dt and dd:
-        measured["decentralized_torch_vs_daqp_speedup"] = (
-            dd["median_ms_per_step"] / dt["median_ms_per_step"]
-        )
-    if jt:
-        measured["joint_1024_ms"] = jt["median_ms_per_step"]
+    for suffix, label in (("", "torch"), ("_compiled", "torch+compile")):
+        dt = cell("decentralized", label, 1024)
+        jt = cell("joint", label, 1024)
+        if dt:
+            measured["decentralized_torch_1024_ms" + suffix] = dt["median_ms_per_step"]
+        if dt and dd:
+            measured["decentralized_torch_vs_daqp_speedup" + suffix] = (
+                dd["median_ms_per_step"] / dt["median_ms_per_step"]
+            )
+        if jt:
+            measured["joint_1024_ms" + suffix] = jt["median_ms_per_step"]
     best_joint = min(
         (r for r in rows if r["mode"] == "joint" and r["num_envs"] == 1024),
         key=lambda r: r["median_ms_per_step"],
@@ -297,14 +423,16 @@ def main(argv=None) -> dict:
         measured["joint_1024_best_ms"] = best_joint["median_ms_per_step"]
     if args.throughput_envs == 1024:
         measured["env_plus_shield_steps_per_s_1024"] = max(
-            rollout["joint"]["steps_per_s"], rollout["decentralized"]["steps_per_s"]
+            r["steps_per_s"] for k, r in rollout.items() if isinstance(r, dict)
         )
     print("\ngoals (measured side by side in this run):")
     verdict = {}
-    for k, goal in GOALS.items():
-        if k not in measured:
+    for k, value in measured.items():
+        base_key = k.removesuffix("_compiled")
+        if base_key not in GOALS:
             continue
-        ok = measured[k] >= goal if ("speedup" in k or "steps_per_s" in k) else measured[k] <= goal
+        goal = GOALS[base_key]
+        ok = value >= goal if ("speedup" in k or "steps_per_s" in k) else value <= goal
         verdict[k] = ok
         print(
             f"  {k:40s} goal {goal:>10g}  measured {measured[k]:>12.3f}  {'MET' if ok else 'NOT MET'}"
@@ -331,9 +459,12 @@ def main(argv=None) -> dict:
             "reference_backend": args.reference,
             "date": time.strftime("%Y-%m-%d %H:%M:%S"),
             "command": "python benchmarks/bench_shield.py " + " ".join(argv or []),
+            "load_average_start": load_start,
+            "load_average_end": os.getloadavg() if hasattr(os, "getloadavg") else None,
             "unavailable_backends": missing,
         },
         "rows": rows,
+        "linearization": lin_rows,
         "rollout": rollout,
         "goals": GOALS,
         "measured": measured,

@@ -636,17 +636,17 @@ def test_certificate_whatever_the_backend(how, mode):
 
 
 def test_certifier_pulls_back_linearisation_error():
-    # Two agents at 5.9 m moving apart: the QP's tangent row of the concave
-    # connectivity barrier lets a tangential push through; the certificate pulls back.
+    # Two agents at 5.9 m moving apart: the QP's tangent row (the paper's linearisation)
+    # of the concave connectivity barrier lets a tangential push through; the
+    # certificate pulls back.
     x = torch.tensor([[[0.0, 0.0], [5.5, 0.0]]], dtype=D)
     v = torch.tensor([[[-0.3, 0.0], [0.3, 0.0]]], dtype=D)
     u = torch.tensor([[[0.0, 2.0], [0.0, -2.0]]], dtype=D)
-    sh = CBFShield(
-        [ConnectivityBuilder(RC, REPS, eta=1.0)], dynamics=DYN, n_agents=2, backend="torch"
-    )
+    tangent = ConnectivityBuilder(RC, REPS, eta=1.0, linearization="tangent")
+    sh = CBFShield([tangent], dynamics=DYN, n_agents=2, backend="torch")
     s = ShieldState(x, v, x.new_zeros(1, 0, 2), DYN)
-    lin = ConnectivityBuilder(RC, REPS, eta=1.0).linearize(s)
-    assert ConnectivityBuilder(RC, REPS, eta=1.0).margin(s, u).item() < 0  # nominal violates
+    lin = tangent.linearize(s)
+    assert tangent.margin(s, u).item() < 0  # nominal violates
     assert (
         lin.h - (lin.g[..., 0, :] * (u[:, 0] - u[:, 1]).unsqueeze(1)).sum(-1) < 0
     ).all()  # row violated

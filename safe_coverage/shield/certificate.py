@@ -96,8 +96,12 @@ def stack_quadratics(
 
 
 def _holds(a: Tensor, b: Tensor, c: Tensor, alpha: Tensor) -> Tensor:
+    """Every ``q_k(alpha) >= 0`` (reduces the last dim; a float ``amin`` is much cheaper
+    on CPU than a bool ``all`` over a short last dim)."""
+    if a.shape[-1] == 0:
+        return torch.ones(a.shape[:-1], dtype=torch.bool, device=a.device)
     al = alpha.unsqueeze(-1)
-    return ((a * al + b) * al + c >= 0).all(-1)
+    return ((a * al + b) * al + c).amin(-1) >= 0
 
 
 def largest_alpha(a: Tensor, b: Tensor, c: Tensor) -> Tensor:
@@ -128,6 +132,19 @@ def joint_requirement(
     return alpha
 
 
+def _pull_back(a: Tensor, b: Tensor, c: Tensor, ok_rows: Tensor, ones: Tensor) -> Tensor:
+    """``1`` where ``ok_rows``, else :func:`largest_alpha` (eager: on the failing subset only)."""
+    if torch.compiler.is_compiling():
+        return torch.where(ok_rows, ones, largest_alpha(a, b, c))
+    bad = (~ok_rows).reshape(-1).nonzero().squeeze(-1)
+    alpha = ones.clone()
+    if bad.numel():
+        C = a.shape[-1]
+        pick = [t.reshape(-1, C).index_select(0, bad) for t in (a, b, c)]
+        alpha.view(-1).index_copy_(0, bad, largest_alpha(*pick))
+    return alpha
+
+
 def certify_joint(
     builders: Sequence[ConstraintBuilder],
     state: ShieldState,
@@ -151,12 +168,15 @@ def certify_joint(
     c = c.clamp_min(0.0)  # a barrier below 0 by rounding (unsafe_tol) must only not decrease
     ones = torch.ones(state.batch_size, dtype=state.dtype, device=state.device)
     ok_rows = _holds(a, b, c, ones)
-    alpha = torch.where(ok_rows, ones, largest_alpha(a, b, c))
-    alpha = joint_requirement(builders, state, direction, alpha)
-    # Verify: the requirement must hold at the final alpha and so must every row (rows
-    # hold on the whole interval [0, alpha_rows], so pulling back cannot break them).
-    again = joint_requirement(builders, state, direction, alpha)
-    alpha = torch.where((again < alpha) | ~_holds(a, b, c, alpha), torch.zeros_like(alpha), alpha)
+    alpha_rows = _pull_back(a, b, c, ok_rows, ones)  # verified: rows hold on [0, alpha_rows]
+    alpha = joint_requirement(builders, state, direction, alpha_rows)
+    # Verify where the requirement pulled back: it must hold at the final alpha, and so
+    # must every row (they hold on [0, alpha_rows]; checked again against rounding).
+    changed = alpha < alpha_rows
+    if torch.compiler.is_compiling() or bool(changed.any()):
+        again = joint_requirement(builders, state, direction, alpha)
+        fail = (again < alpha) | (changed & ~_holds(a, b, c, alpha))
+        alpha = torch.where(fail, torch.zeros_like(alpha), alpha)
     exact_ok = ok_rows & (alpha >= 1)
     action = torch.where(
         (alpha >= 1).view(-1, 1, 1), candidate, state.u_stop + alpha.view(-1, 1, 1) * direction
@@ -184,7 +204,7 @@ def certify_local(
     c = c.clamp_min(0.0)
     ones = torch.ones(state.batch_size, state.n_agents, dtype=state.dtype, device=state.device)
     ok_rows = _holds(a, b, c, ones)
-    alpha = torch.where(ok_rows, ones, largest_alpha(a, b, c))
+    alpha = _pull_back(a, b, c, ok_rows, ones)
     action = torch.where(
         (alpha >= 1).unsqueeze(-1), candidate, state.u_stop + alpha.unsqueeze(-1) * direction
     )

@@ -60,7 +60,7 @@ from safe_coverage.shield.constraints import (
     ShieldState,
     VelocityLimit,
 )
-from safe_coverage.shield.constraints.base import dot, sqnorm
+from safe_coverage.shield.constraints.base import Rows, dot, sqnorm, unit_rows
 from safe_coverage.shield.constraints.boundary import BoundaryBuilder
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.qp import QPProblem, QPStatus
@@ -98,8 +98,10 @@ class ShieldOutput:
             ``[B]`` joint / ``[B, N]`` decentralized), ``unsafe`` ``[B]``, ``alpha`` (the
             certificate's step, same shape as ``pass_through``), ``n_qp`` (problems
             needing a solve), ``qp_solves`` / ``qp_calls`` / ``qp_rows`` (constraint
-            generation), ``qp_unsolved``, ``solve_time`` and ``time`` [s];
-            decentralized also ``fallback_agent`` ``[B, N]``.
+            generation), ``qp_unsolved``, ``solve_time`` (inside the backend), ``time``,
+            and the stages ``time_build`` (nominal check and rows), ``time_qp`` (the QP
+            stage, backend included) and ``time_certify`` [s]; decentralized also
+            ``fallback_agent`` ``[B, N]``.
     """
 
     action: Tensor
@@ -163,6 +165,11 @@ class CBFShield(Transform):
             every (non-redundant) row: first only the rows the nominal violates, then
             those the answer violates. Exact; ``0`` solves with every row at once.
         dtype: the internal computing dtype (``float64`` by default).
+        compile: run the pure build and certify stages through :func:`torch.compile`
+            (lazily on the first call, cached per shield; the QP stage stays eager). If
+            compilation fails the shield warns once and runs eager. Compiling takes tens
+            of seconds per batch-size regime on a CPU; outputs equal the eager ones up to
+            floating-point reassociation.
 
     Examples:
         >>> from safe_coverage.shield import CBFShield, DoubleIntegrator
@@ -204,8 +211,9 @@ class CBFShield(Transform):
         qp_tightening: float = 1e-9,
         unsafe_tol: float | None = None,
         intervention_tol: float = 1e-9,
-        generation_rounds: int = 2,
+        generation_rounds: int = 1,
         dtype: torch.dtype = torch.float64,
+        compile: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"CBFShield(mode={mode!r}); accepted values: {list(MODES)}")
@@ -297,6 +305,10 @@ class CBFShield(Transform):
         self.register_buffer("_eye_agents", torch.eye(n_agents, dtype=dtype))
         self._action_dtype: torch.dtype | None = None
         self._warned: set[str] = set()
+        self.compile = bool(compile)
+        self._compiled: dict[str, Any] = {}
+        self._compile_failed: dict[str, str] = {}
+        self._layouts: dict[Any, tuple[Tensor, ...]] = {}
         conn = [c for c in constraints if isinstance(c, ConnectivityBuilder)]
         if (
             conn
@@ -309,6 +321,12 @@ class CBFShield(Transform):
                 "barrier is then not a sufficient proxy for connectivity (joint mode still checks the graph)",
                 stacklevel=2,
             )
+
+    def __getstate__(self) -> dict[str, Any]:
+        # compiled stages are not picklable (ParallelEnv workers, deepcopy): recompiled lazily
+        state = super().__getstate__()  # Transform's: resolves the weak container reference
+        state["_compiled"] = {}
+        return state
 
     # ------------------------------------------------------------------------------------
     # construction helpers
@@ -350,6 +368,9 @@ class CBFShield(Transform):
         sides: int = 8,
         connectivity_edges: str = "critical",
         triangle_rule: bool = True,
+        connectivity_linearization: str = "conservative",
+        connectivity_chords: int = 1,
+        safety_margin: float = 1e-3,
         **kwargs: Any,
     ) -> CBFShield:
         """The paper's shield built from ``env.config`` (duck-typed).
@@ -360,6 +381,11 @@ class CBFShield(Transform):
         (eq. 18, Definition 1, Remark 2), obstacles within R_s (eq. 20, if the env has
         the obstacle key), the speed limit and the acceleration bound, and optionally
         the keep-inside-the-area barrier.
+
+        ``safety_margin`` [m] keeps the barriers that far inside the env's limits
+        (collision at ``2 R_m + margin``, obstacles at ``R_o + margin``, connectivity at
+        ``R_c - margin`` with neighbours still counted up to ``R_c``), so rounding of a
+        float32 env state can never carry a pair across the env's own threshold.
 
         Args:
             env: an env with a ``config`` attribute (a ``TransformedEnv`` is unwrapped).
@@ -374,6 +400,9 @@ class CBFShield(Transform):
             sides: polygon rows of the speed / acceleration discs in the QP.
             connectivity_edges: ``"critical"`` (paper) or ``"all"``.
             triangle_rule: Remark 2's edge selection.
+            connectivity_linearization: ``"conservative"`` (chord fan, default) or
+                ``"tangent"`` (the paper's); see :class:`ConnectivityBuilder`.
+            connectivity_chords: chords per side of the conservative fan.
             **kwargs: any other :class:`CBFShield` keyword (keys, penalty, dtype, ...).
 
         Examples:
@@ -406,13 +435,18 @@ class CBFShield(Transform):
         obstacle_key = kwargs.pop("obstacle_key", "obstacle_position")
         builders: list[ConstraintBuilder] = [
             CollisionBuilder(
-                cfg.uav_radius, neighbour_radius=cfg.comm_radius, eta=etas["collision"]
+                cfg.uav_radius + safety_margin / 2,
+                neighbour_radius=cfg.comm_radius,
+                eta=etas["collision"],
             ),
             ConnectivityBuilder(
-                cfg.comm_radius,
+                cfg.comm_radius - safety_margin,
                 cfg.near_radius,
+                neighbour_radius=cfg.comm_radius,
                 edges=connectivity_edges,
                 triangle_rule=triangle_rule,
+                linearization=connectivity_linearization,
+                chords=connectivity_chords,
                 eta=etas["connectivity"],
             ),
         ]
@@ -425,7 +459,7 @@ class CBFShield(Transform):
         if has_obstacles:
             builders.append(
                 ObstacleBuilder(
-                    cfg.obstacle_safe_distance,
+                    cfg.obstacle_safe_distance + safety_margin,
                     sensing_radius=cfg.sensing_radius,
                     eta=etas["obstacle"],
                 )
@@ -462,19 +496,15 @@ class CBFShield(Transform):
     # the tensor-level API
     # ------------------------------------------------------------------------------------
     def _pairs(self) -> PairIndex:
-        names = ("i", "j", "incidence", "slot_pair", "slot_sign", "slot_other")
+        names = ("i", "j", "incidence", "slot_pair", "slot_sign", "slot_other", "third_ik", "third_jk")
         return PairIndex.from_tensors(
             self.n_agents, {k: getattr(self, f"_pairs_{k}") for k in names}
         )
 
-    def make_state(
-        self,
-        position: Tensor,
-        velocity: Tensor,
-        obstacles: Tensor | None = None,
-        nominal: Tensor | None = None,
-    ) -> ShieldState:
-        """Flatten the leading dims and build the :class:`ShieldState` (compute dtype)."""
+    def _flatten(
+        self, position: Tensor, velocity: Tensor, obstacles: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Validate the state, flatten the leading dims: ``x, v [B, N, 2]``, ``obs [B, K, 2]``."""
         N = self.n_agents
         if position.shape[-2:] != (N, 2):
             raise ValueError(
@@ -490,9 +520,6 @@ class CBFShield(Transform):
         cd, dev = self.compute_dtype, position.device
         x = position.reshape(B, N, 2).to(cd)
         v = velocity.reshape(B, N, 2).to(cd)
-        finite = torch.isfinite(x).all(-1).all(-1) & torch.isfinite(v).all(-1).all(-1)
-        x = torch.where(finite.view(B, 1, 1), x, torch.zeros_like(x))
-        v = torch.where(finite.view(B, 1, 1), v, torch.zeros_like(v))
         if obstacles is None:
             obs = x.new_zeros(B, 0, 2)
         else:
@@ -505,9 +532,44 @@ class CBFShield(Transform):
             obs = obstacles.reshape(B, obstacles.shape[-2], 2).to(device=dev, dtype=cd)
         if self._pairs_i.device != dev:
             self.to(dev)
+        return x, v, obs
+
+    def _state(self, x: Tensor, v: Tensor, obs: Tensor, nominal: Tensor | None = None):
+        """The :class:`ShieldState` of flat inputs (non-finite envs zeroed and flagged)."""
+        B = x.shape[0]
+        finite = torch.isfinite(x.reshape(B, -1).sum(-1) + v.reshape(B, -1).sum(-1))
+        if torch.compiler.is_compiling() or not bool(finite.all()):
+            x = torch.where(finite.view(B, 1, 1), x, torch.zeros_like(x))
+            v = torch.where(finite.view(B, 1, 1), v, torch.zeros_like(v))
         state = ShieldState(x, v, obs, self.dynamics, nominal=nominal, pairs=self._pairs())
         state.cache["finite_state"] = finite
+        state.reach = self._reach(state)
         return state
+
+    def make_state(
+        self,
+        position: Tensor,
+        velocity: Tensor,
+        obstacles: Tensor | None = None,
+        nominal: Tensor | None = None,
+    ) -> ShieldState:
+        """Flatten the leading dims and build the :class:`ShieldState` (compute dtype)."""
+        return self._state(*self._flatten(position, velocity, obstacles), nominal)
+
+    def _reach(self, state: ShieldState) -> Tensor | float | None:
+        """The smallest :meth:`ConstraintBuilder.reach` of the builders (``None``: unbounded)."""
+        best: Tensor | float | None = None
+        for builder in self.constraints:
+            r = builder.reach(state)
+            if r is None:
+                continue
+            if best is None:
+                best = r
+            elif isinstance(best, Tensor):
+                best = torch.minimum(best, r) if isinstance(r, Tensor) else best.clamp(max=float(r))
+            else:
+                best = r.clamp(max=float(best)) if isinstance(r, Tensor) else min(best, float(r))
+        return best
 
     def filter(
         self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
@@ -540,32 +602,80 @@ class CBFShield(Transform):
         else:
             low = position.dtype != torch.float64 or velocity.dtype != torch.float64
             self._tol = 1e-4 if low else 1e-9
-        state = self.make_state(position, velocity, obstacles)
-        B, N = state.batch_size, state.n_agents
+        x, v, obs = self._flatten(position, velocity, obstacles)
+        B, N = x.shape[0], self.n_agents
         u_raw = action.reshape(B, N, 2)
-        u_in = u_raw.to(self.compute_dtype)
-        nom_ok = torch.isfinite(u_in).all(-1)  # [B, N]
-        u_nom = torch.where(nom_ok.unsqueeze(-1), u_in, state.u_stop)
-        state.nominal = u_nom
-        finite_state = state.cache["finite_state"]
-        if self.mode == "joint":
-            res = self._joint(state, u_nom, nom_ok, finite_state)
+        # build (pure) -> solve (backend, constraint generation) -> certify (pure)
+        t1 = time.perf_counter()
+        if self.compile:
+            state = None
+            pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
         else:
-            res = self._decentralized(state, u_nom, nom_ok, finite_state)
-        safe, pass_agent, fallback, info = res
-        out = torch.where(pass_agent.unsqueeze(-1), u_raw, safe.to(action.dtype))
-        ref = torch.where(torch.isfinite(u_in), u_in, torch.zeros_like(u_in))
-        corr = (out.to(self.compute_dtype) - ref).norm(dim=-1, keepdim=True)
-        intervened = (corr > self.intervention_tol) | ~nom_ok.unsqueeze(-1)
-        fallback = fallback | ~nom_ok.all(-1)
+            state = self._state(x, v, obs)
+            pre = self._prepare(state, u_raw)
+        self._report_unsafe(pre["unsafe"])
+        t2 = time.perf_counter()
+        u_qp, solved, info = self._solve(pre)
+        t3 = time.perf_counter()
+        if self.compile:
+            post = self._kernel("finish", self._finish_flat)(x, v, obs, u_raw, pre, u_qp, solved)
+        else:
+            post = self._finish(state, u_raw, pre, u_qp, solved)
+        info["time_build"] = t2 - t1
+        info["time_qp"] = t3 - t2
+        info["time_certify"] = time.perf_counter() - t3
+        info["pass_through"] = pre["pass"]
+        info["unsafe"] = pre["unsafe"] if self.mode == "joint" else pre["unsafe"].any(-1)
+        info["alpha"] = post["alpha"]
+        if self.mode == "decentralized":
+            info["fallback_agent"] = post["fallback_agent"]
         info["time"] = time.perf_counter() - t0
         return ShieldOutput(
-            action=out.reshape(action.shape),
-            correction=corr.to(action.dtype).reshape(*lead, N, 1),
-            intervened=intervened.reshape(*lead, N, 1),
-            fallback=fallback.reshape(*lead, 1),
+            action=post["action"].reshape(action.shape),
+            correction=post["correction"].reshape(*lead, N, 1),
+            intervened=post["intervened"].reshape(*lead, N, 1),
+            fallback=post["fallback"].reshape(*lead, 1),
             info=info,
         )
+
+    # --- torch.compile of the pure stages ---------------------------------------------------
+    def _prepare_flat(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
+        return self._prepare(self._state(x, v, obs), u_raw)
+
+    def _finish_flat(self, x, v, obs, u_raw, pre, u_qp, solved) -> dict[str, Tensor]:
+        return self._finish(self._state(x, v, obs), u_raw, pre, u_qp, solved)
+
+    def _kernel(self, name: str, fn):
+        """``fn`` compiled with :func:`torch.compile` on first use (cached per shield).
+
+        Falls back to eager, with one warning, if compilation fails. On torch 2.13 CPU the
+        vectorised C++ code generation failed on such kernels (DESIGN.md): the scalar one
+        (``cpp.simdlen = 1``) is used, scoped to these kernels (the process-wide inductor
+        config is left alone).
+        """
+        if name in self._compile_failed:
+            return fn
+        compiled = self._compiled.get(name)
+        if compiled is None:
+            options = {"cpp.simdlen": 1} if self._pairs_i.device.type == "cpu" else None
+            compiled = torch.compile(fn, dynamic=None, options=options)
+            self._compiled[name] = compiled
+
+        def call(*args):
+            if name in self._compile_failed:
+                return fn(*args)
+            try:
+                return compiled(*args)
+            except Exception as err:  # compilation errors surface on the first call
+                self._compile_failed[name] = f"{type(err).__name__}: {err}"
+                self._warn_once(
+                    f"compile/{name}",
+                    f"CBFShield(compile=True): torch.compile of the {name!r} stage failed; running "
+                    f"eager ({self._compile_failed[name][:300]})",
+                )
+                return fn(*args)
+
+        return call
 
     def _warn_once(self, kind: str, message: str) -> None:
         if kind not in self._warned:
@@ -581,100 +691,164 @@ class CBFShield(Transform):
                 "(warned once per shield)",
             )
 
-    # --- joint mode --------------------------------------------------------------------------
-    def _joint(self, state: ShieldState, u_nom: Tensor, nom_ok: Tensor, finite_state: Tensor):
+    # --- stage 1: the nominal check and the QP rows (pure) ----------------------------------
+    def _prepare(self, state: ShieldState, u_raw: Tensor) -> dict[str, Tensor]:
+        """Nominal check, pass-through, and the QP's normalised and pruned rows.
+
+        Returns a dict: ``u_nom``, ``nom_ok [B, N]``, ``unsafe`` / ``pass`` / ``need``
+        (``[B]`` joint, ``[B, N]`` decentralized: where the certificate acts), and the QP
+        data over the ``Q`` problems (``B`` joint, ``B * N`` decentralized): ``q_nom``,
+        ``q_stop`` (``[Q, n, 2]``), unit rows ``g [Q, m, 2]`` with slack ``s [Q, m]``
+        (``g . (d_ia + sb d_ib) <= s`` in ``d = u - u_stop``), ``keep`` (rows that can be
+        active at the optimum), ``work`` (kept rows the nominal violates), ``q_need [Q]``
+        (problems to solve), and the row layout ``ia, ib, sb [m]``.
+        """
         B, N = state.batch_size, state.n_agents
         builders = list(self.constraints)
-        d_nom = u_nom - state.u_stop
-        a, b, c = cert.stack_quadratics(builders, state, d_nom)
-        unsafe = (c < -self._tol).any(-1) | ~finite_state
-        self._report_unsafe(unsafe)
-        c = c.clamp_min(0.0)
-        ones = torch.ones(B, dtype=state.dtype, device=state.device)
-        ok_nom = ((a + b) + c >= 0).all(-1) & ~unsafe
-        if bool(ok_nom.any()):
-            ok_nom = ok_nom & (cert.joint_requirement(builders, state, d_nom, ones) >= 1)
-        pass_env = ok_nom & nom_ok.all(-1)
-        need = ~pass_env & ~unsafe
-        info: dict[str, Any] = {
-            "pass_through": pass_env,
+        local = self.mode == "decentralized"
+        u_in = u_raw.to(self.compute_dtype)
+        nom_ok = torch.isfinite(u_in[..., 0]) & torch.isfinite(u_in[..., 1])  # [B, N]
+        u_stop = state.u_stop
+        u_nom = torch.where(nom_ok.unsqueeze(-1), u_in, u_stop)
+        state.nominal = u_nom
+        d_nom = u_nom - u_stop
+        a, b, c = cert.stack_quadratics(builders, state, d_nom, local=local)
+        finite = state.cache["finite_state"]
+        if local:
+            finite = finite.unsqueeze(-1)
+        if c.shape[-1]:
+            unsafe = (c.amin(-1) < -self._tol) | ~finite
+            ok = (a + b + c.clamp_min(0.0)).amin(-1) >= 0
+        else:
+            unsafe, ok = ~finite, torch.ones_like(finite)
+        if local:
+            pass_ = ok & ~unsafe & nom_ok
+        else:
+            ones = torch.ones(B, dtype=state.dtype, device=state.device)
+            ok = ok & (cert.joint_requirement(builders, state, d_nom, ones) >= 1)
+            pass_ = ok & ~unsafe & nom_ok.all(-1)
+        need = ~pass_ & ~unsafe
+        # the QP rows: unit-norm (in the joint input), tightened, inactive ones at +big
+        g, slack, mask, ia, ib, sb = (
+            self._local_rows_compact(state) if local else self._joint_rows(state)
+        )
+        s = self._tighten(slack, mask)
+        n = 1 if local else N
+        q_nom, q_stop = u_nom.reshape(-1, n, 2), u_stop.reshape(-1, n, 2)
+        d = q_nom - q_stop
+        gd = self._row_values(g, ia, ib, sb, d)  # [Q, m]
+        if gd.shape[-1]:
+            # ratio test: u_stop + a d is feasible for a <= s / gd (rows with gd > 0);
+            # ratio < 1 exactly where the nominal violates a row
+            ratio = (s + 1e-200) / gd.clamp_min(1e-300)
+            viol = ratio < 1.0
+            a_min = ratio.amin(-1)
+            q_need = need.reshape(-1) & (a_min < 1.0)
+            a_hat = a_min.clamp(0.0, 1.0)
+        else:
+            viol = torch.zeros_like(gd, dtype=torch.bool)
+            a_hat = torch.ones_like(d[:, 0, 0])
+            q_need = torch.zeros_like(need.reshape(-1))
+        # the optimum lies in the ball around the nominal through the feasible point
+        # u_stop + a_hat d: a row that holds on the whole ball is redundant (the rows the
+        # nominal violates are kept: viol is a subset of keep)
+        radius = (1.0 - a_hat) * sqnorm(d).sum(-1).sqrt()
+        keep = gd + radius.unsqueeze(-1) > s
+        return {
+            "u_nom": u_nom,
+            "nom_ok": nom_ok,
             "unsafe": unsafe,
-            "n_qp": 0,
-            "solve_time": 0.0,
+            "pass": pass_,
+            "need": need,
+            "q_nom": q_nom,
+            "q_stop": q_stop,
+            "g": g,
+            "s": s,
+            "keep": keep,
+            "work": viol,
+            "q_need": q_need,
+            "ia": ia,
+            "ib": ib,
+            "sb": sb,
         }
-        alpha = ones
-        safe = u_nom
-        fallback = unsafe
-        if bool(need.any()):
-            rows = self._joint_rows(state)
-            u_qp, solved, qp_info = self._solve(u_nom, state.u_stop, *rows, need)
-            info.update(qp_info)
-            res = cert.certify_joint(builders, state, u_qp, solved)
-            safe = torch.where(need.view(B, 1, 1), res.action, u_nom)
-            alpha = torch.where(need, res.alpha, ones)
-            fallback = fallback | (need & ~res.exact_ok)
-        safe = torch.where(unsafe.view(B, 1, 1), state.u_stop, safe)
-        info["alpha"] = alpha
-        pass_agent = pass_env.unsqueeze(-1).expand(B, N)
-        return safe, pass_agent, fallback, info
+
+    def _layout(self, state: ShieldState, parts: list[tuple[str, int, int]]):
+        """Row layout ``(ia, ib, sb)`` of the joint rows, built once per shape.
+
+        ``parts``: per builder ``(coupling, n_entities, rows_per_entity)``.
+        """
+        key = (tuple(parts), str(state.device), state.dtype)
+        # compiled: constants of the graph (no cache, whose mutation would force a recompile)
+        lay = None if torch.compiler.is_compiling() else self._layouts.get(key)
+        if lay is None:
+            dev, dt = state.device, state.dtype
+            ia, ib, sb = [], [], []
+            for coupling, count, r in parts:
+                if coupling == "pair":
+                    ia.append(state.pairs.i.repeat_interleave(r))
+                    ib.append(state.pairs.j.repeat_interleave(r))
+                    sb.append(torch.full((count * r,), -1.0, dtype=dt, device=dev))
+                else:
+                    agent = torch.arange(count, device=dev).repeat_interleave(r)
+                    ia.append(agent)
+                    ib.append(agent)
+                    sb.append(torch.zeros(count * r, dtype=dt, device=dev))
+            if parts:
+                lay = (torch.cat(ia), torch.cat(ib), torch.cat(sb))
+            else:
+                e = torch.zeros(0, dtype=torch.long, device=dev)
+                lay = (e, e, torch.zeros(0, dtype=dt, device=dev))
+            if not torch.compiler.is_compiling():
+                self._layouts[key] = lay
+        return lay
+
+    @staticmethod
+    def _cat(parts: list[Tensor], dim: int) -> Tensor:
+        return torch.cat(parts, dim) if len(parts) > 1 else parts[0]
 
     def _joint_rows(self, state: ShieldState):
-        """Every builder's rows over the joint input in compact form.
+        """Every builder's unit rows over the joint input in compact form.
 
         Returns ``(g [B, m, 2], slack [B, m], mask [B, m], ia [m], ib [m], sb [m])``: row
         ``r`` reads ``g_r . (d_ia + sb_r d_ib) <= slack_r`` with ``d = u - u_stop`` (a pair
-        row has ``sb = -1``, an agent row ``sb = 0``).
+        row has ``sb = -1``, an agent row ``sb = 0``), unit norm over the joint input.
         """
-        B, N = state.batch_size, state.n_agents
-        gs, ss, ms, ia, ib, sb = [], [], [], [], [], []
-        pairs = state.pairs
+        B = state.batch_size
+        gs, hs, ms, parts = [], [], [], []
         for builder in self.constraints:
-            rows = builder.rows(state)
-            r = rows.g.shape[2]
-            if rows.coupling == "pair":
-                slack = rows.h - dot(rows.g, state.pairwise(state.u_stop).unsqueeze(-2))
-                ia.append(pairs.i.repeat_interleave(r))
-                ib.append(pairs.j.repeat_interleave(r))
-                sb.append(
-                    torch.full((pairs.n_pairs * r,), -1.0, dtype=state.dtype, device=state.device)
-                )
-            else:
-                slack = rows.h - dot(rows.g, state.u_stop.unsqueeze(-2))
-                agent = torch.arange(N, device=state.device).repeat_interleave(r)
-                ia.append(agent)
-                ib.append(agent)
-                sb.append(torch.zeros(N * r, dtype=state.dtype, device=state.device))
+            rows = builder.joint_rows(state)
+            parts.append((rows.coupling, rows.g.shape[1], rows.g.shape[2]))
             gs.append(rows.g.reshape(B, -1, 2))
-            ss.append(slack.reshape(B, -1))
+            hs.append(rows.h.reshape(B, -1))
             ms.append(rows.mask.reshape(B, -1))
+        ia, ib, sb = self._layout(state, parts)
         if not gs:
             z = state.xi.new_zeros(B, 0)
-            e = torch.zeros(0, dtype=torch.long, device=state.device)
-            return state.xi.new_zeros(B, 0, 2), z, z.bool(), e, e, state.xi.new_zeros(0)
-        return (
-            torch.cat(gs, 1),
-            torch.cat(ss, 1),
-            torch.cat(ms, 1),
-            torch.cat(ia),
-            torch.cat(ib),
-            torch.cat(sb),
-        )
+            return state.xi.new_zeros(B, 0, 2), z, z.bool(), ia, ib, sb
+        return self._cat(gs, 1), self._cat(hs, 1), self._cat(ms, 1), ia, ib, sb
 
-    # --- decentralized mode ----------------------------------------------------------------------
     def _local_rows(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
-        """Per-agent rows ``g [B, N, m, 2]`` in stop-action form ``g . (u_i - u_stop_i) <= slack``."""
+        """Per-agent unit rows ``g [B, N, m, 2]`` in stop-action form ``g . (u_i - u_stop_i) <= h``."""
         B, N = state.batch_size, state.n_agents
-        parts = [builder.local_rows(state) for builder in self.constraints]
+        parts = []
+        for builder in self.constraints:
+            rows = builder.local_rows(state)
+            if isinstance(rows, Rows):
+                g, h, mask, norm = rows.g, rows.h, rows.mask, rows.norm
+            else:  # a user override returning (g, h, mask)
+                (g, h, mask), norm = rows, None
+            g, h = unit_rows(g, h, norm)
+            parts.append((g, h, mask))
         if not parts:
             z = state.xi.new_zeros(B, N, 0)
             return state.xi.new_zeros(B, N, 0, 2), z, z.bool()
         return (
-            torch.cat([p[0] for p in parts], 2),
-            torch.cat([p[1] for p in parts], 2),
-            torch.cat([p[2] for p in parts], 2),
+            self._cat([p[0] for p in parts], 2),
+            self._cat([p[1] for p in parts], 2),
+            self._cat([p[2] for p in parts], 2),
         )
 
-    def _local_as_compact(self, state: ShieldState):
+    def _local_rows_compact(self, state: ShieldState):
         g, slack, mask = self._local_rows(state)
         B, N, m = slack.shape
         zero = torch.zeros(m, dtype=torch.long, device=state.device)
@@ -687,57 +861,62 @@ class CBFShield(Transform):
             state.xi.new_zeros(m),
         )
 
-    def _decentralized(
-        self, state: ShieldState, u_nom: Tensor, nom_ok: Tensor, finite_state: Tensor
-    ):
+    # --- stage 3: certify and assemble the outputs (pure) ----------------------------------
+    def _finish(
+        self,
+        state: ShieldState,
+        u_raw: Tensor,
+        pre: dict[str, Tensor],
+        u_qp: Tensor,
+        solved: Tensor,
+    ) -> dict[str, Tensor]:
+        """Certify the QP answers and build the outputs (see :class:`ShieldOutput`)."""
         B, N = state.batch_size, state.n_agents
         builders = list(self.constraints)
-        d_nom = u_nom - state.u_stop
-        a, b, c = cert.stack_quadratics(builders, state, d_nom, local=True)
-        unsafe_agent = (c < -self._tol).any(-1) | ~finite_state.unsqueeze(-1)
-        self._report_unsafe(unsafe_agent.any(-1))
-        c = c.clamp_min(0.0)
-        pass_agent = ((a + b) + c >= 0).all(-1) & ~unsafe_agent & nom_ok
-        need = ~pass_agent & ~unsafe_agent
-        info: dict[str, Any] = {
-            "pass_through": pass_agent,
-            "unsafe": unsafe_agent.any(-1),
-            "n_qp": 0,
-            "solve_time": 0.0,
-        }
-        alpha = torch.ones(B, N, dtype=state.dtype, device=state.device)
-        safe = u_nom
-        fallback_agent = unsafe_agent
-        if bool(need.any()):
-            rows = self._local_as_compact(state)
-            u_qp, solved, qp_info = self._solve(
-                u_nom.reshape(B * N, 1, 2),
-                state.u_stop.reshape(B * N, 1, 2),
-                *rows,
-                need.reshape(B * N),
-            )
-            info.update(qp_info)
-            res = cert.certify_local(builders, state, u_qp.reshape(B, N, 2), solved.reshape(B, N))
+        u_nom, unsafe, need, nom_ok = pre["u_nom"], pre["unsafe"], pre["need"], pre["nom_ok"]
+        cand = u_qp.reshape(B, N, 2)
+        out: dict[str, Tensor] = {}
+        if self.mode == "joint":
+            res = cert.certify_joint(builders, state, cand, solved)
+            safe = torch.where(need.view(B, 1, 1), res.action, u_nom)
+            alpha = torch.where(need, res.alpha, torch.ones_like(res.alpha))
+            fallback = unsafe | (need & ~res.exact_ok)
+            safe = torch.where(unsafe.view(B, 1, 1), state.u_stop, safe)
+            pass_agent = pre["pass"].unsqueeze(-1).expand(B, N)
+        else:
+            res = cert.certify_local(builders, state, cand, solved.reshape(B, N))
             safe = torch.where(need.unsqueeze(-1), res.action, u_nom)
-            alpha = torch.where(need, res.alpha, alpha)
-            fallback_agent = fallback_agent | (need & ~res.exact_ok)
-        safe = torch.where(unsafe_agent.unsqueeze(-1), state.u_stop, safe)
-        info["alpha"] = alpha
-        info["fallback_agent"] = fallback_agent
-        return safe, pass_agent, fallback_agent.any(-1), info
+            alpha = torch.where(need, res.alpha, torch.ones_like(res.alpha))
+            fallback_agent = unsafe | (need & ~res.exact_ok)
+            safe = torch.where(unsafe.unsqueeze(-1), state.u_stop, safe)
+            pass_agent = pre["pass"]
+            out["fallback_agent"] = fallback_agent
+            fallback = fallback_agent.any(-1)
+        action = torch.where(pass_agent.unsqueeze(-1), u_raw, safe.to(u_raw.dtype))
+        u_in = u_raw.to(self.compute_dtype)
+        ref = torch.where(nom_ok.unsqueeze(-1), u_in, torch.zeros_like(u_in))
+        corr = (action.to(self.compute_dtype) - ref).norm(dim=-1, keepdim=True)
+        intervened = (corr > self.intervention_tol) | ~nom_ok.unsqueeze(-1)
+        out.update(
+            action=action,
+            correction=corr.to(u_raw.dtype),
+            intervened=intervened,
+            fallback=fallback | ~nom_ok.all(-1),
+            alpha=alpha,
+        )
+        return out
 
-    # --- the QP stage -------------------------------------------------------------------------------
-    def _normalise(self, g: Tensor, slack: Tensor, mask: Tensor, sb: Tensor):
-        """Unit-norm rows (in the joint input), slack clamped at 0 and tightened."""
-        norm = sqnorm(g)
-        norm = (norm if not bool((sb != 0).any()) else norm * (1.0 + sb * sb)).sqrt()
-        valid = mask & (norm > 0)
-        scale = torch.where(valid, 1.0 / norm.clamp_min(1e-300), torch.zeros_like(norm))
-        s = (slack * scale).clamp_min(
-            0.0
-        )  # rounding-level negative slack: the stop action stays feasible
-        s = s - torch.minimum(s * 0.5, torch.full_like(s, self.qp_tightening))
-        return g * scale.unsqueeze(-1), s, valid
+    # --- stage 2: the QP (backend calls, constraint generation) ------------------------------
+    #: Slack of an inactive row: never violated, never kept.
+    _INACTIVE = 1e300
+
+    def _tighten(self, slack: Tensor, mask: Tensor) -> Tensor:
+        """Slack of unit rows clamped at 0 (rounding-level negative slack: the stop action
+        stays feasible), tightened by ``qp_tightening`` (at most half), inactive rows at
+        ``+1e300``."""
+        s = slack.clamp_min(0.0)
+        s = s - (0.5 * s).clamp_max(self.qp_tightening)
+        return torch.where(mask, s, self._INACTIVE)
 
     @staticmethod
     def _row_values(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, z: Tensor) -> Tensor:
@@ -751,6 +930,8 @@ class CBFShield(Transform):
     def _dense(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, n_agents: int) -> Tensor:
         """Dense ``G [Q, m, 2N]`` from compact rows (``ia/ib/sb`` are ``[Q, m]`` here)."""
         Q, m = g.shape[:2]
+        if n_agents == 1:
+            return g
         G = g.new_zeros(Q, m, n_agents, 2)
         G.scatter_(2, ia.view(Q, m, 1, 1).expand(Q, m, 1, 2), g.unsqueeze(2))
         G.scatter_add_(
@@ -773,12 +954,12 @@ class CBFShield(Transform):
         u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, state.u_stop)
         state.nominal = u
         if self.mode == "joint":
-            g, slack, mask, ia, ib, sb = self._joint_rows(state)
+            g, slack, valid, ia, ib, sb = self._joint_rows(state)
             u_nom, u_stop, n = u, state.u_stop, N
         else:
-            g, slack, mask, ia, ib, sb = self._local_as_compact(state)
+            g, slack, valid, ia, ib, sb = self._local_rows_compact(state)
             u_nom, u_stop, n = u.reshape(B * N, 1, 2), state.u_stop.reshape(B * N, 1, 2), 1
-        g, s, valid = self._normalise(g, slack, mask, sb)
+        s = self._tighten(slack, valid)
         h = s + self._row_values(g, ia, ib, sb, u_stop)
         Q, m = s.shape
         G = self._dense(g, ia.expand(Q, m), ib.expand(Q, m), sb.expand(Q, m), n)
@@ -786,110 +967,95 @@ class CBFShield(Transform):
             u_nom.reshape(Q, 2 * n), G, torch.where(valid, h, torch.ones_like(h)), valid
         )
 
-    def _solve(
-        self,
-        u_nom: Tensor,
-        u_stop: Tensor,
-        g: Tensor,
-        slack: Tensor,
-        mask: Tensor,
-        ia: Tensor,
-        ib: Tensor,
-        sb: Tensor,
-        need: Tensor,
-    ) -> tuple[Tensor, Tensor, dict[str, Any]]:
-        """Solve ``min ||u - u_nom||^2`` s.t. the compact rows, where ``need`` (``[Q]``).
+    def _solve(self, pre: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Solve ``min ||u - u_nom||^2`` s.t. the kept rows where ``q_need``.
 
-        ``u_nom``, ``u_stop``: ``[Q, n_agents, 2]``. Rows that cannot be active are removed
-        first, exactly: the optimum lies in the ball around ``u_nom`` through the
-        feasible point ``u_stop + a (u_nom - u_stop)`` (``a`` from a ratio test on the
-        rows), and a row that holds on the whole ball is redundant. Problems whose
-        nominal satisfies every row need no solve. Returns ``(u_qp [Q, n_agents, 2],
-        solved [Q], info)``.
+        Constraint generation (exact for the QP): solve with the rows the nominal
+        violates, add every kept row the answer violates, re-solve those problems; after
+        ``generation_rounds`` the rest get every kept row. A sub-problem's optimum that
+        satisfies all rows is the full problem's optimum (its feasible set is larger).
+        Returns ``(u_qp [Q, n, 2], solved [Q], info)``; ``u_qp`` is the nominal where no
+        solve was needed.
         """
+        u_nom = pre["q_nom"]
+        ia, ib, sb = pre["ia"], pre["ib"], pre["sb"]
         Q = u_nom.shape[0]
-        g, s, valid = self._normalise(g, slack, mask, sb)
-        d = u_nom - u_stop
-        gd = self._row_values(g, ia, ib, sb, d)  # [Q, m]
-        viol = valid & (gd > s)
-        ratio = torch.where(
-            viol, s / torch.where(viol, gd, torch.ones_like(gd)), torch.full_like(gd, math.inf)
-        )
-        a_hat = ratio.amin(-1).clamp(0.0, 1.0) if ratio.shape[-1] else torch.ones_like(d[:, 0, 0])
-        need = need & viol.any(-1)
-        radius = (1.0 - a_hat) * sqnorm(d).sum(-1).sqrt()
-        keep = valid & (gd + radius.unsqueeze(-1) > s)
         u_qp = u_nom.clone()
         solved = torch.ones(Q, dtype=torch.bool, device=u_nom.device)
         info: dict[str, Any] = {"n_qp": 0, "solve_time": 0.0}
-        if not bool(need.any()):
+        idx = pre["q_need"].nonzero().squeeze(-1)
+        n_qp = int(idx.numel())
+        if n_qp == 0:
             return u_qp, solved, info
-        # Constraint generation (exact for the QP): solve with the rows the nominal
-        # violates, add every kept row the answer violates, re-solve those problems; after
-        # ``generation_rounds`` the rest get every kept row. A sub-problem's optimum that
-        # satisfies all rows is the full problem's optimum (its feasible set is larger).
-        work = viol & keep
-        active = need.clone()
-        n_calls, n_solved, t_solve, m_seen = 0, 0, 0.0, 0
+        g, s, keep, work, un, us = (
+            pre[k].index_select(0, idx) for k in ("g", "s", "keep", "work", "q_nom", "q_stop")
+        )
+        n_calls, n_solved, t_solve, m_seen, n_bad = 0, 0, 0.0, 0, 0
         for round_ in range(self.generation_rounds + 1):
             last = round_ == self.generation_rounds
-            idx = active.nonzero().squeeze(-1)
-            if idx.numel() == 0:
-                break
-            rows = keep[idx] if last else work[idx]
             x, status, dt_solve, m_used = self._solve_subset(
-                u_nom, u_stop, g, s, ia, ib, sb, idx, rows
+                un, us, g, s, ia, ib, sb, keep if last else work
             )
             n_calls += 1
             n_solved += int(idx.numel())
             t_solve += dt_solve
             m_seen = max(m_seen, m_used)
-            good = torch.isfinite(x).flatten(1).all(-1)
-            x = torch.where(good.view(-1, 1, 1), x, u_stop[idx])
-            u_qp[idx] = x
+            good = torch.isfinite(x.reshape(x.shape[0], -1).sum(-1))
+            x = torch.where(good.view(-1, 1, 1), x, us)
             ok = (status == int(QPStatus.SOLVED)) & good
-            solved[idx] = ok
+            u_qp.index_copy_(0, idx, x)
+            solved.index_copy_(0, idx, ok)
             if last:
                 break
             # rows the answer violates (against the untightened slack: tolerance-level
             # misses are left to the certificate)
-            vals = self._row_values(g[idx], ia, ib, sb, x - u_stop[idx])
-            missed = keep[idx] & ~work[idx] & (vals > s[idx] + self.qp_tightening)
-            redo = ok & missed.any(-1)
-            work[idx] = work[idx] | missed
-            act = torch.zeros_like(active)
-            act[idx] = redo
-            active = act
+            vals = self._row_values(g, ia, ib, sb, x - us)
+            missed = keep & ~work & (vals > s + self.qp_tightening)
+            sel = (ok & missed.any(-1)).nonzero().squeeze(-1)
+            if sel.numel() == 0:
+                break
+            work = work | missed
+            idx, g, s, keep, work, un, us = (
+                t.index_select(0, sel) for t in (idx, g, s, keep, work, un, us)
+            )
+        n_bad = int((~solved).sum())
         info.update(
-            n_qp=int(need.sum()),
+            n_qp=n_qp,
             qp_solves=n_solved,
             qp_calls=n_calls,
             solve_time=t_solve,
             qp_rows=m_seen,
-            qp_unsolved=int((~solved[need]).sum()),
+            qp_unsolved=n_bad,
         )
         return u_qp, solved, info
 
-    def _solve_subset(self, u_nom, u_stop, g, s, ia, ib, sb, idx, rows):
-        """Solve the problems ``idx`` with the row mask ``rows [len(idx), m]`` (compacted)."""
-        n_agents = u_nom.shape[1]
-        m_max = max(int(rows.sum(-1).max()), 1)
-        order = torch.argsort(rows.to(torch.int8), dim=-1, descending=True, stable=True)[:, :m_max]
-        ks = rows.gather(1, order)
-        gs = g[idx].gather(1, order.unsqueeze(-1).expand(-1, -1, 2))
-        ss = s[idx].gather(1, order)
-        ia_s, ib_s, sb_s = ia[order], ib[order], sb[order]
-        zs = u_stop[idx]
-        zz = zs.gather(1, ia_s.unsqueeze(-1).expand(-1, -1, 2)) + sb_s.unsqueeze(-1) * zs.gather(
-            1, ib_s.unsqueeze(-1).expand(-1, -1, 2)
-        )
-        h = torch.where(ks, ss + dot(gs, zz), torch.ones_like(ss))
+    def _solve_subset(self, u_nom, u_stop, g, s, ia, ib, sb, rows):
+        """Solve the problems ``u_nom [q, n, 2]`` with the row mask ``rows [q, m]`` (compacted)."""
+        q, n_agents = u_nom.shape[:2]
+        m = rows.shape[1]
+        m_max = max(int(rows.sum(-1).max()), 1) if m else 1
+        if m == 0:
+            gs, ss, ks = g.new_zeros(q, 1, 2), s.new_ones(q, 1), rows.new_zeros(q, 1)
+            ia_s = ib_s = ia.new_zeros(q, 1)
+            sb_s = sb.new_zeros(q, 1)
+        else:
+            # the active rows first (their order within a problem is irrelevant)
+            order = torch.topk(rows.to(s.dtype), m_max, dim=-1, sorted=False).indices
+            ks = rows.gather(1, order)
+            gs = g.gather(1, order.unsqueeze(-1).expand(-1, -1, 2))
+            ss = s.gather(1, order)
+            if n_agents == 1:  # per-agent problems: the layout is trivial
+                ia_s = ib_s = sb_s = order
+            else:
+                ia_s, ib_s, sb_s = ia[order], ib[order], sb[order]
+        h = ss + self._row_values_compact(gs, ia_s, ib_s, sb_s, u_stop)
+        h = torch.where(ks, h, torch.ones_like(h))
         G = self._dense(gs, ia_s, ib_s, sb_s, n_agents)
-        problem = QPProblem.projection(u_nom[idx].reshape(-1, 2 * n_agents), G, h, ks)
+        problem = QPProblem.projection(u_nom.reshape(q, 2 * n_agents), G, h, ks)
         t0 = time.perf_counter()
         try:
             sol = self.backend.solve(problem)
-            x = sol.x.to(dtype=u_nom.dtype, device=u_nom.device).reshape(idx.numel(), n_agents, 2)
+            x = sol.x.to(dtype=u_nom.dtype, device=u_nom.device).reshape(q, n_agents, 2)
             status = sol.status.to(u_nom.device).reshape(-1)
         except Exception as err:  # never raise mid-rollout: fall back to the stop action
             self._warn_once(
@@ -897,11 +1063,18 @@ class CBFShield(Transform):
                 f"CBFShield: QP backend {self.backend_name!r} raised {type(err).__name__}: {err}; "
                 "using the stop action for these steps (warned once per shield)",
             )
-            x = u_stop[idx].clone()
-            status = torch.full(
-                (idx.numel(),), int(QPStatus.ERROR), dtype=torch.long, device=u_nom.device
-            )
+            x = u_stop.clone()
+            status = torch.full((q,), int(QPStatus.ERROR), dtype=torch.long, device=u_nom.device)
         return x, status, time.perf_counter() - t0, m_max
+
+    @staticmethod
+    def _row_values_compact(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, z: Tensor) -> Tensor:
+        """:meth:`_row_values` with per-problem layouts ``ia, ib, sb [q, m]``."""
+        if z.shape[1] == 1:
+            return dot(g, z)
+        zi = z.gather(1, ia.unsqueeze(-1).expand(-1, -1, 2))
+        zj = z.gather(1, ib.unsqueeze(-1).expand(-1, -1, 2))
+        return dot(g, zi + sb.unsqueeze(-1) * zj)
 
     # --- diagnostics ----------------------------------------------------------------------------------
     def violations(

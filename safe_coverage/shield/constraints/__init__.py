@@ -11,7 +11,7 @@ from __future__ import annotations
 from .base import ConstraintBuilder, PairIndex, Rows, ShieldState, check_eta, first_crossing
 from .boundary import BoundaryBuilder
 from .collision import CollisionBuilder
-from .connectivity import ConnectivityBuilder, critical_edges, graph_connected
+from .connectivity import ConnectivityBuilder, critical_edges, critical_pairs, graph_connected
 from .input_bound import InputBound
 from .obstacle import ObstacleBuilder
 from .velocity import VelocityLimit
@@ -30,5 +30,6 @@ __all__ = [
     "InputBound",
     "BoundaryBuilder",
     "critical_edges",
+    "critical_pairs",
     "graph_connected",
 ]

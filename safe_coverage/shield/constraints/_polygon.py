@@ -27,15 +27,89 @@ def rotate_to(normals: Tensor, direction: Tensor) -> Tensor:
 
     Returns ``[..., M, 2]``. A zero direction keeps the vertex at angle 0.
     """
-    norm = direction.norm(dim=-1, keepdim=True)
-    e_x = torch.tensor([1.0, 0.0], dtype=direction.dtype, device=direction.device)
-    unit = torch.where(norm > 0, direction / norm.clamp_min(1e-300), e_x)
-    cx, cy = unit[..., :1], unit[..., 1:]  # [..., 1]
-    nx, ny = normals[:, 0], normals[:, 1]  # [M]
-    return torch.stack([cx * nx - cy * ny, cy * nx + cx * ny], -1)
+    dx, dy = direction[..., 0], direction[..., 1]
+    n2 = dx * dx + dy * dy
+    inv = torch.rsqrt(n2.clamp_min(1e-300))
+    cx = torch.where(n2 > 0, dx * inv, torch.ones_like(dx))
+    cy = dy * inv  # 0 where the direction is 0
+    # rotation = complex product; view_as_real interleaves x, y without a stack
+    rot = torch.complex(cx, cy).unsqueeze(-1)  # [..., 1]
+    return torch.view_as_real(rot * torch.view_as_complex(normals.contiguous()))
 
 
 def check_sides(owner: str, sides: int) -> int:
     if isinstance(sides, bool) or not isinstance(sides, int) or sides < 3:
         raise ValueError(f"{owner}.sides={sides!r}: must be an integer >= 3")
     return sides
+
+
+def chord_fan(
+    axis: Tensor, dist: Tensor, radius: Tensor, reach: Tensor | float, chords: int
+) -> tuple[Tensor, Tensor]:
+    """Conservative linear rows for the disc constraint ``||z - c|| <= radius`` around ``z = 0``.
+
+    ``z = 0`` lies inside the disc at distance ``dist`` from its centre ``c``, and
+    ``axis`` points from ``c`` towards ``z = 0`` (any vector along it; its norm is
+    ignored). Only points with ``||z|| <= reach`` matter (the rest of the QP keeps the
+    answer there). The rows are the ``2 K`` chords (``K = chords``) of a polygon
+    inscribed in the circle, its vertices at angles ``0, +-phi, ..., +-K phi`` from the
+    axis, with ``K phi = theta_E`` the angle at which the circle leaves the ball
+    ``||z|| <= reach`` (``pi``: the whole inscribed ``2K``-gon).
+
+    Why it is conservative: inside the sector of one chord (angles within ``phi/2`` of
+    its mid-angle, ``phi < pi``) its row keeps ``||z - c|| <= radius``; beyond
+    ``theta_E`` a point outside the disc is farther than ``reach`` from ``z = 0``
+    (``||c + s e(theta)||`` grows with ``s >= radius >= dist`` and with ``theta``). And
+    ``z = 0`` satisfies every row: it lies between the centre and the vertex at angle 0,
+    both in the polygon. The angles come from half-angle formulas (square roots only).
+
+    Args:
+        axis: ``[..., 2]``.
+        dist: ``[...]`` distance of ``z = 0`` from the centre, ``<= radius``.
+        radius: ``[...]`` disc radius.
+        reach: ``[...]`` or a float (``inf``: the whole circle).
+        chords: ``K >= 1`` chords per side. With ``K = 1`` and an unbounded reach the
+            fan is a thin wedge around the axis (``theta_E`` is capped just below
+            ``pi``), inner except far behind the centre.
+
+    Returns:
+        ``(normals [..., 2K, 2], slack [..., 2K])``: rows ``normals . z <= slack``, the
+        ``K`` chords on the positive side first (inner to outer), then the negative side.
+    """
+    tiny = torch.finfo(dist.dtype).tiny ** 0.5
+    d = dist.clamp_min(tiny)
+    ax, ay = axis[..., 0], axis[..., 1]
+    alen = (ax * ax + ay * ay).sqrt()
+    inv = 1.0 / alen.clamp_min(tiny)
+    # a zero axis (z = 0 at the centre): any direction
+    cx = torch.where(alen > tiny, ax * inv, torch.ones_like(ax))
+    cy = ay * inv
+    r = radius * POLYGON_SHRINK
+    # ||circle(theta) - 0||^2 = r^2 + d^2 - 2 r d cos(theta) = reach^2 at theta_E
+    cos_e = (r * r + d * d - reach * reach * (1 + 1e-6)) / (2.0 * r.clamp_min(tiny) * d)
+    # theta_E < pi: a chord spanning pi (K = 1, unbounded reach) would bound nothing
+    cos_e = torch.nan_to_num(cos_e, nan=-1.0).clamp(-1.0 + 1e-12, 1.0)
+    # half-width h = theta_E / (2K) of each chord, as (cos h, sin h)
+    halvings = int(math.log2(2 * chords))
+    if 2**halvings == 2 * chords:
+        c_prev, c = cos_e, cos_e
+        for _ in range(halvings):
+            c_prev, c = c, (0.5 * (1.0 + c)).clamp_min(0.0).sqrt()
+        s = (0.5 * (1.0 - c_prev)).clamp_min(0.0).sqrt()
+    else:
+        h = torch.acos(cos_e) * (0.5 / chords)
+        c, s = torch.cos(h), torch.sin(h)
+    # mid-angles (2k + 1) h, k = 0..K-1: rotations by 2h
+    c2, s2 = c * c - s * s, 2.0 * c * s
+    cs, ss = [c], [s]
+    for _ in range(chords - 1):
+        cs.append(cs[-1] * c2 - ss[-1] * s2)
+        ss.append(ss[-1] * c2 + cs[-2] * s2)
+    ck = torch.stack(cs, -1) if chords > 1 else c.unsqueeze(-1)  # [..., K]
+    sk = torch.stack(ss, -1) if chords > 1 else s.unsqueeze(-1)
+    # normals: the axis rotated by +-(2k+1) h (complex products, interleaved for free)
+    axis_c = torch.complex(cx, cy).unsqueeze(-1)  # [..., 1]
+    rot = torch.complex(torch.cat([ck, ck], -1), torch.cat([sk, -sk], -1))  # [..., 2K]
+    normals = torch.view_as_real(axis_c * rot)
+    slack = (r * c).unsqueeze(-1) - dist.unsqueeze(-1) * torch.cat([ck, ck], -1)
+    return normals, slack

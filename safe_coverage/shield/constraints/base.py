@@ -153,6 +153,8 @@ class PairIndex:
         slot_pair: ``[N, N-1]`` int64, for agent ``a`` and its ``s``-th other agent, the pair.
         slot_sign: ``[N, N-1]`` float, ``+1`` if ``a`` is the pair's ``i``, else ``-1``.
         slot_other: ``[N, N-1]`` int64, the other agent of that pair.
+        third_ik, third_jk: ``[P, N-2]`` int64, for pair ``(i, j)`` and every third agent
+            ``k``, the pairs ``(i, k)`` and ``(j, k)`` (triangles, Definition 1 / Remark 2).
     """
 
     def __init__(self, n: int, device: torch.device | str | None = None, dtype=torch.float64):
@@ -175,6 +177,13 @@ class PairIndex:
         self.slot_other = others
         self.slot_pair = pair_id[rows, others] if n > 1 else others
         self.slot_sign = torch.where(rows < others, 1.0, -1.0).to(dtype)
+        tri_ik, tri_jk = [], []
+        for a, b in zip(self.i.tolist(), self.j.tolist()):
+            ks = [k for k in range(n) if k not in (a, b)]
+            tri_ik.append([int(pair_id[a, k]) for k in ks])
+            tri_jk.append([int(pair_id[b, k]) for k in ks])
+        self.third_ik = torch.tensor(tri_ik, dtype=torch.long, device=device).reshape(P, max(n - 2, 0))
+        self.third_jk = torch.tensor(tri_jk, dtype=torch.long, device=device).reshape(P, max(n - 2, 0))
 
     @property
     def n_pairs(self) -> int:
@@ -188,6 +197,8 @@ class PairIndex:
             "slot_pair": self.slot_pair,
             "slot_sign": self.slot_sign,
             "slot_other": self.slot_other,
+            "third_ik": self.third_ik,
+            "third_jk": self.third_jk,
         }
 
     @classmethod
@@ -221,6 +232,9 @@ class ShieldState:
         dynamics: the :class:`~safe_coverage.shield.dynamics.DoubleIntegrator`.
         nominal: ``[B, N, 2]`` the (finite) nominal action, or ``None``.
         pairs: the :class:`PairIndex` for ``N`` (built and cached if ``None``).
+        reach: ``[B, N]`` (or a float) bound on ``||u_i - u_stop_i||`` that every point
+            satisfying the QP rows obeys (the shield sets it from the builders'
+            :meth:`ConstraintBuilder.reach`); ``None``: unbounded.
 
     Attributes:
         xi: ``[B, N, 2]`` velocity-compensated positions (eq. 13).
@@ -242,6 +256,7 @@ class ShieldState:
     dynamics: DoubleIntegrator
     nominal: Tensor | None = None
     pairs: PairIndex | None = None
+    reach: Tensor | float | None = None
     cache: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -298,7 +313,32 @@ class ShieldState:
 
     def pairwise(self, z: Tensor) -> Tensor:
         """``z_i - z_j`` for every pair ``i < j``: ``[B, N, 2] -> [B, P, 2]``."""
-        return z[:, self.pairs.i] - z[:, self.pairs.j]
+        return z.index_select(1, self.pairs.i) - z.index_select(1, self.pairs.j)
+
+    def to_slots(self, values: Tensor) -> Tensor:
+        """Pair values ``[B, P, ...]`` per agent and other agent: ``[B, N, N-1, ...]``.
+
+        Slot ``(a, s)`` holds the value of the pair of ``a`` and its ``s``-th other agent
+        (:attr:`PairIndex.slot_pair`); signs are not applied.
+        """
+        N = self.n_agents
+        out = values.index_select(1, self.pairs.slot_pair.reshape(-1))
+        return out.reshape(values.shape[0], N, N - 1, *values.shape[2:])
+
+    @property
+    def slot_diff(self) -> Tensor:
+        """:math:`\\xi_a - \\xi_o` for every agent ``a`` and other agent ``o``, ``[B, N, N-1, 2]``."""
+
+        def build() -> Tensor:
+            B, N = self.batch_size, self.n_agents
+            other = self.xi.index_select(1, self.pairs.slot_other.reshape(-1))
+            return self.xi.unsqueeze(2) - other.reshape(B, N, N - 1, 2)
+
+        return self.memo("slot_diff", build)
+
+    def reach_bound(self) -> Tensor | float:
+        """:attr:`reach` as ``[B, N]`` tensor or ``math.inf`` when unbounded."""
+        return math.inf if self.reach is None else self.reach
 
     def memo(self, key: str, fn):
         """``fn()`` computed once per step and cached under ``key``."""
@@ -317,6 +357,11 @@ class ShieldState:
     def pair_dist2(self) -> Tensor:
         """:math:`\\|\\xi_{ij}\\|^2`, ``[B, P]``."""
         return self.memo("pair_dist2", lambda: sqnorm(self.pair_diff))
+
+    @property
+    def pair_dist(self) -> Tensor:
+        """:math:`\\|\\xi_{ij}\\|`, ``[B, P]``."""
+        return self.memo("pair_dist", lambda: self.pair_dist2.sqrt())
 
     @property
     def dist2(self) -> Tensor:
@@ -350,12 +395,20 @@ class Rows:
         h: ``[B, N, r]`` / ``[B, P, r]`` right-hand sides.
         mask: bool, same shape as ``h``; ``True`` where the row is active.
         coupling: ``"agent"`` or ``"pair"``.
+        norm: optional hint, ``||g||`` per row (a float, or a tensor broadcastable to
+            ``h``), when the builder knows it cheaply; ``None``: unknown (computed).
+
+    A ``Rows`` unpacks as ``g, h, mask = rows``.
     """
 
     g: Tensor
     h: Tensor
     mask: Tensor
     coupling: str
+    norm: Tensor | float | None = None
+
+    def __iter__(self):
+        return iter((self.g, self.h, self.mask))
 
     def __post_init__(self) -> None:
         if self.coupling not in ("agent", "pair"):
@@ -366,6 +419,22 @@ class Rows:
             )
         if self.mask.shape != self.h.shape or self.mask.dtype != torch.bool:
             raise ValueError(f"Rows.mask must be a bool tensor of shape {tuple(self.h.shape)}")
+
+
+def unit_rows(g: Tensor, h: Tensor, norm: Tensor | float | None, scale: float = 1.0):
+    """``(g / ||g||, h / ||g||) * scale`` using the ``norm`` hint of :class:`Rows` when known."""
+    if norm is None:
+        inv = torch.rsqrt(sqnorm(g).clamp_min(1e-300))
+    elif isinstance(norm, Tensor):
+        inv = 1.0 / norm.clamp_min(1e-300)
+    else:
+        if norm * 1.0 == 1.0 and scale == 1.0:
+            return g, h
+        return g * (scale / norm), h * (scale / norm)
+    if scale != 1.0:
+        inv = inv * scale
+    inv = inv.expand_as(h) if inv.shape != h.shape else inv
+    return g * inv.unsqueeze(-1), h * inv
 
 
 class ConstraintBuilder(nn.Module):
@@ -408,6 +477,44 @@ class ConstraintBuilder(nn.Module):
         """:meth:`linearize`, computed once per step (memoised on ``state``)."""
         return state.memo(f"rows/{id(self)}", lambda: self.linearize(state))
 
+    def stop_rows(self, state: ShieldState) -> Rows:
+        """The rows in stop-action form (memoised): ``g . delta <= h`` with ``delta = u - u_stop``.
+
+        Agent rows act on ``delta_i``, pair rows on ``delta_i - delta_j``; ``h`` is the
+        slack at the stop action. Default: from :meth:`rows`. The built-in builders
+        compute this form directly and derive :meth:`linearize` from it.
+        """
+
+        def build() -> Rows:
+            rows = self.rows(state)
+            du = state.u_stop if rows.coupling == "agent" else state.pairwise(state.u_stop)
+            h = rows.h - dot(rows.g, du.unsqueeze(-2))
+            return Rows(rows.g, h, rows.mask, rows.coupling, rows.norm)
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
+    def joint_rows(self, state: ShieldState) -> Rows:
+        """:meth:`stop_rows` normalised for the joint QP (memoised).
+
+        Agent rows get ``||g|| = 1``, pair rows ``||g|| = 1/sqrt(2)`` (unit norm over the
+        joint input ``(delta_i, delta_j)``); ``h`` is scaled alike.
+        """
+
+        def build() -> Rows:
+            rows = self.stop_rows(state)
+            scale = 1.0 if rows.coupling == "agent" else 1.0 / math.sqrt(2.0)
+            g, h = unit_rows(rows.g, rows.h, rows.norm, scale)
+            return Rows(g, h, rows.mask, rows.coupling, scale)
+
+        return state.memo(f"joint_rows/{id(self)}", build)
+
+    @staticmethod
+    def u_form(state: ShieldState, rows: Rows) -> Rows:
+        """Stop-action-form rows (:meth:`stop_rows`) as rows ``g . u <= h`` in ``u``."""
+        du = state.u_stop if rows.coupling == "agent" else state.pairwise(state.u_stop)
+        h = rows.h + dot(rows.g, du.unsqueeze(-2))
+        return Rows(rows.g, h, rows.mask, rows.coupling, rows.norm)
+
     # --- optional -------------------------------------------------------------------------
     def quadratic(self, state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Coefficients of :math:`m(u_{stop} + \\alpha\\, d) = a\\alpha^2 + b\\alpha + c`.
@@ -436,6 +543,18 @@ class ConstraintBuilder(nn.Module):
         (e.g. graph connectivity). Default: no extra requirement, returns ``alpha``."""
         return alpha
 
+    def reach(self, state: ShieldState) -> Tensor | float | None:
+        """Bound on ``||u_i - u_stop_i||`` that every point satisfying this builder's rows obeys.
+
+        Returns ``[B, N]``, a float, or ``None`` (the rows do not bound it: default). The
+        shield passes the smallest bound of its builders to the others as
+        :attr:`ShieldState.reach`; a builder may use it to make its rows conservative
+        only where the QP can reach (the connectivity builder's chord fan). It must hold
+        for *any* point satisfying the rows, as the QP's answer is only known to satisfy
+        the rows.
+        """
+        return None
+
     def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
         """Decentralized certificate of agent ``i``, ``[B, N, c]`` (depends on ``u_i`` only).
 
@@ -451,7 +570,7 @@ class ConstraintBuilder(nn.Module):
                 f"{type(self).__name__} is a non-convex pairwise builder: it must implement "
                 "local_margin(state, u) for decentralized mode"
             )
-        g, slack, mask = self.local_rows(state)
+        g, slack, mask = self._local_split(state, 0.5, unit=False)
         val = slack - dot(g, (u - state.u_stop).unsqueeze(-2))
         return torch.where(mask, val, torch.full_like(val, math.inf))
 
@@ -470,40 +589,63 @@ class ConstraintBuilder(nn.Module):
             a = torch.where(inactive, zero, 2 * m1 - 4 * mh + 2 * m0)
             b = torch.where(inactive, zero, 4 * mh - m1 - 3 * m0)
             return a, b, m0
-        g, slack, mask = self.local_rows(state)
+        g, slack, mask = self._local_split(state, 0.5, unit=False)
         b = -dot(g, direction.unsqueeze(-2))
         inf = torch.full_like(slack, math.inf)
         zero = torch.zeros_like(slack)
         return zero, torch.where(mask, b, zero), torch.where(mask, slack, inf)
 
     # --- derived: the rows each agent takes in decentralized mode ----------------------------
-    def local_rows(self, state: ShieldState, share: float = 0.5) -> tuple[Tensor, Tensor, Tensor]:
-        """Per-agent rows in stop-action form ``g . (u_i - u_stop_i) <= slack``.
+    def local_rows(self, state: ShieldState, share: float = 0.5) -> Rows:
+        """Per-agent unit rows in stop-action form ``g . (u_i - u_stop_i) <= h`` (memoised).
 
         Returns:
-            ``(g [B, N, r', 2], slack [B, N, r'], mask [B, N, r'])``. Agent rows are
-            passed through; a pair row ``g . (d_i - d_j) <= s`` becomes ``g . d_i <= s/2``
-            for ``i`` and ``-g . d_j <= s/2`` for ``j`` (each takes half the required
-            change; together they imply the pair row).
+            :class:`Rows` with ``g [B, N, r', 2]`` (``||g|| = 1``), ``h`` and ``mask``
+            ``[B, N, r']``, ``coupling="agent"`` (unpacks as ``g, h, mask``). Agent rows
+            are passed through; a pair row ``g . (d_i - d_j) <= s`` becomes
+            ``g . d_i <= s/2`` for ``i`` and ``-g . d_j <= s/2`` for ``j`` (each takes
+            half the required change; together they imply the pair row).
         """
+        return self._local_split(state, share, unit=True)
 
-        def build():
-            rows = self.rows(state)
+    def _local_split(self, state: ShieldState, share: float, unit: bool) -> Rows:
+        """:meth:`local_rows`; ``unit=False`` keeps the builder's scale (barrier units)."""
+
+        def build() -> Rows:
+            rows = self.stop_rows(state)
             if rows.coupling == "agent":
-                slack = rows.h - dot(rows.g, state.u_stop.unsqueeze(-2))
-                return rows.g, slack, rows.mask
-            du = state.pairwise(state.u_stop)  # [B, P, 2]
-            slack = rows.h - dot(rows.g, du.unsqueeze(-2))  # [B, P, r]
+                if not unit:
+                    return rows
+                g, h = unit_rows(rows.g, rows.h, rows.norm)
+                return Rows(g, h, rows.mask, "agent", 1.0)
             pairs = state.pairs
-            B, N, r = slack.shape[0], state.n_agents, slack.shape[-1]
-            sp = pairs.slot_pair.reshape(-1)
-            sign = pairs.slot_sign.to(rows.g.dtype).reshape(1, N, N - 1, 1, 1)
-            g = rows.g[:, sp].reshape(B, N, N - 1, r, 2) * sign
-            s = (share * slack[:, sp]).reshape(B, N, N - 1, r)
-            m = rows.mask[:, sp].reshape(B, N, N - 1, r)
-            return g.reshape(B, N, -1, 2), s.reshape(B, N, -1), m.reshape(B, N, -1)
+            B, N = rows.h.shape[0], state.n_agents
+            sign = pairs.slot_sign.to(rows.g.dtype).reshape(1, N, N - 1, 1)
+            norm = rows.norm
+            if not unit:
+                scale = sign.unsqueeze(-1)
+                h = share * state.to_slots(rows.h)
+                norm_out = None if norm is None else norm
+            else:
+                if norm is None:
+                    inv = torch.rsqrt(sqnorm(rows.g).clamp_min(1e-300))
+                elif isinstance(norm, Tensor):
+                    inv = (1.0 / norm.clamp_min(1e-300)).expand_as(rows.h)
+                else:
+                    inv = torch.full_like(rows.h, 1.0 / norm)
+                inv = state.to_slots(inv)  # [B, N, N-1, r]
+                scale = (sign * inv).unsqueeze(-1)
+                h = state.to_slots(rows.h) * (share * inv)
+                norm_out = 1.0
+            g = state.to_slots(rows.g) * scale  # [B, N, N-1, r, 2]
+            m = state.to_slots(rows.mask)
+            if isinstance(norm_out, Tensor):
+                norm_out = state.to_slots(norm_out.expand_as(rows.h)).reshape(B, N, -1)
+            return Rows(
+                g.reshape(B, N, -1, 2), h.reshape(B, N, -1), m.reshape(B, N, -1), "agent", norm_out
+            )
 
-        return state.memo(f"local_rows/{id(self)}", build)
+        return state.memo(f"local_split/{id(self)}/{share}/{unit}", build)
 
     def extra_repr(self) -> str:
         return f"eta={self.eta}" if self.uses_eta else ""

@@ -78,11 +78,18 @@ class BoundaryBuilder(ConstraintBuilder):
         n, b = self.normals.to(state.xi), self.bounds.to(state.xi)
         return b - state.xi @ n.T
 
+    def stop_rows(self, state: ShieldState) -> Rows:
+        def build() -> Rows:
+            n = self.normals.to(state.xi)
+            g = (state.dt2 * n).expand(state.batch_size, state.n_agents, 4, 2)
+            h = self.eta * self.barrier(state)
+            ones = torch.ones_like(h, dtype=torch.bool)
+            return Rows(g=g, h=h, mask=ones, coupling="agent", norm=state.dt2)
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
     def linearize(self, state: ShieldState) -> Rows:
-        n = self.normals.to(state.xi)
-        g = (state.dt2 * n).expand(state.batch_size, state.n_agents, 4, 2)
-        h = self.eta * self.barrier(state) + state.u_stop @ (state.dt2 * n).T
-        return Rows(g=g, h=h, mask=torch.ones_like(h, dtype=torch.bool), coupling="agent")
+        return self.u_form(state, self.stop_rows(state))
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         n, b = self.normals.to(state.xi), self.bounds.to(state.xi)

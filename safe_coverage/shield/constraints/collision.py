@@ -78,17 +78,22 @@ class CollisionBuilder(ConstraintBuilder):
 
         return state.memo(f"collision_active/{id(self)}", build)
 
+    def stop_rows(self, state: ShieldState) -> Rows:
+        def build() -> Rows:
+            g = (-2.0 * state.dt2) * state.pair_diff
+            h = self.eta * self.barrier(state)
+            return Rows(
+                g=g.unsqueeze(-2),
+                h=h.unsqueeze(-1),
+                mask=self.active(state).unsqueeze(-1),
+                coupling="pair",
+                norm=((2.0 * state.dt2) * state.pair_dist).unsqueeze(-1),
+            )
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
     def linearize(self, state: ShieldState) -> Rows:
-        d = state.pair_diff  # [B, P, 2]
-        g = (-2.0 * state.dt2) * d
-        du = state.pairwise(state.u_stop)
-        h = self.eta * self.barrier(state) + dot(g, du)
-        return Rows(
-            g=g.unsqueeze(-2),
-            h=h.unsqueeze(-1),
-            mask=self.active(state).unsqueeze(-1),
-            coupling="pair",
-        )
+        return self.u_form(state, self.stop_rows(state))
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         d1 = state.pairwise(state.predict(u))

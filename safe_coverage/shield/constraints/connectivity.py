@@ -31,6 +31,22 @@ certifies the midpoint disc
 
 which both agents satisfying implies the exact pairwise condition (triangle
 inequality), and whose linearisation is exactly half of the pair's linear row.
+
+**Linearisation** (``linearization=``). Since
+:math:`\\xi_{ij}(k+1) = \\xi_{ij} + \\Delta t^2 (\\delta_i - \\delta_j)` with
+:math:`\\delta = u - u_{stop}`, the exact condition is the disc
+:math:`\\|\\xi_{ij} + \\Delta t^2 (\\delta_i - \\delta_j)\\|^2 \\le \\|\\xi_{ij}\\|^2 + \\eta\\, h^c_{ij}`
+(and the midpoint disc above for one agent).
+
+- ``"tangent"`` (the paper): its tangent at the stop action, one row per edge. Not
+  conservative: tangential motion passes the row and breaks the disc, so the
+  certificate pulls back (with random actions, 40-70 % of steps fall back).
+- ``"conservative"`` (default): ``2 * chords`` chords of a polygon inscribed in the disc,
+  its vertices at angles ``0, +-phi, ..., +-chords*phi`` from the stop action's
+  direction, spread over the arc that the QP can reach this step (``reach``, from the
+  speed and acceleration bounds; the whole circle without them). Every point the QP
+  may return satisfies the disc, so the certificate rarely acts; the stop action stays
+  feasible (see :func:`~safe_coverage.shield.constraints._polygon.chord_fan`).
 """
 
 from __future__ import annotations
@@ -40,9 +56,19 @@ import math
 import torch
 from torch import Tensor
 
+from ._polygon import chord_fan
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, first_crossing, sqnorm
 
-__all__ = ["ConnectivityBuilder", "critical_edges", "graph_connected"]
+__all__ = [
+    "ConnectivityBuilder",
+    "critical_edges",
+    "critical_pairs",
+    "graph_connected",
+    "LINEARIZATIONS",
+]
+
+#: Accepted values of ``ConnectivityBuilder(linearization=...)``.
+LINEARIZATIONS = ("conservative", "tangent")
 
 
 def graph_connected(adj: Tensor) -> Tensor:
@@ -95,6 +121,51 @@ def critical_edges(
     return critical, critical & ~dropped
 
 
+def critical_pairs(
+    pair_dist2: Tensor,
+    third_ik: Tensor,
+    third_jk: Tensor,
+    comm_radius: float,
+    near_radius: float,
+    *,
+    triangle_rule: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """:func:`critical_edges` on the pairs ``i < j`` (same result, no ``[B, N, N, N]`` tensors).
+
+    Args:
+        pair_dist2: ``[B, P]`` squared distances of the pairs on :math:`\\xi`.
+        third_ik, third_jk: ``[P, N-2]`` for pair ``(i, j)`` and each third agent ``k``,
+            the pairs ``(i, k)`` and ``(j, k)`` (:class:`PairIndex`).
+        comm_radius: :math:`R_c` [m].
+        near_radius: :math:`R_\\epsilon` [m].
+
+    Keyword Args:
+        triangle_rule: drop the shortest edge of every all-critical triangle.
+
+    Returns:
+        ``(critical, kept)``: bool ``[B, P]``.
+    """
+    B, P = pair_dist2.shape
+    T = third_ik.shape[-1]
+    near = pair_dist2 <= near_radius**2
+    far = (pair_dist2 <= comm_radius**2) & ~near
+    if T == 0:
+        return far, far
+    fi, fj = third_ik.reshape(-1), third_jk.reshape(-1)
+    # float products / maxima: much cheaper on CPU than bool ops on short broadcast dims
+    nf = near.to(pair_dist2.dtype)
+    common = (nf.index_select(1, fi) * nf.index_select(1, fj)).view(B, P, T).amax(-1) > 0
+    critical = far & ~common
+    if not triangle_rule:
+        return critical, critical
+    cf = critical.to(pair_dist2.dtype)
+    both = (cf.index_select(1, fi) * cf.index_select(1, fj)).view(B, P, T)
+    other = torch.minimum(pair_dist2.index_select(1, fi), pair_dist2.index_select(1, fj))
+    shortest = pair_dist2.unsqueeze(-1) < other.view(B, P, T)
+    dropped = (both * shortest).amax(-1) > 0
+    return critical, critical & ~dropped
+
+
 class ConnectivityBuilder(ConstraintBuilder):
     """Maintains the critical communication edges (and, in joint mode, connectivity).
 
@@ -108,6 +179,11 @@ class ConnectivityBuilder(ConstraintBuilder):
         triangle_rule: apply Remark 2's edge selection (``edges="critical"`` only).
         check_graph: in joint mode, also require the predicted graph on
             :math:`\\xi_{k+1}` to be connected (the requirement, not only its proxy).
+        linearization: the QP rows, ``"conservative"`` (chords of an inscribed polygon of
+            the exact disc, over the arc the QP can reach: inner, the certificate rarely
+            acts) or ``"tangent"`` (the paper's tangent at the stop action, one row per
+            edge: not conservative, the certificate pulls back). See the module docstring.
+        chords: chords per side of the conservative fan (``2 * chords`` rows per edge).
         eta: the CBF rate in (0, 1].
 
     Examples:
@@ -132,10 +208,24 @@ class ConnectivityBuilder(ConstraintBuilder):
         edges: str = "critical",
         triangle_rule: bool = True,
         check_graph: bool = True,
+        linearization: str = "conservative",
+        chords: int = 1,
         eta: float = 0.5,
+        neighbour_radius: float | None = None,
     ):
         super().__init__(eta=eta)
         self.comm_radius = check_positive("ConnectivityBuilder", "comm_radius", comm_radius)
+        # Who counts as a neighbour (an edge to keep) may be wider than the barrier's radius:
+        # with a barrier at R_c - margin and neighbours up to R_c, a pair that rounding pushed
+        # past the barrier is still held (stop-action safe) instead of silently dropped.
+        self.neighbour_radius = (
+            self.comm_radius if neighbour_radius is None
+            else check_positive("ConnectivityBuilder", "neighbour_radius", neighbour_radius)
+        )
+        if self.neighbour_radius < self.comm_radius:
+            raise ValueError(
+                f"ConnectivityBuilder.neighbour_radius={neighbour_radius!r}: must be >= comm_radius = {comm_radius!r}"
+            )
         self.near_radius = check_positive("ConnectivityBuilder", "near_radius", near_radius)
         if self.near_radius >= self.comm_radius:
             raise ValueError(
@@ -148,47 +238,121 @@ class ConnectivityBuilder(ConstraintBuilder):
         self.edges = edges
         self.triangle_rule = bool(triangle_rule)
         self.check_graph = bool(check_graph)
+        if linearization not in LINEARIZATIONS:
+            raise ValueError(
+                f"ConnectivityBuilder.linearization={linearization!r}; accepted values: {list(LINEARIZATIONS)}"
+            )
+        if isinstance(chords, bool) or not isinstance(chords, int) or chords < 1:
+            raise ValueError(f"ConnectivityBuilder.chords={chords!r}: must be an integer >= 1")
+        self.linearization = linearization
+        self.chords = chords
 
     # --- which edges ------------------------------------------------------------------------
-    def critical_matrix(self, state: ShieldState) -> tuple[Tensor, Tensor]:
-        """``(critical, kept)`` bool ``[B, N, N]`` on :math:`\\xi_k` (see :func:`critical_edges`)."""
+    def critical_pairs(self, state: ShieldState) -> tuple[Tensor, Tensor]:
+        """``(critical, kept)`` bool ``[B, P]`` on :math:`\\xi_k` (see :func:`critical_pairs`)."""
         return state.memo(
             f"critical/{id(self)}",
-            lambda: critical_edges(
-                state.dist2, self.comm_radius, self.near_radius, triangle_rule=self.triangle_rule
+            lambda: critical_pairs(
+                state.pair_dist2,
+                state.pairs.third_ik,
+                state.pairs.third_jk,
+                self.neighbour_radius,
+                self.near_radius,
+                triangle_rule=self.triangle_rule,
             ),
         )
+
+    def critical_matrix(self, state: ShieldState) -> tuple[Tensor, Tensor]:
+        """``(critical, kept)`` bool ``[B, N, N]`` on :math:`\\xi_k` (see :func:`critical_edges`)."""
+        crit, kept = self.critical_pairs(state)
+        return state.pairs_to_matrix(crit, False), state.pairs_to_matrix(kept, False)
 
     def active(self, state: ShieldState) -> Tensor:
         """``[B, P]`` bool: the pair's edge is maintained this step."""
 
         def build() -> Tensor:
             if self.edges == "all":
-                return state.pair_dist2 <= self.comm_radius**2
-            kept = self.critical_matrix(state)[1]
-            return kept[:, state.pairs.i, state.pairs.j]
+                return state.pair_dist2 <= self.neighbour_radius**2
+            return self.critical_pairs(state)[1]
 
         return state.memo(f"connectivity_active/{id(self)}", build)
+
+    def allowed_decrease(self, state: ShieldState) -> Tensor:
+        """How much ``h`` may drop this step: ``eta * max(h(xi_k), 0)``, ``[B, P]``.
+
+        For ``h >= 0`` this is eq. (18). An edge inside the safety-margin band
+        (``R_c - margin < ||xi_ij|| <= neighbour_radius``, so ``h < 0`` for the barrier at
+        ``R_c - margin`` while the env's own edge still exists) must merely not decrease:
+        the stop action satisfies that, so such a state is not "unsafe".
+        """
+        return self.eta * self.barrier(state).clamp_min(0.0)
 
     def barrier(self, state: ShieldState) -> Tensor:
         """:math:`h^c_{ij}(\\xi_k)` for every pair, ``[B, P]``."""
         return self.comm_radius**2 - state.pair_dist2
 
     # --- the builder protocol -----------------------------------------------------------------
+    def stop_rows(self, state: ShieldState) -> Rows:
+        def build() -> Rows:
+            act = self.active(state).unsqueeze(-1)
+            if self.linearization == "tangent":
+                g = (2.0 * state.dt2) * state.pair_diff
+                h = self.allowed_decrease(state)
+                norm = ((2.0 * state.dt2) * state.pair_dist).unsqueeze(-1)
+                return Rows(g.unsqueeze(-2), h.unsqueeze(-1), act, "pair", norm)
+            # disc in z = dt^2 (delta_i - delta_j): ||xi_ij + z||^2 <= ||xi_ij||^2 + eta h
+            d2 = state.pair_dist2
+            reach = state.reach_bound()
+            if isinstance(reach, Tensor):  # ||delta_i - delta_j|| <= reach_i + reach_j
+                reach = reach.index_select(1, state.pairs.i) + reach.index_select(
+                    1, state.pairs.j
+                )
+            radius = (d2 + self.allowed_decrease(state)).sqrt()
+            n, slack = chord_fan(
+                state.pair_diff, d2.sqrt(), radius, state.dt2 * reach, self.chords
+            )
+            g = state.dt2 * n  # [B, P, 2K, 2] acting on delta_i - delta_j
+            return Rows(g, slack, act.expand_as(slack), "pair", state.dt2)
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
     def linearize(self, state: ShieldState) -> Rows:
-        g = (2.0 * state.dt2) * state.pair_diff
-        du = state.pairwise(state.u_stop)
-        h = self.eta * self.barrier(state) + dot(g, du)
-        return Rows(
-            g=g.unsqueeze(-2),
-            h=h.unsqueeze(-1),
-            mask=self.active(state).unsqueeze(-1),
-            coupling="pair",
-        )
+        return self.u_form(state, self.stop_rows(state))
+
+    def local_rows(self, state: ShieldState, share: float = 0.5) -> Rows:
+        """Per-agent rows for decentralized mode (see :meth:`ConstraintBuilder.local_rows`).
+
+        ``"tangent"``: half of the pair row (the tangent of the midpoint disc).
+        ``"conservative"``: the chord fan of agent ``i``'s midpoint disc
+        :math:`\\|\\tfrac12 \\xi_{ij} + \\Delta t^2 \\delta_i\\|^2 \\le \\tfrac14 (\\|\\xi_{ij}\\|^2 + \\eta h)`.
+        """
+        if self.linearization == "tangent":
+            return super().local_rows(state, share)
+
+        def build():
+            d, c, act = self._local_geometry(state)  # d = xi_i - xi_o, c = eta h / 4
+            B, N = state.batch_size, state.n_agents
+            d2 = sqnorm(d)
+            reach = state.reach_bound()
+            if isinstance(reach, Tensor):
+                reach = reach.unsqueeze(-1)
+            n, slack = chord_fan(
+                d,
+                0.5 * d2.sqrt(),
+                (0.25 * d2 + c.clamp_min(0.0)).sqrt(),
+                state.dt2 * reach,
+                self.chords,
+            )
+            k = n.shape[-2]  # unit rows n . delta_i <= slack / dt^2
+            mask = act.unsqueeze(-1).expand(B, N, N - 1, k).reshape(B, N, -1)
+            h = slack.reshape(B, N, -1) * (1.0 / state.dt2)
+            return Rows(n.reshape(B, N, -1, 2), h, mask, "agent", 1.0)
+
+        return state.memo(f"local_rows/{id(self)}", build)
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         d1 = state.pairwise(state.predict(u))
-        m = self.comm_radius**2 - sqnorm(d1) - (1 - self.eta) * self.barrier(state)
+        m = self.comm_radius**2 - sqnorm(d1) - (self.barrier(state) - self.allowed_decrease(state))
         return torch.where(self.active(state), m, math.inf).unsqueeze(-1)
 
     def quadratic(self, state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -196,7 +360,7 @@ class ConnectivityBuilder(ConstraintBuilder):
         act = self.active(state)
         a = -(state.dt2 * state.dt2) * sqnorm(dd)
         b = (-2.0 * state.dt2) * dot(state.pair_diff, dd)
-        c = self.eta * self.barrier(state)
+        c = self.allowed_decrease(state)
         zero = torch.zeros_like(a)
         return (
             torch.where(act, a, zero).unsqueeze(-1),
@@ -206,13 +370,9 @@ class ConnectivityBuilder(ConstraintBuilder):
 
     def _local_geometry(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
         def build():
-            pairs = state.pairs
-            B, N = state.batch_size, state.n_agents
-            sp = pairs.slot_pair.reshape(-1)
-            sign = pairs.slot_sign.to(state.dtype).reshape(1, N, N - 1, 1)
-            d = state.pair_diff[:, sp].reshape(B, N, N - 1, 2) * sign  # xi_i - xi_other
-            c = (0.25 * self.eta) * self.barrier(state)[:, sp].reshape(B, N, N - 1)
-            act = self.active(state)[:, sp].reshape(B, N, N - 1)
+            d = state.slot_diff  # xi_i - xi_other, [B, N, N-1, 2]
+            c = 0.25 * state.to_slots(self.allowed_decrease(state))
+            act = state.to_slots(self.active(state))
             return d, c, act
 
         return state.memo(f"connectivity_local/{id(self)}", build)
@@ -247,7 +407,7 @@ class ConnectivityBuilder(ConstraintBuilder):
         if not self.check_graph or state.n_agents < 2:
             return alpha
         rc2 = self.comm_radius**2
-        present = state.pair_dist2 <= rc2  # [B, P]
+        present = state.pair_dist2 <= self.neighbour_radius**2  # [B, P]
         now = state.memo(
             f"connected_now/{id(self)}",
             lambda: graph_connected(state.pairs_to_matrix(present, False)),
@@ -256,22 +416,36 @@ class ConnectivityBuilder(ConstraintBuilder):
         d1 = state.pair_diff + (state.dt2 * alpha).view(-1, 1, 1) * dd
         pred = graph_connected(state.pairs_to_matrix(sqnorm(d1) <= rc2, False))
         bad = now & ~pred
-        if not bool(bad.any()):
+        if torch.compiler.is_compiling():  # one branch-free graph
+            return torch.where(bad, self._bottleneck(state, dd, present, alpha), alpha)
+        idx = bad.nonzero().squeeze(-1)
+        if idx.numel() == 0:
             return alpha
+        # eager: the bottleneck only for the envs whose predicted graph disconnects
+        sub = self._bottleneck(state, dd[idx], present[idx], alpha[idx], idx)
+        return alpha.index_copy(0, idx, sub)
+
+    def _bottleneck(
+        self, state: ShieldState, dd: Tensor, present: Tensor, alpha: Tensor, idx=None
+    ) -> Tensor:
+        """``min(alpha, tau*)``: the largest ``tau`` whose current edges with ``t_ij >= tau``
+        connect the graph (``t_ij``: when edge ``ij`` leaves :math:`R_c` along the line)."""
+        xi = state.pair_diff if idx is None else state.pair_diff[idx]
+        d2 = state.pair_dist2 if idx is None else state.pair_dist2[idx]
         a = -(state.dt2 * state.dt2) * sqnorm(dd)
-        b = (-2.0 * state.dt2) * dot(state.pair_diff, dd)
-        c = rc2 - state.pair_dist2
-        t = torch.where(present, first_crossing(a, b, c), -math.inf)  # [B, P]
+        b = (-2.0 * state.dt2) * dot(xi, dd)
+        c = self.comm_radius**2 - d2
+        t = torch.where(present, first_crossing(a, b, c), -math.inf)  # [b, P]
         B, P = t.shape[0], t.shape[1]
-        keep = present.unsqueeze(1) & (t.unsqueeze(1) >= t.unsqueeze(2))  # [B, cand, P]
+        keep = present.unsqueeze(1) & (t.unsqueeze(1) >= t.unsqueeze(2))  # [b, cand, P]
         adj = state.pairs_to_matrix(keep.reshape(B * P, P), False)
         ok = graph_connected(adj).reshape(B, P) & present
         bottleneck = torch.where(ok, t, -math.inf).amax(-1).clamp(min=0.0)
-        limited = torch.minimum(alpha, bottleneck * (1 - 1e-9))
-        return torch.where(bad, limited, alpha)
+        return torch.minimum(alpha, bottleneck * (1 - 1e-9))
 
     def extra_repr(self) -> str:
         return (
             f"comm_radius={self.comm_radius}, near_radius={self.near_radius}, edges={self.edges!r}, "
-            f"triangle_rule={self.triangle_rule}, check_graph={self.check_graph}, eta={self.eta}"
+            f"triangle_rule={self.triangle_rule}, check_graph={self.check_graph}, "
+            f"linearization={self.linearization!r}, chords={self.chords}, eta={self.eta}"
         )

@@ -52,11 +52,25 @@ class InputBound(ConstraintBuilder):
         """``max(u_max^2, ||u_stop||^2)``, ``[B, N]``."""
         return sqnorm(state.u_stop).clamp_min(self.u_max**2)
 
+    def stop_rows(self, state: ShieldState) -> Rows:
+        def build() -> Rows:
+            g = rotate_to(self.normals.to(state.xi), state.u_stop)  # [B, N, M, 2]
+            radius = self._radius2(state).sqrt() * (
+                POLYGON_SHRINK * math.cos(math.pi / self.sides)
+            )
+            h = radius.unsqueeze(-1) - dot(g, state.u_stop.unsqueeze(-2))
+            ones = torch.ones_like(h, dtype=torch.bool)
+            return Rows(g=g, h=h, mask=ones, coupling="agent", norm=1.0)
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
     def linearize(self, state: ShieldState) -> Rows:
-        g = rotate_to(self.normals.to(state.xi), state.u_stop)  # [B, N, M, 2]
-        radius = self._radius2(state).sqrt() * (POLYGON_SHRINK * math.cos(math.pi / self.sides))
-        h = radius.unsqueeze(-1).expand(g.shape[:-1])
-        return Rows(g=g, h=h, mask=torch.ones_like(h, dtype=torch.bool), coupling="agent")
+        return self.u_form(state, self.stop_rows(state))
+
+    def reach(self, state: ShieldState) -> Tensor:
+        """The polygon is inscribed in ``||u|| <= r``: ``||u - u_stop|| <= r + ||u_stop||``."""
+        s2 = sqnorm(state.u_stop)
+        return s2.clamp_min(self.u_max**2).sqrt() + s2.sqrt()
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         return (self._radius2(state) - sqnorm(u)).unsqueeze(-1)

@@ -82,12 +82,22 @@ class ObstacleBuilder(ConstraintBuilder):
         """``[B, N, K]`` bool: obstacle ``l`` is sensed by UAV ``i``."""
         return self._geometry(state)[2]
 
+    def stop_rows(self, state: ShieldState) -> Rows:
+        def build() -> Rows:
+            if state.n_obstacles == 0:
+                B, N = state.batch_size, state.n_agents
+                z = state.xi.new_zeros(B, N, 0)
+                return Rows(z.unsqueeze(-1).expand(B, N, 0, 2), z, z.bool(), "agent", 1.0)
+            _, e, act = self._geometry(state)
+            g = (-2.0 * state.dt2) * e
+            e2 = sqnorm(e)
+            h = self.eta * (e2 - self.safe_distance**2)
+            return Rows(g=g, h=h, mask=act, coupling="agent", norm=(2.0 * state.dt2) * e2.sqrt())
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
     def linearize(self, state: ShieldState) -> Rows:
-        _, e, act = self._geometry(state)
-        g = (-2.0 * state.dt2) * e
-        h0 = sqnorm(e) - self.safe_distance**2
-        h = self.eta * h0 + dot(g, state.u_stop.unsqueeze(-2))
-        return Rows(g=g, h=h, mask=act, coupling="agent")
+        return self.u_form(state, self.stop_rows(state))
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         p, e, act = self._geometry(state)
@@ -97,6 +107,9 @@ class ObstacleBuilder(ConstraintBuilder):
         return torch.where(act, m, math.inf)
 
     def quadratic(self, state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if state.n_obstacles == 0:  # nothing to check: skip the bookkeeping
+            z = state.xi.new_zeros(state.batch_size, state.n_agents, 0)
+            return z, z, z
         _, e, act = self._geometry(state)
         dd = direction.unsqueeze(-2)
         a = (state.dt2 * state.dt2) * sqnorm(dd).expand_as(act)

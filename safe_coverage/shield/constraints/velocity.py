@@ -49,16 +49,27 @@ class VelocityLimit(ConstraintBuilder):
         self.sides = check_sides("VelocityLimit", sides)
         self.register_buffer("normals", polygon_normals(self.sides))
 
+    def stop_rows(self, state: ShieldState) -> Rows:
+        def build() -> Rows:
+            ref = (
+                state.nominal - state.u_stop
+                if state.nominal is not None
+                else torch.zeros_like(state.u_stop)
+            )
+            g = rotate_to(self.normals.to(state.xi), ref)  # [B, N, M, 2]
+            rad = self.v_max / state.dt * (POLYGON_SHRINK * math.cos(math.pi / self.sides))
+            h = torch.full(g.shape[:-1], rad, dtype=g.dtype, device=g.device)
+            ones = torch.ones_like(h, dtype=torch.bool)
+            return Rows(g=g, h=h, mask=ones, coupling="agent", norm=1.0)
+
+        return state.memo(f"stop_rows/{id(self)}", build)
+
     def linearize(self, state: ShieldState) -> Rows:
-        ref = (
-            state.nominal - state.u_stop
-            if state.nominal is not None
-            else torch.zeros_like(state.u_stop)
-        )
-        g = rotate_to(self.normals.to(state.xi), ref)  # [B, N, M, 2]
-        rad = self.v_max / state.dt * (POLYGON_SHRINK * math.cos(math.pi / self.sides))
-        h = rad + dot(g, state.u_stop.unsqueeze(-2))
-        return Rows(g=g, h=h, mask=torch.ones_like(h, dtype=torch.bool), coupling="agent")
+        return self.u_form(state, self.stop_rows(state))
+
+    def reach(self, state: ShieldState) -> float:
+        """The polygon is inscribed in ``||u - u_stop|| <= v_max / dt``."""
+        return self.v_max / state.dt
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         v1 = state.velocity + state.dt * u

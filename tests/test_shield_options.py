@@ -1,0 +1,242 @@
+"""The shield's performance options: the conservative connectivity linearisation, the
+pair-based critical-edge computation, and ``compile=True``.
+
+The conservative chord fan must stay an *inner* approximation of the exact connectivity
+disc (so the certificate rarely acts), keep every executed action exactly safe, and
+lower the fallback rate against the paper's tangent rows on a fixed set of seeds.
+``compile=True`` must return the eager outputs.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import pickle
+import warnings
+
+import pytest
+import torch
+from test_shield import (
+    DT,
+    DYN,
+    RC,
+    REPS,
+    D,
+    adversarial,
+    exact_violation,
+    paper_builders,
+    predicted_graph_connected,
+    safe_states,
+)
+
+from safe_coverage.shield import CBFShield, ConnectivityBuilder, ShieldState
+from safe_coverage.shield.constraints import critical_edges, critical_pairs
+from safe_coverage.shield.constraints._polygon import chord_fan
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def make_shield(mode: str, linearization: str = "conservative", n: int = 4, **kw) -> CBFShield:
+    builders = paper_builders()
+    builders[1] = ConnectivityBuilder(RC, REPS, linearization=linearization)
+    return CBFShield(builders, dynamics=DYN, n_agents=n, mode=mode, backend="torch", **kw)
+
+
+# ----------------------------------------------------------------------------- the chord fan
+@pytest.mark.parametrize("chords", [1, 2, 3])
+def test_chord_fan_is_inner_and_admits_the_stop_action(chords):
+    g = torch.Generator().manual_seed(chords)
+    n_cases = 64
+    radius = 1.0 + 5.0 * torch.rand(n_cases, generator=g, dtype=D)
+    dist = radius * torch.rand(n_cases, generator=g, dtype=D).sqrt()  # z = 0 inside
+    th = 2 * math.pi * torch.rand(n_cases, generator=g, dtype=D)
+    axis = torch.stack([th.cos(), th.sin()], -1) * 3.0
+    reach = 0.05 + 2.0 * torch.rand(n_cases, generator=g, dtype=D)
+    normals, slack = chord_fan(axis, dist, radius, reach, chords)
+    assert normals.shape == (n_cases, 2 * chords, 2)
+    assert torch.allclose(normals.norm(dim=-1), torch.ones(1, dtype=D))
+    assert (slack >= -1e-9 * radius.unsqueeze(-1)).all()  # z = 0 satisfies every row
+    # sample the reach ball: every point the rows admit lies in the disc
+    z = torch.rand(n_cases, 4000, 2, generator=g, dtype=D) * 2 - 1
+    z = z[..., :] * reach.view(-1, 1, 1)
+    inside_ball = z.norm(dim=-1) <= reach.unsqueeze(-1)
+    admitted = (torch.einsum("crk,csk->csr", normals, z) <= slack.unsqueeze(1)).all(-1)
+    centre = -dist.unsqueeze(-1) * axis / axis.norm(dim=-1, keepdim=True)
+    in_disc = (z - centre.unsqueeze(1)).norm(dim=-1) <= radius.unsqueeze(-1) * (1 + 1e-12)
+    assert not (admitted & inside_ball & ~in_disc).any()
+    # and it is a good approximation: most of the disc inside the ball is kept
+    kept = (admitted & inside_ball & in_disc).sum() / (inside_ball & in_disc).sum()
+    assert kept > 0.9
+
+
+def test_chord_fan_without_reach_is_the_inscribed_polygon():
+    axis = torch.tensor([[1.0, 0.0]], dtype=D)
+    normals, slack = chord_fan(
+        axis, torch.tensor([2.0], dtype=D), torch.tensor([3.0], dtype=D), math.inf, 2
+    )
+    # a square inscribed in the circle, one vertex towards z = 0: its inradius is r cos(pi/4)
+    centre_values = slack + 2.0 * normals[..., 0]  # n . (0 - c) added back: n . c = -2 n_x
+    assert torch.allclose(
+        centre_values, torch.full_like(slack, 3.0 * math.cos(math.pi / 4)), atol=1e-6
+    )
+
+
+def test_conservative_rows_inner_on_random_states():
+    # every QP-feasible point of the conservative rows satisfies the exact connectivity
+    # condition (joint pair discs and decentralized midpoint discs)
+    g = torch.Generator().manual_seed(0)
+    x, v, obs = safe_states(g, 96, 4, 0, 1.0)
+    for mode in ("joint", "decentralized"):
+        sh = make_shield(mode)
+        u = adversarial(g, x, v, obs, "random")
+        prob = sh.build_qp(u, x, v, obs)
+        n = 8 if mode == "joint" else 2
+        # random points of the QP's feasible set: rejection-sample around the stop action
+        state = sh.make_state(x, v, obs)
+        stop = state.u_stop.reshape(prob.batch_size, n)
+        cand = (
+            stop.unsqueeze(1)
+            + (torch.rand(prob.batch_size, 400, n, generator=g, dtype=D) * 2 - 1) * 2.0
+        )
+        feas = (
+            (torch.einsum("qmn,qsn->qsm", prob.G, cand) <= prob.h.unsqueeze(1))
+            | ~prob.mask.unsqueeze(1)
+        ).all(-1)
+        assert feas.float().mean() > 0.01
+        conn = sh.constraints[1]
+        if mode == "joint":
+            u_pts = cand.reshape(prob.batch_size, -1, 4, 2).transpose(0, 1)  # [S, B, N, 2]
+            m = torch.stack(
+                [conn.margin(state, up).reshape(prob.batch_size, -1).amin(-1) for up in u_pts], 1
+            )
+            assert (m[feas] >= -1e-9).all()
+        else:
+            B = x.shape[0]
+            u_pts = cand.reshape(B, 4, -1, 2).permute(2, 0, 1, 3)  # [S, B, N, 2]
+            m = torch.stack(
+                [conn.local_margin(state, up).amin(-1) for up in u_pts], -1
+            )  # [B, N, S]
+            assert (m.reshape(B * 4, -1)[feas] >= -1e-9).all()
+
+
+# ----------------------------------------------------------------------------- the shield
+SEEDS = [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("mode", ["joint", "decentralized"])
+def test_conservative_is_exactly_safe_and_rarely_falls_back(mode):
+    fallback = {}
+    correction = {}
+    for lin in ("tangent", "conservative"):
+        sh = make_shield(mode, lin)
+        fb, corr = [], []
+        for seed in SEEDS:
+            g = torch.Generator().manual_seed(seed)
+            x, v, obs = safe_states(g, 128, 4, 2, 1.0)
+            u = adversarial(g, x, v, obs, "random")
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # a safe state is never reported unsafe
+                out = sh.filter(u, x, v, obs)
+            viol = exact_violation(list(sh.constraints), x, v, obs, out.action)
+            assert viol.max().item() <= 1e-9, (lin, mode, seed)
+            if mode == "joint":
+                assert predicted_graph_connected(x, v, out.action).all()
+            fb.append(out.fallback.float().mean())
+            corr.append(out.correction.mean())
+        fallback[lin] = torch.stack(fb).mean().item()
+        correction[lin] = torch.stack(corr).mean().item()
+    assert fallback["tangent"] > 0.2  # the paper's rows: the certificate acts often
+    assert fallback["conservative"] < 0.25 * fallback["tangent"]
+    assert fallback["conservative"] <= 0.05
+    assert correction["conservative"] <= correction["tangent"] * 1.02
+
+
+def test_for_env_options_reach_the_builder():
+    from safe_coverage.envs import CoverageEnv
+
+    base = CoverageEnv(scenario="a", num_envs=2)
+    sh = CBFShield.for_env(base, connectivity_linearization="tangent", connectivity_chords=3)
+    conn = [c for c in sh.constraints if isinstance(c, ConnectivityBuilder)][0]
+    assert conn.linearization == "tangent" and conn.chords == 3
+    assert CBFShield.for_env(base).constraints[1].linearization == "conservative"
+    with pytest.raises(ValueError, match="linearization"):
+        ConnectivityBuilder(RC, REPS, linearization="secant")
+    with pytest.raises(ValueError, match="chords"):
+        ConnectivityBuilder(RC, REPS, chords=0)
+
+
+def test_critical_pairs_match_critical_edges():
+    g = torch.Generator().manual_seed(3)
+    for n in (2, 3, 4, 6):
+        xi = torch.rand(256, n, 2, generator=g, dtype=D) * 12.0
+        s = ShieldState(xi, torch.zeros_like(xi), xi.new_zeros(256, 0, 2), DYN)
+        for rule in (True, False):
+            crit_m, kept_m = critical_edges(s.dist2, RC, REPS, triangle_rule=rule)
+            crit, kept = critical_pairs(
+                s.pair_dist2, s.pairs.third_ik, s.pairs.third_jk, RC, REPS, triangle_rule=rule
+            )
+            assert torch.equal(crit, crit_m[:, s.pairs.i, s.pairs.j])
+            assert torch.equal(kept, kept_m[:, s.pairs.i, s.pairs.j])
+
+
+def test_reach_is_the_tightest_bound():
+    g = torch.Generator().manual_seed(4)
+    x, v, obs = safe_states(g, 16, 3, 0, 1.0)
+    sh = make_shield("joint", n=3)
+    st = sh.make_state(x, v, obs)
+    # the speed polygon bounds ||u - u_stop|| by v_max / dt; the acceleration polygon by
+    # r + ||u_stop||; the shield passes the smaller one
+    inp = 2.0 + (v / DT).norm(dim=-1)
+    assert torch.allclose(st.reach, torch.clamp(inp, max=1.0 / DT))
+
+
+# ----------------------------------------------------------------------------- compile
+@pytest.mark.parametrize("mode", ["joint", "decentralized"])
+def test_compiled_equals_eager(mode):
+    g = torch.Generator().manual_seed(6)
+    x, v, obs = safe_states(g, 24, 4, 2, 1.0)
+    eager = make_shield(mode)
+    compiled = make_shield(mode, compile=True)
+    for kind in ("random", "collide"):
+        u = adversarial(g, x, v, obs, kind)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)  # no compile failure, no unsafe state
+            out_c = compiled.filter(u, x, v, obs)
+        out_e = eager.filter(u, x, v, obs)
+        assert torch.allclose(out_c.action, out_e.action, rtol=0, atol=1e-12)
+        assert torch.allclose(out_c.correction, out_e.correction, rtol=0, atol=1e-12)
+        assert torch.equal(out_c.fallback, out_e.fallback)
+        assert torch.equal(out_c.intervened, out_e.intervened)
+        assert torch.equal(out_c.info["pass_through"], out_e.info["pass_through"])
+    assert not compiled._compile_failed and set(compiled._compiled) == {"prepare", "finish"}
+    # a compiled shield pickles and deep-copies (ParallelEnv workers): recompiled lazily
+    assert copy.deepcopy(compiled)._compiled == {}
+    assert pickle.loads(pickle.dumps(compiled))._compiled == {}
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch):
+    g = torch.Generator().manual_seed(7)
+    x, v, obs = safe_states(g, 8, 3, 0, 1.0)
+    u = adversarial(g, x, v, obs, "random")
+    sh = make_shield("decentralized", n=3, compile=True)
+
+    def broken(fn, **kwargs):
+        def call(*args):
+            raise RuntimeError("C++ compile error (simulated)")
+
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    with pytest.warns(RuntimeWarning, match="torch.compile of the 'prepare' stage failed"):
+        out = sh.filter(u, x, v, obs)
+    ref = make_shield("decentralized", n=3).filter(u, x, v, obs)
+    assert torch.equal(out.action, ref.action)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once per stage and shield
+        sh.filter(u, x, v, obs)
