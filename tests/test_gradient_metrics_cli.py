@@ -146,3 +146,15 @@ def test_training_curves_from_csv_logs(tmp_path):
     assert read_scalar(tmp_path / "run", "train/steps")[0].size == 0
     png = plot_training_curves({"run": tmp_path / "run"}, tmp_path / "curves.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_shield_metrics_read_the_steps_own_outputs():
+    td = _fake_rollout(done_at=[None], connected=[[True] * 5], collision=[[False] * 5])
+    td.set(("next", "agents", "shield_intervened"), torch.ones(1, 5, 3, 1, dtype=torch.bool))
+    td.set(("agents", "shield_intervened"), torch.zeros(1, 5, 3, 1, dtype=torch.bool))  # lags
+    td.set(("next", "agents", "shield_correction"), torch.full((1, 5, 3, 1), 0.5))
+    td.set(("next", "shield_fallback"), torch.zeros(1, 5, 1, dtype=torch.bool))
+    m = episode_metrics(td, coverage_target=4.0)
+    assert m["shield_intervention_rate"].tolist() == [1.0]
+    assert m["shield_correction"].tolist() == [0.5]
+    assert m["shield_fallback_rate"].tolist() == [0.0]

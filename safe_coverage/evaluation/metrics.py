@@ -39,11 +39,16 @@ METRIC_NAMES = (
 
 
 def _get(td: TensorDictBase, key):
-    """``td[key]`` if present, else ``td["next", key]``, else ``None``."""
-    if key in td.keys(include_nested=True):
+    """``td["next", key]`` if present, else ``td[key]``, else ``None``.
+
+    A step's own outputs live in ``"next"`` (the shield's keys at the root lag one step).
+    """
+    key = (key,) if isinstance(key, str) else tuple(key)
+    keys = td.keys(include_nested=True)
+    if ("next", *key) in keys:
+        return td.get(("next", *key))
+    if key in keys or (len(key) == 1 and key[0] in keys):
         return td.get(key)
-    if ("next", *((key,) if isinstance(key, str) else key)) in td.keys(include_nested=True):
-        return td.get(("next", *((key,) if isinstance(key, str) else key)))
     return None
 
 
