@@ -28,6 +28,7 @@ nav:
   - Training: training.md
   - Results: results.md
   - Deployment: deployment.md
+  - Complexity: complexity.md
   - Tutorials:
       - tutorials/index.md
       - Quickstart: tutorials/quickstart.md
