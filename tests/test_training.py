@@ -175,3 +175,18 @@ def test_slim_checkpoint_loads_as_trained_policy(tmp_path):
         a = trained.policy(td.clone())["agents", "action"]
         b = tr.parts.policy(td.clone())["agents", "action"]
     assert torch.allclose(a, b)
+
+
+def test_demo_runs_the_shipped_marlsp_policy(tmp_path):
+    from safe_coverage.evaluation.table import shipped_checkpoint
+
+    ck = shipped_checkpoint("marlsp", "a")
+    assert ck is not None, "the MARLSP checkpoint for scenario (a) must ship in the package"
+    meta = json.loads(ck.with_suffix(".json").read_text())
+    assert meta["command"].startswith("safe-coverage train --algo marlsp") and meta["seed"] == 0
+    out = tmp_path / "demo"
+    assert main(["demo", "--episodes", "2", "--out", str(out)]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["metrics"]["collision_episode"]["mean"] == 0.0
+    assert res["metrics"]["connectivity_episode"]["mean"] == 1.0
+    assert (out / "trajectory.gif").stat().st_size > 0
