@@ -496,7 +496,16 @@ class CBFShield(Transform):
     # the tensor-level API
     # ------------------------------------------------------------------------------------
     def _pairs(self) -> PairIndex:
-        names = ("i", "j", "incidence", "slot_pair", "slot_sign", "slot_other", "third_ik", "third_jk")
+        names = (
+            "i",
+            "j",
+            "incidence",
+            "slot_pair",
+            "slot_sign",
+            "slot_other",
+            "third_ik",
+            "third_jk",
+        )
         return PairIndex.from_tensors(
             self.n_agents, {k: getattr(self, f"_pairs_{k}") for k in names}
         )

@@ -182,8 +182,12 @@ class PairIndex:
             ks = [k for k in range(n) if k not in (a, b)]
             tri_ik.append([int(pair_id[a, k]) for k in ks])
             tri_jk.append([int(pair_id[b, k]) for k in ks])
-        self.third_ik = torch.tensor(tri_ik, dtype=torch.long, device=device).reshape(P, max(n - 2, 0))
-        self.third_jk = torch.tensor(tri_jk, dtype=torch.long, device=device).reshape(P, max(n - 2, 0))
+        self.third_ik = torch.tensor(tri_ik, dtype=torch.long, device=device).reshape(
+            P, max(n - 2, 0)
+        )
+        self.third_jk = torch.tensor(tri_jk, dtype=torch.long, device=device).reshape(
+            P, max(n - 2, 0)
+        )
 
     @property
     def n_pairs(self) -> int:

@@ -114,5 +114,46 @@ class CollisionBuilder(ConstraintBuilder):
             torch.where(act, c, math.inf).unsqueeze(-1),
         )
 
+    # --- decentralized: the half rows, directly in slot form (cheaper than the generic split)
+    def _local_geometry(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
+        """``(d = xi_i - xi_o [B, N, N-1, 2], eta h / 2 [B, N, N-1], active)`` per agent slot."""
+
+        def build():
+            c = (0.5 * self.eta) * state.to_slots(self.barrier(state))
+            return state.slot_diff, c, state.to_slots(self.active(state))
+
+        return state.memo(f"collision_local/{id(self)}", build)
+
+    def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
+        """Agent ``i``'s half row ``eta h / 2 + 2 dt^2 xi_io . delta_i >= 0``, ``[B, N, N-1]``."""
+        d, c, act = self._local_geometry(state)
+        m = c + (2.0 * state.dt2) * dot(d, (u - state.u_stop).unsqueeze(-2))
+        return torch.where(act, m, math.inf)
+
+    def local_quadratic(
+        self, state: ShieldState, direction: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        d, c, act = self._local_geometry(state)
+        b = (2.0 * state.dt2) * dot(d, direction.unsqueeze(-2))
+        zero = torch.zeros_like(c)
+        return zero, torch.where(act, b, zero), torch.where(act, c, math.inf)
+
+    def local_rows(self, state: ShieldState, share: float = 0.5) -> Rows:
+        """Unit half rows ``-d_hat . delta_i <= share * eta h / (2 dt^2 |d|)`` per agent slot."""
+        if share != 0.5:
+            return super().local_rows(state, share)
+
+        def build() -> Rows:
+            d, c, act = self._local_geometry(state)
+            B, N = state.batch_size, state.n_agents
+            inv = 1.0 / state.to_slots(state.pair_dist).clamp_min(1e-300)
+            g = d * (-inv).unsqueeze(-1)
+            h = c * (inv * (1.0 / (2.0 * state.dt2)))
+            return Rows(
+                g.reshape(B, N, -1, 2), h.reshape(B, N, -1), act.reshape(B, N, -1), "agent", 1.0
+            )
+
+        return state.memo(f"local_rows/{id(self)}", build)
+
     def extra_repr(self) -> str:
         return f"uav_radius={self.uav_radius}, neighbour_radius={self.neighbour_radius}, eta={self.eta}"

@@ -219,7 +219,8 @@ class ConnectivityBuilder(ConstraintBuilder):
         # with a barrier at R_c - margin and neighbours up to R_c, a pair that rounding pushed
         # past the barrier is still held (stop-action safe) instead of silently dropped.
         self.neighbour_radius = (
-            self.comm_radius if neighbour_radius is None
+            self.comm_radius
+            if neighbour_radius is None
             else check_positive("ConnectivityBuilder", "neighbour_radius", neighbour_radius)
         )
         if self.neighbour_radius < self.comm_radius:
@@ -304,13 +305,9 @@ class ConnectivityBuilder(ConstraintBuilder):
             d2 = state.pair_dist2
             reach = state.reach_bound()
             if isinstance(reach, Tensor):  # ||delta_i - delta_j|| <= reach_i + reach_j
-                reach = reach.index_select(1, state.pairs.i) + reach.index_select(
-                    1, state.pairs.j
-                )
+                reach = reach.index_select(1, state.pairs.i) + reach.index_select(1, state.pairs.j)
             radius = (d2 + self.allowed_decrease(state)).sqrt()
-            n, slack = chord_fan(
-                state.pair_diff, d2.sqrt(), radius, state.dt2 * reach, self.chords
-            )
+            n, slack = chord_fan(state.pair_diff, d2.sqrt(), radius, state.dt2 * reach, self.chords)
             g = state.dt2 * n  # [B, P, 2K, 2] acting on delta_i - delta_j
             return Rows(g, slack, act.expand_as(slack), "pair", state.dt2)
 

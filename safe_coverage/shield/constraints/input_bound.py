@@ -55,9 +55,7 @@ class InputBound(ConstraintBuilder):
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
             g = rotate_to(self.normals.to(state.xi), state.u_stop)  # [B, N, M, 2]
-            radius = self._radius2(state).sqrt() * (
-                POLYGON_SHRINK * math.cos(math.pi / self.sides)
-            )
+            radius = self._radius2(state).sqrt() * (POLYGON_SHRINK * math.cos(math.pi / self.sides))
             h = radius.unsqueeze(-1) - dot(g, state.u_stop.unsqueeze(-2))
             ones = torch.ones_like(h, dtype=torch.bool)
             return Rows(g=g, h=h, mask=ones, coupling="agent", norm=1.0)
