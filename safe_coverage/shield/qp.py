@@ -109,6 +109,14 @@ class QPProblem:
 
         return QPProblem(cv(self.P), cv(self.q), cv(self.G), cv(self.h), cv(self.mask))
 
+    def numpy64(self):
+        """``(P, q, G, h, mask)`` as float64 (bool for the mask) CPU NumPy arrays.
+
+        The one conversion every native (NumPy-based) backend starts from.
+        """
+        f = lambda t: t.detach().to("cpu", torch.float64).numpy()  # noqa: E731
+        return f(self.P), f(self.q), f(self.G), f(self.h), self.mask.detach().cpu().numpy()
+
     def objective(self, x: Tensor) -> Tensor:
         """``0.5 x'Px + q'x`` per problem, ``[B]``."""
         return 0.5 * torch.einsum("bi,bij,bj->b", x, self.P, x) + (self.q * x).sum(-1)

@@ -127,11 +127,7 @@ class QPSolversBackend(QPBackend):
         from qpsolvers.exceptions import QPError
 
         B, n, m = problem.batch_size, problem.n_vars, problem.n_constraints
-        P = problem.P.detach().to("cpu", torch.float64).numpy()
-        q = problem.q.detach().to("cpu", torch.float64).numpy()
-        G = problem.G.detach().to("cpu", torch.float64).numpy()
-        h = problem.h.detach().to("cpu", torch.float64).numpy()
-        mask = problem.mask.detach().cpu().numpy()
+        P, q, G, h, mask = problem.numpy64()
         x = np.zeros((B, n))
         z = np.zeros((B, m))
         status = np.full(B, int(QPStatus.ERROR), dtype=np.int64)
