@@ -214,7 +214,8 @@ def test_compiled_equals_eager(mode):
         assert torch.equal(out_c.fallback, out_e.fallback)
         assert torch.equal(out_c.intervened, out_e.intervened)
         assert torch.equal(out_c.info["pass_through"], out_e.info["pass_through"])
-    assert not compiled._compile_failed and set(compiled._compiled) == {"prepare", "finish"}
+    stages = {"prepare", "finish"} if mode == "decentralized" else {"prepare"}
+    assert not compiled._compile_failed and set(compiled._compiled) == stages
     # a compiled shield pickles and deep-copies (ParallelEnv workers): recompiled lazily
     assert copy.deepcopy(compiled)._compiled == {}
     assert pickle.loads(pickle.dumps(compiled))._compiled == {}

@@ -36,6 +36,7 @@ __all__ = [
     "stack_quadratics",
     "largest_alpha",
     "joint_requirement",
+    "requirement_holds",
     "certify_joint",
     "certify_local",
     "joint_margins",
@@ -130,6 +131,16 @@ def joint_requirement(
     for builder in builders:
         alpha = builder.joint_requirement(state, direction, alpha)
     return alpha
+
+
+def requirement_holds(
+    builders: Sequence[ConstraintBuilder], state: ShieldState, direction: Tensor, alpha: Tensor
+) -> Tensor:
+    """``[B]`` bool: every builder's joint requirement holds at ``alpha`` itself."""
+    ok = torch.ones(state.batch_size, dtype=torch.bool, device=state.device)
+    for builder in builders:
+        ok = ok & builder.requirement_holds(state, direction, alpha)
+    return ok
 
 
 def _pull_back(a: Tensor, b: Tensor, c: Tensor, ok_rows: Tensor, ones: Tensor) -> Tensor:

@@ -165,10 +165,13 @@ class CBFShield(Transform):
             every (non-redundant) row: first only the rows the nominal violates, then
             those the answer violates. Exact; ``0`` solves with every row at once.
         dtype: the internal computing dtype (``float64`` by default).
-        compile: run the pure build and certify stages through :func:`torch.compile`
-            (lazily on the first call, cached per shield; the QP stage stays eager). If
-            compilation fails the shield warns once and runs eager. Compiling takes tens
-            of seconds per batch-size regime on a CPU; outputs equal the eager ones up to
+        compile: run the pure build stage (and, in decentralized mode, the certify
+            stage) through :func:`torch.compile`, lazily on the first call and cached per
+            shield; the QP stage stays eager, and so does the joint certificate (its
+            graph-bottleneck search runs only where the predicted graph disconnects,
+            which a branch-free compiled graph cannot skip). If compilation fails the
+            shield warns once and runs eager. Compiling takes tens of seconds on a CPU
+            (once per batch-size regime); outputs equal the eager ones up to
             floating-point reassociation.
 
     Examples:
@@ -626,9 +629,11 @@ class CBFShield(Transform):
         t2 = time.perf_counter()
         u_qp, solved, info = self._solve(pre)
         t3 = time.perf_counter()
-        if self.compile:
+        if self.compile and self.mode == "decentralized":
             post = self._kernel("finish", self._finish_flat)(x, v, obs, u_raw, pre, u_qp, solved)
-        else:
+        else:  # joint: eager certifies faster (the graph bottleneck only where needed)
+            if state is None:
+                state = self._state(x, v, obs)
             post = self._finish(state, u_raw, pre, u_qp, solved)
         info["time_build"] = t2 - t1
         info["time_qp"] = t3 - t2
@@ -734,7 +739,7 @@ class CBFShield(Transform):
             pass_ = ok & ~unsafe & nom_ok
         else:
             ones = torch.ones(B, dtype=state.dtype, device=state.device)
-            ok = ok & (cert.joint_requirement(builders, state, d_nom, ones) >= 1)
+            ok = ok & cert.requirement_holds(builders, state, d_nom, ones)
             pass_ = ok & ~unsafe & nom_ok.all(-1)
         need = ~pass_ & ~unsafe
         # the QP rows: unit-norm (in the joint input), tightened, inactive ones at +big

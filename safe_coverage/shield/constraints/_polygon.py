@@ -54,14 +54,17 @@ def chord_fan(
     answer there). The rows are the ``2 K`` chords (``K = chords``) of a polygon
     inscribed in the circle, its vertices at angles ``0, +-phi, ..., +-K phi`` from the
     axis, with ``K phi = theta_E`` the angle at which the circle leaves the ball
-    ``||z|| <= reach`` (``pi``: the whole inscribed ``2K``-gon).
+    ``||z|| <= reach`` (``pi``: the whole inscribed ``2K``-gon). The vertex on the axis
+    lies on the circle, the others at ``(1 - 1e-9) radius``: every chord end away from
+    that vertex keeps a margin against rounding, and ``z = 0`` (between the centre and
+    the vertex on the axis) satisfies every row with slack ``>= 0`` -- exactly ``0`` when
+    ``dist = radius``, without any clamping that would push a chord outward.
 
-    Why it is conservative: inside the sector of one chord (angles within ``phi/2`` of
-    its mid-angle, ``phi < pi``) its row keeps ``||z - c|| <= radius``; beyond
+    Why it is conservative: each chord joins two points of the closed disc, so inside its
+    angular sector (``phi < pi``) its row keeps ``||z - c|| <= radius``; beyond
     ``theta_E`` a point outside the disc is farther than ``reach`` from ``z = 0``
-    (``||c + s e(theta)||`` grows with ``s >= radius >= dist`` and with ``theta``). And
-    ``z = 0`` satisfies every row: it lies between the centre and the vertex at angle 0,
-    both in the polygon. The angles come from half-angle formulas (square roots only).
+    (``||c + s e(theta)||`` grows with ``s >= radius >= dist`` and with ``theta``). The
+    angles come from half-angle formulas (square roots only).
 
     Args:
         axis: ``[..., 2]``.
@@ -73,8 +76,8 @@ def chord_fan(
             ``pi``), inner except far behind the centre.
 
     Returns:
-        ``(normals [..., 2K, 2], slack [..., 2K])``: rows ``normals . z <= slack``, the
-        ``K`` chords on the positive side first (inner to outer), then the negative side.
+        ``(normals [..., 2K, 2], slack [..., 2K])``: unit rows ``normals . z <= slack``,
+        the ``K`` chords on the positive side first (inner to outer), then their mirrors.
     """
     tiny = torch.finfo(dist.dtype).tiny ** 0.5
     d = dist.clamp_min(tiny)
@@ -84,32 +87,42 @@ def chord_fan(
     # a zero axis (z = 0 at the centre): any direction
     cx = torch.where(alen > tiny, ax * inv, torch.ones_like(ax))
     cy = ay * inv
-    r = radius * POLYGON_SHRINK
+    r_in = radius * POLYGON_SHRINK
     # ||circle(theta) - 0||^2 = r^2 + d^2 - 2 r d cos(theta) = reach^2 at theta_E
-    cos_e = (r * r + d * d - reach * reach * (1 + 1e-6)) / (2.0 * r.clamp_min(tiny) * d)
-    # theta_E < pi: a chord spanning pi (K = 1, unbounded reach) would bound nothing
-    cos_e = torch.nan_to_num(cos_e, nan=-1.0).clamp(-1.0 + 1e-12, 1.0)
-    # half-width h = theta_E / (2K) of each chord, as (cos h, sin h)
-    halvings = int(math.log2(2 * chords))
-    if 2**halvings == 2 * chords:
+    cos_e = (r_in * r_in + d * d - reach * reach * (1 + 1e-6)) / (2.0 * r_in.clamp_min(tiny) * d)
+    # theta_E < pi: a chord spanning pi (K = 1, unbounded reach) would bound nothing;
+    # phi >= 1e-3: a shorter chord would tilt with the vertex shrink (covering more of
+    # the arc than needed stays conservative)
+    cos_e = torch.nan_to_num(cos_e, nan=-1.0).clamp(-1.0 + 1e-12, math.cos(1e-3 * chords))
+    # (cos, sin) of phi = theta_E / K: half-angle formulas for K a power of two
+    halvings = int(math.log2(chords))
+    if 2**halvings == chords:
         c_prev, c = cos_e, cos_e
         for _ in range(halvings):
             c_prev, c = c, (0.5 * (1.0 + c)).clamp_min(0.0).sqrt()
-        s = (0.5 * (1.0 - c_prev)).clamp_min(0.0).sqrt()
+        s = (0.5 * (1.0 - c_prev)).clamp_min(0.0).sqrt() if halvings else None
+        if s is None:  # K = 1: phi = theta_E
+            s = (1.0 - cos_e * cos_e).clamp_min(0.0).sqrt()
     else:
-        h = torch.acos(cos_e) * (0.5 / chords)
-        c, s = torch.cos(h), torch.sin(h)
-    # mid-angles (2k + 1) h, k = 0..K-1: rotations by 2h
-    c2, s2 = c * c - s * s, 2.0 * c * s
-    cs, ss = [c], [s]
-    for _ in range(chords - 1):
-        cs.append(cs[-1] * c2 - ss[-1] * s2)
-        ss.append(ss[-1] * c2 + cs[-2] * s2)
-    ck = torch.stack(cs, -1) if chords > 1 else c.unsqueeze(-1)  # [..., K]
-    sk = torch.stack(ss, -1) if chords > 1 else s.unsqueeze(-1)
-    # normals: the axis rotated by +-(2k+1) h (complex products, interleaved for free)
+        phi = torch.acos(cos_e) * (1.0 / chords)
+        c, s = torch.cos(phi), torch.sin(phi)
+    # vertices in the axis frame (origin z = 0, x along the axis, centre at (-d, 0)):
+    # P_0 = (r - d, 0) on the circle, P_k = r_in (cos k phi, sin k phi) - (d, 0)
+    px = [radius - dist]
+    py = [torch.zeros_like(dist)]
+    ck, sk = c, s
+    for _ in range(chords):
+        px.append(r_in * ck - dist)
+        py.append(r_in * sk)
+        ck, sk = ck * c - sk * s, sk * c + ck * s
+    ax0, ay0 = torch.stack(px[:-1], -1), torch.stack(py[:-1], -1)  # chord starts [..., K]
+    tx, ty = torch.stack(px[1:], -1) - ax0, torch.stack(py[1:], -1) - ay0
+    # outward normal of the edge P_k -> P_k+1 (counter-clockwise): (t_y, -t_x) / |t|
+    tinv = torch.rsqrt((tx * tx + ty * ty).clamp_min(1e-300))
+    nx, ny = ty * tinv, -tx * tinv
+    slack_k = nx * ax0 + ny * ay0
+    # to the global frame (complex product with the axis), mirrored side: (n_x, -n_y)
     axis_c = torch.complex(cx, cy).unsqueeze(-1)  # [..., 1]
-    rot = torch.complex(torch.cat([ck, ck], -1), torch.cat([sk, -sk], -1))  # [..., 2K]
-    normals = torch.view_as_real(axis_c * rot)
-    slack = (r * c).unsqueeze(-1) - dist.unsqueeze(-1) * torch.cat([ck, ck], -1)
-    return normals, slack
+    local = torch.complex(torch.cat([nx, nx], -1), torch.cat([ny, -ny], -1))  # [..., 2K]
+    normals = torch.view_as_real(axis_c * local)
+    return normals, torch.cat([slack_k, slack_k], -1)

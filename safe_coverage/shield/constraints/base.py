@@ -547,6 +547,14 @@ class ConstraintBuilder(nn.Module):
         (e.g. graph connectivity). Default: no extra requirement, returns ``alpha``."""
         return alpha
 
+    def requirement_holds(self, state: ShieldState, direction: Tensor, alpha: Tensor) -> Tensor:
+        """Joint mode: ``[B]`` bool, :meth:`joint_requirement` holds at ``alpha`` itself.
+
+        Default: ``joint_requirement(...) >= alpha``; builders override it when the check
+        is cheaper than the largest admissible ``alpha`` (the shield's pass-through test).
+        """
+        return self.joint_requirement(state, direction, alpha) >= alpha
+
     def reach(self, state: ShieldState) -> Tensor | float | None:
         """Bound on ``||u_i - u_stop_i||`` that every point satisfying this builder's rows obeys.
 

@@ -403,16 +403,7 @@ class ConnectivityBuilder(ConstraintBuilder):
         """
         if not self.check_graph or state.n_agents < 2:
             return alpha
-        rc2 = self.comm_radius**2
-        present = state.pair_dist2 <= self.neighbour_radius**2  # [B, P]
-        now = state.memo(
-            f"connected_now/{id(self)}",
-            lambda: graph_connected(state.pairs_to_matrix(present, False)),
-        )
-        dd = state.pairwise(direction)
-        d1 = state.pair_diff + (state.dt2 * alpha).view(-1, 1, 1) * dd
-        pred = graph_connected(state.pairs_to_matrix(sqnorm(d1) <= rc2, False))
-        bad = now & ~pred
+        present, bad, dd = self._disconnects(state, direction, alpha)
         if torch.compiler.is_compiling():  # one branch-free graph
             return torch.where(bad, self._bottleneck(state, dd, present, alpha), alpha)
         idx = bad.nonzero().squeeze(-1)
@@ -421,6 +412,25 @@ class ConnectivityBuilder(ConstraintBuilder):
         # eager: the bottleneck only for the envs whose predicted graph disconnects
         sub = self._bottleneck(state, dd[idx], present[idx], alpha[idx], idx)
         return alpha.index_copy(0, idx, sub)
+
+    def _disconnects(self, state: ShieldState, direction: Tensor, alpha: Tensor):
+        """``(present [B, P], bad [B], dd [B, P, 2])``: ``bad`` where the graph on
+        :math:`\\xi_k` is connected and the predicted one at ``alpha`` is not."""
+        present = state.pair_dist2 <= self.neighbour_radius**2  # [B, P]
+        now = state.memo(
+            f"connected_now/{id(self)}",
+            lambda: graph_connected(state.pairs_to_matrix(present, False)),
+        )
+        dd = state.pairwise(direction)
+        d1 = state.pair_diff + (state.dt2 * alpha).view(-1, 1, 1) * dd
+        pred = graph_connected(state.pairs_to_matrix(sqnorm(d1) <= self.comm_radius**2, False))
+        return present, now & ~pred, dd
+
+    def requirement_holds(self, state: ShieldState, direction: Tensor, alpha: Tensor) -> Tensor:
+        """``[B]`` bool: the predicted graph at ``alpha`` stays connected (no bottleneck)."""
+        if not self.check_graph or state.n_agents < 2:
+            return torch.ones(state.batch_size, dtype=torch.bool, device=state.device)
+        return ~self._disconnects(state, direction, alpha)[1]
 
     def _bottleneck(
         self, state: ShieldState, dd: Tensor, present: Tensor, alpha: Tensor, idx=None
