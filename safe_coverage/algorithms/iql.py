@@ -75,6 +75,8 @@ class IQL:
             terminated=(GROUP, "terminated"),
         )
         loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+        # n-step transitions (TrainConfig.n_steps) carry their bootstrap exponent k here
+        loss.value_estimator.set_keys(steps_to_next_obs=(GROUP, "steps_to_next_obs"))
         optimizers = {"value": torch.optim.Adam(loss.parameters(), lr=cfg.lr_critic)}
         return AlgorithmParts(
             policy=policy, exploration_policy=exploration_policy, exploration_module=greedy,

@@ -138,6 +138,8 @@ class MADDPG:
             terminated=(GROUP, "terminated"),
         )
         loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+        # n-step transitions (TrainConfig.n_steps) carry their bootstrap exponent k here
+        loss.value_estimator.set_keys(steps_to_next_obs=(GROUP, "steps_to_next_obs"))
         optimizers = {
             "actor": torch.optim.Adam(loss.actor_network_params.flatten_keys().values(),
                                       lr=cfg.lr_actor),

@@ -74,6 +74,11 @@ class TrainConfig:
     """Gradient steps between target updates (paper: 100)."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this before learning (logged rewards are unscaled)."""
+    n_steps: int = 1
+    """Return horizon of the TD target (paper: 1). ``n > 1`` stores n-step transitions
+    (TorchRL's ``MultiStep``: the discounted sum of up to ``n`` rewards, the observation
+    ``k <= n`` steps later and ``gamma**k`` for the bootstrap), cut at episode ends and at
+    the end of each collected batch."""
 
     # --- exploration ----------------------------------------------------------------------
     sigma_init: float = 0.5
@@ -103,6 +108,9 @@ class TrainConfig:
     """Also write the replay buffer with checkpoints (large; makes --resume exact)."""
     logdir: str = "runs/default"
     progress_bar: bool = True
+    time_budget_s: float | None = None
+    """Stop (evaluate, checkpoint) once training has run this many seconds; ``None``: no
+    limit. A resumed run counts only its own time."""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -122,7 +130,7 @@ class TrainConfig:
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",
                      "updates_per_batch", "hidden", "depth", "target_update_interval",
                      "eval_every_frames", "eval_episodes", "checkpoint_every_frames",
-                     "exploration_frames"):
+                     "exploration_frames", "n_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 fail(name, "must be a positive integer")
@@ -137,6 +145,8 @@ class TrainConfig:
         for name in ("lr_actor", "lr_critic", "max_grad_norm", "reward_scale"):
             if not getattr(self, name) > 0:
                 fail(name, "must be > 0")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            fail("time_budget_s", "must be > 0 seconds or None")
         if not isinstance(self.env_overrides, dict):
             fail("env_overrides", "must be a mapping of CoverageConfig fields")
 

@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.postprocs import MultiStep
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType
@@ -36,6 +37,7 @@ __all__ = ["Trainer", "make_env"]
 
 G = "agents"
 SAFE_KEY = ("next", G, "action_safe")
+STEPS_KEY = "steps_to_next_obs"
 
 
 def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
@@ -85,6 +87,10 @@ class Trainer:
             storage=LazyTensorStorage(cfg.buffer_size, device=cfg.device),
             sampler=RandomSampler(), batch_size=cfg.batch_size,
         )
+        self.multi_step = (MultiStep(gamma=cfg.gamma, n_steps=cfg.n_steps)
+                           if cfg.n_steps > 1 else None)
+        if self.multi_step is not None:
+            self.multi_step.reward_keys = [(G, "reward")]
         self.counters = {"frames": 0, "updates": 0, "iterations": 0, "episodes": 0}
         self._eval_env: EnvBase | None = None
         self.history: list[dict[str, float]] = []
@@ -142,19 +148,28 @@ class Trainer:
         """Collected ``[B, T]`` batch -> flat transitions for the replay buffer.
 
         Expands ``done``/``terminated`` to the agents' reward shape (one place), scales
-        the reward, and for MARLSP selects the critic's action(s) (Algorithm 1).
+        the reward, forms n-step transitions (``n_steps > 1``) and for MARLSP selects the
+        critic's action(s) (Algorithm 1).
         """
+        keep = [(G, "observation"), (G, "velocity"), (G, "action"), ("next", G, "observation"),
+                ("next", G, "velocity"),
+                ("next", G, "reward"), ("next", G, "done"), ("next", G, "terminated"),
+                ("next", "done"), ("next", "terminated")]
+        safe = None
+        if self.algo.uses_shield and SAFE_KEY in batch.keys(include_nested=True):
+            safe = batch.get(SAFE_KEY)  # the action executed at t (read before any shift)
+        if self.multi_step is not None:
+            batch = self.multi_step(batch.exclude(("collector", "mask")))
+            reward = batch.get(("next", G, "reward"))
+            k = batch.get("steps_to_next_obs")  # [B, T]
+            batch.set((G, STEPS_KEY), k.reshape(*k.shape, 1, 1).expand(reward.shape).clone())
+            keep.append((G, STEPS_KEY))
         nxt = batch.get("next")
         shape = nxt.get((G, "reward")).shape
         for key in ("done", "terminated"):
             nxt.set((G, key), nxt.get(key).unsqueeze(-2).expand(shape))
         nxt.set((G, "reward"), nxt.get((G, "reward")) * self.cfg.reward_scale)
-        keep = [(G, "observation"), (G, "velocity"), (G, "action"), ("next", G, "observation"),
-                ("next", G, "velocity"),
-                ("next", G, "reward"), ("next", G, "done"), ("next", G, "terminated"),
-                ("next", "done"), ("next", "terminated")]
-        if self.algo.uses_shield and SAFE_KEY in batch.keys(include_nested=True):
-            safe = batch.get(SAFE_KEY)
+        if safe is not None:
             mode = self.cfg.critic_actions
             out = batch.select(*keep)
             if mode == "safe":
@@ -227,6 +242,7 @@ class Trainer:
         next_eval = (self.counters["frames"] // cfg.eval_every_frames + 1) * cfg.eval_every_frames
         next_ckpt = (self.counters["frames"] // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
         t_start, last = time.perf_counter(), {}
+        t_begin = t_start
         try:
             for batch in collector:
                 t0 = time.perf_counter()
@@ -242,13 +258,15 @@ class Trainer:
                 p.exploration_module.step(frames)
                 collector.update_policy_weights_()
                 step = self.counters["frames"]
+                out_of_time = (cfg.time_budget_s is not None
+                               and time.perf_counter() - t_begin >= cfg.time_budget_s)
                 row = {f"train/{k}": v for k, v in episodes.items() if k != "n"}
                 row.update({f"loss/{k}": v for k, v in losses.items()})
                 now = time.perf_counter()
                 row["time/fps"] = frames / max(now - t_start, 1e-9)  # collection + updates
                 row["time/update_s"] = now - t0
                 t_start = now
-                if step >= next_eval or step >= cfg.total_frames:
+                if step >= next_eval or step >= cfg.total_frames or out_of_time:
                     row.update({f"eval/{k}": v for k, v in self.evaluate().items()})
                     next_eval += cfg.eval_every_frames
                 logger.log(row, step)
@@ -264,6 +282,8 @@ class Trainer:
                 if step >= next_ckpt:
                     self.save("last.pt")
                     next_ckpt += cfg.checkpoint_every_frames
+                if out_of_time:
+                    break
         finally:
             collector.shutdown()
             if bar is not None:
