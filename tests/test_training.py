@@ -88,6 +88,63 @@ def test_marlsp_stores_both_tuples_and_shield_is_active(tmp_path):
     assert not torch.equal(nominal, safe)  # the shield changed some random actions
 
 
+@pytest.mark.parametrize("algo", ["marlsp", "iql"])
+def test_n_step_transitions(algo, tmp_path):
+    """n_steps=3: discounted reward sums, the observation k steps on, gamma**k bootstrap,
+    cut at episode ends; MARLSP's safe tuple keeps the action executed at t."""
+    cfg = tiny(algo, tmp_path, n_steps=3, total_frames=64, init_random_frames=64,
+               frames_per_batch=64, env_overrides={"max_steps": 5})
+    tr = Trainer(cfg)
+    collected = []
+    orig = tr.process_batch
+
+    def spy(batch):
+        collected.append(batch.clone())
+        return orig(batch)
+
+    tr.process_batch = spy
+    tr.train()
+    batch = collected[0]  # [4 envs, 16 steps], episodes of 5 steps
+    n = batch.numel()
+    stored = tr.buffer[:n]
+    g, s = cfg.gamma, cfg.reward_scale
+    r = batch["next", "agents", "reward"]
+    k = stored["agents", "steps_to_next_obs"].reshape(4, 16, *r.shape[2:])
+    done = batch["next", "done"].squeeze(-1)
+    assert set(k.unique().tolist()) <= {1, 2, 3} and (k == 3).any() and (k < 3).any()
+    kk = k[..., 0, 0]
+    rew = stored["next", "agents", "reward"].reshape(r.shape)
+    obs = stored["next", "agents", "observation"].reshape(batch["next", "agents", "observation"].shape)
+    for e in range(4):
+        for t in range(16):
+            m = int(kk[e, t])
+            # the window stops at the first done or at the end of the batch
+            end = t
+            while end < t + 2 and end < 15 and not done[e, end]:
+                end += 1
+            assert m == end - t + 1, (e, t)
+            expect = sum(g**i * r[e, t + i] for i in range(m)) * s
+            torch.testing.assert_close(rew[e, t], expect)
+            torch.testing.assert_close(obs[e, t], batch["next", "agents", "observation"][e, t + m - 1])
+    if algo == "marlsp":
+        safe = tr.buffer[n:2 * n]["agents", "action"]
+        assert torch.equal(safe, batch[SAFE_KEY].reshape(safe.shape))
+    # the TD target reads k: changing it changes the loss
+    sample = tr.buffer[: 2 * 16]
+    base = float(tr.parts.loss(sample.clone()).get("loss_value" if algo == "marlsp" else "loss"))
+    sample.set(("agents", "steps_to_next_obs"), sample["agents", "steps_to_next_obs"] * 0 + 50)
+    other = float(tr.parts.loss(sample).get("loss_value" if algo == "marlsp" else "loss"))
+    assert base != other
+
+
+def test_time_budget_stops_with_an_evaluation_and_checkpoint(tmp_path):
+    cfg = tiny("maddpg", tmp_path, total_frames=100_000, time_budget_s=1e-3)
+    out = Trainer(cfg).train()
+    assert out["counters"]["frames"] == cfg.frames_per_batch  # stopped after one batch
+    assert "eval/coverage_rate" in out["last"]
+    assert load_checkpoint(tmp_path / "maddpg" / "checkpoints" / "final.pt")["counters"]["frames"] == 64
+
+
 def test_resume_continues_counters_exactly(tmp_path):
     cfg = tiny("maddpg", tmp_path, total_frames=128)
     Trainer(cfg).train()
@@ -131,6 +188,10 @@ def test_bad_config_keys_fail_clearly(tmp_path):
         load_config("fast", {"critic_actions": "neither"})
     with pytest.raises(TrainConfigError, match="frames_per_batch"):
         load_config("fast", {"num_envs": 3, "frames_per_batch": 64})
+    with pytest.raises(TrainConfigError, match="n_steps"):
+        load_config("fast", {"n_steps": 0})
+    with pytest.raises(TrainConfigError, match="time_budget_s"):
+        load_config("fast", {"time_budget_s": -5})
     assert parse_override_items(["batch_size=8", "env.observation_frame=absolute"]) == {
         "batch_size": 8, "env_overrides": {"observation_frame": "absolute"}}
     yaml_file = tmp_path / "mine.yaml"
