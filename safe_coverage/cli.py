@@ -160,10 +160,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation.table import evaluate_cell, write_table
+    from .evaluation import aggregate
+    from .evaluation.table import Cell, rollout_cell, shipped_checkpoint, write_table
 
     algos = [a for a in args.algos.split(",") if a]
     scenarios = [s for s in args.scenarios.split(",") if s]
+    overrides = _parse_overrides(args.set)
     ckpt = {}
     if args.checkpoint_dir:
         for a in algos:
@@ -171,20 +173,41 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 f = Path(args.checkpoint_dir) / f"{a}_{sc}.pt"
                 if f.is_file():
                     ckpt[(a, sc)] = f
+    out = Path(args.out)
     t0 = time.perf_counter()
     cells = []
     for sc in scenarios:
+        panels = []
         for a in algos:
             if not args.quiet:
                 print(f"evaluating {a} on ({sc}) ...", flush=True)
-            cells.append(evaluate_cell(a, sc, episodes=args.episodes, seed=args.seed,
-                                       checkpoint=ckpt.get((a, sc)), device=args.device,
-                                       gradient_max_steps=args.gradient_max_steps))
-    md = write_table(cells, args.out, meta={
+            path = ckpt.get((a, sc)) or (shipped_checkpoint(a, sc) if a != "gradient" else None)
+            res = rollout_cell(a, sc, episodes=args.episodes, seed=args.seed, checkpoint=path,
+                               device=args.device, gradient_max_steps=args.gradient_max_steps,
+                               env_overrides=overrides)
+            if isinstance(res, str):
+                cells.append(Cell(a, sc, None, note=res))
+                continue
+            metrics, rollout, config = res
+            cells.append(Cell(a, sc, aggregate(metrics), note=path.name if path else ""))
+            if args.figures:
+                from .viz import plot_trajectory
+
+                plot_trajectory(rollout, config, out / f"trajectory_{a}_{sc}.png",
+                                title=f"{a} on ({sc}), episode 0")
+                panels.append((a, rollout, config))
+        if args.figures and panels:
+            from .viz import plot_comparison
+
+            what = ", ".join(f"{k}={v}" for k, v in overrides.items())
+            plot_comparison(panels, out / f"compare_{sc}.png",
+                            suptitle=f"scenario ({sc}){' - ' + what if what else ''}, episode 0, seed {args.seed}")
+    md = write_table(cells, out, meta={
         "command": " ".join(sys.argv), "episodes": args.episodes, "seed": args.seed,
-        "wall_time_s": time.perf_counter() - t0})
+        "env_overrides": overrides, "wall_time_s": time.perf_counter() - t0})
     print(md)
-    print(f"wrote {args.out}/table1.md, table1.csv, table1.json")
+    print(f"wrote {out}/table1.md, table1.csv, table1.json"
+          + (" and the trajectory figures" if args.figures else ""))
     return 0
 
 
@@ -268,6 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder with ALGO_SCENARIO.pt files (default: the shipped ones)")
     e.add_argument("--gradient-max-steps", type=int, default=200)
     e.add_argument("--device", default="cpu")
+    e.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="override CoverageConfig fields, e.g. poi_layout=scattered (out of "
+                        "distribution)")
+    e.add_argument("--figures", action="store_true",
+                   help="also write each cell's episode-0 trajectory and a side-by-side "
+                        "comparison per scenario (Fig. 7-9)")
     e.add_argument("--out", default="out/table1")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=cmd_evaluate)

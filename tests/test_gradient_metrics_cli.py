@@ -135,6 +135,26 @@ def test_table1_gradient_cells_and_files(tmp_path):
     assert (tmp_path / "t" / "table1.csv").read_text().startswith("algo,")
 
 
+def test_cli_evaluate_out_of_distribution_with_figures(tmp_path, capsys):
+    """--set changes the env (scattered PoIs); --figures writes each cell's trajectory and
+    one side-by-side comparison (Fig. 9); a checkpoint of another scenario is refused."""
+    out = tmp_path / "ood"
+    assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp,gradient", "--episodes", "3",
+                 "--gradient-max-steps", "40", "--set", "poi_layout=scattered", "--figures",
+                 "--out", str(out), "--quiet"]) == 0
+    data = json.loads((out / "table1.json").read_text())
+    assert data["meta"]["env_overrides"] == {"poi_layout": "scattered"}
+    assert [r["algo"] for r in data["rows"]] == ["marlsp", "gradient"]
+    assert all(r["coverage"] is not None for r in data["rows"])
+    assert data["rows"][0]["connectivity"] == 1.0 and data["rows"][0]["collision"] == 0.0
+    for name in ("trajectory_marlsp_a.png", "trajectory_gradient_a.png", "compare_a.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name
+    from safe_coverage.evaluation.table import evaluate_cell, shipped_checkpoint
+
+    cell = evaluate_cell("marlsp", "b", episodes=2, checkpoint=shipped_checkpoint("marlsp", "a"))
+    assert cell.metrics is None and "trained on (a)" in cell.note
+
+
 def test_training_curves_from_csv_logs(tmp_path):
     from safe_coverage.viz import plot_training_curves, read_scalar
 

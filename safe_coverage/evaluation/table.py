@@ -11,12 +11,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 from ..envs import CoverageEnv, make_config
 from ..policies import GradientCoveragePolicy
 from .metrics import aggregate, run_episodes
 
-__all__ = ["PAPER_TABLE_I", "TABLE_COLUMNS", "evaluate_cell", "write_table",
+__all__ = ["PAPER_TABLE_I", "TABLE_COLUMNS", "evaluate_cell", "rollout_cell", "write_table",
            "shipped_checkpoint"]
 
 # Table I of Ma et al.: (coverage, steps, connectivity, collision)
@@ -54,7 +55,7 @@ class Cell:
     note: str = ""
 
 
-def evaluate_cell(
+def rollout_cell(
     algo: str,
     scenario: str,
     *,
@@ -64,33 +65,48 @@ def evaluate_cell(
     gradient_max_steps: int = 200,
     device: str = "cpu",
     env_overrides: dict[str, Any] | None = None,
-) -> Cell:
-    """Evaluate one algorithm on one scenario: all episodes as one batched env.
+) -> tuple[dict[str, torch.Tensor], TensorDictBase, Any] | str:
+    """Run one algorithm on one scenario, all episodes as one batched env.
 
-    The gradient law runs with a ``gradient_max_steps`` horizon (the paper ran it until
-    complete); learned policies run with their training env (shielded for MARLSP) and
-    horizon T. Seeds are fixed, so the same ``seed`` gives the same PoI layouts for
-    every algorithm.
+    Returns ``(per-episode metrics, rollout, env config)``, or a string saying why the
+    cell cannot be evaluated (no checkpoint). The gradient law runs with a
+    ``gradient_max_steps`` horizon (the paper ran it until complete); learned policies
+    run with their training env (shielded for MARLSP) and horizon T. Seeds are fixed, so
+    the same ``seed`` gives the same PoI layouts for every algorithm. ``env_overrides``
+    (e.g. ``{"poi_layout": "scattered"}``) change the env for out-of-distribution tests;
+    a learned policy needs the observation size it was trained with (same N, M, K).
     """
     overrides = dict(env_overrides or {})
     if algo == "gradient":
         cfg = make_config(scenario, max_steps=gradient_max_steps, **overrides)
         env = CoverageEnv(cfg, num_envs=episodes, seed=seed, device=device)
-        metrics, _ = run_episodes(env, GradientCoveragePolicy(cfg))
-        return Cell(algo, scenario, aggregate(metrics))
+        metrics, rollout = run_episodes(env, GradientCoveragePolicy(cfg))
+        return metrics, rollout, cfg
     from ..training import load_trained
 
     path = Path(checkpoint) if checkpoint else shipped_checkpoint(algo, scenario)
     if path is None or not path.is_file():
-        return Cell(algo, scenario, None, note=f"no checkpoint for {algo} on ({scenario})")
+        return f"no checkpoint for {algo} on ({scenario})"
     trained = load_trained(path, device=device)
+    if trained.config.scenario != scenario:
+        return f"{path.name} was trained on ({trained.config.scenario}), not ({scenario})"
     tr_overrides = {}
     if overrides:
         tr_overrides["env_overrides"] = {**trained.config.env_overrides, **overrides}
     env = trained.make_env(num_envs=episodes, seed=seed, **tr_overrides)
     with torch.no_grad():
-        metrics, _ = run_episodes(env, trained.policy)
-    return Cell(algo, scenario, aggregate(metrics), note=str(path.name))
+        metrics, rollout = run_episodes(env, trained.policy)
+    base = env.base_env if hasattr(env, "base_env") else env
+    return metrics, rollout, base.config
+
+
+def evaluate_cell(algo: str, scenario: str, **kwargs: Any) -> Cell:
+    """:func:`rollout_cell` aggregated to a Table I cell (means and 95% CIs)."""
+    out = rollout_cell(algo, scenario, **kwargs)
+    if isinstance(out, str):
+        return Cell(algo, scenario, None, note=out)
+    ck = kwargs.get("checkpoint") or (shipped_checkpoint(algo, scenario) if algo != "gradient" else None)
+    return Cell(algo, scenario, aggregate(out[0]), note=Path(ck).name if ck else "")
 
 
 def _fmt(agg: dict[str, float], integer: bool = False) -> str:

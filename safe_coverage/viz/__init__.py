@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from .curves import CURVES, plot_training_curves, read_scalar
-from .trajectory import animate_trajectory, episode_arrays, plot_trajectory
+from .trajectory import animate_trajectory, episode_arrays, plot_comparison, plot_trajectory
 
 __all__ = [
     "CURVES",
     "animate_trajectory",
     "episode_arrays",
+    "plot_comparison",
     "plot_training_curves",
     "plot_trajectory",
     "read_scalar",

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase  # noqa: E402
 
 from ..evaluation.metrics import first_episode_end  # noqa: E402
 
-__all__ = ["episode_arrays", "plot_trajectory", "animate_trajectory"]
+__all__ = ["episode_arrays", "plot_trajectory", "plot_comparison", "animate_trajectory"]
 
 _COLORS = plt.get_cmap("tab10").colors
 
@@ -85,6 +85,35 @@ def plot_trajectory(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def plot_comparison(
+    panels: list[tuple[str, TensorDictBase, object]], path: str | Path, *, env_index: int = 0,
+    suptitle: str | None = None,
+) -> Path:
+    """Side-by-side trajectories of several controllers on the same episode (Fig. 9).
+
+    Args:
+        panels: ``(title, rollout, config)`` per controller; the rollouts must come from
+            envs seeded alike so that ``env_index`` is the same PoI layout in each.
+        path: the PNG to write.
+    """
+    if not panels:
+        raise ValueError("plot_comparison: panels is empty; pass (title, rollout, config) tuples")
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 5.4), squeeze=False)
+    for ax, (title, rollout, config) in zip(axes[0], panels):
+        arrays = episode_arrays(rollout, env_index)
+        t = arrays["positions"].shape[0] - 1
+        covered = int((arrays["coverage"][t] >= config.coverage_target).sum())
+        _draw(ax, arrays, config, t, f"{title}: {covered}/{arrays['poi'].shape[0]} PoIs in {t} steps")
+    axes[0][0].legend(loc="upper right", fontsize=7)
+    if suptitle:
+        fig.suptitle(suptitle)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return path
 
