@@ -112,7 +112,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {
-        "command": " ".join(sys.argv),
+        "command": args.command_line,
         "scenario": args.scenario,
         "policy": args.policy,
         "shield": args.shield,
@@ -147,7 +147,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = Trainer(cfg).train(resume=args.resume)
     last = result.get("last", {})
     summary = {
-        "command": " ".join(sys.argv),
+        "command": args.command_line,
         "counters": result["counters"],
         "wall_time_s": time.perf_counter() - t0,
         "final": {k: v for k, v in last.items() if k.startswith(("eval/", "train/"))},
@@ -203,11 +203,46 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             plot_comparison(panels, out / f"compare_{sc}.png",
                             suptitle=f"scenario ({sc}){' - ' + what if what else ''}, episode 0, seed {args.seed}")
     md = write_table(cells, out, meta={
-        "command": " ".join(sys.argv), "episodes": args.episodes, "seed": args.seed,
+        "command": args.command_line, "episodes": args.episodes, "seed": args.seed,
         "env_overrides": overrides, "wall_time_s": time.perf_counter() - t0})
     print(md)
     print(f"wrote {out}/table1.md, table1.csv, table1.json"
           + (" and the trajectory figures" if args.figures else ""))
+    return 0
+
+
+def cmd_ship(args: argparse.Namespace) -> int:
+    """Slim a run's checkpoint into a shippable policy with its provenance (JSON beside it)."""
+    from .evaluation.table import TABLE_COLUMNS, evaluate_cell
+    from .training import load_checkpoint
+    from .training.checkpoint import slim_checkpoint
+
+    run = Path(args.run)
+    src = run / "checkpoints" / args.checkpoint
+    if not src.is_file():
+        raise SystemExit(f"no checkpoint {src}; a run folder holds checkpoints/last.pt and final.pt")
+    data = load_checkpoint(src)
+    cfg = data["config"]
+    name = args.name or f"{cfg['algo']}_{cfg['scenario']}"
+    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
+    out = Path(args.out)
+    provenance = {
+        "checkpoint": f"{name}.pt",
+        "command": summary.get("command", "unknown (no summary.json in the run folder)"),
+        "seed": cfg["seed"], "scenario": cfg["scenario"], "algo": cfg["algo"],
+        "git_commit_of_training_code": data.get("git_commit", "unknown"),
+        "frames": data["counters"]["frames"], "updates": data["counters"]["updates"],
+        "wall_time_s": summary.get("wall_time_s"), "source": str(src), "note": args.note,
+    }
+    dst = slim_checkpoint(src, out / f"{name}.pt", **provenance)
+    cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=args.episodes, seed=args.seed,
+                         checkpoint=dst)
+    provenance["config"] = cfg
+    provenance[f"eval_{args.episodes}_episodes_seed{args.seed}"] = {
+        k: cell.metrics[m] for k, m in TABLE_COLUMNS.items()} if cell.metrics else cell.note
+    (out / f"{name}.json").write_text(json.dumps(provenance, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in provenance.items() if k != "config"}, indent=2))
+    print(f"wrote {dst} ({dst.stat().st_size / 1024:.0f} KiB) and {out / (name + '.json')}")
     return 0
 
 
@@ -301,6 +336,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=cmd_evaluate)
 
+    sh = sub.add_parser("ship", help="slim a run's checkpoint into a shippable policy + provenance")
+    sh.add_argument("run", help="the run folder (--logdir of safe-coverage train)")
+    sh.add_argument("--checkpoint", default="final.pt", help="final.pt or last.pt")
+    sh.add_argument("--name", default=None, help="file stem (default: ALGO_SCENARIO)")
+    sh.add_argument("--out", default="safe_coverage/checkpoints")
+    sh.add_argument("--episodes", type=int, default=100, help="evaluation episodes recorded")
+    sh.add_argument("--seed", type=int, default=0)
+    sh.add_argument("--note", default="")
+    sh.set_defaults(func=cmd_ship)
+
     d = sub.add_parser("demo", help="the shipped MARLSP policy on scenario (a)")
     d.add_argument("--scenario", default="a", choices=scenario_names())
     d.add_argument("--episodes", type=int, default=10)
@@ -312,7 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.command_line = " ".join(["safe-coverage", *argv])  # recorded with the outputs
     return args.func(args)
 
 

@@ -215,7 +215,19 @@ def test_cli_train_and_resume(tmp_path):
     assert summary["counters"]["frames"] == 128
     args = [a if a != "total_frames=128" else "total_frames=192" for a in args]
     assert main(args + ["--resume"]) == 0
-    assert json.loads((logdir / "summary.json").read_text())["counters"]["frames"] == 192
+    summary = json.loads((logdir / "summary.json").read_text())
+    assert summary["counters"]["frames"] == 192
+    assert summary["command"].startswith("safe-coverage train --algo maddpg")
+    # ship: the slim policy and its provenance, evaluated on the run's own scenario
+    ship = tmp_path / "ship"
+    assert main(["ship", str(logdir), "--out", str(ship), "--episodes", "2", "--note", "tiny"]) == 0
+    prov = json.loads((ship / "maddpg_d.json").read_text())
+    assert prov["command"] == summary["command"] and prov["frames"] == 192
+    assert prov["config"]["scenario"] == "d" and prov["note"] == "tiny"
+    assert set(prov["eval_2_episodes_seed0"]) == {"coverage", "steps", "connectivity", "collision"}
+    assert load_checkpoint(ship / "maddpg_d.pt")["provenance"]["seed"] == 0
+    with pytest.raises(SystemExit, match="no checkpoint"):
+        main(["ship", str(tmp_path / "nowhere")])
 
 
 def test_slim_checkpoint_loads_as_trained_policy(tmp_path):
