@@ -22,12 +22,12 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.envs import EnvBase
-from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
+from torchrl.modules import MLP, AdditiveGaussianModule, MultiAgentMLP, TanhModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from ..envs.model import velocity_tracking_acceleration
 
-__all__ = ["MADDPG", "AlgorithmParts", "GROUP"]
+__all__ = ["MADDPG", "AlgorithmParts", "GROUP", "STATE_KEYS", "make_critic"]
 
 GROUP = "agents"
 
@@ -58,6 +58,80 @@ class VelocityHead(nn.Module):
 
     def forward(self, v_cmd: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         return velocity_tracking_acceleration(v_cmd, v, self.dt, self.v_max, self.u_max)
+
+
+STATE_KEYS = [(GROUP, "position"), (GROUP, "velocity"), "poi_position", "poi_coverage",
+              "obstacle_position"]
+"""Root keys of the coverage env's true state, read by the ``critic_input="state"`` critic
+(the replay buffer keeps them for t and t+1)."""
+
+
+class StateActionFeatures(nn.Module):
+    """The global state and the joint action as one flat, normalised vector.
+
+    ``[x_1..x_N / W, v_1..v_N / v_max, p_1..p_M / W, remaining_m / C*, obstacles / W,
+    u_1..u_N / u_max]`` - every PoI once, in index order, whatever the agents observe.
+    """
+
+    def __init__(self, area_size: float, v_max: float, u_max: float, target: float) -> None:
+        super().__init__()
+        self.area_size, self.v_max, self.u_max, self.target = area_size, v_max, u_max, target
+
+    def forward(self, pos, vel, poi, cov, obst, act):
+        flat = lambda t: t.flatten(-2)  # noqa: E731
+        remaining = (self.target - cov).clamp_min(0) / self.target
+        return torch.cat([flat(pos) / self.area_size, flat(vel) / self.v_max,
+                          flat(poi) / self.area_size, remaining, flat(obst) / self.area_size,
+                          flat(act) / self.u_max], -1)
+
+
+class _PerAgentValue(nn.Module):
+    """MLP on the flat state-action -> one value per agent ``[..., N, 1]``."""
+
+    def __init__(self, in_dim: int, n_agents: int, cfg, device) -> None:
+        super().__init__()
+        self.net = MLP(in_features=in_dim, out_features=n_agents, depth=cfg.depth,
+                       num_cells=cfg.hidden, activation_class=nn.ReLU, device=device)
+
+    def forward(self, x):
+        return self.net(x).unsqueeze(-1)
+
+
+def make_critic(env: EnvBase, cfg, obs_dim: int, act_dim: int, n_agents: int, device):
+    """The critic ``Q_i`` writing ``(agents, state_action_value) [..., N, 1]``.
+
+    ``cfg.critic_input`` picks its input: ``"observations"`` (MADDPG as published: every
+    agent's observation and action, ``MultiAgentMLP(centralized=True)``), ``"state"``
+    (MADDPG with the environment state as ``x``, which Lowe et al. allow: the true
+    positions, velocities and PoI states once, in index order, plus the joint action) or
+    ``"local"`` (each agent's own observation and action, ``centralized=False``: an
+    independent critic, IDDPG).
+    """
+    if cfg.critic_input == "state":
+        e = env.config
+        feats = StateActionFeatures(e.area_size, e.v_max, e.u_max, e.coverage_target)
+        in_dim = n_agents * 4 + e.n_pois * 3 + e.n_obstacles * 2 + n_agents * act_dim
+        return TensorDictSequential(
+            TensorDictModule(feats, in_keys=[*STATE_KEYS, (GROUP, "action")],
+                             out_keys=["state_action"]),
+            TensorDictModule(_PerAgentValue(in_dim, n_agents, cfg, device),
+                             in_keys=["state_action"],
+                             out_keys=[(GROUP, "state_action_value")]),
+        )
+    critic_net = MultiAgentMLP(
+        n_agent_inputs=obs_dim + act_dim, n_agent_outputs=1, n_agents=n_agents,
+        centralized=cfg.critic_input == "observations", share_params=cfg.share_params,
+        device=device, depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.ReLU,
+    )
+    return TensorDictSequential(
+        TensorDictModule(
+            lambda obs, act: torch.cat([obs, act], dim=-1),
+            in_keys=[(GROUP, "observation"), (GROUP, "action")],
+            out_keys=[(GROUP, "obs_action")],
+        ),
+        TensorDictModule(critic_net, in_keys=[(GROUP, "obs_action")],
+                         out_keys=[(GROUP, "state_action_value")]),
+    )
 
 
 class MADDPG:
@@ -115,20 +189,7 @@ class MADDPG:
             device=device,
         )
         exploration_policy = TensorDictSequential(policy, noise)
-        critic_net = MultiAgentMLP(
-            n_agent_inputs=obs_dim + act_dim, n_agent_outputs=1, n_agents=n_agents,
-            centralized=True, share_params=cfg.share_params, device=device,
-            depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.ReLU,
-        )
-        critic = TensorDictSequential(
-            TensorDictModule(
-                lambda obs, act: torch.cat([obs, act], dim=-1),
-                in_keys=[(GROUP, "observation"), (GROUP, "action")],
-                out_keys=[(GROUP, "obs_action")],
-            ),
-            TensorDictModule(critic_net, in_keys=[(GROUP, "obs_action")],
-                             out_keys=[(GROUP, "state_action_value")]),
-        )
+        critic = make_critic(env, cfg, obs_dim, act_dim, n_agents, device)
         loss = DDPGLoss(actor_network=policy, value_network=critic, delay_value=True,
                         loss_function="l2")
         loss.set_keys(

@@ -61,6 +61,9 @@ class TrainConfig:
     actor_output: Literal["velocity", "acceleration"] = "velocity"
     """Actor output layer: a desired velocity tracked by the acceleration (paper V-C), or
     the acceleration itself (MADDPG / MARLSP)."""
+    critic_input: Literal["observations", "state", "local"] = "observations"
+    """MADDPG / MARLSP critic input: every agent's observation and action (the paper),
+    the env's true state and the joint action, or each agent's own (IDDPG)."""
     share_params: bool = False
     """Share actor / critic parameters across the homogeneous UAVs."""
     lr_actor: float = 1e-3
@@ -125,6 +128,8 @@ class TrainConfig:
             fail("shield_mode", "accepted values: 'joint', 'decentralized'")
         if self.actor_output not in ("velocity", "acceleration"):
             fail("actor_output", "accepted values: 'velocity', 'acceleration'")
+        if self.critic_input not in ("observations", "state", "local"):
+            fail("critic_input", "accepted values: 'observations', 'state', 'local'")
         if self.critic_actions not in ("safe", "nominal", "both"):
             fail("critic_actions", "accepted values: 'safe', 'nominal', 'both'")
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",

@@ -20,6 +20,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from ..algorithms import get_algorithm
+from ..algorithms.maddpg import STATE_KEYS
 from ..envs import CoverageEnv, make_config
 from ..evaluation import aggregate, run_episodes
 from .checkpoint import (
@@ -38,6 +39,10 @@ __all__ = ["Trainer", "make_env"]
 G = "agents"
 SAFE_KEY = ("next", G, "action_safe")
 STEPS_KEY = "steps_to_next_obs"
+
+
+def _as_tuple(key) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
 
 
 def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
@@ -155,6 +160,8 @@ class Trainer:
                 ("next", G, "velocity"),
                 ("next", G, "reward"), ("next", G, "done"), ("next", G, "terminated"),
                 ("next", "done"), ("next", "terminated")]
+        if self.cfg.algo != "iql" and self.cfg.critic_input == "state":
+            keep += [k for key in STATE_KEYS for k in (key, ("next", *_as_tuple(key)))]
         safe = None
         if self.algo.uses_shield and SAFE_KEY in batch.keys(include_nested=True):
             safe = batch.get(SAFE_KEY)  # the action executed at t (read before any shift)
