@@ -45,8 +45,9 @@ def test_tiny_run_finite_losses_logs_and_checkpoint(algo, tmp_path):
     assert ck["counters"]["frames"] == 256 and ck["config"]["algo"] == algo
 
 
-def test_critic_loss_falls_on_fixed_batch(tmp_path):
-    cfg = tiny("maddpg", tmp_path, total_frames=128, lr_critic=3e-3)
+@pytest.mark.parametrize("critic_input", ["observations", "state", "local"])
+def test_critic_loss_falls_on_fixed_batch(critic_input, tmp_path):
+    cfg = tiny("maddpg", tmp_path, total_frames=128, lr_critic=3e-3, critic_input=critic_input)
     tr = Trainer(cfg)
     tr.train()
     batch = tr.buffer.sample()
@@ -59,6 +60,29 @@ def test_critic_loss_falls_on_fixed_batch(tmp_path):
         loss.backward()
         p.optimizers["critic"].step()
     assert float(p.loss(batch).get("loss_value")) < 0.5 * first
+
+
+def test_state_critic_reads_the_true_state(tmp_path):
+    """critic_input="state": the buffer keeps the state at t and t+1, and the critic's
+    value depends on a PoI's coverage (which a nearest-first observation reorders)."""
+    from safe_coverage.algorithms.maddpg import STATE_KEYS
+
+    cfg = tiny("marlsp", tmp_path, total_frames=64, critic_input="state",
+               env_overrides={"max_steps": 20, "n_obstacles": 2})
+    tr = Trainer(cfg)
+    tr.train()
+    sample = tr.buffer.sample()
+    for key in STATE_KEYS:
+        key = key if isinstance(key, tuple) else (key,)
+        assert key in sample.keys(True) and ("next", *key) in sample.keys(True), key
+    critic = tr.parts.loss.value_network
+    q = critic(sample.clone())["agents", "state_action_value"]
+    assert q.shape == (cfg.batch_size, 4, 1) and torch.isfinite(q).all()
+    other = sample.clone()
+    other["poi_coverage"] = other["poi_coverage"] + 1.0
+    assert not torch.allclose(critic(other)["agents", "state_action_value"], q)
+    with pytest.raises(TrainConfigError, match="critic_input"):
+        tiny("maddpg", tmp_path, critic_input="global")
 
 
 def test_marlsp_stores_both_tuples_and_shield_is_active(tmp_path):
