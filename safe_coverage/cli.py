@@ -204,7 +204,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                             suptitle=f"scenario ({sc}){' - ' + what if what else ''}, episode 0, seed {args.seed}")
     md = write_table(cells, out, meta={
         "command": args.command_line, "episodes": args.episodes, "seed": args.seed,
-        "env_overrides": overrides, "wall_time_s": time.perf_counter() - t0})
+        "env_overrides": overrides, "wall_time_s": time.perf_counter() - t0},
+        paper=not overrides)  # the paper's values are for its own environments only
     print(md)
     print(f"wrote {out}/table1.md, table1.csv, table1.json"
           + (" and the trajectory figures" if args.figures else ""))

@@ -146,6 +146,7 @@ def test_cli_evaluate_out_of_distribution_with_figures(tmp_path, capsys):
     assert data["meta"]["env_overrides"] == {"poi_layout": "scattered"}
     assert [r["algo"] for r in data["rows"]] == ["marlsp", "gradient"]
     assert all(r["coverage"] is not None for r in data["rows"])
+    assert all(r["paper_coverage"] is None for r in data["rows"])  # not the paper's env
     assert data["rows"][0]["connectivity"] == 1.0 and data["rows"][0]["collision"] == 0.0
     for name in ("trajectory_marlsp_a.png", "trajectory_gradient_a.png", "compare_a.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name

@@ -115,8 +115,13 @@ def _fmt(agg: dict[str, float], integer: bool = False) -> str:
     return f"{agg['mean']:.2f} ± {agg['ci95']:.2f}"
 
 
-def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | None = None) -> str:
-    """Write ``table1.md``, ``table1.csv`` and ``table1.json`` to ``out``; return the Markdown."""
+def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | None = None,
+                paper: bool = True) -> str:
+    """Write ``table1.md``, ``table1.csv`` and ``table1.json`` to ``out``; return the Markdown.
+
+    ``paper=False`` leaves the paper's values out (for environments the paper did not
+    report, e.g. other PoI layouts).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     lines = [
@@ -125,8 +130,8 @@ def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | No
     ]
     rows = []
     for c in cells:
-        paper = PAPER_TABLE_I.get(c.algo, {}).get(c.scenario)
-        paper_s = ", ".join(f"{v:g}" for v in paper) if paper else "-"
+        ref = PAPER_TABLE_I.get(c.algo, {}).get(c.scenario) if paper else None
+        paper_s = ", ".join(f"{v:g}" for v in ref) if ref else "-"
         if c.metrics is None:
             lines.append(f"| ({c.scenario}) | {c.algo} | - | - | - | - | {paper_s} | {c.note} |")
         else:
@@ -137,7 +142,7 @@ def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | No
         for k, metric in TABLE_COLUMNS.items():
             row[k] = c.metrics[metric]["mean"] if c.metrics else None
             row[f"{k}_ci95"] = c.metrics[metric]["ci95"] if c.metrics else None
-            row[f"paper_{k}"] = paper[list(TABLE_COLUMNS).index(k)] if paper else None
+            row[f"paper_{k}"] = ref[list(TABLE_COLUMNS).index(k)] if ref else None
         if c.metrics:
             for extra in ("connectivity_step_rate", "collision_step_rate", "completed",
                           "shield_intervention_rate", "shield_fallback_rate"):
