@@ -168,7 +168,7 @@ class Trainer:
         if self.multi_step is not None:
             batch = self.multi_step(batch.exclude(("collector", "mask")))
             reward = batch.get(("next", G, "reward"))
-            k = batch.get("steps_to_next_obs")  # [B, T]
+            k = batch.get(STEPS_KEY)  # [B, T], written by MultiStep
             batch.set((G, STEPS_KEY), k.reshape(*k.shape, 1, 1).expand(reward.shape).clone())
             keep.append((G, STEPS_KEY))
         nxt = batch.get("next")
