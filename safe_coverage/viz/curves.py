@@ -24,8 +24,14 @@ CURVES = {
 
 
 def read_scalar(logdir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(steps, values)`` of one scalar written by TorchRL's CSVLogger in ``logdir``."""
+    """``(steps, values)`` of one scalar written by TorchRL's CSVLogger in ``logdir``.
+
+    ``logdir`` is a run folder (``logdir/csv/scalars/NAME.csv``) or a copy of its
+    ``csv`` folder's content (``logdir/scalars/NAME.csv``, as in ``docs/results_data``).
+    """
     f = Path(logdir) / "csv" / "scalars" / f"{name}.csv"
+    if not f.is_file():
+        f = Path(logdir) / "scalars" / f"{name}.csv"
     if not f.is_file():
         return np.zeros(0), np.zeros(0)
     with open(f) as fh:
