@@ -287,3 +287,30 @@ def test_demo_runs_the_shipped_marlsp_policy(tmp_path):
     assert res["metrics"]["collision_episode"]["mean"] == 0.0
     assert res["metrics"]["connectivity_episode"]["mean"] == 1.0
     assert (out / "trajectory.gif").stat().st_size > 0
+
+
+SHIPPED = [("marlsp", s) for s in ("a", "b", "c", "d", "lab")] + [
+    (a, s) for a in ("maddpg", "iql") for s in ("a", "b", "c", "d")]
+
+
+@pytest.mark.parametrize("algo,scenario", SHIPPED)
+def test_shipped_checkpoints_have_provenance_and_load(algo, scenario):
+    """Every shipped policy: small, its command/seed/commit/config recorded, loads for its
+    own scenario; the MARLSP ones keep a short shielded rollout safe."""
+    from safe_coverage.evaluation import run_episodes
+    from safe_coverage.evaluation.table import shipped_checkpoint
+    from safe_coverage.training import load_trained
+
+    ck = shipped_checkpoint(algo, scenario)
+    assert ck is not None, f"{algo}_{scenario}.pt is not shipped"
+    assert ck.stat().st_size < 1_000_000
+    meta = json.loads(ck.with_suffix(".json").read_text())
+    assert meta["command"].startswith(f"safe-coverage train --algo {algo} --scenario {scenario}")
+    assert meta["seed"] == 0 and len(meta["git_commit_of_training_code"]) == 40
+    assert meta["config"]["algo"] == algo and meta["config"]["scenario"] == scenario
+    trained = load_trained(ck)
+    if algo == "marlsp":
+        env = trained.make_env(num_envs=2, seed=1)
+        with torch.no_grad():
+            metrics, _ = run_episodes(env, trained.policy, max_steps=10)
+        assert not metrics["collision_episode"].any() and metrics["connectivity_episode"].all()
