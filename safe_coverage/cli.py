@@ -160,8 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation import aggregate
-    from .evaluation.table import Cell, rollout_cell, shipped_checkpoint, write_table
+    from .evaluation.table import evaluate_cell, write_table
 
     algos = [a for a in args.algos.split(",") if a]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -181,21 +180,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         for a in algos:
             if not args.quiet:
                 print(f"evaluating {a} on ({sc}) ...", flush=True)
-            path = ckpt.get((a, sc)) or (shipped_checkpoint(a, sc) if a != "gradient" else None)
-            res = rollout_cell(a, sc, episodes=args.episodes, seed=args.seed, checkpoint=path,
-                               device=args.device, gradient_max_steps=args.gradient_max_steps,
-                               env_overrides=overrides)
-            if isinstance(res, str):
-                cells.append(Cell(a, sc, None, note=res))
-                continue
-            metrics, rollout, config = res
-            cells.append(Cell(a, sc, aggregate(metrics), note=path.name if path else ""))
-            if args.figures:
+            cell = evaluate_cell(a, sc, episodes=args.episodes, seed=args.seed,
+                                 checkpoint=ckpt.get((a, sc)), device=args.device,
+                                 gradient_max_steps=args.gradient_max_steps,
+                                 env_overrides=overrides, keep_rollout=args.figures)
+            if args.figures and cell.rollout is not None:
                 from .viz import plot_trajectory
 
-                plot_trajectory(rollout, config, out / f"trajectory_{a}_{sc}.png",
+                plot_trajectory(cell.rollout, cell.config, out / f"trajectory_{a}_{sc}.png",
                                 title=f"{a} on ({sc}), episode 0")
-                panels.append((a, rollout, config))
+                panels.append((a, cell.rollout, cell.config))
+            cells.append(cell)
         if args.figures and panels:
             from .viz import plot_comparison
 

@@ -53,6 +53,10 @@ class Cell:
     scenario: str
     metrics: dict[str, dict[str, float]] | None
     note: str = ""
+    rollout: TensorDictBase | None = None
+    """The ``[episodes, T]`` rollout (only with ``evaluate_cell(..., keep_rollout=True)``)."""
+    config: Any = None
+    """The env's CoverageConfig (with the rollout)."""
 
 
 def rollout_cell(
@@ -100,13 +104,18 @@ def rollout_cell(
     return metrics, rollout, base.config
 
 
-def evaluate_cell(algo: str, scenario: str, **kwargs: Any) -> Cell:
-    """:func:`rollout_cell` aggregated to a Table I cell (means and 95% CIs)."""
+def evaluate_cell(algo: str, scenario: str, *, keep_rollout: bool = False, **kwargs: Any) -> Cell:
+    """:func:`rollout_cell` aggregated to a Table I cell (means and 95% CIs); with
+    ``keep_rollout`` the cell also holds the rollout and env config (for pictures)."""
+    if algo != "gradient" and not kwargs.get("checkpoint"):
+        kwargs["checkpoint"] = shipped_checkpoint(algo, scenario)
     out = rollout_cell(algo, scenario, **kwargs)
     if isinstance(out, str):
         return Cell(algo, scenario, None, note=out)
-    ck = kwargs.get("checkpoint") or (shipped_checkpoint(algo, scenario) if algo != "gradient" else None)
-    return Cell(algo, scenario, aggregate(out[0]), note=Path(ck).name if ck else "")
+    metrics, rollout, config = out
+    ck = kwargs.get("checkpoint")
+    return Cell(algo, scenario, aggregate(metrics), note=Path(ck).name if ck else "",
+                rollout=rollout if keep_rollout else None, config=config if keep_rollout else None)
 
 
 def _fmt(agg: dict[str, float], integer: bool = False) -> str:
