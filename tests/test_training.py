@@ -28,6 +28,21 @@ def tiny(algo: str, tmp_path, **kw):
     return load_config("fast", {**TINY, "algo": algo, "logdir": str(tmp_path / algo), **kw})
 
 
+def train_collecting(cfg):
+    """Train ``cfg``; return the trainer and a copy of every collected batch."""
+    tr = Trainer(cfg)
+    collected = []
+    orig = tr.process_batch
+
+    def spy(batch):
+        collected.append(batch.clone())
+        return orig(batch)
+
+    tr.process_batch = spy
+    tr.train()
+    return tr, collected
+
+
 @pytest.mark.parametrize("algo", ["maddpg", "iql", "marlsp"])
 def test_tiny_run_finite_losses_logs_and_checkpoint(algo, tmp_path):
     cfg = tiny(algo, tmp_path)
@@ -87,16 +102,7 @@ def test_state_critic_reads_the_true_state(tmp_path):
 
 def test_marlsp_stores_both_tuples_and_shield_is_active(tmp_path):
     cfg = tiny("marlsp", tmp_path, total_frames=64, critic_actions="both", init_random_frames=64)
-    tr = Trainer(cfg)
-    collected = []
-    orig = tr.process_batch
-
-    def spy(batch):
-        collected.append(batch.clone())
-        return orig(batch)
-
-    tr.process_batch = spy
-    tr.train()
+    tr, collected = train_collecting(cfg)
     batch = collected[0]
     # the warm-up's random actions went through the shield: it reports on every step
     assert SAFE_KEY in batch.keys(include_nested=True)
@@ -118,16 +124,7 @@ def test_n_step_transitions(algo, tmp_path):
     cut at episode ends; MARLSP's safe tuple keeps the action executed at t."""
     cfg = tiny(algo, tmp_path, n_steps=3, total_frames=64, init_random_frames=64,
                frames_per_batch=64, env_overrides={"max_steps": 5})
-    tr = Trainer(cfg)
-    collected = []
-    orig = tr.process_batch
-
-    def spy(batch):
-        collected.append(batch.clone())
-        return orig(batch)
-
-    tr.process_batch = spy
-    tr.train()
+    tr, collected = train_collecting(cfg)
     batch = collected[0]  # [4 envs, 16 steps], episodes of 5 steps
     n = batch.numel()
     stored = tr.buffer[:n]
