@@ -327,6 +327,69 @@ def test_torch_ipm_matches_enumeration_on_n2():
         get_backend("torch", ipm_dtype="float16")
 
 
+def test_torch_auto_picks_active_set_above_two_variables():
+    assert get_backend("torch").solve(make_projection(8, 8, 10, seed=4)).info["method"] == "active-set"
+    assert get_backend("torch").solve(make_projection(8, 2, 10, seed=4)).info["method"] == "enumerate"
+
+
+def test_torch_active_set_matches_enumeration_on_n2():
+    p = make_projection(256, 2, 15, seed=18, inactive=0.3)
+    a = get_backend("torch", method="enumerate").solve(p)
+    b = get_backend("torch", method="active-set").solve(p)
+    assert bool(a.solved.all()) and bool(b.solved.all())
+    torch.testing.assert_close(b.x, a.x, atol=1e-10, rtol=0)
+    torch.testing.assert_close(b.z, a.z, atol=1e-8, rtol=0)
+
+
+def test_torch_active_set_step_cap_reports_max_iter():
+    # a box corner: the projection of (3, ..., 3) onto x <= 1 needs one step per row
+    n = 6
+    G = torch.eye(n, dtype=torch.float64).expand(5, n, n).contiguous()
+    p = QPProblem.projection(torch.full((5, n), 3.0, dtype=torch.float64), G, torch.ones(5, n, dtype=torch.float64))
+    capped = get_backend("torch", method="active-set", max_iter=3).solve(p)
+    assert capped.status.tolist() == [int(QPStatus.MAX_ITER)] * 5
+    assert bool(torch.isfinite(capped.x).all())
+    assert int((capped.x == 1.0).sum(-1).max()) == 3  # three rows in, exactly on them
+    full = get_backend("torch", method="active-set").solve(p)
+    assert bool(full.solved.all()) and full.info["iterations"].tolist() == [n] * 5
+    torch.testing.assert_close(full.x, torch.ones(5, n, dtype=torch.float64))
+
+
+def test_torch_enumeration_buckets_by_row_count():
+    # most problems with a few rows, some with many: the bucketed pass must agree
+    # with one padded pass, multipliers included (rows are reordered per bucket)
+    p = make_projection(2048, 2, 20, seed=23)
+    g = torch.Generator().manual_seed(5)
+    count = torch.where(
+        torch.rand(2048, generator=g) < 0.85,
+        torch.randint(0, 5, (2048,), generator=g),
+        torch.randint(0, 21, (2048,), generator=g),
+    )
+    mask = torch.rand(2048, 20, generator=g).argsort(-1) < count.unsqueeze(-1)
+    A = torch.where(mask.unsqueeze(-1), p.G, 0.0)
+    b = torch.where(mask, p.h, 1.0)
+    y0 = -p.q
+    yb, mub, fb = tb.enumerate_projection(y0, A, b)
+    yp, mup, fp = tb.enumerate_projection(y0, A, b, bucket=False)
+    assert tb._bucket_edges(torch.bincount(mask.sum(-1), minlength=21).tolist()) != [20]
+    torch.testing.assert_close(yb, yp, atol=1e-12, rtol=0)
+    torch.testing.assert_close(mub, mup, atol=1e-10, rtol=0)
+    assert bool((fb == fp).all()) and bool(fb.all())
+
+
+@settings(max_examples=50, deadline=None)
+@given(hist=st.lists(st.integers(0, 3000), min_size=1, max_size=40))
+def test_bucket_edges_cover_every_row_count(hist):
+    edges = tb._bucket_edges(hist)
+    assert edges == sorted(set(edges)) and all(1 <= e <= len(hist) - 1 for e in edges)
+    lo = 0
+    covered = set()
+    for e in edges:
+        covered |= set(range(lo + 1, e + 1))
+        lo = e
+    assert {c for c, h in enumerate(hist) if h and c > 0} <= covered
+
+
 def test_torch_enumeration_primal_pass_agrees_with_dual_pass(monkeypatch):
     p = make_projection(128, 2, 14, seed=13, inactive=0.2)
     dual = get_backend("torch").solve(p)
@@ -363,11 +426,12 @@ def test_torch_enumeration_is_exact(seed, m, slack, scale):
     np.testing.assert_allclose(sol.x[0].numpy(), exact, atol=1e-8 * (1 + scale))
 
 
+@pytest.mark.parametrize("method", ["active-set", "ipm"])
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(3, 10), m=st.integers(1, 40))
-def test_torch_ipm_satisfies_kkt(seed, n, m):
+def test_torch_general_methods_satisfy_kkt(method, seed, n, m):
     p = make_projection(4, n, m, seed=seed, inactive=0.2)
-    sol = get_backend("torch").solve(p)
+    sol = get_backend("torch", method=method).solve(p)
     assert bool(sol.solved.all())
     assert sol.primal_residual.max().item() <= 1e-9
     assert p.dual_residual(sol.x, sol.z).max().item() <= 1e-8

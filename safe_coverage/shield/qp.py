@@ -22,7 +22,23 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-__all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound"]
+__all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot"]
+
+
+def rowdot(G: Tensor, x: Tensor) -> Tensor:
+    """``G x`` per problem, ``[B, m]`` from ``G [B, m, n]`` and ``x [B, n]``.
+
+    For the shield's small ``n`` (2 per agent) this is a sum of ``n`` elementwise
+    products: on CPU a batched matmul with such tiny inner dimensions costs several
+    times more (per-problem kernel overhead).
+    """
+    n = G.shape[-1]
+    if n > 8:
+        return torch.einsum("bmn,bn->bm", G, x)
+    out = G[..., 0] * x[:, None, 0]
+    for k in range(1, n):
+        out = out + G[..., k] * x[:, None, k]
+    return out
 
 
 class QPStatus(enum.IntEnum):
@@ -123,7 +139,7 @@ class QPProblem:
 
     def constraint_violation(self, x: Tensor) -> Tensor:
         """``max(G x - h, 0)`` on active rows, ``[B, m]`` (zero on inactive rows)."""
-        viol = (torch.einsum("bmn,bn->bm", self.G, x) - self.h).clamp_min(0.0)
+        viol = (rowdot(self.G, x) - self.h).clamp_min(0.0)
         return torch.where(self.mask, viol, torch.zeros_like(viol))
 
     def primal_residual(self, x: Tensor) -> Tensor:

@@ -1,6 +1,6 @@
 """``torch``: a torch-native batched QP solver (no Python loop per QP; CPU and CUDA).
 
-Two methods, both vectorised over the batch and kept on the problem's device:
+Three methods, all vectorised over the batch and kept on the problem's device:
 
 - **Active-set enumeration** (``n <= 2``, the decentralized shield QP; used by
   ``method="auto"`` up to ``enumerate_max_rows`` rows). The QP is first turned into a
@@ -13,7 +13,14 @@ Two methods, both vectorised over the batch and kept on the problem's device:
   checked for primal feasibility, and only problems that fail (infeasible ones,
   round-off) go through the full check of every candidate against every row.
   Candidates are processed in chunks so memory stays bounded (``chunk_elements``).
-- **Primal-dual interior point** (general ``n``, the joint shield QP): Mehrotra
+- **Dual active set** (general ``n``, the joint shield QP; ``method="auto"`` above
+  two variables): Goldfarb-Idnani on the projection form, see :func:`dual_active_set`.
+  It starts at the unconstrained optimum, adds the most violated row at each step and
+  drops rows whose multipliers would turn negative; each step is a rank-one update of
+  the inverse Gram matrix of at most ``n`` active rows (no factorisation), and the
+  answer is exact up to round-off. The shield's projections need a handful of steps
+  (the active set at the optimum is small), far fewer than an interior point.
+- **Primal-dual interior point** (general ``n``, ``method="ipm"``): Mehrotra
   predictor-corrector on ``G x + s = h, s, z >= 0`` with the normal equations
   ``(P + G' diag(z/s) G) dx = r`` solved by a batched Cholesky factorisation, a fixed
   iteration cap, per-problem convergence and infeasibility detection (a problem that
@@ -40,9 +47,9 @@ import torch
 from torch import Tensor
 
 from safe_coverage.shield.backends.base import QPBackend, RawSolution
-from safe_coverage.shield.qp import QPProblem, QPStatus
+from safe_coverage.shield.qp import QPProblem, QPStatus, rowdot
 
-__all__ = ["TorchBackend", "enumerate_projection", "interior_point"]
+__all__ = ["TorchBackend", "enumerate_projection", "dual_active_set", "interior_point"]
 
 _SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (int(s) for s in QPStatus)
 
@@ -89,11 +96,11 @@ def _enum_chunk(
         The updated ``best`` tuple.
     """
     m = b.shape[1]
-    ai, aj = Ap[:, rows_i], Ap[:, rows_j]  # [B, K, n]
-    ri, rj = r0[:, rows_i], r0[:, rows_j]
+    ai, aj = Ap.index_select(1, rows_i), Ap.index_select(1, rows_j)  # [B, K, n]
+    ri, rj = r0.index_select(1, rows_i), r0.index_select(1, rows_j)
     cij = (ai * aj).sum(-1)
     det = 1.0 - cij * cij
-    ok = valid[:, rows_i] & valid[:, rows_j] & (det > det_tol)
+    ok = valid.index_select(1, rows_i) & valid.index_select(1, rows_j) & (det > det_tol)
     sdet = torch.where(ok, det, torch.ones_like(det))
     li = (ri - cij * rj) / sdet
     lj = (rj - cij * ri) / sdet
@@ -156,8 +163,9 @@ def _dual_chunk(
     Returns:
         The updated ``best`` tuple.
     """
-    cij = Cf[:, flat]
-    ri, rj = r0[:, rows_i], r0[:, rows_j]
+    # index_select: advanced indexing (aten::index) is several times slower on CPU
+    cij = Cf.index_select(1, flat)
+    ri, rj = r0.index_select(1, rows_i), r0.index_select(1, rows_j)
     det = 1.0 - cij * cij
     ok = det > det_tol
     sdet = torch.where(ok, det, torch.ones_like(det))
@@ -177,6 +185,53 @@ def _dual_chunk(
     )
 
 
+_PAIRS: dict[tuple[int, str], tuple[Tensor, Tensor]] = {}
+
+
+def _pairs(k: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """``triu_indices(k, k, 1)`` as two index vectors, cached per ``(k, device)``."""
+    key = (k, str(device))
+    if key not in _PAIRS:
+        rows_i, rows_j = torch.triu_indices(k, k, offset=1, device=device)
+        _PAIRS[key] = (rows_i, rows_j)
+    return _PAIRS[key]
+
+
+#: Per-call overhead of one bucket in candidate-pair units (a bucket costs about
+#: ``overhead + problems * pairs``; measured on CPU, a call is ~40 small ops).
+_BUCKET_OVERHEAD = 40_000
+
+
+def _bucket_edges(hist: list[int]) -> list[int]:
+    """Row-count bucket edges minimising ``sum(overhead + n_b * w_b (w_b + 1) / 2)``.
+
+    ``hist[c]`` problems have ``c`` non-zero rows; a bucket ``(lo, w]`` is solved
+    with ``w`` rows. Exact dynamic programme over the edges (``m`` is small).
+    """
+    m = len(hist) - 1
+    cum = [0]
+    for h in hist:
+        cum.append(cum[-1] + h)
+
+    def n_in(lo: int, hi: int) -> int:  # problems with lo < c <= hi
+        return cum[hi + 1] - cum[lo + 1]
+
+    best = [0.0] + [math.inf] * m  # best[w]: cost of covering counts 1..w
+    prev = [0] * (m + 1)
+    for w in range(1, m + 1):
+        for lo in range(w):
+            n = n_in(lo, w)
+            cost = best[lo] + ((_BUCKET_OVERHEAD + n * w * (w + 1) // 2) if n else 0)
+            if cost < best[w]:
+                best[w], prev[w] = cost, lo
+    edges, w = [], m
+    while w > 0:
+        if n_in(prev[w], w):
+            edges.append(w)
+        w = prev[w]
+    return edges[::-1]
+
+
 def enumerate_projection(
     y0: Tensor,
     A: Tensor,
@@ -185,11 +240,20 @@ def enumerate_projection(
     feas_tol: float | None = None,
     chunk_elements: int = 1 << 22,
     kernel: Callable[[str, Callable[..., Any]], Callable[..., Any]] | None = None,
+    bucket: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Exact batched projection ``argmin_y |y - y0|^2 s.t. A y <= b`` for ``n <= 2``.
 
     Rows with ``A_i = 0`` are neutral when ``b_i >= 0``; an all-zero row with
     ``b_i < 0`` makes the problem infeasible.
+
+    With ``bucket=True`` (default) the problems are grouped by their number of
+    non-zero rows ``c``, the non-zero rows are moved to the front, and each bucket is
+    solved with only as many rows as its largest problem has; the buckets minimise
+    an estimated cost (per-call overhead plus candidate pairs). A batch padded to its
+    largest problem (the shield's: most problems have a handful of rows, a few have
+    20) then costs about ``O(sum_q c_q^2)`` instead of ``O(B m^2)``. The answer is the
+    same: zero rows are neutral. Choosing the buckets costs one host sync.
 
     Two passes over the candidates (``y0``; each row's line; each pair's vertex):
 
@@ -227,12 +291,66 @@ def enumerate_projection(
     B, m, n = A.shape
     if n > 2:
         raise ValueError(f"enumerate_projection is exact only for n <= 2 variables, got n={n}")
+    if bucket and m > 2 and B * m * (m + 1) // 2 > 2 * _BUCKET_OVERHEAD:
+        return _bucketed(y0, A, b, feas_tol, chunk_elements, kernel)
+    return _enumerate(y0, A, b, feas_tol, chunk_elements, kernel)
+
+
+def _bucketed(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    feas_tol: float | None,
+    chunk_elements: int,
+    kernel: Callable[[str, Callable[..., Any]], Callable[..., Any]] | None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`enumerate_projection` per row-count bucket (see its ``bucket`` argument)."""
+    B, m, n = A.shape
+    tiny = torch.finfo(A.dtype).tiny ** 0.5
+    nonzero = (A * A).sum(-1).sqrt() > tiny
+    const_infeasible = (~nonzero & (b < 0)).any(-1)  # a zero row that can never hold
+    count = nonzero.sum(-1)
+    edges = _bucket_edges(torch.bincount(count, minlength=m + 1).tolist())
+    if edges == [m]:  # one bucket: nothing to gain from reordering
+        return _enumerate(y0, A, b, feas_tol, chunk_elements, kernel)
+    # non-zero rows first (stable: a problem's own row order is kept)
+    order = torch.sort((~nonzero).to(torch.uint8), dim=-1, stable=True).indices
+    As = A.gather(1, order.unsqueeze(-1).expand(B, m, n))
+    bs = b.gather(1, order)
+    y = y0.clone()
+    mu = torch.zeros(B, m, dtype=A.dtype, device=A.device)
+    feasible = torch.ones(B, dtype=torch.bool, device=A.device)
+    lo = 0
+    for edge in edges:
+        idx = ((count > lo) & (count <= edge)).nonzero().squeeze(-1)
+        lo = edge
+        yb, mub, fb = _enumerate(
+            y0[idx], As[idx, :edge], bs[idx, :edge], feas_tol, chunk_elements, kernel
+        )
+        y.index_copy_(0, idx, yb)
+        feasible.index_copy_(0, idx, fb)
+        rows = torch.zeros(idx.numel(), m, dtype=A.dtype, device=A.device)
+        rows[:, :edge] = mub
+        mu.index_copy_(0, idx, torch.zeros_like(rows).scatter(1, order[idx], rows))
+    return y, mu, feasible & ~const_infeasible
+
+
+def _enumerate(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    feas_tol: float | None,
+    chunk_elements: int,
+    kernel: Callable[[str, Callable[..., Any]], Callable[..., Any]] | None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`enumerate_projection` on one padded batch."""
+    B, m, n = A.shape
     dtype, dev = y0.dtype, y0.device
     tol_rel = feas_tol if feas_tol is not None else _default_tol(dtype, 1e-9, 1e-5)
     det_tol = _default_tol(dtype, 1e-10, 1e-5)
     kernel = kernel or (lambda name, fn: fn)
 
-    norm = A.norm(dim=-1)
+    norm = (A * A).sum(-1).sqrt()
     tiny = torch.finfo(dtype).tiny ** 0.5
     nonzero = norm > tiny
     const_infeasible = (~nonzero & (b < 0)).any(-1)
@@ -241,7 +359,7 @@ def enumerate_projection(
     )
     An = A * inv.unsqueeze(-1)
     bn = torch.where(nonzero, b * inv, torch.ones_like(b))  # zero rows: neutral 0 <= 1
-    r0 = torch.einsum("bmn,bn->bm", An, y0) - bn
+    r0 = rowdot(An, y0) - bn
     scale = 1.0 + y0.abs().amax(-1, keepdim=True)
     if m > 0:
         scale = scale + bn.abs().where(nonzero, torch.zeros_like(bn)).amax(-1, keepdim=True)
@@ -262,11 +380,11 @@ def enumerate_projection(
         li, lj, i, j = zero, zero, pad, pad
         feasible = ~const_infeasible
     else:
-        rows_i, rows_j = torch.triu_indices(m + 1, m + 1, offset=1, device=dev)
+        rows_i, rows_j = _pairs(m + 1, dev)
         K = rows_i.numel()
         # 1. dual pass: y0 (value 0) and every dual-feasible line / vertex. Chunks
         #    are kept cache-sized: this pass is a dozen elementwise ops per pair.
-        Cf = (Ap @ Ap.transpose(1, 2)).reshape(B, -1)
+        Cf = sum(Ap[:, :, None, k] * Ap[:, None, :, k] for k in range(n)).reshape(B, -1)
         flat = rows_i * (m + 1) + rows_j
         dual = (zero, zero, zero, pad, pad)
         step = max(1, min(K, min(chunk_elements, 1 << 16) // max(1, B)))
@@ -275,7 +393,7 @@ def enumerate_projection(
             sl = slice(start, start + step)
             dual = dual_fn(Cf, r0p, flat[sl], rows_i[sl], rows_j[sl], dual, det_tol)
         _, li, lj, i, j = dual
-        viol = (torch.einsum("bmn,bn->bm", An, point(li, lj, i, j)) - bn).amax(-1)
+        viol = (rowdot(An, point(li, lj, i, j)) - bn).amax(-1)
         feasible = (viol <= tol.squeeze(-1)) & ~const_infeasible
         # 2. primal pass for the rest (a host sync; rare on feasible problems).
         rest = torch.nonzero(~feasible).squeeze(-1)
@@ -354,6 +472,192 @@ def _primal_pass(
         torch.where(feasible, b_j, v_j),
         feasible,
     )
+
+
+# --------------------------------------------------------------------------------------
+# Dual active set (Goldfarb-Idnani) for projections (general n)
+# --------------------------------------------------------------------------------------
+
+
+def dual_active_set(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    *,
+    max_iter: int | None = None,
+    feas_tol: float | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Batched exact projection ``argmin_y |y - y0|^2 s.t. A y <= b`` for any ``n``.
+
+    The dual active-set method of Goldfarb and Idnani (1983) for ``P = I``: it starts
+    at the unconstrained optimum ``y0`` (dual feasible, no active row) and repeatedly
+    takes the most violated row ``p`` and raises its multiplier, moving
+    ``y <- y - t z`` along ``z``, the part of ``a_p`` orthogonal to the active rows,
+    while the active multipliers change as ``u <- u - t r`` with
+    ``(S S') r = S a_p`` (``S``: the active rows). The step is the smaller of the one
+    that satisfies row ``p`` (then ``p`` joins the active set) and the one that drives
+    an active multiplier to zero (that row leaves, and the step continues). Every step
+    keeps ``y`` the exact projection onto the active rows with ``u >= 0`` and raises
+    the dual objective, so the method ends, after about twice as many steps as rows
+    are active at the optimum, exactly (up to round-off) at the KKT point; a row
+    ``p`` that is a non-positive combination of the active rows proves the problem
+    infeasible. At most ``n`` rows are active (they stay linearly independent), so
+    each step solves one ``n x n`` system.
+
+    The batch runs in lock-step; problems that finish are written out and dropped
+    from the working set (a host sync per step).
+
+    Args:
+        y0: ``[B, n]`` point to project.
+        A: ``[B, m, n]`` rows (zero rows are neutral when ``b >= 0``).
+        b: ``[B, m]`` bounds.
+        max_iter: step cap (``None``: ``4 * (n + 8)``); problems still running after
+            it are returned with status ``MAX_ITER`` at their current, dual-feasible
+            point (exact on its active rows, possibly violating others).
+        feas_tol: feasibility tolerance on unit-norm rows, relative to
+            ``1 + |y0| + max|b|``; ``None`` picks 1e-9 (float64) or 1e-5 (float32).
+
+    Returns:
+        ``(y, mu, status, steps)``: ``[B, n]``, ``[B, m]`` multipliers of ``A y <= b``,
+        ``[B]`` :class:`QPStatus` codes and ``[B]`` step counts.
+
+    Examples:
+        >>> import torch
+        >>> y0 = torch.tensor([[2.0, 2.0, 0.0]], dtype=torch.float64)
+        >>> A = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]], dtype=torch.float64)
+        >>> y, mu, status, steps = dual_active_set(y0, A, torch.ones(1, 2, dtype=torch.float64))
+        >>> y.tolist(), mu.tolist(), status.tolist(), steps.tolist()
+        ([[1.0, 1.0, 0.0]], [[1.0, 1.0]], [0], [2])
+    """
+    B, m, n = A.shape
+    dtype, dev = y0.dtype, y0.device
+    if m == 0:
+        return (
+            y0.clone(),
+            A.new_zeros(B, 0),
+            torch.full((B,), _SOLVED, dtype=torch.long, device=dev),
+            torch.zeros(B, dtype=torch.long, device=dev),
+        )
+    tol_rel = feas_tol if feas_tol is not None else _default_tol(dtype, 1e-9, 1e-5)
+    lin_tol = _default_tol(dtype, 1e-10, 1e-5)  # |z|^2 below this: a_p depends on S
+    cap = max_iter if max_iter is not None else 4 * (n + 8)
+
+    norm = (A * A).sum(-1).sqrt()
+    nonzero = norm > torch.finfo(dtype).tiny ** 0.5
+    inv = torch.where(nonzero, 1.0 / torch.where(nonzero, norm, torch.ones_like(norm)), 0.0)
+    An = A * inv.unsqueeze(-1)
+    bn = torch.where(nonzero, b * inv, torch.ones_like(b))
+    const_infeasible = (~nonzero & (b < 0)).any(-1)
+    scale = 1.0 + y0.abs().amax(-1) + torch.where(nonzero, bn.abs(), 0.0).amax(-1)
+    tol = tol_rel * scale
+
+    y_out = y0.clone()
+    mu_out = torch.zeros(B, m, dtype=dtype, device=dev)
+    status_out = torch.full((B,), _INFEASIBLE, dtype=torch.long, device=dev)
+    steps_out = torch.zeros(B, dtype=torch.long, device=dev)
+    eye = torch.eye(n, dtype=dtype, device=dev)
+    one_hot = torch.nn.functional.one_hot
+
+    # the working set: problems still running (compacted as they finish)
+    ids = (~const_infeasible).nonzero().squeeze(-1)
+    L = ids.numel()
+    y, Aw, bw, tw = y0[ids], An[ids], bn[ids], tol[ids]
+    S = torch.zeros(L, n, n, dtype=dtype, device=dev)  # active rows, one per slot
+    M = eye.expand(L, n, n).clone()  # (S S' + I_free)^-1
+    used = torch.zeros(L, n, dtype=torch.bool, device=dev)
+    slot_row = torch.zeros(L, n, dtype=torch.long, device=dev)
+    u = torch.zeros(L, n, dtype=dtype, device=dev)
+    active = ~nonzero[ids]  # rows not to pick: zero rows and the active ones
+    p = torch.full((L,), -1, dtype=torch.long, device=dev)  # row being added (-1: none)
+    up = torch.zeros(L, dtype=dtype, device=dev)
+    code = torch.full((L,), _MAX_ITER, dtype=torch.long, device=dev)
+    steps = torch.zeros(L, dtype=torch.long, device=dev)
+    running = torch.ones(L, dtype=torch.bool, device=dev)
+
+    def write(sel: Tensor) -> None:
+        g = ids.index_select(0, sel)
+        y_out.index_copy_(0, g, y.index_select(0, sel))
+        mu = torch.zeros(g.numel(), m, dtype=dtype, device=dev)
+        mu.scatter_add_(1, slot_row.index_select(0, sel), torch.where(used, u, 0.0).index_select(0, sel))
+        mu_out.index_copy_(0, g, mu * inv.index_select(0, g))
+        status_out.index_copy_(0, g, code.index_select(0, sel))
+        steps_out.index_copy_(0, g, steps.index_select(0, sel))
+
+    for it in range(cap):
+        n_run = int(running.sum())
+        if n_run == 0:
+            break
+        if 4 * (L - n_run) >= L:  # compact: write out the finished, keep the rest
+            write((~running).nonzero().squeeze(-1))
+            keep = running.nonzero().squeeze(-1)
+            ids, y, Aw, bw, tw, S, M, used, slot_row, u, active, p, up, code, steps = (
+                t.index_select(0, keep)
+                for t in (ids, y, Aw, bw, tw, S, M, used, slot_row, u, active, p, up, code, steps)
+            )
+            L = n_run
+            running = torch.ones(L, dtype=torch.bool, device=dev)
+        # pick the most violated row where no row is being added
+        r = torch.where(active, -math.inf, rowdot(Aw, y) - bw)
+        vmax, pnew = r.max(-1)
+        pick = p < 0
+        converged = running & pick & (vmax <= tw)
+        p = torch.where(pick, pnew, p)
+        up = torch.where(pick, 0.0, up)
+        a = Aw.gather(1, p.view(L, 1, 1).expand(L, 1, n)).squeeze(1)  # [L, n]
+        # r = K^-1 S a with K = S S' + I_free (M = K^-1 is kept up to date), z = a - S' r
+        rs = torch.where(used, rowdot(M, rowdot(S, a)), 0.0)
+        z = a - (rs.unsqueeze(-1) * S).sum(1)
+        zz = (z * a).sum(-1)
+        indep = zz > lin_tol
+        viol_p = (a * y).sum(-1) - bw.gather(1, p.unsqueeze(-1)).squeeze(-1)
+        t1 = torch.where(indep, viol_p.clamp_min(0.0) / torch.where(indep, zz, 1.0), math.inf)
+        shrink = used & (rs > lin_tol)
+        ratio = torch.where(shrink, u / torch.where(shrink, rs, 1.0), math.inf)
+        t2, k = ratio.min(-1)
+        add = indep & (t1 <= t2) & (~used).any(-1)
+        t = torch.where(add, t1, t2)
+        live = running & ~converged
+        infeasible = live & ~add & torch.isinf(t2)  # a_p: a non-positive combination of S
+        error = live & torch.isnan(t)  # broken data
+        move = live & ~infeasible & ~error
+        add = add & move
+        drop = move & ~add
+        t = torch.where(move, t, 0.0)
+        y = y - t.unsqueeze(-1) * z
+        u = u - t.unsqueeze(-1) * rs
+        up = up + t
+        # add p to the first free slot; drop slot k
+        put = one_hot((~used).to(torch.uint8).argmax(-1), n).bool() & add.unsqueeze(-1)
+        out = one_hot(k, n).bool() & drop.unsqueeze(-1)
+        # M: bordering on add (v = r - e_free, sigma = |z|^2), Schur complement on drop
+        e_put, e_out = put.to(dtype), out.to(dtype)
+        v = rs - e_put
+        sig = torch.where(add, zz, 1.0).view(L, 1, 1)
+        col = M.gather(2, k.view(L, 1, 1).expand(L, n, 1)).squeeze(-1)  # column k of M
+        mkk = torch.where(drop, col.gather(1, k.unsqueeze(-1)).squeeze(-1), 1.0).view(L, 1, 1)
+        M = (
+            M
+            + add.view(L, 1, 1) * (v.unsqueeze(-1) * v.unsqueeze(-2) / sig - torch.diag_embed(e_put))
+            - drop.view(L, 1, 1)
+            * (col.unsqueeze(-1) * col.unsqueeze(-2) / mkk - torch.diag_embed(e_out))
+        )
+        S = torch.where(put.unsqueeze(-1), a.unsqueeze(1), torch.where(out.unsqueeze(-1), 0.0, S))
+        u = torch.where(put, up.unsqueeze(-1), torch.where(out, 0.0, u))
+        row_k = slot_row.gather(1, k.unsqueeze(-1)).squeeze(-1)
+        used = (used | put) & ~out
+        slot_row = torch.where(put, p.unsqueeze(-1), slot_row)
+        rows_in = one_hot(p, m).bool() & add.unsqueeze(-1)
+        rows_out = one_hot(row_k, m).bool() & drop.unsqueeze(-1)
+        active = (active | rows_in) & ~rows_out
+        p = torch.where(add, -1, p)
+        up = torch.where(add, 0.0, up)
+        code = torch.where(converged, _SOLVED, code)
+        code = torch.where(infeasible, _INFEASIBLE, torch.where(error, _ERROR, code))
+        steps = torch.where(running, it, steps)
+        running = move
+    steps = torch.where(running, cap, steps)
+    write(torch.arange(L, device=dev))  # the rest (step cap: current dual-feasible point)
+    return y_out, mu_out.clamp_min(0.0), status_out, steps_out
 
 
 # --------------------------------------------------------------------------------------
@@ -688,24 +992,28 @@ def _compiled(key: str, fn: Callable[..., Any]) -> Callable[..., Any]:
 
 
 class TorchBackend(QPBackend):
-    """Torch-native batched QP backend (exact enumeration for small ``n = 2``, IPM otherwise).
+    """Torch-native batched QP backend (exact enumeration for ``n <= 2``, dual active set otherwise).
 
     Args:
         method: ``"auto"`` (enumeration if ``n <= 2`` and ``m <= enumerate_max_rows``,
-            else interior point), ``"enumerate"`` (requires ``n <= 2``) or ``"ipm"``.
-        enumerate_max_rows: above this many rows ``"auto"`` uses the IPM for ``n <= 2``
-            too. Enumeration costs ``O(m^2)`` per QP (its dual pass), the IPM
-            ``O(m)`` per iteration; on CPU they cross over at ``m ~ 80``.
-        feas_tol: enumeration feasibility tolerance (``None``: 1e-9 float64, 1e-5
-            float32), relative to the problem's scale, on unit-norm rows.
+            else the dual active set), ``"enumerate"`` (requires ``n <= 2``),
+            ``"active-set"`` (:func:`dual_active_set`) or ``"ipm"``
+            (:func:`interior_point`).
+        enumerate_max_rows: above this many rows ``"auto"`` uses the active set for
+            ``n <= 2`` too. Enumeration costs ``O(m^2)`` per QP (its dual pass), an
+            active-set step ``O(m n + n^2)``.
+        feas_tol: feasibility tolerance of enumeration and active set (``None``: 1e-9
+            float64, 1e-5 float32), relative to the problem's scale, on unit-norm rows.
         eps: IPM convergence tolerance (``None``: 1e-10 float64, 1e-6 float32).
-        max_iter: IPM iteration cap.
+        max_iter: IPM iteration cap / active-set step cap (``None``: 50 for the IPM,
+            ``4 (n + 8)`` steps for the active set).
         polish: after the IPM, re-solve on its active set and keep the result where
             it passes the KKT check (makes the IPM exact up to round-off).
-        ipm_dtype: working dtype of the IPM: ``"float64"`` (float32 problems are
-            solved in float64 and the result cast back; in float32 the normal
-            equations lose definiteness near the solution and 1-12% of joint-shield
-            QPs end in ``ERROR`` or ~1e-2 off) or ``"input"`` (the problem's dtype).
+        ipm_dtype: working dtype of the general-``n`` methods (IPM and active set):
+            ``"float64"`` (float32 problems are solved in float64 and the result cast
+            back; in float32 the IPM's normal equations lose definiteness near the
+            solution and 1-12% of joint-shield QPs end in ``ERROR`` or ~1e-2 off) or
+            ``"input"`` (the problem's dtype).
         chunk_elements: enumeration memory cap (elements per candidate chunk).
         compile: wrap the kernels in :func:`torch.compile` (lazily, cached).
 
@@ -726,13 +1034,13 @@ class TorchBackend(QPBackend):
         "enumerate_max_rows": 64,
         "feas_tol": None,
         "eps": None,
-        "max_iter": 50,
+        "max_iter": None,
         "polish": True,
         "ipm_dtype": "float64",
         "chunk_elements": 1 << 22,
         "compile": False,
     }
-    _methods = ("auto", "enumerate", "ipm")
+    _methods = ("auto", "enumerate", "active-set", "ipm")
     _ipm_dtypes = ("float64", "input")
 
     def __init__(self, **settings: Any) -> None:
@@ -751,24 +1059,26 @@ class TorchBackend(QPBackend):
         method = self.settings["method"]
         if method == "auto":
             small = n <= 2 and m <= self.settings["enumerate_max_rows"]
-            method = "enumerate" if small else "ipm"
+            method = "enumerate" if small else "active-set"
         if method == "enumerate" and n > 2:
             raise ValueError(f"TorchBackend(method='enumerate') needs n <= 2 variables, got n={n}")
+        in_dtype = problem.P.dtype
+        if method != "enumerate" and self.settings["ipm_dtype"] == "float64":
+            problem = problem.to(dtype=torch.float64)
         P, q, G, h = problem.P, problem.q, problem.G, problem.h
         if method == "ipm" and m > 0:
-            work = torch.float64 if self.settings["ipm_dtype"] == "float64" else P.dtype
             x, z, status, iters, polished = interior_point(
-                P.to(work),
-                q.to(work),
-                G.to(work),
-                h.to(work),
-                max_iter=self.settings["max_iter"],
+                P,
+                q,
+                G,
+                h,
+                max_iter=self.settings["max_iter"] or 50,
                 eps=self.settings["eps"],
                 polish=self.settings["polish"],
                 step_fn=self._kernel("ipm", _ipm_iteration),
             )
             info = {"method": "ipm", "iterations": iters, "polished": polished}
-            return RawSolution(x, status, z, info)
+            return RawSolution(x.to(in_dtype), status, z.to(in_dtype), info)
         # Projection form: y = L'x with P = LL' (L = I when P = I).
         eye = torch.eye(n, dtype=P.dtype, device=P.device)
         identity = bool((P == eye).all())
@@ -782,9 +1092,12 @@ class TorchBackend(QPBackend):
             y0 = -torch.linalg.solve_triangular(L, q.unsqueeze(-1), upper=False).squeeze(-1)
             # A = G L^{-T}  <=>  A' = L^{-1} G'
             A = torch.linalg.solve_triangular(L, G.transpose(1, 2), upper=False).transpose(1, 2)
+        extra: dict[str, Any] = {}
         if m == 0:
-            y, z, feasible = y0, torch.zeros(B, 0, dtype=P.dtype, device=P.device), chol_ok
-        else:
+            y, z = y0, torch.zeros(B, 0, dtype=P.dtype, device=P.device)
+            status = torch.full((B,), _SOLVED, device=P.device)
+            method = "unconstrained"
+        elif method == "enumerate":
             y, z, feasible = enumerate_projection(
                 y0,
                 A,
@@ -793,16 +1106,21 @@ class TorchBackend(QPBackend):
                 chunk_elements=self.settings["chunk_elements"],
                 kernel=self._kernel,
             )
+            status = torch.where(
+                feasible,
+                torch.full((B,), _SOLVED, device=P.device),
+                torch.full((B,), _INFEASIBLE, device=P.device),
+            )
+        else:
+            y, z, status, steps = dual_active_set(
+                y0, A, h, max_iter=self.settings["max_iter"], feas_tol=self.settings["feas_tol"]
+            )
+            extra["iterations"] = steps
         if identity:
             x = y
         else:
             x = torch.linalg.solve_triangular(
                 L.transpose(1, 2), y.unsqueeze(-1), upper=True
             ).squeeze(-1)
-        status = torch.where(
-            feasible,
-            torch.full((B,), _SOLVED, device=P.device),
-            torch.full((B,), _INFEASIBLE, device=P.device),
-        )
         status = torch.where(chol_ok, status, torch.full_like(status, _ERROR))
-        return RawSolution(x, status, z, {"method": "enumerate" if m else "unconstrained"})
+        return RawSolution(x.to(in_dtype), status, z.to(in_dtype), {"method": method, **extra})
