@@ -28,17 +28,14 @@ __all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot"]
 def rowdot(G: Tensor, x: Tensor) -> Tensor:
     """``G x`` per problem, ``[B, m]`` from ``G [B, m, n]`` and ``x [B, n]``.
 
-    For the shield's small ``n`` (2 per agent) this is a sum of ``n`` elementwise
-    products: on CPU a batched matmul with such tiny inner dimensions costs several
-    times more (per-problem kernel overhead).
+    For ``n <= 2`` (the shield's per-agent QPs) elementwise products: on CPU they
+    cost a fraction of a batched matmul with such a tiny inner dimension, and a sum
+    over a last dimension of size 2 is slower still. Larger ``n``: a batched matmul.
     """
-    n = G.shape[-1]
-    if n > 8:
-        return torch.einsum("bmn,bn->bm", G, x)
-    out = G[..., 0] * x[:, None, 0]
-    for k in range(1, n):
-        out = out + G[..., k] * x[:, None, k]
-    return out
+    if G.shape[-1] <= 2:
+        out = G[..., 0] * x[:, None, 0]
+        return out + G[..., 1] * x[:, None, 1] if G.shape[-1] == 2 else out
+    return (G @ x.unsqueeze(-1)).squeeze(-1)
 
 
 class QPStatus(enum.IntEnum):

@@ -479,6 +479,91 @@ def _primal_pass(
 # --------------------------------------------------------------------------------------
 
 
+def _das_step(
+    Aw: Tensor,
+    bw: Tensor,
+    tw: Tensor,
+    y: Tensor,
+    S: Tensor,
+    M: Tensor,
+    used: Tensor,
+    slot_row: Tensor,
+    u: Tensor,
+    active: Tensor,
+    p: Tensor,
+    up: Tensor,
+    code: Tensor,
+    running: Tensor,
+    lin_tol: float,
+) -> tuple[Tensor, ...]:
+    """One step of :func:`dual_active_set` for every problem (``running`` ones move).
+
+    Returns the updated ``(y, S, M, used, slot_row, u, active, p, up, code, running)``.
+    """
+    L, m, n = Aw.shape
+    dtype, dev = y.dtype, y.device
+    slots = torch.arange(n, device=dev)
+    row_ids = torch.arange(m, device=dev)
+    # pick the most violated row where no row is being added
+    r = torch.where(active, -math.inf, rowdot(Aw, y) - bw)
+    vmax, pnew = r.max(-1)
+    pick = p < 0
+    converged = running & pick & (vmax <= tw)
+    p = torch.where(pick, pnew, p)
+    up = torch.where(pick, 0.0, up)
+    a = Aw.gather(1, p.view(L, 1, 1).expand(L, 1, n)).squeeze(1)  # [L, n]
+    # r = K^-1 S a with K = S S' + I_free (M = K^-1 is kept up to date), z = a - S' r
+    rs = torch.where(used, rowdot(M, rowdot(S, a)), 0.0)
+    z = a - (rs.unsqueeze(1) @ S).squeeze(1)
+    zz = rowdot(z.unsqueeze(1), a).squeeze(1)
+    indep = zz > lin_tol
+    viol_p = rowdot(a.unsqueeze(1), y).squeeze(1) - bw.gather(1, p.unsqueeze(-1)).squeeze(-1)
+    t1 = torch.where(indep, viol_p.clamp_min(0.0) / torch.where(indep, zz, 1.0), math.inf)
+    shrink = used & (rs > lin_tol)
+    ratio = torch.where(shrink, u / torch.where(shrink, rs, 1.0), math.inf)
+    t2, k = ratio.min(-1)
+    add = indep & (t1 <= t2) & (~used).any(-1)
+    t = torch.where(add, t1, t2)
+    live = running & ~converged
+    infeasible = live & ~add & torch.isinf(t2)  # a_p: a non-positive combination of S
+    error = live & torch.isnan(t)  # broken data
+    move = live & ~infeasible & ~error
+    add = add & move
+    drop = move & ~add
+    t = torch.where(move, t, 0.0)
+    y = y - t.unsqueeze(-1) * z
+    u = u - t.unsqueeze(-1) * rs
+    up = up + t
+    # add p to the first free slot; drop slot k
+    put = (slots == (~used).to(torch.uint8).argmax(-1, keepdim=True)) & add.unsqueeze(-1)
+    out = (slots == k.unsqueeze(-1)) & drop.unsqueeze(-1)
+    # M: bordering on add (v = r - e_free, sigma = |z|^2), Schur complement on drop
+    e_put, e_out = put.to(dtype), out.to(dtype)
+    v = rs - e_put
+    sig = torch.where(add, zz, 1.0).view(L, 1, 1)
+    col = M.gather(2, k.view(L, 1, 1).expand(L, n, 1)).squeeze(-1)  # column k of M
+    mkk = torch.where(drop, col.gather(1, k.unsqueeze(-1)).squeeze(-1), 1.0).view(L, 1, 1)
+    M = (
+        M
+        + add.view(L, 1, 1) * (v.unsqueeze(-1) * v.unsqueeze(-2) / sig - torch.diag_embed(e_put))
+        - drop.view(L, 1, 1)
+        * (col.unsqueeze(-1) * col.unsqueeze(-2) / mkk - torch.diag_embed(e_out))
+    )
+    S = torch.where(put.unsqueeze(-1), a.unsqueeze(1), torch.where(out.unsqueeze(-1), 0.0, S))
+    u = torch.where(put, up.unsqueeze(-1), torch.where(out, 0.0, u))
+    row_k = slot_row.gather(1, k.unsqueeze(-1)).squeeze(-1)
+    used = (used | put) & ~out
+    slot_row = torch.where(put, p.unsqueeze(-1), slot_row)
+    rows_in = (row_ids == p.unsqueeze(-1)) & add.unsqueeze(-1)
+    rows_out = (row_ids == row_k.unsqueeze(-1)) & drop.unsqueeze(-1)
+    active = (active | rows_in) & ~rows_out
+    p = torch.where(add, -1, p)
+    up = torch.where(add, 0.0, up)
+    code = torch.where(converged, _SOLVED, code)
+    code = torch.where(infeasible, _INFEASIBLE, torch.where(error, _ERROR, code))
+    return y, S, M, used, slot_row, u, active, p, up, code, move
+
+
 def dual_active_set(
     y0: Tensor,
     A: Tensor,
@@ -486,6 +571,7 @@ def dual_active_set(
     *,
     max_iter: int | None = None,
     feas_tol: float | None = None,
+    step_fn: Callable[..., tuple[Tensor, ...]] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Batched exact projection ``argmin_y |y - y0|^2 s.t. A y <= b`` for any ``n``.
 
@@ -516,6 +602,7 @@ def dual_active_set(
             point (exact on its active rows, possibly violating others).
         feas_tol: feasibility tolerance on unit-norm rows, relative to
             ``1 + |y0| + max|b|``; ``None`` picks 1e-9 (float64) or 1e-5 (float32).
+        step_fn: replacement for the step kernel :func:`_das_step` (e.g. a compiled one).
 
     Returns:
         ``(y, mu, status, steps)``: ``[B, n]``, ``[B, m]`` multipliers of ``A y <= b``,
@@ -556,7 +643,7 @@ def dual_active_set(
     status_out = torch.full((B,), _INFEASIBLE, dtype=torch.long, device=dev)
     steps_out = torch.zeros(B, dtype=torch.long, device=dev)
     eye = torch.eye(n, dtype=dtype, device=dev)
-    one_hot = torch.nn.functional.one_hot
+    step_fn = step_fn or _das_step
 
     # the working set: problems still running (compacted as they finish)
     ids = (~const_infeasible).nonzero().squeeze(-1)
@@ -596,65 +683,11 @@ def dual_active_set(
             )
             L = n_run
             running = torch.ones(L, dtype=torch.bool, device=dev)
-        # pick the most violated row where no row is being added
-        r = torch.where(active, -math.inf, rowdot(Aw, y) - bw)
-        vmax, pnew = r.max(-1)
-        pick = p < 0
-        converged = running & pick & (vmax <= tw)
-        p = torch.where(pick, pnew, p)
-        up = torch.where(pick, 0.0, up)
-        a = Aw.gather(1, p.view(L, 1, 1).expand(L, 1, n)).squeeze(1)  # [L, n]
-        # r = K^-1 S a with K = S S' + I_free (M = K^-1 is kept up to date), z = a - S' r
-        rs = torch.where(used, rowdot(M, rowdot(S, a)), 0.0)
-        z = a - (rs.unsqueeze(-1) * S).sum(1)
-        zz = (z * a).sum(-1)
-        indep = zz > lin_tol
-        viol_p = (a * y).sum(-1) - bw.gather(1, p.unsqueeze(-1)).squeeze(-1)
-        t1 = torch.where(indep, viol_p.clamp_min(0.0) / torch.where(indep, zz, 1.0), math.inf)
-        shrink = used & (rs > lin_tol)
-        ratio = torch.where(shrink, u / torch.where(shrink, rs, 1.0), math.inf)
-        t2, k = ratio.min(-1)
-        add = indep & (t1 <= t2) & (~used).any(-1)
-        t = torch.where(add, t1, t2)
-        live = running & ~converged
-        infeasible = live & ~add & torch.isinf(t2)  # a_p: a non-positive combination of S
-        error = live & torch.isnan(t)  # broken data
-        move = live & ~infeasible & ~error
-        add = add & move
-        drop = move & ~add
-        t = torch.where(move, t, 0.0)
-        y = y - t.unsqueeze(-1) * z
-        u = u - t.unsqueeze(-1) * rs
-        up = up + t
-        # add p to the first free slot; drop slot k
-        put = one_hot((~used).to(torch.uint8).argmax(-1), n).bool() & add.unsqueeze(-1)
-        out = one_hot(k, n).bool() & drop.unsqueeze(-1)
-        # M: bordering on add (v = r - e_free, sigma = |z|^2), Schur complement on drop
-        e_put, e_out = put.to(dtype), out.to(dtype)
-        v = rs - e_put
-        sig = torch.where(add, zz, 1.0).view(L, 1, 1)
-        col = M.gather(2, k.view(L, 1, 1).expand(L, n, 1)).squeeze(-1)  # column k of M
-        mkk = torch.where(drop, col.gather(1, k.unsqueeze(-1)).squeeze(-1), 1.0).view(L, 1, 1)
-        M = (
-            M
-            + add.view(L, 1, 1) * (v.unsqueeze(-1) * v.unsqueeze(-2) / sig - torch.diag_embed(e_put))
-            - drop.view(L, 1, 1)
-            * (col.unsqueeze(-1) * col.unsqueeze(-2) / mkk - torch.diag_embed(e_out))
+        y, S, M, used, slot_row, u, active, p, up, code, moved = step_fn(
+            Aw, bw, tw, y, S, M, used, slot_row, u, active, p, up, code, running, lin_tol
         )
-        S = torch.where(put.unsqueeze(-1), a.unsqueeze(1), torch.where(out.unsqueeze(-1), 0.0, S))
-        u = torch.where(put, up.unsqueeze(-1), torch.where(out, 0.0, u))
-        row_k = slot_row.gather(1, k.unsqueeze(-1)).squeeze(-1)
-        used = (used | put) & ~out
-        slot_row = torch.where(put, p.unsqueeze(-1), slot_row)
-        rows_in = one_hot(p, m).bool() & add.unsqueeze(-1)
-        rows_out = one_hot(row_k, m).bool() & drop.unsqueeze(-1)
-        active = (active | rows_in) & ~rows_out
-        p = torch.where(add, -1, p)
-        up = torch.where(add, 0.0, up)
-        code = torch.where(converged, _SOLVED, code)
-        code = torch.where(infeasible, _INFEASIBLE, torch.where(error, _ERROR, code))
         steps = torch.where(running, it, steps)
-        running = move
+        running = moved
     steps = torch.where(running, cap, steps)
     write(torch.arange(L, device=dev))  # the rest (step cap: current dual-feasible point)
     return y_out, mu_out.clamp_min(0.0), status_out, steps_out
@@ -1113,7 +1146,12 @@ class TorchBackend(QPBackend):
             )
         else:
             y, z, status, steps = dual_active_set(
-                y0, A, h, max_iter=self.settings["max_iter"], feas_tol=self.settings["feas_tol"]
+                y0,
+                A,
+                h,
+                max_iter=self.settings["max_iter"],
+                feas_tol=self.settings["feas_tol"],
+                step_fn=self._kernel("active-set", _das_step),
             )
             extra["iterations"] = steps
         if identity:
