@@ -704,6 +704,8 @@ def test_shield_construction_errors():
         shield(intervention_penalty=-1.0)
     with pytest.raises(TypeError, match="solve"):
         shield(backend=object())
+    with pytest.raises(ValueError, match="dtype=torch.float32.*float64"):
+        CBFShield([], dynamics=DYN, n_agents=2, dtype=torch.float32)
 
     class Concave(ConstraintBuilder):
         name = "concave_pair"

@@ -164,7 +164,9 @@ class CBFShield(Transform):
         generation_rounds: rounds of constraint generation before the QP is solved with
             every (non-redundant) row: first only the rows the nominal violates, then
             those the answer violates. Exact; ``0`` solves with every row at once.
-        dtype: the internal computing dtype (``float64`` by default).
+        dtype: the internal computing dtype; only ``torch.float64`` is accepted (see
+            ``docs/shield.md``: float32 computing made ~30% of random-action steps fall
+            back). Inputs of any float dtype are converted; the action keeps its dtype.
         compile: run the pure build stage (and, in decentralized mode, the certify
             stage) through :func:`torch.compile`, lazily on the first call and cached per
             shield; the QP stage stays eager, and so does the joint certificate (its
@@ -254,8 +256,12 @@ class CBFShield(Transform):
                 or not (math.isfinite(value) and value >= 0)
             ):
                 raise ValueError(f"CBFShield({name}={value!r}): must be a finite number >= 0")
-        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
-            raise ValueError(f"CBFShield(dtype={dtype!r}): must be a floating-point torch.dtype")
+        if dtype != torch.float64:
+            raise ValueError(
+                f"CBFShield(dtype={dtype!r}): the computing dtype must be torch.float64 (float32 "
+                "states and actions are accepted and converted; computing in float32 left "
+                "tolerance-level misses that sent ~30% of random-action steps to the fallback)"
+            )
         action_key = unravel_key(action_key)
         super().__init__(
             in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key]
@@ -754,7 +760,8 @@ class CBFShield(Transform):
         if gd.shape[-1]:
             # ratio test: u_stop + a d is feasible for a <= s / gd (rows with gd > 0);
             # ratio < 1 exactly where the nominal violates a row
-            ratio = (s + 1e-200) / gd.clamp_min(1e-300)
+            tiny = torch.finfo(gd.dtype).tiny
+            ratio = (s + tiny**0.66) / gd.clamp_min(tiny)
             viol = ratio < 1.0
             a_min = ratio.amin(-1)
             q_need = need.reshape(-1) & (a_min < 1.0)
@@ -921,16 +928,18 @@ class CBFShield(Transform):
         return out
 
     # --- stage 2: the QP (backend calls, constraint generation) ------------------------------
-    #: Slack of an inactive row: never violated, never kept.
-    _INACTIVE = 1e300
+    @staticmethod
+    def _inactive(dtype: torch.dtype) -> float:
+        """Slack of an inactive row: never violated, never kept (``1e300`` in float64)."""
+        return 1e300 if dtype == torch.float64 else torch.finfo(dtype).max ** 0.5
 
     def _tighten(self, slack: Tensor, mask: Tensor) -> Tensor:
         """Slack of unit rows clamped at 0 (rounding-level negative slack: the stop action
         stays feasible), tightened by ``qp_tightening`` (at most half), inactive rows at
-        ``+1e300``."""
+        :meth:`_inactive`."""
         s = slack.clamp_min(0.0)
         s = s - (0.5 * s).clamp_max(self.qp_tightening)
-        return torch.where(mask, s, self._INACTIVE)
+        return torch.where(mask, s, self._inactive(s.dtype))
 
     @staticmethod
     def _row_values(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, z: Tensor) -> Tensor:

@@ -7,6 +7,8 @@ import math
 import torch
 from torch import Tensor
 
+from .base import clamp_tiny
+
 #: Circumradius factor of the QP polygons: a QP answer at a vertex keeps a margin of
 #: ~2e-9 r^2 on the exact disc instead of sitting on it (no spurious certificate fallback).
 POLYGON_SHRINK = 1.0 - 1e-9
@@ -29,7 +31,7 @@ def rotate_to(normals: Tensor, direction: Tensor) -> Tensor:
     """
     dx, dy = direction[..., 0], direction[..., 1]
     n2 = dx * dx + dy * dy
-    inv = torch.rsqrt(n2.clamp_min(1e-300))
+    inv = torch.rsqrt(clamp_tiny(n2))
     cx = torch.where(n2 > 0, dx * inv, torch.ones_like(dx))
     cy = dy * inv  # 0 where the direction is 0
     # rotation = complex product; view_as_real interleaves x, y without a stack
@@ -118,7 +120,7 @@ def chord_fan(
     ax0, ay0 = torch.stack(px[:-1], -1), torch.stack(py[:-1], -1)  # chord starts [..., K]
     tx, ty = torch.stack(px[1:], -1) - ax0, torch.stack(py[1:], -1) - ay0
     # outward normal of the edge P_k -> P_k+1 (counter-clockwise): (t_y, -t_x) / |t|
-    tinv = torch.rsqrt((tx * tx + ty * ty).clamp_min(1e-300))
+    tinv = torch.rsqrt(clamp_tiny(tx * tx + ty * ty))
     nx, ny = ty * tinv, -tx * tinv
     slack_k = nx * ax0 + ny * ay0
     # to the global frame (complex product with the axis), mirrored side: (n_x, -n_y)

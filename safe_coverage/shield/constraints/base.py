@@ -89,12 +89,18 @@ __all__ = [
     "first_crossing",
     "dot",
     "sqnorm",
+    "clamp_tiny",
 ]
 
 
 def dot(a: Tensor, b: Tensor) -> Tensor:
     """``a . b`` over a last dim of size 2 (broadcasting); much faster than ``(a * b).sum(-1)``."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def clamp_tiny(x: Tensor) -> Tensor:
+    """``x`` clamped below at the smallest normal number of its dtype (safe to divide by)."""
+    return x.clamp_min(torch.finfo(x.dtype).tiny)
 
 
 def sqnorm(a: Tensor) -> Tensor:
@@ -428,9 +434,9 @@ class Rows:
 def unit_rows(g: Tensor, h: Tensor, norm: Tensor | float | None, scale: float = 1.0):
     """``(g / ||g||, h / ||g||) * scale`` using the ``norm`` hint of :class:`Rows` when known."""
     if norm is None:
-        inv = torch.rsqrt(sqnorm(g).clamp_min(1e-300))
+        inv = torch.rsqrt(clamp_tiny(sqnorm(g)))
     elif isinstance(norm, Tensor):
-        inv = 1.0 / norm.clamp_min(1e-300)
+        inv = 1.0 / clamp_tiny(norm)
     else:
         if norm * 1.0 == 1.0 and scale == 1.0:
             return g, h
@@ -640,9 +646,9 @@ class ConstraintBuilder(nn.Module):
                 norm_out = None if norm is None else norm
             else:
                 if norm is None:
-                    inv = torch.rsqrt(sqnorm(rows.g).clamp_min(1e-300))
+                    inv = torch.rsqrt(clamp_tiny(sqnorm(rows.g)))
                 elif isinstance(norm, Tensor):
-                    inv = (1.0 / norm.clamp_min(1e-300)).expand_as(rows.h)
+                    inv = (1.0 / clamp_tiny(norm)).expand_as(rows.h)
                 else:
                     inv = torch.full_like(rows.h, 1.0 / norm)
                 inv = state.to_slots(inv)  # [B, N, N-1, r]

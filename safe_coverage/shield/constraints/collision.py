@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor
 
-from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, sqnorm
+from .base import ConstraintBuilder, Rows, ShieldState, check_positive, clamp_tiny, dot, sqnorm
 
 __all__ = ["CollisionBuilder"]
 
@@ -146,7 +146,7 @@ class CollisionBuilder(ConstraintBuilder):
         def build() -> Rows:
             d, c, act = self._local_geometry(state)
             B, N = state.batch_size, state.n_agents
-            inv = 1.0 / state.to_slots(state.pair_dist).clamp_min(1e-300)
+            inv = 1.0 / clamp_tiny(state.to_slots(state.pair_dist))
             g = d * (-inv).unsqueeze(-1)
             h = c * (inv * (1.0 / (2.0 * state.dt2)))
             return Rows(
