@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-__all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot"]
+__all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot", "true_first"]
 
 
 def rowdot(G: Tensor, x: Tensor) -> Tensor:
@@ -36,6 +36,20 @@ def rowdot(G: Tensor, x: Tensor) -> Tensor:
         out = G[..., 0] * x[:, None, 0]
         return out + G[..., 1] * x[:, None, 1] if G.shape[-1] == 2 else out
     return (G @ x.unsqueeze(-1)).squeeze(-1)
+
+
+def true_first(mask: Tensor) -> Tensor:
+    """Stable permutation ``[B, m]`` that moves each row's ``True`` entries to the front.
+
+    ``mask.gather(1, true_first(mask))`` is ``True`` then ``False``, both in their
+    original order. Built from one cumulative sum and one scatter: on CPU a sort or a
+    ``topk`` of such short rows costs many times more.
+    """
+    m = mask.shape[-1]
+    c = mask.to(torch.long).cumsum(-1)
+    ar = torch.arange(m, device=mask.device).expand_as(c)
+    target = torch.where(mask, c - 1, c[..., -1:] + ar - c)
+    return torch.empty_like(c).scatter_(-1, target, ar)
 
 
 class QPStatus(enum.IntEnum):

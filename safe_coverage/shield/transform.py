@@ -63,7 +63,7 @@ from safe_coverage.shield.constraints import (
 from safe_coverage.shield.constraints.base import Rows, dot, sqnorm, unit_rows
 from safe_coverage.shield.constraints.boundary import BoundaryBuilder
 from safe_coverage.shield.dynamics import DoubleIntegrator
-from safe_coverage.shield.qp import QPProblem, QPStatus
+from safe_coverage.shield.qp import QPProblem, QPStatus, true_first
 
 __all__ = ["CBFShield", "ShieldOutput", "MODES"]
 
@@ -1063,7 +1063,7 @@ class CBFShield(Transform):
             sb_s = sb.new_zeros(q, 1)
         else:
             # the active rows first (their order within a problem is irrelevant)
-            order = torch.topk(rows.to(s.dtype), m_max, dim=-1, sorted=False).indices
+            order = true_first(rows)[:, :m_max]
             ks = rows.gather(1, order)
             gs = g.gather(1, order.unsqueeze(-1).expand(-1, -1, 2))
             ss = s.gather(1, order)

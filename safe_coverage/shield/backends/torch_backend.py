@@ -47,7 +47,7 @@ import torch
 from torch import Tensor
 
 from safe_coverage.shield.backends.base import QPBackend, RawSolution
-from safe_coverage.shield.qp import QPProblem, QPStatus, rowdot
+from safe_coverage.shield.qp import QPProblem, QPStatus, rowdot, true_first
 
 __all__ = ["TorchBackend", "enumerate_projection", "dual_active_set", "interior_point"]
 
@@ -314,7 +314,7 @@ def _bucketed(
     if edges == [m]:  # one bucket: nothing to gain from reordering
         return _enumerate(y0, A, b, feas_tol, chunk_elements, kernel)
     # non-zero rows first (stable: a problem's own row order is kept)
-    order = torch.sort((~nonzero).to(torch.uint8), dim=-1, stable=True).indices
+    order = true_first(nonzero)
     As = A.gather(1, order.unsqueeze(-1).expand(B, m, n))
     bs = b.gather(1, order)
     y = y0.clone()
