@@ -486,3 +486,15 @@ def test_torch_cuda(dtype, n, m):
     assert bool(sol.solved.all())
     tol = 1e-6 if dtype == torch.float64 else 1e-4
     assert (sol.x.double().cpu() - ref.x).abs().max().item() <= tol
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), B=st.integers(1, 9), m=st.integers(0, 30))
+def test_true_first_is_a_stable_front_compaction(seed, B, m):
+    from safe_coverage.shield.qp import true_first
+
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.rand(B, m, generator=g) < torch.rand(1, generator=g)
+    order = true_first(mask)
+    ref = torch.sort((~mask).to(torch.uint8), dim=-1, stable=True).indices
+    assert torch.equal(order, ref)
