@@ -42,8 +42,8 @@ def true_first(mask: Tensor) -> Tensor:
     """Stable permutation ``[B, m]`` that moves each row's ``True`` entries to the front.
 
     ``mask.gather(1, true_first(mask))`` is ``True`` then ``False``, both in their
-    original order. Built from one cumulative sum and one scatter: on CPU a sort or a
-    ``topk`` of such short rows costs many times more.
+    original order (what a stable sort of ``~mask`` gives), from one cumulative sum and
+    one scatter.
     """
     m = mask.shape[-1]
     c = mask.to(torch.long).cumsum(-1)

@@ -760,8 +760,7 @@ class CBFShield(Transform):
         if gd.shape[-1]:
             # ratio test: u_stop + a d is feasible for a <= s / gd (rows with gd > 0);
             # ratio < 1 exactly where the nominal violates a row
-            tiny = torch.finfo(gd.dtype).tiny
-            ratio = (s + tiny**0.66) / gd.clamp_min(tiny)
+            ratio = (s + 1e-200) / gd.clamp_min(1e-300)
             viol = ratio < 1.0
             a_min = ratio.amin(-1)
             q_need = need.reshape(-1) & (a_min < 1.0)
@@ -928,18 +927,16 @@ class CBFShield(Transform):
         return out
 
     # --- stage 2: the QP (backend calls, constraint generation) ------------------------------
-    @staticmethod
-    def _inactive(dtype: torch.dtype) -> float:
-        """Slack of an inactive row: never violated, never kept (``1e300`` in float64)."""
-        return 1e300 if dtype == torch.float64 else torch.finfo(dtype).max ** 0.5
+    #: Slack of an inactive row: never violated, never kept (the computing dtype is float64).
+    _INACTIVE = 1e300
 
     def _tighten(self, slack: Tensor, mask: Tensor) -> Tensor:
         """Slack of unit rows clamped at 0 (rounding-level negative slack: the stop action
         stays feasible), tightened by ``qp_tightening`` (at most half), inactive rows at
-        :meth:`_inactive`."""
+        ``+1e300``."""
         s = slack.clamp_min(0.0)
         s = s - (0.5 * s).clamp_max(self.qp_tightening)
-        return torch.where(mask, s, self._inactive(s.dtype))
+        return torch.where(mask, s, self._INACTIVE)
 
     @staticmethod
     def _row_values(g: Tensor, ia: Tensor, ib: Tensor, sb: Tensor, z: Tensor) -> Tensor:
