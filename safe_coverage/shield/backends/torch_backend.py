@@ -537,18 +537,15 @@ def _das_step(
     # add p to the first free slot; drop slot k
     put = (slots == (~used).to(torch.uint8).argmax(-1, keepdim=True)) & add.unsqueeze(-1)
     out = (slots == k.unsqueeze(-1)) & drop.unsqueeze(-1)
-    # M: bordering on add (v = r - e_free, sigma = |z|^2), Schur complement on drop
+    # M: bordering on add (w = r - e_free, scaled 1/|z|^2), Schur complement on drop
+    # (w = column k of M, scaled -1/M_kk): M += c w w' + diag(e_out - e_put)
     e_put, e_out = put.to(dtype), out.to(dtype)
-    v = rs - e_put
-    sig = torch.where(add, zz, 1.0).view(L, 1, 1)
     col = M.gather(2, k.view(L, 1, 1).expand(L, n, 1)).squeeze(-1)  # column k of M
-    mkk = torch.where(drop, col.gather(1, k.unsqueeze(-1)).squeeze(-1), 1.0).view(L, 1, 1)
-    M = (
-        M
-        + add.view(L, 1, 1) * (v.unsqueeze(-1) * v.unsqueeze(-2) / sig - torch.diag_embed(e_put))
-        - drop.view(L, 1, 1)
-        * (col.unsqueeze(-1) * col.unsqueeze(-2) / mkk - torch.diag_embed(e_out))
-    )
+    w = torch.where(add.unsqueeze(-1), rs - e_put, col)
+    mkk = col.gather(1, k.unsqueeze(-1)).squeeze(-1)
+    c = torch.where(add, 1.0 / torch.where(add, zz, 1.0), -1.0 / torch.where(drop, mkk, 1.0))
+    c = torch.where(add | drop, c, 0.0).view(L, 1, 1)
+    M = M + c * (w.unsqueeze(-1) * w.unsqueeze(-2)) + torch.diag_embed(e_out - e_put)
     S = torch.where(put.unsqueeze(-1), a.unsqueeze(1), torch.where(out.unsqueeze(-1), 0.0, S))
     u = torch.where(put, up.unsqueeze(-1), torch.where(out, 0.0, u))
     row_k = slot_row.gather(1, k.unsqueeze(-1)).squeeze(-1)
