@@ -350,6 +350,12 @@ def test_torch_active_set_step_cap_reports_max_iter():
     assert capped.status.tolist() == [int(QPStatus.MAX_ITER)] * 5
     assert bool(torch.isfinite(capped.x).all())
     assert int((capped.x == 1.0).sum(-1).max()) == 3  # three rows in, exactly on them
+    # the capped point is dual feasible: stationarity holds with the returned multipliers
+    assert p.dual_residual(capped.x, capped.z).max().item() <= 1e-12
+    rnd = make_projection(256, 8, 40, seed=0)  # some are capped while a row is on its way in
+    early = get_backend("torch", method="active-set", max_iter=6).solve(rnd)
+    assert bool((early.status == int(QPStatus.MAX_ITER)).any())
+    assert bool((early.z >= 0).all()) and rnd.dual_residual(early.x, early.z).max().item() <= 1e-9
     full = get_backend("torch", method="active-set").solve(p)
     assert bool(full.solved.all()) and full.info["iterations"].tolist() == [n] * 5
     torch.testing.assert_close(full.x, torch.ones(5, n, dtype=torch.float64))

@@ -662,7 +662,16 @@ def dual_active_set(
         g = ids.index_select(0, sel)
         y_out.index_copy_(0, g, y.index_select(0, sel))
         mu = torch.zeros(g.numel(), m, dtype=dtype, device=dev)
-        mu.scatter_add_(1, slot_row.index_select(0, sel), torch.where(used, u, 0.0).index_select(0, sel))
+        mu.scatter_add_(
+            1, slot_row.index_select(0, sel), torch.where(used, u, 0.0).index_select(0, sel)
+        )
+        # a row on its way in (step cap mid-drop) carries its multiplier too
+        pending = (p >= 0) & (code == _MAX_ITER)
+        mu.scatter_add_(
+            1,
+            p.clamp_min(0).index_select(0, sel).unsqueeze(-1),
+            torch.where(pending, up, 0.0).index_select(0, sel).unsqueeze(-1),
+        )
         mu_out.index_copy_(0, g, mu * inv.index_select(0, g))
         status_out.index_copy_(0, g, code.index_select(0, sel))
         steps_out.index_copy_(0, g, steps.index_select(0, sel))
