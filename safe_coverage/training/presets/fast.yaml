@@ -1,24 +1,31 @@
-# Tuned to learn scenario (a) within an hour on a 2-core CPU (see docs/training.md).
+# Tuned to learn scenario (a) within an hour on a 2-core CPU (see docs/training.md,
+# "Tuning record"): gamma 0.97 with 5-step targets, 16 updates per 1024 frames and a
+# 2e6-frame exploration decay gave 0.85 in 45 min on one core, where the earlier
+# version of this preset (gamma 0.95, 64 updates, 6e5 frames, 1-step) plateaued at
+# 0.6-0.7. Checkpoints trained before this change record their commit: check it out to
+# re-run their command with the preset they used.
 algo: marlsp
 hidden: 256
 depth: 2
 share_params: true
 batch_size: 256
-gamma: 0.95
+gamma: 0.97
+n_steps: 5
 buffer_size: 200000
 tau: 0.99
 target_update_interval: 1
 num_envs: 64
 frames_per_batch: 1024
-updates_per_batch: 64
-total_frames: 2000000
+updates_per_batch: 16
+total_frames: 8000000
+time_budget_s: 3600
 init_random_frames: 8192
 lr_actor: 0.0003
 lr_critic: 0.001
 reward_scale: 0.01
 sigma_init: 0.5
 sigma_end: 0.05
-exploration_frames: 600000
+exploration_frames: 2000000
 critic_actions: both
 shield_backend: daqp
 num_threads: 1
