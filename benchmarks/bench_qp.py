@@ -5,7 +5,9 @@ For each backend, problem shape (``n=2`` decentralized shield, ``n=8`` joint shi
 time per QP, the largest disagreement with a tight reference (DAQP at 1e-12
 tolerances) and the failure rate (status not ``SOLVED`` on problems that are feasible
 by construction). The ``torch`` backend is also timed compiled (``torch.compile``;
-the untimed first call, which includes compilation, is reported as ``first_call_s``).
+the untimed first call, which includes compilation, is reported as ``first_call_s``),
+and with ``method="ipm"`` as ``torch(ipm)`` beside its default method (enumeration for
+``n <= 2``, the dual active set above).
 
 Per-QP loop backends are timed on at most ``--loop-cap`` QPs of a larger batch and
 the batch time is extrapolated linearly (marked ``*`` in the table and
@@ -122,6 +124,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if args.native_defaults and name not in NATIVE_DEFAULTS:
             continue
         variants.append((name, name, settings))
+        if name == "torch":  # the IPM beside the default method (active set for n > 2)
+            variants.append(("torch(ipm)", "torch", {"method": "ipm"}))
         if name == "torch" and args.compile:
             variants.append(("torch+compile", "torch", {"compile": True}))
     reference = get_backend("daqp", primal_tol=1e-12, dual_tol=1e-12)
