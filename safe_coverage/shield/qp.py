@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-__all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot", "true_first"]
+__all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot", "rownorm", "true_first"]
 
 
 def rowdot(G: Tensor, x: Tensor) -> Tensor:
@@ -36,6 +36,17 @@ def rowdot(G: Tensor, x: Tensor) -> Tensor:
         out = G[..., 0] * x[:, None, 0]
         return out + G[..., 1] * x[:, None, 1] if G.shape[-1] == 2 else out
     return (G @ x.unsqueeze(-1)).squeeze(-1)
+
+
+def rownorm(G: Tensor) -> Tensor:
+    """``||G_r||`` per row, ``[B, m]`` from ``G [B, m, n]`` (unrolled for ``n <= 2``,
+    where a reduction over the last dimension costs several times more)."""
+    if G.shape[-1] <= 2:
+        sq = G[..., 0] * G[..., 0]
+        if G.shape[-1] == 2:
+            sq = sq + G[..., 1] * G[..., 1]
+        return sq.sqrt()
+    return torch.linalg.vector_norm(G, dim=-1)
 
 
 def true_first(mask: Tensor) -> Tensor:

@@ -915,7 +915,7 @@ class CBFShield(Transform):
         action = torch.where(pass_agent.unsqueeze(-1), u_raw, safe.to(u_raw.dtype))
         u_in = u_raw.to(self.compute_dtype)
         ref = torch.where(nom_ok.unsqueeze(-1), u_in, torch.zeros_like(u_in))
-        corr = (action.to(self.compute_dtype) - ref).norm(dim=-1, keepdim=True)
+        corr = sqnorm(action.to(self.compute_dtype) - ref).sqrt().unsqueeze(-1)
         intervened = (corr > self.intervention_tol) | ~nom_ok.unsqueeze(-1)
         out.update(
             action=action,

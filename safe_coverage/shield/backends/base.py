@@ -197,7 +197,12 @@ def _screen_nonfinite(problem: QPProblem) -> tuple[QPProblem, Tensor]:
         ``(clean_problem, bad)`` where ``bad`` is ``[B]`` bool.
     """
     B, n = problem.batch_size, problem.n_vars
-    row_ok = torch.isfinite(problem.G).all(-1) & torch.isfinite(problem.h)
+    G = problem.G
+    if G.shape[-1] == 2:  # unrolled: a reduction over a last dim of 2 is slow on CPU
+        row_ok = torch.isfinite(G[..., 0]) & torch.isfinite(G[..., 1])
+    else:
+        row_ok = torch.isfinite(G).all(-1)
+    row_ok = row_ok & torch.isfinite(problem.h)
     bad = ~(
         torch.isfinite(problem.P).flatten(1).all(-1)
         & torch.isfinite(problem.q).all(-1)

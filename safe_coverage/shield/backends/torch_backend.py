@@ -47,7 +47,7 @@ import torch
 from torch import Tensor
 
 from safe_coverage.shield.backends.base import QPBackend, RawSolution
-from safe_coverage.shield.qp import QPProblem, QPStatus, rowdot, true_first
+from safe_coverage.shield.qp import QPProblem, QPStatus, rowdot, rownorm, true_first
 
 __all__ = ["TorchBackend", "enumerate_projection", "dual_active_set", "interior_point"]
 
@@ -307,7 +307,7 @@ def _bucketed(
     """:func:`enumerate_projection` per row-count bucket (see its ``bucket`` argument)."""
     B, m, n = A.shape
     tiny = torch.finfo(A.dtype).tiny ** 0.5
-    nonzero = (A * A).sum(-1).sqrt() > tiny
+    nonzero = rownorm(A) > tiny
     const_infeasible = (~nonzero & (b < 0)).any(-1)  # a zero row that can never hold
     count = nonzero.sum(-1)
     edges = _bucket_edges(torch.bincount(count, minlength=m + 1).tolist())
@@ -350,7 +350,7 @@ def _enumerate(
     det_tol = _default_tol(dtype, 1e-10, 1e-5)
     kernel = kernel or (lambda name, fn: fn)
 
-    norm = (A * A).sum(-1).sqrt()
+    norm = rownorm(A)
     tiny = torch.finfo(dtype).tiny ** 0.5
     nonzero = norm > tiny
     const_infeasible = (~nonzero & (b < 0)).any(-1)
@@ -626,7 +626,7 @@ def dual_active_set(
     lin_tol = _default_tol(dtype, 1e-10, 1e-5)  # |z|^2 below this: a_p depends on S
     cap = max_iter if max_iter is not None else 4 * (n + 8)
 
-    norm = (A * A).sum(-1).sqrt()
+    norm = rownorm(A)
     nonzero = norm > torch.finfo(dtype).tiny ** 0.5
     inv = torch.where(nonzero, 1.0 / torch.where(nonzero, norm, torch.ones_like(norm)), 0.0)
     An = A * inv.unsqueeze(-1)
@@ -866,7 +866,7 @@ def interior_point(
     step_fn = step_fn or _ipm_iteration
 
     # Unit-norm rows: scale-free tolerances and better conditioning.
-    norm = G.norm(dim=-1)
+    norm = rownorm(G)
     nz = norm > torch.finfo(dtype).tiny ** 0.5
     inv = torch.where(nz, 1.0 / torch.where(nz, norm, torch.ones_like(norm)), torch.ones_like(norm))
     G = G * inv.unsqueeze(-1)
