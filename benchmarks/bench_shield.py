@@ -17,9 +17,9 @@ disagreement with the reference backend's executed action, and the fallback rate
 The shield's own stages are timed too (medians): ``build`` (nominal check, rows,
 pruning), ``qp`` (the QP stage: row compaction, constraint generation, backend calls),
 of which ``solve`` is inside the backend, and ``certify``. ``torch+compile`` is
-``CBFShield(compile=True)`` with the torch backend's ``compile=True`` (the build and
-certify stages and the backend's kernels through ``torch.compile``; compilation
-happens in the warm-up call and is reported separately).
+``CBFShield(compile=True)`` with the torch backend (the build and certify stages and
+the backend's kernels through ``torch.compile``; compilation happens in the warm-up
+call and is reported separately).
 Then the connectivity linearisations side by side (``tangent``, the paper's, vs
 ``conservative``: fallback rate, mean correction, time), env + shield env-steps/s at
 ``--throughput-envs`` and the decentralized rollout safety rates. Writes
@@ -48,8 +48,6 @@ from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.shield import CBFShield
 from safe_coverage.shield.backends import available_backends, unavailable_backends
 
-#: ``torch+compile`` compiles the backend's kernels too (enumeration chunk, active-set step)
-COMPILED_BACKEND = {"backend_settings": {"compile": True}}
 PAPER_MS_PER_QP = 2.0  # Section V-C: 0.002 s of each 0.006 s training step is the QP
 GOALS = {
     "decentralized_torch_1024_ms": 5.0,
@@ -138,7 +136,7 @@ def bench_filter(args, modes, backends, table):
                     sh = compiled.get(mode)
                     if sh is None:  # one compiled shield per mode: compiled once, reused
                         sh = compiled[mode] = CBFShield.for_env(
-                            base, mode=mode, backend="torch", compile=True, **COMPILED_BACKEND
+                            base, mode=mode, backend="torch", compile=True
                         )
                     t0 = time.perf_counter()
                     sh.filter(*batches[0])
@@ -260,9 +258,7 @@ def bench_rollout(args):
         base = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
         env = TransformedEnv(
             base,
-            CBFShield.for_env(
-                base, mode=mode, backend="torch", compile=comp, **(COMPILED_BACKEND if comp else {})
-            ),
+            CBFShield.for_env(base, mode=mode, backend="torch", compile=comp),
         )
         with torch.no_grad():
             env.rollout(3, break_when_any_done=False)

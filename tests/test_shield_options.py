@@ -216,6 +216,10 @@ def test_compiled_equals_eager(mode):
         assert torch.equal(out_c.info["pass_through"], out_e.info["pass_through"])
     stages = {"prepare", "finish"} if mode == "decentralized" else {"prepare"}
     assert not compiled._compile_failed and set(compiled._compiled) == stages
+    assert compiled.backend.settings["compile"]  # the torch backend's kernels too
+    assert not make_shield(mode, compile=True, backend_settings={"compile": False}).backend.settings[
+        "compile"
+    ]
     # a compiled shield pickles and deep-copies (ParallelEnv workers): recompiled lazily
     assert copy.deepcopy(compiled)._compiled == {}
     assert pickle.loads(pickle.dumps(compiled))._compiled == {}

@@ -169,7 +169,9 @@ class CBFShield(Transform):
             back). Inputs of any float dtype are converted; the action keeps its dtype.
         compile: run the pure build stage (and, in decentralized mode, the certify
             stage) through :func:`torch.compile`, lazily on the first call and cached per
-            shield; the QP stage stays eager, and so does the joint certificate (its
+            shield, and with ``backend="torch"`` the backend's kernels too (unless
+            ``backend_settings`` says ``compile``); the QP stage's bookkeeping stays
+            eager, and so does the joint certificate (its
             graph-bottleneck search runs only where the predicted graph disconnects,
             which a branch-free compiled graph cannot skip). If compilation fails the
             shield warns once and runs eager. Compiling takes tens of seconds on a CPU
@@ -303,6 +305,9 @@ class CBFShield(Transform):
             )
         self.generation_rounds = generation_rounds
         self.compute_dtype = dtype
+        if compile and backend == "torch" and "compile" not in (backend_settings or {}):
+            # compile the torch backend's kernels too (active-set step, enumeration chunk)
+            backend_settings = {**(backend_settings or {}), "compile": True}
         self.backend_name, self.backend = self._resolve_backend(backend, backend_settings)
         self._needs_obstacles = self.obstacle_key is not None and any(
             isinstance(c, ObstacleBuilder) or getattr(c, "reads_obstacles", False)
