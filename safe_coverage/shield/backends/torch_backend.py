@@ -197,6 +197,27 @@ def _pairs(k: int, device: torch.device) -> tuple[Tensor, Tensor]:
     return _PAIRS[key]
 
 
+def _unit_rows(
+    y0: Tensor, A: Tensor, b: Tensor, tol_rel: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Unit-norm rows of a projection problem and its scaled feasibility tolerance.
+
+    Returns ``(An, bn, inv, nonzero, const_infeasible, tol)``: zero rows become the
+    neutral ``0 y <= 1`` (``inv = 0``); ``const_infeasible [B]`` marks a zero row with
+    ``b < 0``; ``tol [B]`` is ``tol_rel (1 + |y0| + max |bn|)`` over the non-zero rows.
+    """
+    norm = rownorm(A)
+    nonzero = norm > torch.finfo(A.dtype).tiny ** 0.5
+    inv = torch.where(nonzero, 1.0 / torch.where(nonzero, norm, torch.ones_like(norm)), 0.0)
+    An = A * inv.unsqueeze(-1)
+    bn = torch.where(nonzero, b * inv, torch.ones_like(b))
+    const_infeasible = (~nonzero & (b < 0)).any(-1)
+    scale = 1.0 + y0.abs().amax(-1)
+    if A.shape[1] > 0:
+        scale = scale + torch.where(nonzero, bn.abs(), 0.0).amax(-1)
+    return An, bn, inv, nonzero, const_infeasible, tol_rel * scale
+
+
 #: Per-call overhead of one bucket in candidate-pair units (a bucket costs about
 #: ``overhead + problems * pairs``; measured on CPU, a call is ~40 small ops).
 _BUCKET_OVERHEAD = 40_000
@@ -350,20 +371,9 @@ def _enumerate(
     det_tol = _default_tol(dtype, 1e-10, 1e-5)
     kernel = kernel or (lambda name, fn: fn)
 
-    norm = rownorm(A)
-    tiny = torch.finfo(dtype).tiny ** 0.5
-    nonzero = norm > tiny
-    const_infeasible = (~nonzero & (b < 0)).any(-1)
-    inv = torch.where(
-        nonzero, 1.0 / torch.where(nonzero, norm, torch.ones_like(norm)), torch.zeros_like(norm)
-    )
-    An = A * inv.unsqueeze(-1)
-    bn = torch.where(nonzero, b * inv, torch.ones_like(b))  # zero rows: neutral 0 <= 1
+    An, bn, inv, nonzero, const_infeasible, tol = _unit_rows(y0, A, b, tol_rel)
+    tol = tol.unsqueeze(-1)
     r0 = rowdot(An, y0) - bn
-    scale = 1.0 + y0.abs().amax(-1, keepdim=True)
-    if m > 0:
-        scale = scale + bn.abs().where(nonzero, torch.zeros_like(bn)).amax(-1, keepdim=True)
-    tol = tol_rel * scale
 
     # Pad with row m: a = 0, r0_m = 0, so the pair (i, m) is "row i alone".
     Ap = torch.cat([An, torch.zeros(B, 1, n, dtype=dtype, device=dev)], 1)
@@ -626,14 +636,7 @@ def dual_active_set(
     lin_tol = _default_tol(dtype, 1e-10, 1e-5)  # |z|^2 below this: a_p depends on S
     cap = max_iter if max_iter is not None else 4 * (n + 8)
 
-    norm = rownorm(A)
-    nonzero = norm > torch.finfo(dtype).tiny ** 0.5
-    inv = torch.where(nonzero, 1.0 / torch.where(nonzero, norm, torch.ones_like(norm)), 0.0)
-    An = A * inv.unsqueeze(-1)
-    bn = torch.where(nonzero, b * inv, torch.ones_like(b))
-    const_infeasible = (~nonzero & (b < 0)).any(-1)
-    scale = 1.0 + y0.abs().amax(-1) + torch.where(nonzero, bn.abs(), 0.0).amax(-1)
-    tol = tol_rel * scale
+    An, bn, inv, nonzero, const_infeasible, tol = _unit_rows(y0, A, b, tol_rel)
 
     y_out = y0.clone()
     mu_out = torch.zeros(B, m, dtype=dtype, device=dev)
