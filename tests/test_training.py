@@ -118,6 +118,48 @@ def test_marlsp_stores_both_tuples_and_shield_is_active(tmp_path):
     assert not torch.equal(nominal, safe)  # the shield changed some random actions
 
 
+def test_async_collector_trains_through_the_shield(tmp_path):
+    """collector="async": the worker's batches are shielded and both tuples reach the buffer."""
+    cfg = tiny("marlsp", tmp_path, collector="async", total_frames=192, init_random_frames=64)
+    tr, collected = train_collecting(cfg)
+    assert tr.counters["frames"] == 192 and len(collected) == 3
+    n = collected[0].numel()
+    assert len(tr.buffer) == 2 * 3 * n  # the nominal and the safe tuple of every transition
+    for b in collected:
+        assert b["next", "agents", "shield_intervened"].any()
+        assert b["next", "connected"].all() and not b["next", "collision"].any()
+
+
+def test_async_collector_acts_with_the_trainers_weights(tmp_path):
+    """The worker runs the trainer's policy (zero noise: its deterministic actions), and a
+    change of the trainer's weights reaches it within two batches."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    cfg = tiny("marlsp", tmp_path, collector="async", sigma_init=0.0, sigma_end=0.0,
+               init_random_frames=0)
+    tr = Trainer(cfg)
+    policy = tr.parts.policy
+
+    def acts_like_policy(batch):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            obs = batch.select(("agents", "observation"), ("agents", "velocity")).clone()
+            act = policy(obs)["agents", "action"]
+        return torch.allclose(act, batch["agents", "action"], atol=1e-5)
+
+    collector = tr.make_collector(6 * cfg.frames_per_batch)
+    try:
+        batches = iter(collector)
+        assert acts_like_policy(next(batches))
+        with torch.no_grad():
+            for q in policy.parameters():
+                q.mul_(0.5)
+        collector.update_policy_weights_()
+        next(batches), next(batches)  # at most these were started with the old weights
+        assert acts_like_policy(next(batches))
+    finally:
+        collector.shutdown()
+
+
 @pytest.mark.parametrize("algo", ["marlsp", "iql"])
 def test_n_step_transitions(algo, tmp_path):
     """n_steps=3: discounted reward sums, the observation k steps on, gamma**k bootstrap,

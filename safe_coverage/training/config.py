@@ -52,6 +52,13 @@ class TrainConfig:
     """Minibatch size (paper: 1024)."""
     updates_per_batch: int = 16
     """Gradient steps per collected batch."""
+    collector: Literal["sync", "async"] = "sync"
+    """``"sync"``: TorchRL's ``Collector`` in the training process (collect, then update).
+    ``"async"``: TorchRL's ``AsyncCollector``, the env (and shield) in a worker process
+    that collects the next batch with the latest weights while this process updates: on
+    two cores the collection is nearly free. The data lags the weights by one batch, and
+    ``--resume`` restores models, optimisers and counters but restarts the worker's env
+    stream from ``seed + iterations`` (see docs/training.md)."""
 
     # --- networks and optimisation ----------------------------------------------------
     hidden: int = 512
@@ -130,6 +137,8 @@ class TrainConfig:
             fail("actor_output", "accepted values: 'velocity', 'acceleration'")
         if self.critic_input not in ("observations", "state", "local"):
             fail("critic_input", "accepted values: 'observations', 'state', 'local'")
+        if self.collector not in ("sync", "async"):
+            fail("collector", "accepted values: 'sync', 'async'")
         if self.critic_actions not in ("safe", "nominal", "both"):
             fail("critic_actions", "accepted values: 'safe', 'nominal', 'both'")
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",

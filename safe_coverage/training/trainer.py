@@ -3,6 +3,7 @@ periodic evaluation, atomic checkpoints and exact resume of counters."""
 
 from __future__ import annotations
 
+import functools
 import json
 import random
 import time
@@ -12,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
+from torchrl.collectors import AsyncCollector, Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
 from torchrl.data.replay_buffers.samplers import RandomSampler
@@ -220,6 +221,29 @@ class Trainer:
         return {k: v["mean"] for k, v in aggregate(metrics).items()}
 
     # ------------------------------------------------------------------ loop
+    def make_collector(self, total_frames: int):
+        """The training collector (``TrainConfig.collector``) for ``total_frames`` more frames.
+
+        ``"sync"`` steps ``self.env`` in this process. ``"async"`` builds the same env in a
+        worker process with one torch thread, its env and RNGs seeded with
+        ``seed + iterations`` (a resumed run draws new layouts), and runs ``exploration_policy`` there; the
+        weights (and the annealed noise scale, a buffer of the policy) reach it through
+        ``update_policy_weights_()`` after every round of updates.
+        """
+        cfg = self.cfg
+        kwargs = dict(
+            frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device,
+            init_random_frames=max(0, cfg.init_random_frames - self.counters["frames"]),
+            exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
+        )
+        if cfg.collector == "sync":
+            return Collector(self.env, self.parts.exploration_policy, **kwargs)
+        seed = cfg.seed + self.counters["iterations"]
+        return AsyncCollector(
+            functools.partial(make_env, cfg, seed=seed), self.parts.exploration_policy,
+            init_fn=functools.partial(_seed_everything, seed), num_sub_threads=1, **kwargs,
+        )
+
     def train(self, resume: bool = False) -> dict[str, Any]:
         cfg, p = self.cfg, self.parts
         self.logdir.mkdir(parents=True, exist_ok=True)
@@ -233,12 +257,7 @@ class Trainer:
         remaining = cfg.total_frames - self.counters["frames"]
         if remaining <= 0:
             return {"counters": self.counters, "history": self.history}
-        collector = Collector(
-            self.env, p.exploration_policy, frames_per_batch=cfg.frames_per_batch,
-            total_frames=remaining, device=cfg.device,
-            init_random_frames=max(0, cfg.init_random_frames - self.counters["frames"]),
-            exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
-        )
+        collector = self.make_collector(remaining)
         tracker = EpisodeTracker(cfg.num_envs, self.env_config.coverage_target)
         bar = None
         if cfg.progress_bar:
