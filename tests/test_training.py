@@ -20,7 +20,7 @@ TINY = {
     "num_envs": 4, "frames_per_batch": 64, "total_frames": 256, "init_random_frames": 64,
     "batch_size": 32, "updates_per_batch": 2, "hidden": 32, "buffer_size": 2048,
     "eval_every_frames": 256, "eval_episodes": 2, "checkpoint_every_frames": 128,
-    "progress_bar": False, "env_overrides": {"max_steps": 20},
+    "progress_bar": False, "env_overrides": {"max_steps": 20}, "collector": "sync",
 }
 
 
@@ -128,6 +128,18 @@ def test_async_collector_trains_through_the_shield(tmp_path):
     for b in collected:
         assert b["next", "agents", "shield_intervened"].any()
         assert b["next", "connected"].all() and not b["next", "collision"].any()
+
+
+def test_async_collector_resumes_counters(tmp_path):
+    """--resume with collector="async": counters, weights and the noise scale continue."""
+    Trainer(tiny("maddpg", tmp_path, collector="async", total_frames=128)).train()
+    ck1 = load_checkpoint(tmp_path / "maddpg" / "checkpoints" / "last.pt")
+    tr = Trainer(tiny("maddpg", tmp_path, collector="async", total_frames=256))
+    c = tr.train(resume=True)["counters"]
+    assert c["frames"] == 256 and c["iterations"] == ck1["counters"]["iterations"] + 2
+    assert c["updates"] == ck1["counters"]["updates"] + 2 * tr.cfg.updates_per_batch
+    sigma = float(tr.parts.exploration_module.sigma)
+    assert sigma < float(ck1["exploration"]["sigma"])  # annealed on from the saved value
 
 
 def test_async_collector_acts_with_the_trainers_weights(tmp_path):
