@@ -20,7 +20,7 @@ num_envs: 64
 frames_per_batch: 1024
 updates_per_batch: 16
 collector: async
-total_frames: 8000000
+total_frames: 12000000
 time_budget_s: 3600
 init_random_frames: 8192
 lr_actor: 0.0003
