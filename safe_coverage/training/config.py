@@ -55,10 +55,10 @@ class TrainConfig:
     collector: Literal["sync", "async"] = "sync"
     """``"sync"``: TorchRL's ``Collector`` in the training process (collect, then update).
     ``"async"``: TorchRL's ``AsyncCollector``, the env (and shield) in a worker process
-    that collects the next batch with the latest weights while this process updates: on
-    two cores the collection is nearly free. The data lags the weights by one batch, and
-    ``--resume`` restores models, optimisers and counters but restarts the worker's env
-    stream from ``seed + iterations`` (see docs/training.md)."""
+    that keeps collecting while this process updates: on two cores the collection is
+    nearly free. The worker reads the trainer's current weights from shared memory (a
+    batch can span an update), and ``--resume`` restores models, optimisers and counters
+    but restarts the worker's env stream from ``seed + iterations`` (see docs/training.md)."""
 
     # --- networks and optimisation ----------------------------------------------------
     hidden: int = 512

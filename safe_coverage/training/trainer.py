@@ -226,9 +226,11 @@ class Trainer:
 
         ``"sync"`` steps ``self.env`` in this process. ``"async"`` builds the same env in a
         worker process with one torch thread, its env and RNGs seeded with
-        ``seed + iterations`` (a resumed run draws new layouts), and runs ``exploration_policy`` there; the
-        weights (and the annealed noise scale, a buffer of the policy) reach it through
-        ``update_policy_weights_()`` after every round of updates.
+        ``seed + iterations`` (a resumed run draws new layouts), and runs
+        ``exploration_policy`` there. The policy's parameters and buffers (the annealed
+        noise scale included) are shared with the worker through shared memory, so it
+        acts with the current weights; ``update_policy_weights_()`` is still called after
+        every round of updates, as TorchRL's loop does.
         """
         cfg = self.cfg
         kwargs = dict(
