@@ -58,7 +58,9 @@ class TrainConfig:
     that keeps collecting while this process updates: on two cores the collection is
     nearly free. The worker reads the trainer's current weights from shared memory (a
     batch can span an update), and ``--resume`` restores models, optimisers and counters
-    but restarts the worker's env stream from ``seed + iterations`` (see docs/training.md)."""
+    but restarts the worker's env stream from ``seed + iterations``. The worker is
+    spawned: a script that trains with it needs ``if __name__ == "__main__":`` (see
+    docs/training.md)."""
 
     # --- networks and optimisation ----------------------------------------------------
     hidden: int = 512

@@ -3,9 +3,10 @@
 # 2e6-frame exploration decay gave 0.85 in 45 min on one core, where the earlier
 # version of this preset (gamma 0.95, 64 updates, 6e5 frames, 1-step) plateaued at
 # 0.6-0.7. Checkpoints trained before this change record their commit: check it out to
-# re-run their command with the preset they used. collector: async (fourth session)
-# collects in a second process while this one updates: ~2900 frames/s against ~2100
-# (sync, one thread) and ~2550 (sync, two threads) on the 2-core machine.
+# re-run their command with the preset they used. `--set collector=async` (fourth
+# session) collects in a second process while this one updates: ~2980 frames/s against
+# ~2100 (sync, one thread) on the 2-core machine; it is opt-in because a Python script
+# that starts it needs the `if __name__ == "__main__":` guard (spawned worker).
 algo: marlsp
 hidden: 256
 depth: 2
@@ -19,7 +20,6 @@ target_update_interval: 1
 num_envs: 64
 frames_per_batch: 1024
 updates_per_batch: 16
-collector: async
 total_frames: 12000000
 time_budget_s: 3600
 init_random_frames: 8192
