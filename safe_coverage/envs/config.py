@@ -107,6 +107,9 @@ class CoverageConfig:
     poi_order: Literal["index", "nearest"] = "index"
     """PoI slots in the observation: fixed ``index`` order (the paper), or per observer
     ``nearest`` first with uncovered PoIs before covered ones."""
+    observe_agent_id: bool = False
+    """Append the UAV's one-hot index (N dims) to its observation, so that actors with
+    shared parameters can take different roles (not in the paper; off by default)."""
     action_type: Literal["continuous", "discrete"] = "continuous"
     """``continuous`` accelerations, or ``discrete`` (zero + n_action_directions) for IQL."""
     n_action_directions: int = 8
@@ -164,6 +167,8 @@ class CoverageConfig:
             fail("observation_frame", "accepted values: 'absolute', 'relative'")
         if self.poi_order not in ("index", "nearest"):
             fail("poi_order", "accepted values: 'index', 'nearest'")
+        if not isinstance(self.observe_agent_id, bool):
+            fail("observe_agent_id", "must be a bool (true / false)")
         if self.action_type not in ("continuous", "discrete"):
             fail("action_type", "accepted values: 'continuous', 'discrete'")
         if self.discrete_action_magnitude is not None and not (

@@ -14,6 +14,7 @@ part                        dims       content
 ``poi``                     3M         (p_m, C* - Gamma_N(p_m)) clipped at 0, per PoI
 ``other_known``             N-1        1 where x_j, v_j are known (same component)
 ``obstacle_visible``        K          1 where obstacle l is within sensing range
+``agent_id``                N or 0     one-hot i, only with ``observe_agent_id``
 ==========================  =========  ===============================================
 
 With ``observation_frame="relative"`` obstacle, other-UAV and PoI positions are offsets
@@ -22,8 +23,10 @@ from the observing UAV (``p - x_i``); its own position stays absolute. With
 nearest first within each group (a permutation-invariant encoding an MLP can use; the
 slot no longer names a fixed PoI).
 
-The first ``4N + 3M + 2K`` dims are the paper's input layer (Section V-C); the last
-``N - 1 + K`` are masks that tell a zero from an unknown. With
+The first ``4N + 3M + 2K`` dims are the paper's input layer (Section V-C); the next
+``N - 1 + K`` are masks that tell a zero from an unknown. ``observe_agent_id`` (not in
+the paper) appends the observer's one-hot index, so that actors with shared parameters
+can take different roles. With
 ``normalize_observations`` positions are divided by ``area_size``, velocities by
 ``v_max`` and remaining coverage by ``C*``.
 """
@@ -47,10 +50,11 @@ class ObservationLayout:
     n_agents: int
     n_pois: int
     n_obstacles: int
+    agent_id: bool = False
 
     @classmethod
     def from_config(cls, config: CoverageConfig) -> ObservationLayout:
-        return cls(config.n_agents, config.n_pois, config.n_obstacles)
+        return cls(config.n_agents, config.n_pois, config.n_obstacles, config.observe_agent_id)
 
     @property
     def sizes(self) -> dict[str, int]:
@@ -64,6 +68,7 @@ class ObservationLayout:
             "poi": 3 * m,
             "other_known": n - 1,
             "obstacle_visible": k,
+            "agent_id": n if self.agent_id else 0,
         }
 
     @property
@@ -89,7 +94,8 @@ class ObservationLayout:
         Returns ``own_position [...,2]``, ``own_velocity [...,2]``,
         ``obstacle_position [...,K,2]``, ``other_position [...,N-1,2]``,
         ``other_velocity [...,N-1,2]``, ``poi_position [...,M,2]``,
-        ``poi_remaining [...,M]``, ``other_known [...,N-1]``, ``obstacle_visible [...,K]``.
+        ``poi_remaining [...,M]``, ``other_known [...,N-1]``, ``obstacle_visible [...,K]``,
+        ``agent_id [...,N or 0]``.
 
         Examples:
             >>> layout = ObservationLayout(n_agents=4, n_pois=20, n_obstacles=0)
@@ -112,6 +118,7 @@ class ObservationLayout:
             "poi_remaining": poi[..., 2],
             "other_known": obs[..., s["other_known"]],
             "obstacle_visible": obs[..., s["obstacle_visible"]],
+            "agent_id": obs[..., s["agent_id"]],
         }
 
 
@@ -147,7 +154,8 @@ def build_observation(
     else:
         ps = vs = cs = 1.0
     # write every part into one preallocated buffer (cat of expanded parts is ~3x slower)
-    obs = position.new_empty(B, N, 4 * N + 3 * M + 3 * K + N - 1)
+    n_id = N if config.observe_agent_id else 0
+    obs = position.new_empty(B, N, 4 * N + 3 * M + 3 * K + N - 1 + n_id)
     c = 0
 
     def put(part: Tensor, width: int) -> None:
@@ -188,4 +196,6 @@ def build_observation(
     put(known, N - 1)
     if K:
         put(visible, K)
+    if n_id:
+        put(torch.eye(N, dtype=obs.dtype, device=obs.device), N)
     return obs
