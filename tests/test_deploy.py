@@ -125,6 +125,7 @@ def test_agent_actor_rejects_other_policies():
         ("lab", {"observation_frame": "relative", "poi_order": "nearest"}),
         ("c", {"observation_frame": "relative", "poi_order": "nearest"}),
         ("c", {"normalize_observations": False}),
+        ("a", {"observe_agent_id": True, "observation_frame": "relative", "poi_order": "nearest"}),
     ],
 )
 def test_local_observation_is_the_envs_observation(scenario, overrides):

@@ -415,3 +415,17 @@ def test_nearest_poi_order():
     assert parts["poi_remaining"][0, 0].tolist() == [4.0, 3.0, 0.0]
     # UAV 2 at (7,4): PoI 1 (d=1) first
     assert torch.allclose(parts["poi_position"][0, 2, 0], poi[0, 1] - pos[0, 2])
+
+
+def test_observe_agent_id_appends_one_hot():
+    base = make(n_pois=3)
+    env = make(n_pois=3, observe_agent_id=True)
+    assert env.layout.dim == base.layout.dim + 4
+    obs = env.reset()["agents", "observation"]
+    parts = env.layout.split(obs)
+    assert torch.equal(parts["agent_id"][0], torch.eye(4, dtype=obs.dtype))
+    # the rest of the observation is the env's without the option
+    assert torch.equal(obs[..., : base.layout.dim], base.reset()["agents", "observation"])
+    check_env_specs(env)
+    with pytest.raises(ConfigError, match="observe_agent_id"):
+        make_config("a", observe_agent_id="yes")

@@ -129,7 +129,8 @@ class UAVController:
         backend: the QP backend name (default: the run's ``shield_backend``, else
             ``"torch"``).
         shield_options: keyword arguments of ``CBFShield.for_env`` (``eta``,
-            ``boundary``, ``sides``, ...); the same on every UAV.
+            ``boundary``, ``sides``, ...); the same on every UAV (default: the run's
+            ``shield_options``).
         device: where the actor runs.
 
     Examples:
@@ -167,6 +168,8 @@ class UAVController:
             config = config or _trained_config(policy)
             if backend is None:
                 backend = tcfg.shield_backend
+            if shield_options is None:
+                shield_options = getattr(tcfg, "shield_options", None)
             policy = policy.policy
         if config is None:
             raise ValueError("UAVController: pass config=... (the env config) with a bare policy")

@@ -412,7 +412,8 @@ class CBFShield(Transform):
             boundary: add :class:`BoundaryBuilder` for ``[0, area_size]^2``.
             boundary_margin: its wall distance [m].
             sides: polygon rows of the speed / acceleration discs in the QP.
-            connectivity_edges: ``"critical"`` (paper) or ``"all"``.
+            connectivity_edges: ``"critical"`` (paper), ``"all"`` or ``"mst"`` (the
+                minimum spanning forest of the current graph).
             triangle_rule: Remark 2's edge selection.
             connectivity_linearization: ``"conservative"`` (chord fan, default) or
                 ``"tangent"`` (the paper's); see :class:`ConnectivityBuilder`.

@@ -110,6 +110,10 @@ class TrainConfig:
     nominal action, or both tuples of Algorithm 1 (the batch holds each transition twice)."""
     intervention_penalty: float = 0.0
     """Shield intervention penalty added to the reward (per unit correction norm)."""
+    shield_options: dict[str, Any] = field(default_factory=dict)
+    """Other keyword arguments of ``CBFShield.for_env`` (``connectivity_edges``, ``eta``,
+    ``boundary``, ...; ``--set shield.KEY=VALUE``). Evaluation and the UAV controller
+    build the run's shield with them."""
 
     # --- evaluation, logging, checkpoints ------------------------------------------------------
     eval_every_frames: int = 100_000
@@ -165,9 +169,24 @@ class TrainConfig:
             fail("time_budget_s", "must be > 0 seconds or None")
         if not isinstance(self.env_overrides, dict):
             fail("env_overrides", "must be a mapping of CoverageConfig fields")
+        if not isinstance(self.shield_options, dict):
+            fail("shield_options", "must be a mapping of CBFShield.for_env keyword arguments")
+        unknown = sorted(set(self.shield_options) - set(shield_option_names()))
+        if unknown:
+            fail("shield_options", f"unknown key(s) {unknown}; accepted: {shield_option_names()}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def shield_option_names() -> list[str]:
+    """The ``CBFShield.for_env`` keywords ``shield_options`` may set."""
+    import inspect
+
+    from ..shield import CBFShield
+
+    fixed = {"self", "env", "mode", "backend", "kwargs", "intervention_penalty"}
+    return sorted(set(inspect.signature(CBFShield.for_env).parameters) - fixed)
 
 
 def _valid_keys() -> list[str]:
@@ -207,22 +226,25 @@ def _read_yaml(path_or_preset: str) -> tuple[dict[str, Any], str]:
 def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -> TrainConfig:
     """A preset (name or YAML path) with ``overrides`` applied; unknown keys fail.
 
-    ``env_overrides`` merge key by key (an override adds to the preset's).
+    ``env_overrides`` and ``shield_options`` merge key by key (an override adds to the
+    preset's).
     """
     data, _ = _read_yaml(preset)
     overrides = dict(overrides or {})
     _check_keys(overrides, "overrides")
-    env = dict(data.get("env_overrides") or {})
-    env.update(overrides.pop("env_overrides", None) or {})
+    for name in ("env_overrides", "shield_options"):
+        merged = dict(data.get(name) or {})
+        merged.update(overrides.pop(name, None) or {})
+        data[name] = merged
     data.update(overrides)
-    data["env_overrides"] = env
     return TrainConfig(**data)
 
 
 def parse_override_items(items: list[str]) -> dict[str, Any]:
     """``["batch_size=256", "env.observation_frame=relative"]`` -> typed overrides.
 
-    Values are parsed as YAML scalars; ``env.FIELD`` goes to ``env_overrides``.
+    Values are parsed as YAML scalars; ``env.FIELD`` goes to ``env_overrides``,
+    ``shield.KEY`` to ``shield_options``.
     """
     out: dict[str, Any] = {}
     for item in items:
@@ -232,6 +254,8 @@ def parse_override_items(items: list[str]) -> dict[str, Any]:
         val = yaml.safe_load(v)
         if k.startswith("env."):
             out.setdefault("env_overrides", {})[k[4:]] = val
+        elif k.startswith("shield."):
+            out.setdefault("shield_options", {})[k[7:]] = val
         else:
             out[k] = val
     return out

@@ -60,7 +60,7 @@ def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None 
 
         env = TransformedEnv(env, CBFShield.for_env(
             env, mode=cfg.shield_mode, backend=cfg.shield_backend,
-            intervention_penalty=cfg.intervention_penalty,
+            intervention_penalty=cfg.intervention_penalty, **cfg.shield_options,
         ))
     return env
 

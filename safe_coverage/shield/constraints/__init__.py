@@ -11,7 +11,13 @@ from __future__ import annotations
 from .base import ConstraintBuilder, PairIndex, Rows, ShieldState, check_eta, first_crossing
 from .boundary import BoundaryBuilder
 from .collision import CollisionBuilder
-from .connectivity import ConnectivityBuilder, critical_edges, critical_pairs, graph_connected
+from .connectivity import (
+    ConnectivityBuilder,
+    critical_edges,
+    critical_pairs,
+    graph_connected,
+    spanning_tree_edges,
+)
 from .input_bound import InputBound
 from .obstacle import ObstacleBuilder
 from .velocity import VelocityLimit
@@ -30,6 +36,7 @@ __all__ = [
     "InputBound",
     "BoundaryBuilder",
     "critical_edges",
+    "spanning_tree_edges",
     "critical_pairs",
     "graph_connected",
 ]

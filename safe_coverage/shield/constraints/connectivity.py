@@ -61,6 +61,8 @@ from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, fir
 
 __all__ = [
     "ConnectivityBuilder",
+    "EDGE_RULES",
+    "spanning_tree_edges",
     "critical_edges",
     "critical_pairs",
     "graph_connected",
@@ -69,6 +71,9 @@ __all__ = [
 
 #: Accepted values of ``ConnectivityBuilder(linearization=...)``.
 LINEARIZATIONS = ("conservative", "tangent")
+
+#: Accepted values of ``ConnectivityBuilder(edges=...)``.
+EDGE_RULES = ("critical", "all", "mst")
 
 
 def graph_connected(adj: Tensor) -> Tensor:
@@ -83,6 +88,56 @@ def graph_connected(adj: Tensor) -> Tensor:
         r = (r @ r).clamp_max_(1.0)
         steps *= 2
     return (r[..., 0, :] > 0).all(-1)
+
+
+def spanning_tree_edges(dist2: Tensor, radius: float) -> Tensor:
+    """The minimum spanning forest of the communication graph (batched Prim).
+
+    Edges are the pairs with ``dist2 <= radius**2``, weighted by their distance; ties go
+    to the lower agent index. Keeping every forest edge within ``R_c`` keeps each
+    connected component connected, and any other edge may break.
+
+    Args:
+        dist2: ``[B, N, N]`` squared distances (zero diagonal).
+        radius: the communication radius [m].
+
+    Returns:
+        bool ``[B, N, N]``, symmetric: the forest's edges (``N - c`` per env with ``c``
+        components).
+
+    Examples:
+        >>> x = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]])
+        >>> spanning_tree_edges(torch.cdist(x, x).square(), 6.0)[0].int()
+        tensor([[0, 1, 0],
+                [1, 0, 1],
+                [0, 1, 0]], dtype=torch.int32)
+    """
+    B, n = dist2.shape[0], dist2.shape[-1]
+    dev = dist2.device
+    eye = torch.eye(n, dtype=torch.bool, device=dev)
+    w = dist2.masked_fill((dist2 > radius**2) | eye, float("inf"))
+    inf = torch.full((B, n), float("inf"), dtype=dist2.dtype, device=dev)
+    in_tree = torch.zeros(B, n, dtype=torch.bool, device=dev)
+    in_tree[:, 0] = True
+    best = w[:, 0].clone()  # cheapest link of every node to the tree
+    parent = torch.zeros(B, n, dtype=torch.long, device=dev)
+    tree = torch.zeros(B, n, n, dtype=torch.bool, device=dev)
+    rows = torch.arange(B, device=dev)
+    for _ in range(n - 1):
+        cand = torch.where(in_tree, inf, best)
+        j = cand.argmin(-1)  # [B]
+        linked = torch.isfinite(cand[rows, j])
+        # no finite link: a new component; its root is the lowest node outside the tree
+        j = torch.where(linked, j, (~in_tree).to(torch.int8).argmax(-1))
+        pj = parent[rows, j]
+        tree[rows, j, pj] |= linked
+        tree[rows, pj, j] |= linked
+        in_tree[rows, j] = True
+        wj = w[rows, j]
+        better = wj < best
+        best = torch.where(better, wj, best)
+        parent = torch.where(better, j.unsqueeze(-1), parent)
+    return tree
 
 
 def critical_edges(
@@ -174,8 +229,11 @@ class ConnectivityBuilder(ConstraintBuilder):
         near_radius: :math:`R_\\epsilon` [m], ``0 < R_eps < R_c``.
 
     Keyword Args:
-        edges: ``"critical"`` (the paper: critical edges minus Remark 2's dropped ones)
-            or ``"all"`` (every current edge; stronger, restricts coverage more).
+        edges: ``"critical"`` (the paper: critical edges minus Remark 2's dropped ones),
+            ``"all"`` (every current edge; stronger, restricts coverage more) or
+            ``"mst"`` (the edges of the minimum spanning forest of the current graph on
+            :math:`\\xi_k`: ``N - 1`` edges for a connected team, any other edge may
+            break; not the paper's, see docs/shield.md "Which edges are kept").
         triangle_rule: apply Remark 2's edge selection (``edges="critical"`` only).
         check_graph: in joint mode, also require the predicted graph on
             :math:`\\xi_{k+1}` to be connected (the requirement, not only its proxy).
@@ -232,9 +290,9 @@ class ConnectivityBuilder(ConstraintBuilder):
             raise ValueError(
                 f"ConnectivityBuilder.near_radius={near_radius!r}: must be < comm_radius = {comm_radius!r}"
             )
-        if edges not in ("critical", "all"):
+        if edges not in EDGE_RULES:
             raise ValueError(
-                f"ConnectivityBuilder.edges={edges!r}; accepted values: 'critical', 'all'"
+                f"ConnectivityBuilder.edges={edges!r}; accepted values: {list(EDGE_RULES)}"
             )
         self.edges = edges
         self.triangle_rule = bool(triangle_rule)
@@ -274,6 +332,10 @@ class ConnectivityBuilder(ConstraintBuilder):
         def build() -> Tensor:
             if self.edges == "all":
                 return state.pair_dist2 <= self.neighbour_radius**2
+            if self.edges == "mst":
+                d2 = state.pairs_to_matrix(state.pair_dist2, 0.0)
+                tree = spanning_tree_edges(d2, self.neighbour_radius)
+                return tree[:, state.pairs.i, state.pairs.j]
             return self.critical_pairs(state)[1]
 
         return state.memo(f"connectivity_active/{id(self)}", build)
