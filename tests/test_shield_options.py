@@ -30,7 +30,12 @@ from test_shield import (
 )
 
 from safe_coverage.shield import CBFShield, ConnectivityBuilder, ShieldState
-from safe_coverage.shield.constraints import critical_edges, critical_pairs
+from safe_coverage.shield.constraints import (
+    critical_edges,
+    critical_pairs,
+    graph_connected,
+    spanning_tree_edges,
+)
 from safe_coverage.shield.constraints._polygon import chord_fan
 
 
@@ -245,3 +250,77 @@ def test_compile_failure_falls_back_to_eager(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # warned once per stage and shield
         sh.filter(u, x, v, obs)
+
+
+# ------------------------------------------------------------------ spanning-tree edges
+def _brute_force_mst_weight(d: torch.Tensor, radius: float) -> float:
+    """Smallest total length of N - 1 edges (within radius) that connect the graph."""
+    import itertools
+
+    n = d.shape[0]
+    edges = [(i, j) for i in range(n) for j in range(i + 1, n) if d[i, j] <= radius]
+    best = math.inf
+    for sub in itertools.combinations(edges, n - 1):
+        adj = torch.zeros(1, n, n, dtype=torch.bool)
+        for i, j in sub:
+            adj[0, i, j] = adj[0, j, i] = True
+        if graph_connected(adj).item():
+            best = min(best, sum(d[i, j].item() for i, j in sub))
+    return best
+
+
+def test_spanning_tree_edges_is_a_minimum_spanning_forest():
+    g = torch.Generator().manual_seed(5)
+    for n in (2, 3, 4, 5):
+        xi = torch.rand(64, n, 2, generator=g, dtype=D) * 14.0
+        d = torch.cdist(xi, xi)
+        tree = spanning_tree_edges(d.square(), RC)
+        assert torch.equal(tree, tree.transpose(-1, -2))
+        assert not tree.diagonal(dim1=-2, dim2=-1).any()
+        assert not (tree & (d > RC)).any()  # only communication edges
+        graph = d <= RC
+        # the forest has the graph's components: same reachability, N - c edges
+        reach_g = torch.linalg.matrix_power((graph | torch.eye(n, dtype=torch.bool)).double(), n) > 0
+        eye = torch.eye(n, dtype=torch.bool)
+        reach_t = torch.linalg.matrix_power((tree | eye).double(), n) > 0
+        assert torch.equal(reach_g, reach_t)
+        components = torch.tensor([len({tuple(row.tolist()) for row in r}) for r in reach_g])
+        assert torch.equal(tree.sum((-1, -2)) // 2, n - components)
+        for b in range(64):
+            if components[b] == 1:
+                w = (d[b] * tree[b]).sum().item() / 2
+                assert w == pytest.approx(_brute_force_mst_weight(d[b], RC), abs=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["joint", "decentralized"])
+def test_mst_edges_are_exactly_safe_and_keep_the_team_connected(mode):
+    builders = paper_builders()
+    builders[1] = ConnectivityBuilder(RC, REPS, edges="mst")
+    sh = CBFShield(builders, dynamics=DYN, n_agents=4, mode=mode, backend="torch")
+    for seed in SEEDS:
+        g = torch.Generator().manual_seed(seed)
+        x, v, obs = safe_states(g, 128, 4, 2, 1.0)
+        for kind in ("random", "collide"):
+            u = adversarial(g, x, v, obs, kind)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                out = sh.filter(u, x, v, obs)
+            assert exact_violation(list(sh.constraints), x, v, obs, out.action).max() <= 1e-9
+            # the kept edges span every component: in both modes the team stays connected
+            assert predicted_graph_connected(x, v, out.action).all(), (mode, seed, kind)
+    with pytest.raises(ValueError, match="mst"):
+        ConnectivityBuilder(RC, REPS, edges="tree")
+
+
+def test_mst_edges_let_two_pairs_split_where_critical_edges_lock():
+    """Two pairs 5.5 m apart: Definition 1 makes every cross edge critical (no common near
+    neighbour), so the far ones can never break; the spanning tree keeps one cross edge."""
+    xi = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [5.5, 0.0], [6.0, 0.0]]], dtype=D)
+    s = ShieldState(xi, torch.zeros_like(xi), xi.new_zeros(1, 0, 2), DYN)
+    b_crit, b_mst = ConnectivityBuilder(RC, REPS), ConnectivityBuilder(RC, REPS, edges="mst")
+    crit, mst = b_crit.active(s), b_mst.active(s)
+    pairs = list(zip(s.pairs.i.tolist(), s.pairs.j.tolist()))
+    kept_crit = {p for p, a in zip(pairs, crit[0].tolist()) if a}
+    kept_mst = {p for p, a in zip(pairs, mst[0].tolist()) if a}
+    assert kept_crit == {(0, 2), (0, 3), (1, 2), (1, 3)}
+    assert kept_mst == {(0, 1), (1, 2), (2, 3)}

@@ -272,6 +272,21 @@ def test_bad_config_keys_fail_clearly(tmp_path):
     yaml_file = tmp_path / "mine.yaml"
     yaml_file.write_text("algo: iql\nhidden: 8\n")
     assert load_config(str(yaml_file)).hidden == 8
+    with pytest.raises(TrainConfigError, match="shield_options.*accepted.*connectivity_edges"):
+        load_config("fast", {"shield_options": {"edge_rule": "mst"}})
+
+
+def test_shield_options_reach_the_training_and_evaluation_shield():
+    from safe_coverage.shield import ConnectivityBuilder
+    from safe_coverage.training.trainer import make_env
+
+    over = parse_override_items(["shield.connectivity_edges=mst", "shield.eta=0.8"])
+    assert over == {"shield_options": {"connectivity_edges": "mst", "eta": 0.8}}
+    cfg = load_config("fast", {**over, "num_envs": 2})
+    conn = [c for c in make_env(cfg).transform.constraints if isinstance(c, ConnectivityBuilder)]
+    assert conn[0].edges == "mst" and conn[0].eta == 0.8
+    # the resolved config (what evaluation and the UAV controller rebuild) keeps them
+    assert load_config("fast", cfg.to_dict()).shield_options == cfg.shield_options
 
 
 def test_paper_preset_matches_the_paper():

@@ -7,6 +7,11 @@
 # session) collects in a second process while this one updates: ~2980 frames/s against
 # ~2100 (sync, one thread) on the 2-core machine; it is opt-in because a Python script
 # that starts it needs the `if __name__ == "__main__":` guard (spawned worker).
+# Fifth session: the shield keeps the minimum spanning tree's edges instead of the
+# paper's critical edges (which lock a team that spreads out, see docs/shield.md "Which
+# edges are kept") and every UAV sees its one-hot index: 0.90-0.94 in the hour where the
+# paper's edges plateau at 0.80-0.85. `--set shield.connectivity_edges=critical` restores
+# the paper's rule.
 algo: marlsp
 hidden: 256
 depth: 2
@@ -35,6 +40,9 @@ num_threads: 1
 eval_every_frames: 100000
 eval_episodes: 32
 checkpoint_every_frames: 100000
+shield_options:
+  connectivity_edges: mst
 env_overrides:
   observation_frame: relative
   poi_order: nearest
+  observe_agent_id: true
