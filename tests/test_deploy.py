@@ -310,6 +310,13 @@ def test_export_roundtrip_gives_the_same_actions(fmt, tmp_path):
     torch.testing.assert_close(a.acceleration, b.acceleration, atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="per-agent weights"):
         UAVController(path, 0)
+    # the shield options stored with the actor rebuild the training shield
+    opts = {"connectivity_edges": "mst"}
+    path2 = export_actor(actor, tmp_path / f"uav1_mst.{fmt}", config=cfg, shield_options=opts, format=fmt)
+    ctrl = UAVController(path2, 1, backend="torch")
+    assert ctrl.shield_options == opts
+    assert ctrl.shield(4).constraints[1].edges == "mst"
+    assert UAVController(path, 1, backend="torch").shield(4).constraints[1].edges == "critical"
 
 
 def test_export_rejects_bad_input(tmp_path):

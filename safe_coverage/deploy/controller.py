@@ -130,7 +130,7 @@ class UAVController:
             ``"torch"``).
         shield_options: keyword arguments of ``CBFShield.for_env`` (``eta``,
             ``boundary``, ``sides``, ...); the same on every UAV (default: the run's
-            ``shield_options``).
+            ``shield_options``, or those stored by ``export_actor``).
         device: where the actor runs.
 
     Examples:
@@ -156,8 +156,11 @@ class UAVController:
 
         if isinstance(policy, (str, Path)):
             policy = _load(Path(policy), str(device), load_trained)
-        if isinstance(policy, ExportedActor) and config is None:
-            config = policy.config()
+        if isinstance(policy, ExportedActor):
+            if config is None:
+                config = policy.config()
+            if shield_options is None:
+                shield_options = policy.metadata.get("shield_options")
         if isinstance(policy, TrainedPolicy):
             tcfg = policy.config
             if tcfg.algo not in ("maddpg", "marlsp"):
@@ -169,7 +172,7 @@ class UAVController:
             if backend is None:
                 backend = tcfg.shield_backend
             if shield_options is None:
-                shield_options = getattr(tcfg, "shield_options", None)
+                shield_options = tcfg.shield_options
             policy = policy.policy
         if config is None:
             raise ValueError("UAVController: pass config=... (the env config) with a bare policy")

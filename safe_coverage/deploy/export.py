@@ -60,7 +60,12 @@ SIGNATURE = {
 }
 
 
-def _metadata(actor: AgentActor, config: CoverageConfig | None, fmt: str) -> dict[str, Any]:
+def _metadata(
+    actor: AgentActor,
+    config: CoverageConfig | None,
+    fmt: str,
+    shield_options: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     meta: dict[str, Any] = {
         "version": METADATA_VERSION,
         "format": fmt,
@@ -73,6 +78,8 @@ def _metadata(actor: AgentActor, config: CoverageConfig | None, fmt: str) -> dic
         layout = ObservationLayout.from_config(config)
         meta["config"] = config.to_dict()
         meta["layout"] = {k: [s.start, s.stop] for k, s in layout.slices.items()}
+    if shield_options:
+        meta["shield_options"] = dict(shield_options)
     return meta
 
 
@@ -81,6 +88,7 @@ def export_actor(
     path: str | Path,
     *,
     config: CoverageConfig | None = None,
+    shield_options: dict[str, Any] | None = None,
     format: str = "export",
     verify: bool = True,
 ) -> Path:
@@ -93,6 +101,9 @@ def export_actor(
     Keyword Args:
         config: the env config, stored as metadata (needed to build a
             :class:`~safe_coverage.deploy.UAVController` from the file alone).
+        shield_options: the ``CBFShield.for_env`` keywords the policy was trained with
+            (a run's ``TrainConfig.shield_options``), stored so that the controller
+            builds the same shield from the file alone.
         format: ``"export"`` (``torch.export.export`` with a dynamic batch dimension,
             ``torch.export.save``) or ``"torchscript"`` (``torch.jit.trace``, the
             fallback for runtimes without ``torch.export``).
@@ -120,7 +131,7 @@ def export_actor(
     dev = next(actor.parameters()).device
     obs = torch.zeros(2, actor.spec.obs_dim, dtype=dtype, device=dev)
     vel = torch.zeros(2, 2, dtype=dtype, device=dev)
-    meta = json.dumps(_metadata(actor, config, format), indent=1)
+    meta = json.dumps(_metadata(actor, config, format, shield_options), indent=1)
     with torch.no_grad():
         if format == "export":
             from torch.export import Dim
