@@ -333,8 +333,7 @@ class ConnectivityBuilder(ConstraintBuilder):
             if self.edges == "all":
                 return state.pair_dist2 <= self.neighbour_radius**2
             if self.edges == "mst":
-                d2 = state.pairs_to_matrix(state.pair_dist2, 0.0)
-                tree = spanning_tree_edges(d2, self.neighbour_radius)
+                tree = spanning_tree_edges(state.dist2, self.neighbour_radius)
                 return tree[:, state.pairs.i, state.pairs.j]
             return self.critical_pairs(state)[1]
 
