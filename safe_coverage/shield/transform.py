@@ -63,6 +63,8 @@ from safe_coverage.shield.constraints import (
 from safe_coverage.shield.constraints.base import Rows, dot, sqnorm, unit_rows
 from safe_coverage.shield.constraints.boundary import BoundaryBuilder
 from safe_coverage.shield.dynamics import DoubleIntegrator
+from safe_coverage.shield.backends.planar import planar_init, planar_step
+from safe_coverage.shield.backends.torch_backend import TorchBackend, planar_run
 from safe_coverage.shield.qp import QPProblem, QPStatus, true_first
 
 __all__ = ["CBFShield", "ShieldOutput", "MODES"]
@@ -309,6 +311,16 @@ class CBFShield(Transform):
             # compile the torch backend's kernels too (active-set step, enumeration chunk)
             backend_settings = {**(backend_settings or {}), "compile": True}
         self.backend_name, self.backend = self._resolve_backend(backend, backend_settings)
+        # decentralized + the torch backend: the planar working-set solver, fused into the
+        # build graph when compiled (docs/shield.md "Speed")
+        self._planar = (
+            mode == "decentralized"
+            and isinstance(self.backend, TorchBackend)
+            and self.backend.settings["method"] in ("auto", "planar")
+        )
+        if self._planar:
+            ft = self.backend.settings["feas_tol"]
+            self._planar_tol = 1e-9 if ft is None else float(ft)
         self._needs_obstacles = self.obstacle_key is not None and any(
             isinstance(c, ObstacleBuilder) or getattr(c, "reads_obstacles", False)
             for c in constraints
@@ -631,15 +643,22 @@ class CBFShield(Transform):
         u_raw = action.reshape(B, N, 2)
         # build (pure) -> solve (backend, constraint generation) -> certify (pure)
         t1 = time.perf_counter()
-        if self.compile:
-            state = None
-            pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
+        state = None
+        if self._planar:  # decentralized + torch: the solver's first steps in the build graph
+            prepare = self._kernel("prepare", self._prepare_planar) if self.compile else None
+            pre = (prepare or self._prepare_planar)(x, v, obs, u_raw)
+            self._report_unsafe(pre["unsafe"])
+            t2 = time.perf_counter()
+            u_qp, solved, info = self._solve_planar(pre)
         else:
-            state = self._state(x, v, obs)
-            pre = self._prepare(state, u_raw)
-        self._report_unsafe(pre["unsafe"])
-        t2 = time.perf_counter()
-        u_qp, solved, info = self._solve(pre)
+            if self.compile:
+                pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
+            else:
+                state = self._state(x, v, obs)
+                pre = self._prepare(state, u_raw)
+            self._report_unsafe(pre["unsafe"])
+            t2 = time.perf_counter()
+            u_qp, solved, info = self._solve(pre)
         t3 = time.perf_counter()
         if self.compile and self.mode == "decentralized":
             post = self._kernel("finish", self._finish_flat)(x, v, obs, u_raw, pre, u_qp, solved)
@@ -670,6 +689,74 @@ class CBFShield(Transform):
 
     def _finish_flat(self, x, v, obs, u_raw, pre, u_qp, solved) -> dict[str, Tensor]:
         return self._finish(self._state(x, v, obs), u_raw, pre, u_qp, solved)
+
+    #: Working-set steps of the planar solver run inside the compiled build graph (the
+    #: shield's problems: ~80% done after 2, ~96% after 3; the rest continue eagerly).
+    _PLANAR_GRAPH_STEPS = 3
+
+    def _prepare_planar(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
+        """:meth:`_prepare` plus the planar solver's start (and, compiled, its first steps).
+
+        The QP of agent ``q`` in ``d = u - u_stop``: ``min |d - d_nom|^2`` s.t. ``g d <= s``,
+        with unit rows ``g`` and ``s >= 0`` (inactive rows at ``+1e300``), so ``d = 0``
+        (the stop action) is feasible and the working-set method applies as is.
+        """
+        pre = self._prepare(self._state(x, v, obs), u_raw)
+        g, s = pre["g"], pre["s"]
+        y0 = (pre["q_nom"] - pre["q_stop"])[:, 0]
+        scale = 1.0 + y0.abs().amax(-1)
+        if s.shape[-1]:
+            scale = scale + torch.where(s < 0.5 * self._INACTIVE, s, 0.0).amax(-1)
+        tol = self._planar_tol * scale
+        st = planar_init(y0)
+        for k in range(self._PLANAR_GRAPH_STEPS if self.compile and s.shape[-1] else 0):
+            st = planar_step(y0, g, s, tol, st, k == 0)
+        keep = ("u_nom", "nom_ok", "unsafe", "pass", "need", "q_nom", "q_stop", "g", "s", "q_need")
+        out = {k: pre[k] for k in keep}
+        out.update(y0=y0, tol=tol)
+        out.update(zip(("y", "i1", "i2", "k1", "k2", "done", "infeasible"), st))
+        return out
+
+    def _solve_planar(self, pre: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Finish the planar solves the build graph began (only the problems still running).
+
+        Returns what :meth:`_solve` returns; ``u_qp`` is the nominal where no solve was needed.
+        """
+        t0 = time.perf_counter()
+        st = tuple(pre[k] for k in ("y", "i1", "i2", "k1", "k2", "done", "infeasible"))
+        q_need, g, s = pre["q_need"], pre["g"], pre["s"]
+        taken = self._PLANAR_GRAPH_STEPS if self.compile and s.shape[-1] else 0
+        cap = self.backend.settings["max_iter"] or 2 * s.shape[-1] + 4
+        done = st[5] | (s.shape[-1] == 0)
+        running = q_need & ~done & ~st[6]
+        idx = running.nonzero().squeeze(-1)
+        n_cont = int(idx.numel())
+        if n_cont and cap > taken:
+            sub = tuple(t.index_select(0, idx) for t in st)
+            args = tuple(pre[k].index_select(0, idx) for k in ("y0", "g", "s", "tol"))
+            sub, _ = planar_run(
+                *args,
+                sub,
+                cap - taken,
+                first=taken == 0,
+                step_fn=self.backend._kernel("planar", planar_step),
+            )
+            st = tuple(t.index_copy(0, idx, u) for t, u in zip(st, sub))
+            done = st[5]
+        ok = done & ~st[6]
+        u_qp = torch.where(q_need.view(-1, 1, 1), pre["q_stop"] + st[0].unsqueeze(1), pre["q_nom"])
+        solved = ok | ~q_need
+        n_qp = int(q_need.sum())
+        info: dict[str, Any] = {
+            "n_qp": n_qp,
+            "qp_solves": n_qp,
+            "qp_calls": 1,
+            "qp_rows": int(s.shape[-1]),
+            "qp_unsolved": int((~solved).sum()),
+            "qp_continued": n_cont,
+            "solve_time": time.perf_counter() - t0,
+        }
+        return u_qp, solved, info
 
     def _kernel(self, name: str, fn):
         """``fn`` compiled with :func:`torch.compile` on first use (cached per shield).

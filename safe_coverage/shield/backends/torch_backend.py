@@ -47,9 +47,22 @@ import torch
 from torch import Tensor
 
 from safe_coverage.shield.backends.base import QPBackend, RawSolution
+from safe_coverage.shield.backends.planar import (
+    PlanarState,
+    planar_init,
+    planar_multipliers,
+    planar_step,
+)
 from safe_coverage.shield.qp import QPProblem, QPStatus, rowdot, rownorm, true_first
 
-__all__ = ["TorchBackend", "enumerate_projection", "dual_active_set", "interior_point"]
+__all__ = [
+    "TorchBackend",
+    "enumerate_projection",
+    "planar_projection",
+    "planar_run",
+    "dual_active_set",
+    "interior_point",
+]
 
 _SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (int(s) for s in QPStatus)
 
@@ -430,6 +443,123 @@ def _enumerate(
     mu[ar, j] += lj
     mu = (mu[:, :m] * inv).clamp_min(0.0)  # back to the unnormalised rows
     return y, mu, feasible
+
+
+def planar_run(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    tol: Tensor,
+    state: PlanarState,
+    steps: int,
+    *,
+    first: bool = True,
+    step_fn: Callable[..., PlanarState] | None = None,
+    compact_below: float = 0.5,
+) -> tuple[PlanarState, Tensor]:
+    """Run up to ``steps`` working-set steps from ``state`` (unit-norm rows ``A``, ``[Q]`` ``tol``).
+
+    Stops when no problem runs; once fewer than ``compact_below`` of the problems still
+    run, only those are stepped (a host sync per step). ``first``: ``state`` is
+    :func:`~safe_coverage.shield.backends.planar.planar_init`'s. Returns the final
+    state and ``[Q]`` how many steps each problem moved.
+    """
+    step = step_fn or planar_step
+    out = [t.clone() for t in state]
+    moved = torch.zeros(y0.shape[0], dtype=torch.long, device=y0.device)
+    ids = torch.arange(y0.shape[0], device=y0.device)
+    cur, args = tuple(state), (y0, A, b, tol)
+    for k in range(steps):  # each call checks, then moves the problems not done
+        cur = step(*args, cur, first and k == 0)
+        running = ~cur[5] & ~cur[6]
+        moved.index_add_(0, ids, running.long())
+        n_run = int(running.sum())
+        if n_run == 0:
+            break
+        if n_run < compact_below * ids.numel():
+            for t_out, t_cur in zip(out, cur):
+                t_out.index_copy_(0, ids, t_cur)
+            keep = running.nonzero().squeeze(-1)
+            ids = ids.index_select(0, keep)
+            cur = tuple(t.index_select(0, keep) for t in cur)
+            args = tuple(t.index_select(0, keep) for t in args)
+    for t_out, t_cur in zip(out, cur):
+        t_out.index_copy_(0, ids, t_cur)
+    return tuple(out), moved
+
+
+def planar_projection(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    *,
+    feas_tol: float | None = None,
+    max_steps: int | None = None,
+    step_fn: Callable[..., PlanarState] | None = None,
+    compact_below: float = 0.5,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Exact batched projection ``argmin_y |y - y0|^2 s.t. A y <= b`` for ``n <= 2``.
+
+    The working-set method of :mod:`~safe_coverage.shield.backends.planar`: each step
+    adds the most violated row and solves the (at most three-row) sub-problem exactly,
+    ``O(m)`` per step; the shield's problems end after 1-4 steps. The batch runs in
+    lock-step; once fewer than ``compact_below`` of the problems still run, the finished
+    ones are written out and dropped (a host sync per step).
+
+    Args:
+        y0: ``[B, n]`` point to project (``n <= 2``).
+        A: ``[B, m, n]`` rows (zero rows are neutral when ``b >= 0``).
+        b: ``[B, m]`` bounds.
+        feas_tol: feasibility tolerance on unit-norm rows, relative to
+            ``1 + |y0| + max|b|``; ``None`` picks 1e-9 (float64) or 1e-5 (float32).
+        max_steps: step cap (``None``: ``2 m + 4``); problems still running after it
+            get status ``MAX_ITER`` at their current point (exact on its working set).
+        step_fn: replacement for :func:`~safe_coverage.shield.backends.planar.planar_step`
+            (e.g. a compiled one).
+
+    Returns:
+        ``(y, mu, status, steps)``: ``[B, n]``, ``[B, m]`` multipliers of ``A y <= b``,
+        ``[B]`` :class:`QPStatus` codes and ``[B]`` step counts.
+
+    Examples:
+        >>> import torch
+        >>> y0 = torch.tensor([[2.0, 2.0]], dtype=torch.float64)
+        >>> A = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+        >>> y, mu, status, steps = planar_projection(y0, A, torch.ones(1, 2, dtype=torch.float64))
+        >>> y.tolist(), mu.tolist(), status.tolist(), steps.tolist()
+        ([[1.0, 1.0]], [[1.0, 1.0]], [0], [2])
+    """
+    B, m, n = A.shape
+    if n > 2:
+        raise ValueError(f"planar_projection is exact only for n <= 2 variables, got n={n}")
+    dtype, dev = y0.dtype, y0.device
+    if n < 2:  # a line: embed in the plane (the second coordinate stays free, at 0)
+        y, mu, status, steps = planar_projection(
+            torch.cat([y0, y0.new_zeros(B, 2 - n)], 1),
+            torch.cat([A, A.new_zeros(B, m, 2 - n)], 2),
+            b,
+            feas_tol=feas_tol,
+            max_steps=max_steps,
+            step_fn=step_fn,
+        )
+        return y[:, :n], mu, status, steps
+    if m == 0:
+        zero = torch.zeros(B, dtype=torch.long, device=dev)
+        return y0.clone(), A.new_zeros(B, 0), zero + _SOLVED, zero
+    tol_rel = feas_tol if feas_tol is not None else _default_tol(dtype, 1e-9, 1e-5)
+    cap = max_steps if max_steps is not None else 2 * m + 4
+    An, bn, inv, nonzero, const_infeasible, tol = _unit_rows(y0, A, b, tol_rel)
+    state, steps_out = planar_run(
+        y0, An, bn, tol, planar_init(y0), cap, step_fn=step_fn, compact_below=compact_below
+    )
+    y, done, infeasible = state[0], state[5], state[6] | const_infeasible
+    mu = planar_multipliers(y0, An, state, m) * inv
+    status = torch.where(
+        infeasible,
+        torch.full_like(steps_out, _INFEASIBLE),
+        torch.where(done, torch.full_like(steps_out, _SOLVED), torch.full_like(steps_out, _MAX_ITER)),
+    )
+    return y, mu, status, steps_out
 
 
 def _primal_pass(
@@ -1039,6 +1169,8 @@ class TorchBackend(QPBackend):
     Args:
         method: ``"auto"`` (enumeration if ``n <= 2`` and ``m <= enumerate_max_rows``,
             else the dual active set), ``"enumerate"`` (requires ``n <= 2``),
+            ``"planar"`` (:func:`planar_projection`, requires ``n <= 2``; the shield's
+            decentralized step runs it inside its own graph, see ``CBFShield``),
             ``"active-set"`` (:func:`dual_active_set`) or ``"ipm"``
             (:func:`interior_point`).
         enumerate_max_rows: above this many rows ``"auto"`` uses the active set for
@@ -1047,8 +1179,8 @@ class TorchBackend(QPBackend):
         feas_tol: feasibility tolerance of enumeration and active set (``None``: 1e-9
             float64, 1e-5 float32), relative to the problem's scale, on unit-norm rows.
         eps: IPM convergence tolerance (``None``: 1e-10 float64, 1e-6 float32).
-        max_iter: IPM iteration cap / active-set step cap (``None``: 50 for the IPM,
-            ``4 (n + 8)`` steps for the active set).
+        max_iter: IPM iteration cap / active-set and planar step cap (``None``: 50 for
+            the IPM, ``4 (n + 8)`` steps for the active set, ``2 m + 4`` for planar).
         polish: after the IPM, re-solve on its active set and keep the result where
             it passes the KKT check (makes the IPM exact up to round-off).
         ipm_dtype: working dtype of the general-``n`` methods (IPM and active set):
@@ -1082,7 +1214,7 @@ class TorchBackend(QPBackend):
         "chunk_elements": 1 << 22,
         "compile": False,
     }
-    _methods = ("auto", "enumerate", "active-set", "ipm")
+    _methods = ("auto", "enumerate", "planar", "active-set", "ipm")
     _ipm_dtypes = ("float64", "input")
 
     def __init__(self, **settings: Any) -> None:
@@ -1102,10 +1234,10 @@ class TorchBackend(QPBackend):
         if method == "auto":
             small = n <= 2 and m <= self.settings["enumerate_max_rows"]
             method = "enumerate" if small else "active-set"
-        if method == "enumerate" and n > 2:
-            raise ValueError(f"TorchBackend(method='enumerate') needs n <= 2 variables, got n={n}")
+        if method in ("enumerate", "planar") and n > 2:
+            raise ValueError(f"TorchBackend(method={method!r}) needs n <= 2 variables, got n={n}")
         in_dtype = problem.P.dtype
-        if method != "enumerate" and self.settings["ipm_dtype"] == "float64":
+        if method not in ("enumerate", "planar") and self.settings["ipm_dtype"] == "float64":
             problem = problem.to(dtype=torch.float64)
         P, q, G, h = problem.P, problem.q, problem.G, problem.h
         if method == "ipm" and m > 0:
@@ -1139,6 +1271,16 @@ class TorchBackend(QPBackend):
             y, z = y0, torch.zeros(B, 0, dtype=P.dtype, device=P.device)
             status = torch.full((B,), _SOLVED, device=P.device)
             method = "unconstrained"
+        elif method == "planar":
+            y, z, status, steps = planar_projection(
+                y0,
+                A,
+                h,
+                feas_tol=self.settings["feas_tol"],
+                max_steps=self.settings["max_iter"],
+                step_fn=self._kernel("planar", planar_step),
+            )
+            extra["iterations"] = steps
         elif method == "enumerate":
             y, z, feasible = enumerate_projection(
                 y0,

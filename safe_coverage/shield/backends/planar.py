@@ -1,0 +1,145 @@
+"""Exact projection onto a polygon in fixed-shape steps (``n = 2``, the decentralized shield QP).
+
+``argmin_y |y - y0|^2  s.t.  a_r . y <= b_r`` for unit-norm rows ``a_r`` in the plane,
+solved by a primal working-set method that never changes a tensor's shape, so a fixed
+number of steps compiles into one graph with no host sync (:meth:`CBFShield` fuses the
+whole decentralized step this way):
+
+1. start at ``y = y0`` with an empty working set ``W``;
+2. take the most violated row ``p``; if no row is violated (beyond ``tol``), ``y`` is
+   the optimum and the problem is done;
+3. otherwise solve the sub-problem over the rows ``W + {p}`` (at most three) exactly by
+   enumeration: its optimum is the feasible candidate closest to ``y0`` among the
+   projections of ``y0`` onto one row's line and the vertices of two rows (any feasible
+   point is at least as far from ``y0`` as the optimum, so no multiplier test is
+   needed); ``y`` becomes that candidate and ``W`` the (at most two) rows that define
+   it; go to 2.
+
+The sub-problem's feasible set shrinks at every step and the old ``y`` violates the
+new row, so the distance ``|y - y0|`` strictly increases: no working set repeats and
+the method ends after finitely many steps (in the plane the optimum has at most two
+active rows). A sub-problem with no feasible candidate proves the whole problem
+infeasible. The shield's problems end after 1-4 steps (measured in
+``benchmarks/bench_shield.py``); a problem that is not done after the steps run is
+reported, never returned as solved.
+
+Every step costs one pass over the rows (the most violated one) plus a constant
+amount of work on three rows, so ``O(m)`` per step against enumeration's ``O(m^2)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["PlanarState", "planar_init", "planar_step", "planar_multipliers"]
+
+PlanarState = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
+
+
+def planar_init(y0: Tensor) -> PlanarState:
+    """The start: ``(y, i1, i2, k1, k2, done, infeasible)`` for ``y0 [Q, 2]``.
+
+    ``i1, i2 [Q]`` are the working set's row indices, valid where ``k1, k2 [Q]``.
+    """
+    Q = y0.shape[0]
+    idx = torch.zeros(Q, dtype=torch.long, device=y0.device)
+    false = torch.zeros(Q, dtype=torch.bool, device=y0.device)
+    return y0.clone(), idx, idx.clone(), false, false.clone(), false.clone(), false.clone()
+
+
+def _pick(t: Tensor, i: Tensor) -> Tensor:
+    return t.gather(1, i.unsqueeze(1)).squeeze(1)
+
+
+def planar_step(
+    y0: Tensor,
+    A: Tensor,
+    b: Tensor,
+    tol: Tensor,
+    state: PlanarState,
+    first: bool = False,
+    *,
+    det_tol: float = 1e-12,
+) -> PlanarState:
+    """One step of the working-set method (pure, fixed shapes; see the module docstring).
+
+    Written on ``[Q]`` scalars per component (no small matrices), so that a compiled
+    step is one pass over the rows plus one elementwise kernel.
+
+    Args:
+        y0: ``[Q, 2]`` point to project.
+        A: ``[Q, m, 2]`` unit-norm rows (a row with a huge ``b`` is never violated:
+            that is how a padded or inactive row is written).
+        b: ``[Q, m]`` bounds.
+        tol: ``[Q]`` feasibility tolerance.
+        state: from :func:`planar_init` or the previous step.
+        first: the state is :func:`planar_init`'s (the working set is empty: the step
+            only projects onto the most violated row).
+        det_tol: two rows with ``|a_1 x a_2| <= det_tol`` (nearly parallel) have no vertex.
+
+    Returns:
+        The next state; problems that are done or infeasible do not move.
+    """
+    y, i1, i2, k1, k2, done, infeasible = state
+    ax, ay = A[..., 0], A[..., 1]
+    viol, p = (ax * y[:, :1] + ay * y[:, 1:] - b).max(-1)
+    done = done | (viol <= tol)
+    move = ~done & ~infeasible
+    x0, z0 = y0[:, 0], y0[:, 1]
+    px, py, pb = _pick(ax, p), _pick(ay, p), _pick(b, p)
+    # candidate 0: y0 projected onto row p's line
+    res = px * x0 + py * z0 - pb
+    cx, cy = x0 - res * px, z0 - res * py
+    if first:  # empty working set: that is the answer
+        y = torch.where(move.unsqueeze(-1), torch.stack((cx, cy), -1), y)
+        return y, torch.where(move, p, i1), i2, k1 | move, k2, done, infeasible
+    w = [(_pick(ax, i), _pick(ay, i), _pick(b, i), k) for i, k in ((i1, k1), (i2, k2))]
+
+    def holds(r, qx, qy):
+        wx, wy, wb, on = r
+        return (wx * qx + wy * qy - wb <= tol) | ~on
+
+    inf = torch.full_like(x0, float("inf"))
+    best = torch.where(holds(w[0], cx, cy) & holds(w[1], cx, cy), (cx - x0) ** 2 + (cy - z0) ** 2, inf)
+    best_c, best_x, best_y = torch.zeros_like(p), cx, cy
+    for c, (r, other) in ((1, (w[0], w[1])), (2, (w[1], w[0]))):  # the vertex of p and w_c
+        wx, wy, wb, on = r
+        det = px * wy - py * wx
+        ok = on & (det.abs() > det_tol)
+        sdet = torch.where(ok, det, torch.ones_like(det))
+        vx = (pb * wy - wb * py) / sdet
+        vy = (px * wb - wx * pb) / sdet
+        d = torch.where(ok & holds(other, vx, vy), (vx - x0) ** 2 + (vy - z0) ** 2, inf)
+        take = d < best
+        best = torch.where(take, d, best)
+        best_c = torch.where(take, c, best_c)
+        best_x = torch.where(take, vx, best_x)
+        best_y = torch.where(take, vy, best_y)
+    step = move & ~torch.isinf(best)
+    # the new working set: p and the row the winning vertex shares with it
+    y = torch.where(step.unsqueeze(-1), torch.stack((best_x, best_y), -1), y)
+    i2 = torch.where(step, torch.where(best_c == 2, i2, i1), i2)
+    i1 = torch.where(step, p, i1)
+    k2 = torch.where(step, best_c > 0, k2)
+    infeasible = infeasible | (move & torch.isinf(best))
+    return y, i1, i2, k1 | step, k2, done, infeasible
+
+
+def planar_multipliers(y0: Tensor, A: Tensor, state: PlanarState, m: int) -> Tensor:
+    """Multipliers ``[Q, m]`` of the working set at ``y``: ``y0 - y = sum_r mu_r a_r``."""
+    y, i1, i2, k1, k2, _, _ = state
+    a1 = A.gather(1, i1.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
+    a2 = A.gather(1, i2.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
+    r = y0 - y
+    det = a1[:, 0] * a2[:, 1] - a1[:, 1] * a2[:, 0]
+    two = k2 & (det.abs() > 1e-12)
+    sdet = torch.where(two, det, torch.ones_like(det))
+    m1 = torch.where(two, (r[:, 0] * a2[:, 1] - r[:, 1] * a2[:, 0]) / sdet, (r * a1).sum(-1))
+    m2 = torch.where(two, (a1[:, 0] * r[:, 1] - a1[:, 1] * r[:, 0]) / sdet, torch.zeros_like(m1))
+    m1 = torch.where(k1, m1, torch.zeros_like(m1))
+    mu = y0.new_zeros(y0.shape[0], m)
+    if m:
+        mu.scatter_add_(1, i1.view(-1, 1), m1.view(-1, 1))
+        mu.scatter_add_(1, i2.view(-1, 1), m2.view(-1, 1))
+    return mu.clamp_min(0.0)
