@@ -83,7 +83,10 @@ def sensing_quality(
         ``[..., N, M]`` sensing quality of every UAV at every PoI.
     """
     d2 = squared_distance(uav, poi) if sqdist is None else sqdist
-    q = torch.exp(d2 * (-1.0 / radius**2)).mul_(peak)
+    # the exponent is >= -1 wherever the value is kept (d <= R_s); clamping it there
+    # avoids exp's underflow to subnormals far away, which cost ~90x on this CPU
+    # (1.27 ms against 0.014 ms for [1024, 4, 20] float32)
+    q = torch.exp((d2 * (-1.0 / radius**2)).clamp_min(-1.0)).mul_(peak)
     return q.masked_fill_(d2 > radius**2, 0.0)
 
 

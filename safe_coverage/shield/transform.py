@@ -692,7 +692,7 @@ class CBFShield(Transform):
 
     #: Working-set steps of the planar solver run inside the compiled build graph (the
     #: shield's problems: ~80% done after 2, ~96% after 3; the rest continue eagerly).
-    _PLANAR_GRAPH_STEPS = 3
+    _PLANAR_GRAPH_STEPS = 4
 
     def _prepare_planar(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
         """:meth:`_prepare` plus the planar solver's start (and, compiled, its first steps).

@@ -32,7 +32,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["PlanarState", "planar_init", "planar_step", "planar_multipliers"]
+__all__ = ["PlanarState", "planar_init", "planar_step", "planar_multipliers", "most_violated"]
 
 PlanarState = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
 
@@ -46,6 +46,28 @@ def planar_init(y0: Tensor) -> PlanarState:
     idx = torch.zeros(Q, dtype=torch.long, device=y0.device)
     false = torch.zeros(Q, dtype=torch.bool, device=y0.device)
     return y0.clone(), idx, idx.clone(), false, false.clone(), false.clone(), false.clone()
+
+
+#: Compiled, up to this many rows the most violated one is found by an unrolled running
+#: maximum (one elementwise kernel: 0.21 ms against 0.60 ms for ``max(-1)`` on
+#: ``[4096, 25]`` float64 here, one thread).
+UNROLL_ROWS = 64
+
+
+def most_violated(ax: Tensor, ay: Tensor, b: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """``(max_r a_r . y - b_r, argmax)`` over the rows, ``[Q]`` each (``ax, ay, b [Q, m]``)."""
+    m = b.shape[1]
+    yx, yy = y[:, 0], y[:, 1]
+    if m > UNROLL_ROWS or not torch.compiler.is_compiling():  # eager: one reduction op
+        return (ax * yx.unsqueeze(1) + ay * yy.unsqueeze(1) - b).max(-1)
+    best = ax[:, 0] * yx + ay[:, 0] * yy - b[:, 0]
+    idx = torch.zeros_like(yx, dtype=torch.long)
+    for j in range(1, m):
+        v = ax[:, j] * yx + ay[:, j] * yy - b[:, j]
+        take = v > best
+        best = torch.where(take, v, best)
+        idx = torch.where(take, j, idx)
+    return best, idx
 
 
 def _pick(t: Tensor, i: Tensor) -> Tensor:
@@ -83,7 +105,7 @@ def planar_step(
     """
     y, i1, i2, k1, k2, done, infeasible = state
     ax, ay = A[..., 0], A[..., 1]
-    viol, p = (ax * y[:, :1] + ay * y[:, 1:] - b).max(-1)
+    viol, p = most_violated(ax, ay, b, y)
     done = done | (viol <= tol)
     move = ~done & ~infeasible
     x0, z0 = y0[:, 0], y0[:, 1]

@@ -34,9 +34,16 @@ def rotate_to(normals: Tensor, direction: Tensor) -> Tensor:
     inv = torch.rsqrt(clamp_tiny(n2))
     cx = torch.where(n2 > 0, dx * inv, torch.ones_like(dx))
     cy = dy * inv  # 0 where the direction is 0
-    # rotation = complex product; view_as_real interleaves x, y without a stack
-    rot = torch.complex(cx, cy).unsqueeze(-1)  # [..., 1]
-    return torch.view_as_real(rot * torch.view_as_complex(normals.contiguous()))
+    return _rotate(cx.unsqueeze(-1), cy.unsqueeze(-1), normals[:, 0], normals[:, 1])
+
+
+def _rotate(cx: Tensor, cy: Tensor, nx: Tensor, ny: Tensor) -> Tensor:
+    """``(cx + i cy) (nx + i ny)`` as ``[..., 2]`` (broadcast)."""
+    if torch.compiler.is_compiling():
+        # inductor has no complex code generation (eager kernels would split the graph)
+        return torch.stack((cx * nx - cy * ny, cx * ny + cy * nx), -1)
+    # eager: the complex product; view_as_real interleaves x, y without a stack
+    return torch.view_as_real(torch.complex(cx, cy) * torch.complex(nx, ny))
 
 
 def check_sides(owner: str, sides: int) -> int:
@@ -124,7 +131,7 @@ def chord_fan(
     nx, ny = ty * tinv, -tx * tinv
     slack_k = nx * ax0 + ny * ay0
     # to the global frame (complex product with the axis), mirrored side: (n_x, -n_y)
-    axis_c = torch.complex(cx, cy).unsqueeze(-1)  # [..., 1]
-    local = torch.complex(torch.cat([nx, nx], -1), torch.cat([ny, -ny], -1))  # [..., 2K]
-    normals = torch.view_as_real(axis_c * local)
+    normals = _rotate(
+        cx.unsqueeze(-1), cy.unsqueeze(-1), torch.cat([nx, nx], -1), torch.cat([ny, -ny], -1)
+    )
     return normals, torch.cat([slack_k, slack_k], -1)
