@@ -504,3 +504,78 @@ def test_true_first_is_a_stable_front_compaction(seed, B, m):
     order = true_first(mask)
     ref = torch.sort((~mask).to(torch.uint8), dim=-1, stable=True).indices
     assert torch.equal(order, ref)
+
+
+# --- the planar working-set method (n <= 2) ------------------------------------------
+
+
+@pytest.mark.parametrize("m", [1, 5, 20])
+def test_torch_planar_matches_reference(m):
+    p = make_projection(512, 2, m, seed=31 + m, inactive=0.2)
+    ref = reference().solve(p)
+    sol = get_backend("torch", method="planar").solve(p)
+    assert bool(ref.solved.all()) and bool(sol.solved.all())
+    assert sol.info["method"] == "planar"
+    assert (sol.x - ref.x).abs().max().item() <= 1e-9
+    # KKT with the returned multipliers: stationarity, dual feasibility, complementarity
+    assert p.dual_residual(sol.x, sol.z).max().item() <= 1e-9
+    assert bool((sol.z >= 0).all())
+    assert p.constraint_violation(sol.x).max().item() <= 1e-9
+    enum = get_backend("torch", method="enumerate").solve(p)
+    torch.testing.assert_close(sol.x, enum.x, atol=1e-10, rtol=0)
+
+
+def test_torch_planar_detects_infeasible_problems_like_enumeration():
+    g = torch.Generator().manual_seed(3)
+    B, m = 2000, 6
+    y0 = 3 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+    A = torch.randn(B, m, 2, generator=g, dtype=torch.float64)
+    b = torch.randn(B, m, generator=g, dtype=torch.float64)  # the origin need not be feasible
+    y, mu, status, steps = tb.planar_projection(y0, A, b)
+    _, _, feasible = tb.enumerate_projection(y0, A, b)
+    solved = status == int(QPStatus.SOLVED)
+    assert 0 < int((~feasible).sum()) < B  # both kinds occur
+    assert bool((solved == feasible).all())
+    assert bool((status[~solved] == int(QPStatus.INFEASIBLE)).all())
+    # where solved: feasible, and at least as close to y0 as the reference's answer
+    ok = solved.nonzero().squeeze(-1)
+    ref = reference().solve(QPProblem.projection(y0[ok], A[ok], b[ok]))
+    An = A[ok] / A[ok].norm(dim=-1, keepdim=True)
+    bn = b[ok] / A[ok].norm(dim=-1)
+    assert ((An @ y[ok].unsqueeze(-1)).squeeze(-1) - bn).max().item() <= 1e-8
+    d_ours = ((y[ok] - y0[ok]) ** 2).sum(-1)
+    d_ref = ((ref.x - y0[ok]) ** 2).sum(-1)
+    assert (d_ours - d_ref).max().item() <= 1e-8 * (1 + d_ref.max().item())
+
+
+def test_torch_planar_edge_cases_and_step_cap():
+    f64 = torch.float64
+    # m = 0: the point itself; n = 1: an interval
+    y, mu, status, steps = tb.planar_projection(torch.ones(3, 2, dtype=f64), torch.zeros(3, 0, 2, dtype=f64), torch.zeros(3, 0, dtype=f64))
+    assert y.tolist() == [[1.0, 1.0]] * 3 and status.tolist() == [0] * 3 and steps.tolist() == [0] * 3
+    A1 = torch.tensor([[[1.0], [-1.0]]], dtype=f64).expand(4, 2, 1)
+    y, _, status, _ = tb.planar_projection(torch.tensor([[3.0], [-3.0], [0.5], [1.0]], dtype=f64), A1, torch.ones(4, 2, dtype=f64))
+    assert y.squeeze(-1).tolist() == [1.0, -1.0, 0.5, 1.0] and status.tolist() == [0] * 4
+    # a zero row with b < 0 can never hold; with b >= 0 it is neutral
+    A = torch.tensor([[[0.0, 0.0], [1.0, 0.0]], [[0.0, 0.0], [1.0, 0.0]]], dtype=f64)
+    b = torch.tensor([[-1.0, 1.0], [1.0, 1.0]], dtype=f64)
+    _, _, status, _ = tb.planar_projection(torch.full((2, 2), 2.0, dtype=f64), A, b)
+    assert status.tolist() == [int(QPStatus.INFEASIBLE), int(QPStatus.SOLVED)]
+    # a corner needs two steps; capped at one it is reported, not returned as solved
+    corner = (torch.full((5, 2), 3.0, dtype=f64), torch.eye(2, dtype=f64).expand(5, 2, 2), torch.ones(5, 2, dtype=f64))
+    y, _, status, steps = tb.planar_projection(*corner)
+    assert y.tolist() == [[1.0, 1.0]] * 5 and steps.tolist() == [2] * 5
+    _, _, status, _ = tb.planar_projection(*corner, max_steps=1)
+    assert status.tolist() == [int(QPStatus.MAX_ITER)] * 5
+    with pytest.raises(ValueError, match="n <= 2"):
+        get_backend("torch", method="planar").solve(make_projection(2, 3, 2))
+
+
+def test_torch_planar_compiled_step_equals_eager():
+    p = make_projection(256, 2, 12, seed=41, inactive=0.2)
+    eager = get_backend("torch", method="planar").solve(p)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no compile failure
+        compiled = get_backend("torch", method="planar", compile=True).solve(p)
+    assert bool(compiled.solved.all())
+    torch.testing.assert_close(compiled.x, eager.x, atol=1e-12, rtol=0)

@@ -230,6 +230,43 @@ def test_compiled_equals_eager(mode):
     assert pickle.loads(pickle.dumps(compiled))._compiled == {}
 
 
+@pytest.mark.parametrize("compile_", [False, True])
+def test_decentralized_planar_path_equals_the_backend_path(compile_):
+    """decentralized + torch solves with the planar method inside the shield (its first
+    steps in the compiled build graph); the backend path (enumeration) gives the same."""
+    g = torch.Generator().manual_seed(12)
+    x, v, obs = safe_states(g, 48, 4, 2, 1.0)
+    planar = make_shield("decentralized", compile=compile_)
+    ref = make_shield("decentralized", backend_settings={"method": "enumerate"})
+    assert planar._planar and not ref._planar
+    assert not make_shield("joint")._planar
+    continued = total = 0
+    for kind in ("random", "collide", "scatter", "obstacle", "huge"):
+        u = adversarial(g, x, v, obs, kind)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            out = planar.filter(u, x, v, obs)
+        want = ref.filter(u, x, v, obs)
+        assert out.info["n_qp"] == want.info["n_qp"] > 0
+        assert out.info["qp_unsolved"] == 0
+        continued += out.info["qp_continued"]
+        total += out.info["n_qp"]
+        if kind == "huge":
+            # a nominal 1e6 away: both answers carry its rounding, and enumeration's
+            # tolerance (relative to |nominal|) can leave a 1e-9 miss that the
+            # certificate pulls back; planar's tolerance scales with the feasible set
+            torch.testing.assert_close(out.action, want.action, atol=1e-8, rtol=0)
+            assert bool((out.fallback <= want.fallback).all())
+            continue
+        torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
+        assert torch.equal(out.fallback, want.fallback)
+        assert torch.equal(out.intervened, want.intervened)
+    if compile_:  # most problems end within the graph's steps
+        assert continued < 0.5 * total
+    else:  # eager: every problem is stepped outside
+        assert continued == total
+
+
 def test_compile_failure_falls_back_to_eager(monkeypatch):
     g = torch.Generator().manual_seed(7)
     x, v, obs = safe_states(g, 8, 3, 0, 1.0)
