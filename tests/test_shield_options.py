@@ -219,8 +219,10 @@ def test_compiled_equals_eager(mode):
         assert torch.equal(out_c.fallback, out_e.fallback)
         assert torch.equal(out_c.intervened, out_e.intervened)
         assert torch.equal(out_c.info["pass_through"], out_e.info["pass_through"])
+    # decentralized: one graph certifies too; "finish" only compiles if a solve continued
     stages = {"prepare", "finish"} if mode == "decentralized" else {"prepare"}
-    assert not compiled._compile_failed and set(compiled._compiled) == stages
+    assert not compiled._compile_failed and "prepare" in compiled._compiled
+    assert set(compiled._compiled) <= stages
     assert compiled.backend.settings["compile"]  # the torch backend's kernels too
     assert not make_shield(mode, compile=True, backend_settings={"compile": False}).backend.settings[
         "compile"
@@ -230,13 +232,17 @@ def test_compiled_equals_eager(mode):
     assert pickle.loads(pickle.dumps(compiled))._compiled == {}
 
 
-@pytest.mark.parametrize("compile_", [False, True])
-def test_decentralized_planar_path_equals_the_backend_path(compile_):
-    """decentralized + torch solves with the planar method inside the shield (its first
-    steps in the compiled build graph); the backend path (enumeration) gives the same."""
+@pytest.mark.parametrize("compile_, graph_steps", [(False, None), (True, None), (True, 1)])
+def test_decentralized_planar_path_equals_the_backend_path(compile_, graph_steps):
+    """decentralized + torch solves with the planar method inside the shield (compiled:
+    its first steps and the certificate in the build graph; with one step in the graph
+    most solves continue outside and a second graph certifies); the backend path
+    (enumeration) gives the same."""
     g = torch.Generator().manual_seed(12)
     x, v, obs = safe_states(g, 48, 4, 2, 1.0)
     planar = make_shield("decentralized", compile=compile_)
+    if graph_steps is not None:
+        planar._PLANAR_GRAPH_STEPS = graph_steps
     ref = make_shield("decentralized", backend_settings={"method": "enumerate"})
     assert planar._planar and not ref._planar
     assert not make_shield("joint")._planar
@@ -261,7 +267,9 @@ def test_decentralized_planar_path_equals_the_backend_path(compile_):
         torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
         assert torch.equal(out.fallback, want.fallback)
         assert torch.equal(out.intervened, want.intervened)
-    if compile_:  # most problems end within the graph's steps
+    if graph_steps == 1:  # the continuation and the second graph ran
+        assert 0 < continued <= total and "finish" in planar._compiled
+    elif compile_:  # most problems end within the graph's steps
         assert continued < 0.5 * total
     else:  # eager: every problem is stepped outside
         assert continued == total

@@ -122,6 +122,10 @@ def _key_list(spec) -> list:
     return [unravel_key(k) for k in spec.keys(True, True)]
 
 
+#: The planar solver's state entries (:func:`~safe_coverage.shield.backends.planar.planar_init`).
+_PLANAR_KEYS = ("y", "i1", "i2", "k1", "k2", "done", "infeasible")
+
+
 class CBFShield(Transform):
     """Discrete-time CBF safety filter on a (multi-agent) double-integrator action.
 
@@ -172,7 +176,13 @@ class CBFShield(Transform):
         compile: run the pure build stage (and, in decentralized mode, the certify
             stage) through :func:`torch.compile`, lazily on the first call and cached per
             shield, and with ``backend="torch"`` the backend's kernels too (unless
-            ``backend_settings`` says ``compile``); the QP stage's bookkeeping stays
+            ``backend_settings`` says ``compile``). In decentralized mode with the
+            ``torch`` backend (``method`` ``"auto"`` or ``"planar"``) the per-agent QPs
+            are solved by the planar working-set method
+            (:func:`~safe_coverage.shield.backends.torch_backend.planar_projection`),
+            whose first four steps run inside the compiled build graph; the few problems
+            still running continue outside it (eager: all steps outside, with
+            compaction). Otherwise the QP stage's bookkeeping stays
             eager, and so does the joint certificate (its
             graph-bottleneck search runs only where the predicted graph disconnects,
             which a branch-free compiled graph cannot skip). If compilation fails the
@@ -644,12 +654,18 @@ class CBFShield(Transform):
         # build (pure) -> solve (backend, constraint generation) -> certify (pure)
         t1 = time.perf_counter()
         state = None
-        if self._planar:  # decentralized + torch: the solver's first steps in the build graph
-            prepare = self._kernel("prepare", self._prepare_planar) if self.compile else None
-            pre = (prepare or self._prepare_planar)(x, v, obs, u_raw)
+        post = None
+        if self._planar:  # decentralized + torch: compiled, one graph does (nearly) all
+            if self.compile:
+                pre = self._kernel("prepare", self._planar_fused)(x, v, obs, u_raw)
+            else:
+                state = self._state(x, v, obs)
+                pre = self._planar_stage(state, u_raw, finish=False)
             self._report_unsafe(pre["unsafe"])
             t2 = time.perf_counter()
             u_qp, solved, info = self._solve_planar(pre)
+            if "post" in pre and not info["qp_continued"]:
+                post = pre["post"]  # the graph's certificate stands: nothing changed
         else:
             if self.compile:
                 pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
@@ -660,7 +676,9 @@ class CBFShield(Transform):
             t2 = time.perf_counter()
             u_qp, solved, info = self._solve(pre)
         t3 = time.perf_counter()
-        if self.compile and self.mode == "decentralized":
+        if post is not None:
+            pass
+        elif self.compile and self.mode == "decentralized":
             post = self._kernel("finish", self._finish_flat)(x, v, obs, u_raw, pre, u_qp, solved)
         else:  # joint: eager certifies faster (the graph bottleneck only where needed)
             if state is None:
@@ -691,67 +709,82 @@ class CBFShield(Transform):
         return self._finish(self._state(x, v, obs), u_raw, pre, u_qp, solved)
 
     #: Working-set steps of the planar solver run inside the compiled build graph (the
-    #: shield's problems: ~80% done after 2, ~96% after 3; the rest continue eagerly).
-    _PLANAR_GRAPH_STEPS = 4
+    #: shield's random-action problems: ~95% done after 2 steps, ~99.9% after 3; the
+    #: rest continue outside the graph).
+    _PLANAR_GRAPH_STEPS = 5
 
-    def _prepare_planar(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
-        """:meth:`_prepare` plus the planar solver's start (and, compiled, its first steps).
+    def _planar_fused(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
+        """The compiled decentralized step: build, the planar steps, and the certificate."""
+        return self._planar_stage(self._state(x, v, obs), u_raw, finish=True)
+
+    def _planar_stage(self, state: ShieldState, u_raw: Tensor, finish: bool) -> dict[str, Tensor]:
+        """:meth:`_prepare` plus the planar solver's start (compiled: its first steps, and
+        with ``finish`` the certificate of their answer under ``"post"``).
 
         The QP of agent ``q`` in ``d = u - u_stop``: ``min |d - d_nom|^2`` s.t. ``g d <= s``,
         with unit rows ``g`` and ``s >= 0`` (inactive rows at ``+1e300``), so ``d = 0``
         (the stop action) is feasible and the working-set method applies as is.
         """
-        pre = self._prepare(self._state(x, v, obs), u_raw)
+        pre = self._prepare(state, u_raw)
         g, s = pre["g"], pre["s"]
         y0 = (pre["q_nom"] - pre["q_stop"])[:, 0]
-        scale = 1.0 + y0.abs().amax(-1)
+        # the tolerance scales with the feasible set (its rows' slack around d = 0), not
+        # with the nominal: a nominal 1e6 away must not loosen it to 1e-3
+        scale = torch.ones_like(y0[:, 0])
         if s.shape[-1]:
             scale = scale + torch.where(s < 0.5 * self._INACTIVE, s, 0.0).amax(-1)
         tol = self._planar_tol * scale
         st = planar_init(y0)
-        for k in range(self._PLANAR_GRAPH_STEPS if self.compile and s.shape[-1] else 0):
+        for k in range(self._planar_graph_steps(s)):
             st = planar_step(y0, g, s, tol, st, k == 0)
         keep = ("u_nom", "nom_ok", "unsafe", "pass", "need", "q_nom", "q_stop", "g", "s", "q_need")
         out = {k: pre[k] for k in keep}
         out.update(y0=y0, tol=tol)
-        out.update(zip(("y", "i1", "i2", "k1", "k2", "done", "infeasible"), st))
+        out.update(zip(_PLANAR_KEYS, st))
+        out["running"], out["u_qp"], out["solved"] = self._planar_answer(out, st)
+        if finish:
+            out["post"] = self._finish(state, u_raw, pre, out["u_qp"], out["solved"])
         return out
 
-    def _solve_planar(self, pre: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
-        """Finish the planar solves the build graph began (only the problems still running).
+    def _planar_graph_steps(self, s: Tensor) -> int:
+        return self._PLANAR_GRAPH_STEPS if self.compile and s.shape[-1] else 0
 
-        Returns what :meth:`_solve` returns; ``u_qp`` is the nominal where no solve was needed.
-        """
-        t0 = time.perf_counter()
-        st = tuple(pre[k] for k in ("y", "i1", "i2", "k1", "k2", "done", "infeasible"))
-        q_need, g, s = pre["q_need"], pre["g"], pre["s"]
-        taken = self._PLANAR_GRAPH_STEPS if self.compile and s.shape[-1] else 0
-        cap = self.backend.settings["max_iter"] or 2 * s.shape[-1] + 4
-        done = st[5] | (s.shape[-1] == 0)
-        running = q_need & ~done & ~st[6]
-        idx = running.nonzero().squeeze(-1)
-        n_cont = int(idx.numel())
-        if n_cont and cap > taken:
-            sub = tuple(t.index_select(0, idx) for t in st)
-            args = tuple(pre[k].index_select(0, idx) for k in ("y0", "g", "s", "tol"))
-            sub, _ = planar_run(
-                *args,
-                sub,
-                cap - taken,
-                first=taken == 0,
-                step_fn=self.backend._kernel("planar", planar_step),
-            )
-            st = tuple(t.index_copy(0, idx, u) for t, u in zip(st, sub))
-            done = st[5]
+    @staticmethod
+    def _planar_answer(pre: dict[str, Tensor], st) -> tuple[Tensor, Tensor, Tensor]:
+        """``(running, u_qp, solved)`` of a planar state (``u_qp``: the nominal where no
+        solve was needed)."""
+        q_need = pre["q_need"]
+        done = st[5] | (pre["s"].shape[-1] == 0)
         ok = done & ~st[6]
         u_qp = torch.where(q_need.view(-1, 1, 1), pre["q_stop"] + st[0].unsqueeze(1), pre["q_nom"])
-        solved = ok | ~q_need
-        n_qp = int(q_need.sum())
+        return q_need & ~done & ~st[6], u_qp, ok | ~q_need
+
+    def _solve_planar(self, pre: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Continue the planar solves still running (eager, on those problems only).
+
+        Returns what :meth:`_solve` returns.
+        """
+        t0 = time.perf_counter()
+        running, u_qp, solved = pre["running"], pre["u_qp"], pre["solved"]
+        idx = running.nonzero().squeeze(-1)
+        n_cont = int(idx.numel())
+        taken = self._planar_graph_steps(pre["s"])
+        cap = self.backend.settings["max_iter"] or 2 * pre["s"].shape[-1] + 4
+        if n_cont and cap > taken:
+            st = tuple(pre[k] for k in _PLANAR_KEYS)
+            sub = tuple(t.index_select(0, idx) for t in st)
+            args = tuple(pre[k].index_select(0, idx) for k in ("y0", "g", "s", "tol"))
+            # eager steps: the continued batch changes size every call, and a compiled
+            # kernel would recompile for small sizes (seconds each)
+            sub, _ = planar_run(*args, sub, cap - taken, first=taken == 0)
+            st = tuple(t.index_copy(0, idx, u) for t, u in zip(st, sub))
+            _, u_qp, solved = self._planar_answer(pre, st)
+        n_qp = int(pre["q_need"].sum())
         info: dict[str, Any] = {
             "n_qp": n_qp,
             "qp_solves": n_qp,
             "qp_calls": 1,
-            "qp_rows": int(s.shape[-1]),
+            "qp_rows": int(pre["s"].shape[-1]),
             "qp_unsolved": int((~solved).sum()),
             "qp_continued": n_cont,
             "solve_time": time.perf_counter() - t0,
