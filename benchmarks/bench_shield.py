@@ -19,10 +19,15 @@ pruning), ``qp`` (the QP stage: row compaction, constraint generation, backend c
 of which ``solve`` is inside the backend, and ``certify``. ``torch+compile`` is
 ``CBFShield(compile=True)`` with the torch backend (the build and certify stages and
 the backend's kernels through ``torch.compile``; compilation happens in the warm-up
-call and is reported separately).
+call and is reported separately). In decentralized mode the torch shield solves with
+the planar method (compiled: in the same graph as the build and the certificate);
+``torch(enum)`` and ``torch(enum)+compile`` are the previous path side by side
+(``backend_settings={"method": "enumerate"}``: row pruning, constraint generation and
+the backend's enumeration), unless ``--no-previous``.
 Then the connectivity linearisations side by side (``tangent``, the paper's, vs
 ``conservative``: fallback rate, mean correction, time), env + shield env-steps/s at
-``--throughput-envs`` and the decentralized rollout safety rates. Writes
+``--throughput-envs`` (median of ``--rollout-repeats`` rollouts) and the decentralized
+rollout safety rates. Writes
 ``benchmarks/results/bench_shield.json`` and ``bench_shield.png``.
 
 Backends run side by side in one process, interleaved per repeat, so machine noise
@@ -142,6 +147,23 @@ def bench_filter(args, modes, backends, table):
                     sh.filter(*batches[0])
                     compile_s[key] = time.perf_counter() - t0
                     shields["torch+compile"] = sh
+                    if mode == "decentralized" and args.previous:
+                        # the previous decentralized path, side by side: the backend's
+                        # enumeration with row pruning and constraint generation
+                        prev = compiled.get("previous")
+                        if prev is None:
+                            prev = compiled["previous"] = CBFShield.for_env(
+                                base,
+                                mode=mode,
+                                backend="torch",
+                                compile=True,
+                                backend_settings={"method": "enumerate", "compile": True},
+                            )
+                        prev.filter(*batches[0])
+                        shields["torch(enum)"] = CBFShield.for_env(
+                            base, mode=mode, backend="torch", backend_settings={"method": "enumerate"}
+                        )
+                        shields["torch(enum)+compile"] = prev
             ref_out = (
                 time_cell(shields[args.reference], batches, 1, 0.0)[3]
                 if args.reference in shields
@@ -246,11 +268,19 @@ def bench_rollout(args):
     B = args.throughput_envs
     out = {}
     raw = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
+
+    def timed(env):
+        """Median env-steps/s over ``--rollout-repeats`` rollouts, and the last rollout."""
+        rates = []
+        for _ in range(args.rollout_repeats):
+            t0 = time.perf_counter()
+            td = env.rollout(args.rollout_steps, break_when_any_done=False)
+            rates.append(B * args.rollout_steps / (time.perf_counter() - t0))
+        return statistics.median(rates), rates, td
+
     with torch.no_grad():
         raw.rollout(3, break_when_any_done=False)
-        t0 = time.perf_counter()
-        raw.rollout(args.rollout_steps, break_when_any_done=False)
-        out["env_only_steps_per_s"] = B * args.rollout_steps / (time.perf_counter() - t0)
+        out["env_only_steps_per_s"], out["env_only_steps_per_s_all"], _ = timed(raw)
     variants = [("joint", False), ("decentralized", False)]
     if args.compile:
         variants += [("joint", True), ("decentralized", True)]
@@ -262,12 +292,11 @@ def bench_rollout(args):
         )
         with torch.no_grad():
             env.rollout(3, break_when_any_done=False)
-            t0 = time.perf_counter()
-            td = env.rollout(args.rollout_steps, break_when_any_done=False)
-            el = time.perf_counter() - t0
+            rate, rates, td = timed(env)
         label = mode + ("+compile" if comp else "")
         out[label] = {
-            "steps_per_s": B * args.rollout_steps / el,
+            "steps_per_s": rate,
+            "steps_per_s_all": rates,
             "env_steps": B * args.rollout_steps,
             "collision_rate": td["next", "collision"].float().mean().item(),
             "disconnected_rate": (~td["next", "connected"]).float().mean().item(),
@@ -329,9 +358,18 @@ def main(argv=None) -> dict:
     )
     p.add_argument("--throughput-envs", type=int, default=1024)
     p.add_argument("--rollout-steps", type=int, default=50)
+    p.add_argument(
+        "--rollout-repeats", type=int, default=3, help="rollouts per variant (median reported)"
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument(
         "--no-compile", dest="compile", action="store_false", help="skip the torch+compile cells"
+    )
+    p.add_argument(
+        "--no-previous",
+        dest="previous",
+        action="store_false",
+        help="skip the previous decentralized path (torch enumeration) cells",
     )
     p.add_argument(
         "--no-linearization",
@@ -353,7 +391,7 @@ def main(argv=None) -> dict:
     )
     print(f"backends: {backends}" + (f"; unavailable: {missing}" if missing else ""))
     hdr = (
-        f"{'mode':13s} {'backend':13s} {'envs':>5s} {'ms/step':>9s} {'build':>7s} {'qp':>8s} "
+        f"{'mode':13s} {'backend':19s} {'envs':>5s} {'ms/step':>9s} {'build':>7s} {'qp':>8s} "
         f"{'solve':>8s} {'certify':>7s} {'own':>7s} {'QPs':>6s} {'x paper':>8s} {'max viol':>9s} "
         f"{'disconn':>8s} {'vs ref':>9s} {'fallback':>8s} {'corr':>6s}"
     )
@@ -367,7 +405,7 @@ def main(argv=None) -> dict:
             else f"{'-':>9s}"
         )
         print(
-            f"{r['mode']:13s} {r['backend']:13s} {r['num_envs']:5d} {r['median_ms_per_step']:9.2f} "
+            f"{r['mode']:13s} {r['backend']:19s} {r['num_envs']:5d} {r['median_ms_per_step']:9.2f} "
             f"{r['median_build_ms']:7.2f} {r['median_qp_stage_ms']:8.2f} {r['median_solve_ms']:8.2f} "
             f"{r['median_certify_ms']:7.2f} {r['median_own_ms']:7.2f} {int(r['qps_solved_per_step']):6d} "
             f"{r['ratio_to_paper_2ms_per_qp']:8.3f} {r['max_exact_violation']:9.1e} "

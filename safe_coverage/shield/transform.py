@@ -50,6 +50,8 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_coverage.shield import certificate as cert
+from safe_coverage.shield.backends.planar import planar_init, planar_step
+from safe_coverage.shield.backends.torch_backend import TorchBackend, planar_run
 from safe_coverage.shield.constraints import (
     CollisionBuilder,
     ConnectivityBuilder,
@@ -63,8 +65,6 @@ from safe_coverage.shield.constraints import (
 from safe_coverage.shield.constraints.base import Rows, dot, sqnorm, unit_rows
 from safe_coverage.shield.constraints.boundary import BoundaryBuilder
 from safe_coverage.shield.dynamics import DoubleIntegrator
-from safe_coverage.shield.backends.planar import planar_init, planar_step
-from safe_coverage.shield.backends.torch_backend import TorchBackend, planar_run
 from safe_coverage.shield.qp import QPProblem, QPStatus, true_first
 
 __all__ = ["CBFShield", "ShieldOutput", "MODES"]
@@ -169,7 +169,9 @@ class CBFShield(Transform):
         intervention_tol: ``shield_intervened`` is ``correction > intervention_tol``.
         generation_rounds: rounds of constraint generation before the QP is solved with
             every (non-redundant) row: first only the rows the nominal violates, then
-            those the answer violates. Exact; ``0`` solves with every row at once.
+            those the answer violates. Exact; ``0`` solves with every row at once. (The
+            decentralized ``torch`` path needs none: its planar method only ever looks
+            at the most violated row.)
         dtype: the internal computing dtype; only ``torch.float64`` is accepted (see
             ``docs/shield.md``: float32 computing made ~30% of random-action steps fall
             back). Inputs of any float dtype are converted; the action keeps its dtype.
@@ -179,10 +181,11 @@ class CBFShield(Transform):
             ``backend_settings`` says ``compile``). In decentralized mode with the
             ``torch`` backend (``method`` ``"auto"`` or ``"planar"``) the per-agent QPs
             are solved by the planar working-set method
-            (:func:`~safe_coverage.shield.backends.torch_backend.planar_projection`),
-            whose first four steps run inside the compiled build graph; the few problems
-            still running continue outside it (eager: all steps outside, with
-            compaction). Otherwise the QP stage's bookkeeping stays
+            (:func:`~safe_coverage.shield.backends.torch_backend.planar_projection`):
+            compiled, the build, its first five steps and the certificate are one graph,
+            and the few problems still running continue outside it before a second graph
+            certifies (eager: all steps outside, with compaction). Otherwise the QP
+            stage's bookkeeping stays
             eager, and so does the joint certificate (its
             graph-bottleneck search runs only where the predicted graph disconnects,
             which a branch-free compiled graph cannot skip). If compilation fails the
@@ -322,7 +325,7 @@ class CBFShield(Transform):
             backend_settings = {**(backend_settings or {}), "compile": True}
         self.backend_name, self.backend = self._resolve_backend(backend, backend_settings)
         # decentralized + the torch backend: the planar working-set solver, fused into the
-        # build graph when compiled (docs/shield.md "Speed")
+        # build graph when compiled (docs/shield.md, "the planar solver and one graph")
         self._planar = (
             mode == "decentralized"
             and isinstance(self.backend, TorchBackend)
@@ -708,9 +711,9 @@ class CBFShield(Transform):
     def _finish_flat(self, x, v, obs, u_raw, pre, u_qp, solved) -> dict[str, Tensor]:
         return self._finish(self._state(x, v, obs), u_raw, pre, u_qp, solved)
 
-    #: Working-set steps of the planar solver run inside the compiled build graph (the
-    #: shield's random-action problems: ~95% done after 2 steps, ~99.9% after 3; the
-    #: rest continue outside the graph).
+    #: Working-set steps of the planar solver inside the compiled graph. On the benchmark's
+    #: random-action batches (1024 envs) 3241 problems need a solve, 148 still run after
+    #: 3 steps, 4 after 4, none after 5; the rest would continue outside the graph.
     _PLANAR_GRAPH_STEPS = 5
 
     def _planar_fused(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
@@ -747,7 +750,12 @@ class CBFShield(Transform):
         return out
 
     def _planar_graph_steps(self, s: Tensor) -> int:
-        return self._PLANAR_GRAPH_STEPS if self.compile and s.shape[-1] else 0
+        if not (self.compile and s.shape[-1]):
+            return 0
+        return min(self._PLANAR_GRAPH_STEPS, self._planar_cap(s))
+
+    def _planar_cap(self, s: Tensor) -> int:
+        return self.backend.settings["max_iter"] or 2 * s.shape[-1] + 4
 
     @staticmethod
     def _planar_answer(pre: dict[str, Tensor], st) -> tuple[Tensor, Tensor, Tensor]:
@@ -769,7 +777,7 @@ class CBFShield(Transform):
         idx = running.nonzero().squeeze(-1)
         n_cont = int(idx.numel())
         taken = self._planar_graph_steps(pre["s"])
-        cap = self.backend.settings["max_iter"] or 2 * pre["s"].shape[-1] + 4
+        cap = self._planar_cap(pre["s"])
         if n_cont and cap > taken:
             st = tuple(pre[k] for k in _PLANAR_KEYS)
             sub = tuple(t.index_select(0, idx) for t in st)

@@ -123,7 +123,9 @@ def planar_step(
         return (wx * qx + wy * qy - wb <= tol) | ~on
 
     inf = torch.full_like(x0, float("inf"))
-    best = torch.where(holds(w[0], cx, cy) & holds(w[1], cx, cy), (cx - x0) ** 2 + (cy - z0) ** 2, inf)
+    best = torch.where(
+        holds(w[0], cx, cy) & holds(w[1], cx, cy), (cx - x0) ** 2 + (cy - z0) ** 2, inf
+    )
     best_c, best_x, best_y = torch.zeros_like(p), cx, cy
     for c, (r, other) in ((1, (w[0], w[1])), (2, (w[1], w[0]))):  # the vertex of p and w_c
         wx, wy, wb, on = r

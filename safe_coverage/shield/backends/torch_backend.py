@@ -557,7 +557,9 @@ def planar_projection(
     status = torch.where(
         infeasible,
         torch.full_like(steps_out, _INFEASIBLE),
-        torch.where(done, torch.full_like(steps_out, _SOLVED), torch.full_like(steps_out, _MAX_ITER)),
+        torch.where(
+            done, torch.full_like(steps_out, _SOLVED), torch.full_like(steps_out, _MAX_ITER)
+        ),
     )
     return y, mu, status, steps_out
 
