@@ -275,6 +275,38 @@ def test_decentralized_planar_path_equals_the_backend_path(compile_, graph_steps
         assert continued == total
 
 
+@pytest.mark.parametrize("graph_steps", [None, 2])
+def test_joint_compiled_active_set_in_the_graph_equals_eager(graph_steps):
+    """joint + torch + compile: the first active-set steps run inside the build graph on
+    every problem; the problems they leave are re-solved outside (forced with 2 steps)."""
+    g = torch.Generator().manual_seed(16)
+    x, v, obs = safe_states(g, 32, 4, 2, 1.0)
+    eager = make_shield("joint")
+    fused = make_shield("joint", compile=True)
+    assert fused._joint_fused and not eager._joint_fused
+    assert not make_shield("joint", compile=True, backend_settings={"method": "ipm"})._joint_fused
+    if graph_steps is not None:
+        fused._JOINT_GRAPH_STEPS = (graph_steps, graph_steps)
+    continued = total = 0
+    for kind in ("random", "collide", "scatter", "obstacle"):
+        u = adversarial(g, x, v, obs, kind)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            out = fused.filter(u, x, v, obs)
+        want = eager.filter(u, x, v, obs)
+        assert out.info["qp_unsolved"] == 0
+        continued += out.info["qp_continued"]
+        total += out.info["n_qp"]
+        torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
+        assert torch.equal(out.fallback, want.fallback)
+        assert torch.equal(out.intervened, want.intervened)
+    assert total > 0
+    if graph_steps is None:
+        assert continued < 0.1 * total
+    else:
+        assert continued > 0.5 * total
+
+
 def test_compile_failure_falls_back_to_eager(monkeypatch):
     g = torch.Generator().manual_seed(7)
     x, v, obs = safe_states(g, 8, 3, 0, 1.0)

@@ -51,7 +51,12 @@ from torchrl.envs.transforms import Transform
 
 from safe_coverage.shield import certificate as cert
 from safe_coverage.shield.backends.planar import planar_init, planar_step
-from safe_coverage.shield.backends.torch_backend import TorchBackend, planar_run
+from safe_coverage.shield.backends.torch_backend import (
+    TorchBackend,
+    dual_active_set,
+    planar_run,
+)
+from safe_coverage.shield.backends.torch_backend import _das_step as das_step
 from safe_coverage.shield.constraints import (
     CollisionBuilder,
     ConnectivityBuilder,
@@ -331,7 +336,16 @@ class CBFShield(Transform):
             and isinstance(self.backend, TorchBackend)
             and self.backend.settings["method"] in ("auto", "planar")
         )
-        if self._planar:
+        # joint + the torch backend (its active set) + compile: the first active-set
+        # steps run inside the build graph, on every problem at fixed shapes
+        self._joint_fused = (
+            mode == "joint"
+            and bool(compile)
+            and isinstance(self.backend, TorchBackend)
+            and self.backend.settings["method"] in ("auto", "active-set")
+            and self.backend.settings["ipm_dtype"] == "float64"
+        )
+        if self._planar or self._joint_fused:
             ft = self.backend.settings["feas_tol"]
             self._planar_tol = 1e-9 if ft is None else float(ft)
         self._needs_obstacles = self.obstacle_key is not None and any(
@@ -669,6 +683,11 @@ class CBFShield(Transform):
             u_qp, solved, info = self._solve_planar(pre)
             if "post" in pre and not info["qp_continued"]:
                 post = pre["post"]  # the graph's certificate stands: nothing changed
+        elif self._joint_fused:
+            pre = self._kernel("prepare", self._joint_stage)(x, v, obs, u_raw)
+            self._report_unsafe(pre["unsafe"])
+            t2 = time.perf_counter()
+            u_qp, solved, info = self._solve_joint_fused(pre)
         else:
             if self.compile:
                 pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
@@ -793,6 +812,93 @@ class CBFShield(Transform):
             "qp_solves": n_qp,
             "qp_calls": 1,
             "qp_rows": int(pre["s"].shape[-1]),
+            "qp_unsolved": int((~solved).sum()),
+            "qp_continued": n_cont,
+            "solve_time": time.perf_counter() - t0,
+        }
+        return u_qp, solved, info
+
+    #: Active-set steps of the joint QP inside the compiled graph, for batches up to 256
+    #: envs and above (scenario (a), 1024 envs, random nominals: up to 12 steps, half the
+    #: problems done after 4, 97% after 8). A step costs ~0.07 ms at 64 envs, ~1.3 ms at
+    #: 1024; a problem left over is re-solved eagerly (~0.5 ms per step at any size).
+    _JOINT_GRAPH_STEPS = (16, 12)
+
+    def _joint_stage(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
+        """The compiled joint build plus the first active-set steps on every problem.
+
+        The joint QP in ``d = u - u_stop``: ``min |d - d_nom|^2`` s.t. ``G d <= s``, with
+        the compact rows made dense (unit norm over the joint input) and inactive rows at
+        ``s = +1e300`` (never the most violated: they never enter the active set).
+        """
+        pre = self._prepare(self._state(x, v, obs), u_raw)
+        g, s, ia, ib, sb = pre["g"], pre["s"], pre["ia"], pre["ib"], pre["sb"]
+        Q, m = s.shape
+        N = pre["q_nom"].shape[1]
+        n = 2 * N
+        A = self._dense(g, ia.expand(Q, m), ib.expand(Q, m), sb.expand(Q, m), N)
+        y0 = (pre["q_nom"] - pre["q_stop"]).reshape(Q, n)
+        scale = torch.ones_like(y0[:, 0])
+        if m:
+            scale = scale + torch.where(s < 0.5 * self._INACTIVE, s, 0.0).amax(-1)
+        tol = self._planar_tol * scale
+        dt, dev = y0.dtype, y0.device
+        y = y0
+        S = torch.zeros(Q, n, n, dtype=dt, device=dev)
+        M = torch.eye(n, dtype=dt, device=dev).expand(Q, n, n) + 0.0
+        used = torch.zeros(Q, n, dtype=torch.bool, device=dev)
+        slot_row = torch.zeros(Q, n, dtype=torch.long, device=dev)
+        u = torch.zeros(Q, n, dtype=dt, device=dev)
+        active = torch.zeros(Q, m, dtype=torch.bool, device=dev)
+        p = torch.full((Q,), -1, dtype=torch.long, device=dev)
+        up = torch.zeros(Q, dtype=dt, device=dev)
+        code = torch.full((Q,), int(QPStatus.MAX_ITER), dtype=torch.long, device=dev)
+        running = pre["q_need"]
+        steps = self._JOINT_GRAPH_STEPS[0 if Q <= 256 else 1] if m else 0
+        for _ in range(steps):
+            y, S, M, used, slot_row, u, active, p, up, code, running = das_step(
+                A, s, tol, y, S, M, used, slot_row, u, active, p, up, code, running, 1e-10
+            )
+        keep = ("u_nom", "nom_ok", "unsafe", "pass", "need", "q_nom", "q_stop", "q_need", "s")
+        out = {k: pre[k] for k in keep}
+        out.update(A=A, y0=y0, y=y, code=code, running=running)
+        return out
+
+    def _solve_joint_fused(self, pre: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Solve the joint problems the graph's steps left running (eager, from scratch,
+        on those problems only), then assemble what :meth:`_solve` returns."""
+        t0 = time.perf_counter()
+        q_need, y, code = pre["q_need"], pre["y"], pre["code"]
+        m = pre["s"].shape[-1]
+        if m == 0:
+            code = torch.full_like(code, int(QPStatus.SOLVED))
+        idx = (q_need & (code == int(QPStatus.MAX_ITER))).nonzero().squeeze(-1)
+        n_cont = int(idx.numel())
+        if n_cont:
+            s = pre["s"].index_select(0, idx)
+            act = s < 0.5 * self._INACTIVE
+            A = torch.where(act.unsqueeze(-1), pre["A"].index_select(0, idx), 0.0)
+            b = torch.where(act, s, 1.0)
+            # eager steps: the batch changes size every call (a compiled kernel would
+            # recompile for small sizes)
+            ys, _, status, _ = dual_active_set(
+                pre["y0"].index_select(0, idx),
+                A,
+                b,
+                max_iter=self.backend.settings["max_iter"],
+                feas_tol=self.backend.settings["feas_tol"],
+            )
+            y = y.index_copy(0, idx, ys)
+            code = code.index_copy(0, idx, status)
+        q_nom, q_stop = pre["q_nom"], pre["q_stop"]
+        u_qp = torch.where(q_need.view(-1, 1, 1), q_stop + y.view_as(q_stop), q_nom)
+        solved = (code == int(QPStatus.SOLVED)) | ~q_need
+        n_qp = int(q_need.sum())
+        info: dict[str, Any] = {
+            "n_qp": n_qp,
+            "qp_solves": n_qp,
+            "qp_calls": 1,
+            "qp_rows": m,
             "qp_unsolved": int((~solved).sum()),
             "qp_continued": n_cont,
             "solve_time": time.perf_counter() - t0,
