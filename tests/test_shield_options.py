@@ -240,11 +240,15 @@ def test_decentralized_planar_path_equals_the_backend_path(compile_, graph_steps
     (enumeration) gives the same."""
     g = torch.Generator().manual_seed(12)
     x, v, obs = safe_states(g, 48, 4, 2, 1.0)
-    planar = make_shield("decentralized", compile=compile_)
+    # eager, "auto" runs planar from 1024 problems on: force it for this small batch
+    settings = None if compile_ else {"method": "planar"}
+    planar = make_shield("decentralized", compile=compile_, backend_settings=settings)
     if graph_steps is not None:
         planar._PLANAR_GRAPH_STEPS = graph_steps
     ref = make_shield("decentralized", backend_settings={"method": "enumerate"})
-    assert planar._planar and not ref._planar
+    assert planar._use_planar(48 * 4) and not ref._use_planar(1 << 20)
+    auto = make_shield("decentralized")
+    assert not auto._use_planar(1023) and auto._use_planar(1024)
     assert not make_shield("joint")._planar
     continued = total = 0
     for kind in ("random", "collide", "scatter", "obstacle", "huge"):

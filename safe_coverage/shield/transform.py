@@ -672,7 +672,7 @@ class CBFShield(Transform):
         t1 = time.perf_counter()
         state = None
         post = None
-        if self._planar:  # decentralized + torch: compiled, one graph does (nearly) all
+        if self._use_planar(B * N):  # decentralized + torch: compiled, one graph does ~all
             if self.compile:
                 pre = self._kernel("prepare", self._planar_fused)(x, v, obs, u_raw)
             else:
@@ -734,6 +734,17 @@ class CBFShield(Transform):
     #: random-action batches (1024 envs) 3241 problems need a solve, 148 still run after
     #: 3 steps, 4 after 4, none after 5; the rest would continue outside the graph.
     _PLANAR_GRAPH_STEPS = 5
+
+    #: Eager, ``method="auto"`` runs the planar steps from this many problems on; below,
+    #: the backend's enumeration is faster (64 envs x 4 agents, one thread: 7.6 ms per
+    #: step planar against 5.1 ms; 1024 envs: 15.0 against 23.9).
+    _PLANAR_EAGER_MIN = 1024
+
+    def _use_planar(self, n_problems: int) -> bool:
+        if not self._planar:
+            return False
+        forced = self.backend.settings["method"] == "planar"
+        return forced or self.compile or n_problems >= self._PLANAR_EAGER_MIN
 
     def _planar_fused(self, x: Tensor, v: Tensor, obs: Tensor, u_raw: Tensor) -> dict[str, Tensor]:
         """The compiled decentralized step: build, the planar steps, and the certificate."""
