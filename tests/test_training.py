@@ -287,6 +287,9 @@ def test_shield_options_reach_the_training_and_evaluation_shield():
     assert conn[0].edges == "mst" and conn[0].eta == 0.8
     # the resolved config (what evaluation and the UAV controller rebuild) keeps them
     assert load_config("fast", cfg.to_dict()).shield_options == cfg.shield_options
+    # compile: a CBFShield keyword that for_env passes on
+    comp = load_config("fast", {**parse_override_items(["shield.compile=true"]), "num_envs": 2})
+    assert make_env(comp).transform.compile
 
 
 def test_paper_preset_matches_the_paper():

@@ -180,13 +180,14 @@ class TrainConfig:
 
 
 def shield_option_names() -> list[str]:
-    """The ``CBFShield.for_env`` keywords ``shield_options`` may set."""
+    """The ``CBFShield.for_env`` keywords ``shield_options`` may set, and ``compile``
+    (a ``CBFShield`` keyword that ``for_env`` passes on)."""
     import inspect
 
     from ..shield import CBFShield
 
     fixed = {"self", "env", "mode", "backend", "kwargs", "intervention_penalty"}
-    return sorted(set(inspect.signature(CBFShield.for_env).parameters) - fixed)
+    return sorted((set(inspect.signature(CBFShield.for_env).parameters) - fixed) | {"compile"})
 
 
 def _valid_keys() -> list[str]:
