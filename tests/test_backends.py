@@ -579,3 +579,22 @@ def test_torch_planar_compiled_step_equals_eager():
         compiled = get_backend("torch", method="planar", compile=True).solve(p)
     assert bool(compiled.solved.all())
     torch.testing.assert_close(compiled.x, eager.x, atol=1e-12, rtol=0)
+
+
+def test_torch_planar_degenerate_vertices_match_reference():
+    """Rows through a few shared points at quantised angles: parallel rows, three or
+    more rows through one vertex, ties between working sets."""
+    g = torch.Generator().manual_seed(9)
+    B, m = 1500, 12
+    f64 = torch.float64
+    pts = 0.5 * torch.randn(B, 3, 2, generator=g, dtype=f64)
+    q = pts.gather(1, torch.randint(0, 3, (B, m), generator=g).unsqueeze(-1).expand(B, m, 2))
+    ang = torch.randint(0, 8, (B, m), generator=g).to(f64) * (torch.pi / 4)
+    A = torch.stack([ang.cos(), ang.sin()], -1)
+    b = (A * q).sum(-1) + (torch.rand(B, m, generator=g, dtype=f64) < 0.3).to(f64)
+    y0 = 3 * torch.randn(B, 2, generator=g, dtype=f64)
+    y, _, status, _ = tb.planar_projection(y0, A, b)
+    ref = reference().solve(QPProblem.projection(y0, A, b))
+    solved = status == int(QPStatus.SOLVED)
+    assert bool((solved == ref.solved).all()) and 0 < int(solved.sum()) < B
+    assert (y - ref.x)[solved].abs().max().item() <= 1e-9

@@ -2,26 +2,28 @@
 
 ``argmin_y |y - y0|^2  s.t.  a_r . y <= b_r`` for unit-norm rows ``a_r`` in the plane,
 solved by a primal working-set method that never changes a tensor's shape, so a fixed
-number of steps compiles into one graph with no host sync (:meth:`CBFShield` fuses the
-whole decentralized step this way):
+number of steps compiles into one graph with no host sync (the compiled decentralized
+:class:`~safe_coverage.shield.CBFShield` runs its build, these steps and its certificate
+as one graph):
 
 1. start at ``y = y0`` with an empty working set ``W``;
 2. take the most violated row ``p``; if no row is violated (beyond ``tol``), ``y`` is
    the optimum and the problem is done;
-3. otherwise solve the sub-problem over the rows ``W + {p}`` (at most three) exactly by
-   enumeration: its optimum is the feasible candidate closest to ``y0`` among the
-   projections of ``y0`` onto one row's line and the vertices of two rows (any feasible
-   point is at least as far from ``y0`` as the optimum, so no multiplier test is
-   needed); ``y`` becomes that candidate and ``W`` the (at most two) rows that define
-   it; go to 2.
+3. otherwise solve the sub-problem over the rows ``W + {p}`` (at most three) exactly.
+   ``p`` is active at its optimum (else that optimum would be the one over ``W``,
+   which is ``y`` and violates ``p``), so the candidates are ``y0`` projected onto
+   ``p``'s line and the vertices of ``p`` with each row of ``W``; the feasible one
+   closest to ``y0`` wins (any feasible point is at least as far from ``y0`` as the
+   optimum, so no multiplier test is needed). ``y`` becomes it and ``W`` the (at most
+   two) rows that define it; go to 2.
 
 The sub-problem's feasible set shrinks at every step and the old ``y`` violates the
 new row, so the distance ``|y - y0|`` strictly increases: no working set repeats and
 the method ends after finitely many steps (in the plane the optimum has at most two
 active rows). A sub-problem with no feasible candidate proves the whole problem
-infeasible. The shield's problems end after 1-4 steps (measured in
-``benchmarks/bench_shield.py``); a problem that is not done after the steps run is
-reported, never returned as solved.
+infeasible. The shield's problems end after 1-5 steps (scenario (a), random nominals,
+1024 envs); a problem that is not done after the steps run is reported, never
+returned as solved.
 
 Every step costs one pass over the rows (the most violated one) plus a constant
 amount of work on three rows, so ``O(m)`` per step against enumeration's ``O(m^2)``.
@@ -122,11 +124,18 @@ def planar_step(
         wx, wy, wb, on = r
         return (wx * qx + wy * qy - wb <= tol) | ~on
 
+    # candidate 0, then the vertex of p with each working row: feasible for the
+    # sub-problem, and "dual" where its multipliers are >= 0 (a KKT point, so the
+    # optimum). A dual candidate wins over a closer non-dual one: that only happens
+    # on ties (several rows through the vertex), where the dual one is the working
+    # set that keeps "y is the optimum over W" true for the next step.
     inf = torch.full_like(x0, float("inf"))
-    best = torch.where(
-        holds(w[0], cx, cy) & holds(w[1], cx, cy), (cx - x0) ** 2 + (cy - z0) ** 2, inf
-    )
+    feas0 = holds(w[0], cx, cy) & holds(w[1], cx, cy)
+    dist0 = (cx - x0) ** 2 + (cy - z0) ** 2
+    best = torch.where(feas0, dist0, inf)  # closest feasible
+    best_d = torch.where(feas0 & (res >= -tol), dist0, inf)  # closest feasible and dual
     best_c, best_x, best_y = torch.zeros_like(p), cx, cy
+    dual_c, dual_x, dual_y = best_c, cx, cy
     for c, (r, other) in ((1, (w[0], w[1])), (2, (w[1], w[0]))):  # the vertex of p and w_c
         wx, wy, wb, on = r
         det = px * wy - py * wx
@@ -134,12 +143,27 @@ def planar_step(
         sdet = torch.where(ok, det, torch.ones_like(det))
         vx = (pb * wy - wb * py) / sdet
         vy = (px * wb - wx * pb) / sdet
-        d = torch.where(ok & holds(other, vx, vy), (vx - x0) ** 2 + (vy - z0) ** 2, inf)
+        feas = ok & holds(other, vx, vy)
+        dist = (vx - x0) ** 2 + (vy - z0) ** 2
+        rx, ry = x0 - vx, z0 - vy  # = lam_p a_p + lam_w a_w
+        lam_p = (rx * wy - ry * wx) / sdet
+        lam_w = (px * ry - py * rx) / sdet
+        d = torch.where(feas, dist, inf)
         take = d < best
         best = torch.where(take, d, best)
         best_c = torch.where(take, c, best_c)
         best_x = torch.where(take, vx, best_x)
         best_y = torch.where(take, vy, best_y)
+        d = torch.where(feas & (lam_p >= -tol) & (lam_w >= -tol), dist, inf)
+        take = d < best_d
+        best_d = torch.where(take, d, best_d)
+        dual_c = torch.where(take, c, dual_c)
+        dual_x = torch.where(take, vx, dual_x)
+        dual_y = torch.where(take, vy, dual_y)
+    dual = ~torch.isinf(best_d)
+    best_c = torch.where(dual, dual_c, best_c)
+    best_x = torch.where(dual, dual_x, best_x)
+    best_y = torch.where(dual, dual_y, best_y)
     step = move & ~torch.isinf(best)
     # the new working set: p and the row the winning vertex shares with it
     y = torch.where(step.unsqueeze(-1), torch.stack((best_x, best_y), -1), y)
