@@ -327,7 +327,8 @@ def test_compile_failure_falls_back_to_eager(monkeypatch):
     with pytest.warns(RuntimeWarning, match="torch.compile of the 'prepare' stage failed"):
         out = sh.filter(u, x, v, obs)
     ref = make_shield("decentralized", n=3).filter(u, x, v, obs)
-    assert torch.equal(out.action, ref.action)
+    # the eager fallback runs the planar steps, the small eager reference enumeration
+    torch.testing.assert_close(out.action, ref.action, atol=1e-12, rtol=0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # warned once per stage and shield
         sh.filter(u, x, v, obs)
