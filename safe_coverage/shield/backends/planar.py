@@ -124,46 +124,35 @@ def planar_step(
         wx, wy, wb, on = r
         return (wx * qx + wy * qy - wb <= tol) | ~on
 
-    # candidate 0, then the vertex of p with each working row: feasible for the
-    # sub-problem, and "dual" where its multipliers are >= 0 (a KKT point, so the
-    # optimum). A dual candidate wins over a closer non-dual one: that only happens
-    # on ties (several rows through the vertex), where the dual one is the working
-    # set that keeps "y is the optimum over W" true for the next step.
+    # candidate 0, then the vertex of p with each working row: the closest one that is
+    # feasible for the sub-problem wins. A candidate whose multipliers are negative
+    # (not a KKT point) pays a rounding-level penalty: on ties (several rows through
+    # the vertex) the KKT one then defines the working set, which keeps "y is the
+    # optimum over W" true for the next step. Elsewhere the penalty changes nothing.
     inf = torch.full_like(x0, float("inf"))
-    feas0 = holds(w[0], cx, cy) & holds(w[1], cx, cy)
-    dist0 = (cx - x0) ** 2 + (cy - z0) ** 2
-    best = torch.where(feas0, dist0, inf)  # closest feasible
-    best_d = torch.where(feas0 & (res >= -tol), dist0, inf)  # closest feasible and dual
+
+    def score(feas, dist, dual):
+        return torch.where(feas, dist + torch.where(dual, 0.0, 1e-12 * (1.0 + dist)), inf)
+
+    best = score(
+        holds(w[0], cx, cy) & holds(w[1], cx, cy), (cx - x0) ** 2 + (cy - z0) ** 2, res >= -tol
+    )
     best_c, best_x, best_y = torch.zeros_like(p), cx, cy
-    dual_c, dual_x, dual_y = best_c, cx, cy
     for c, (r, other) in ((1, (w[0], w[1])), (2, (w[1], w[0]))):  # the vertex of p and w_c
         wx, wy, wb, on = r
         det = px * wy - py * wx
         ok = on & (det.abs() > det_tol)
-        sdet = torch.where(ok, det, torch.ones_like(det))
-        vx = (pb * wy - wb * py) / sdet
-        vy = (px * wb - wx * pb) / sdet
-        feas = ok & holds(other, vx, vy)
-        dist = (vx - x0) ** 2 + (vy - z0) ** 2
+        inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+        vx = (pb * wy - wb * py) * inv
+        vy = (px * wb - wx * pb) * inv
         rx, ry = x0 - vx, z0 - vy  # = lam_p a_p + lam_w a_w
-        lam_p = (rx * wy - ry * wx) / sdet
-        lam_w = (px * ry - py * rx) / sdet
-        d = torch.where(feas, dist, inf)
+        dual = ((rx * wy - ry * wx) * inv >= -tol) & ((px * ry - py * rx) * inv >= -tol)
+        d = score(ok & holds(other, vx, vy), rx * rx + ry * ry, dual)
         take = d < best
         best = torch.where(take, d, best)
         best_c = torch.where(take, c, best_c)
         best_x = torch.where(take, vx, best_x)
         best_y = torch.where(take, vy, best_y)
-        d = torch.where(feas & (lam_p >= -tol) & (lam_w >= -tol), dist, inf)
-        take = d < best_d
-        best_d = torch.where(take, d, best_d)
-        dual_c = torch.where(take, c, dual_c)
-        dual_x = torch.where(take, vx, dual_x)
-        dual_y = torch.where(take, vy, dual_y)
-    dual = ~torch.isinf(best_d)
-    best_c = torch.where(dual, dual_c, best_c)
-    best_x = torch.where(dual, dual_x, best_x)
-    best_y = torch.where(dual, dual_y, best_y)
     step = move & ~torch.isinf(best)
     # the new working set: p and the row the winning vertex shares with it
     y = torch.where(step.unsqueeze(-1), torch.stack((best_x, best_y), -1), y)
