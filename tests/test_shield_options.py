@@ -311,6 +311,22 @@ def test_joint_compiled_active_set_in_the_graph_equals_eager(graph_steps):
         assert continued > 0.5 * total
 
 
+def test_compiled_decentralized_redoes_the_certificate_when_an_agent_fails():
+    """The fused graph certifies without the line search; with the tangent rows many
+    agents fail their exact check, and the line search must then run (second graph)."""
+    g = torch.Generator().manual_seed(21)
+    x, v, obs = safe_states(g, 32, 4, 2, 1.0)
+    eager = make_shield("decentralized", "tangent", backend_settings={"method": "planar"})
+    fused = make_shield("decentralized", "tangent", compile=True)
+    u = adversarial(g, x, v, obs, "scatter")
+    out, want = fused.filter(u, x, v, obs), eager.filter(u, x, v, obs)
+    assert bool(want.info["fallback_agent"].any())  # some agent was pulled back
+    assert "finish" in fused._compiled  # ... so the graph's certificate was redone
+    torch.testing.assert_close(out.action, want.action, atol=1e-12, rtol=0)
+    torch.testing.assert_close(out.info["alpha"], want.info["alpha"], atol=1e-12, rtol=0)
+    assert torch.equal(out.fallback, want.fallback)
+
+
 def test_compile_failure_falls_back_to_eager(monkeypatch):
     g = torch.Generator().manual_seed(7)
     x, v, obs = safe_states(g, 8, 3, 0, 1.0)

@@ -202,6 +202,7 @@ def certify_local(
     state: ShieldState,
     candidate: Tensor,
     trusted: Tensor | None = None,
+    pull_back: bool = True,
 ) -> Certified:
     """Certify every agent's action on its own (decentralized mode), ``alpha [B, N]``.
 
@@ -209,13 +210,20 @@ def certify_local(
     (:meth:`~ConstraintBuilder.local_margin`): its agent-level conditions, half of every
     convex pairwise row, the midpoint disc of every maintained edge. If every agent
     satisfies its own, every exact pairwise condition holds jointly.
+
+    ``pull_back=False`` skips the line search: an agent whose candidate fails gets
+    ``alpha = 0`` (the stop action). A compiled graph that expects no failures uses it
+    and certifies again, with the line search, only if some agent failed.
     """
     direction = candidate - state.u_stop
     a, b, c = stack_quadratics(builders, state, direction, local=True)
     c = c.clamp_min(0.0)
     ones = torch.ones(state.batch_size, state.n_agents, dtype=state.dtype, device=state.device)
     ok_rows = _holds(a, b, c, ones)
-    alpha = _pull_back(a, b, c, ok_rows, ones)
+    if pull_back:
+        alpha = _pull_back(a, b, c, ok_rows, ones)
+    else:
+        alpha = torch.where(ok_rows, ones, torch.zeros_like(ones))
     action = torch.where(
         (alpha >= 1).unsqueeze(-1), candidate, state.u_stop + alpha.unsqueeze(-1) * direction
     )

@@ -681,8 +681,8 @@ class CBFShield(Transform):
             self._report_unsafe(pre["unsafe"])
             t2 = time.perf_counter()
             u_qp, solved, info = self._solve_planar(pre)
-            if "post" in pre and not info["qp_continued"]:
-                post = pre["post"]  # the graph's certificate stands: nothing changed
+            if "post" in pre and not info["qp_continued"] and not bool(pre["post"]["pending"]):
+                post = pre["post"]  # the graph's certificate stands: nothing to redo
         elif self._joint_fused:
             pre = self._kernel("prepare", self._joint_stage)(x, v, obs, u_raw)
             self._report_unsafe(pre["unsafe"])
@@ -775,8 +775,10 @@ class CBFShield(Transform):
         out.update(y0=y0, tol=tol)
         out.update(zip(_PLANAR_KEYS, st))
         out["running"], out["u_qp"], out["solved"] = self._planar_answer(out, st)
-        if finish:
-            out["post"] = self._finish(state, u_raw, pre, out["u_qp"], out["solved"])
+        if finish:  # without the line search (~0.4 ms here): rarely needed, redone then
+            out["post"] = self._finish(
+                state, u_raw, pre, out["u_qp"], out["solved"], pull_back=False
+            )
         return out
 
     def _planar_graph_steps(self, s: Tensor) -> int:
@@ -1140,8 +1142,12 @@ class CBFShield(Transform):
         pre: dict[str, Tensor],
         u_qp: Tensor,
         solved: Tensor,
+        pull_back: bool = True,
     ) -> dict[str, Tensor]:
-        """Certify the QP answers and build the outputs (see :class:`ShieldOutput`)."""
+        """Certify the QP answers and build the outputs (see :class:`ShieldOutput`).
+
+        ``pull_back=False`` (decentralized only): no line search; ``"pending"`` says
+        whether an agent that needed it failed its check (then certify again)."""
         B, N = state.batch_size, state.n_agents
         builders = list(self.constraints)
         u_nom, unsafe, need, nom_ok = pre["u_nom"], pre["unsafe"], pre["need"], pre["nom_ok"]
@@ -1155,7 +1161,11 @@ class CBFShield(Transform):
             safe = torch.where(unsafe.view(B, 1, 1), state.u_stop, safe)
             pass_agent = pre["pass"].unsqueeze(-1).expand(B, N)
         else:
-            res = cert.certify_local(builders, state, cand, solved.reshape(B, N))
+            res = cert.certify_local(
+                builders, state, cand, solved.reshape(B, N), pull_back=pull_back
+            )
+            if not pull_back:
+                out["pending"] = (need & (res.alpha < 1)).any()
             safe = torch.where(need.unsqueeze(-1), res.action, u_nom)
             alpha = torch.where(need, res.alpha, torch.ones_like(res.alpha))
             fallback_agent = unsafe | (need & ~res.exact_ok)
