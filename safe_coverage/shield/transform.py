@@ -53,10 +53,11 @@ from safe_coverage.shield import certificate as cert
 from safe_coverage.shield.backends.planar import planar_init, planar_step
 from safe_coverage.shield.backends.torch_backend import (
     TorchBackend,
+    das_init,
+    das_step,
     dual_active_set,
     planar_run,
 )
-from safe_coverage.shield.backends.torch_backend import _das_step as das_step
 from safe_coverage.shield.constraints import (
     CollisionBuilder,
     ConnectivityBuilder,
@@ -347,7 +348,7 @@ class CBFShield(Transform):
         )
         if self._planar or self._joint_fused:
             ft = self.backend.settings["feas_tol"]
-            self._planar_tol = 1e-9 if ft is None else float(ft)
+            self._fused_feas_tol = 1e-9 if ft is None else float(ft)
         self._needs_obstacles = self.obstacle_key is not None and any(
             isinstance(c, ObstacleBuilder) or getattr(c, "reads_obstacles", False)
             for c in constraints
@@ -761,12 +762,7 @@ class CBFShield(Transform):
         pre = self._prepare(state, u_raw)
         g, s = pre["g"], pre["s"]
         y0 = (pre["q_nom"] - pre["q_stop"])[:, 0]
-        # the tolerance scales with the feasible set (its rows' slack around d = 0), not
-        # with the nominal: a nominal 1e6 away must not loosen it to 1e-3
-        scale = torch.ones_like(y0[:, 0])
-        if s.shape[-1]:
-            scale = scale + torch.where(s < 0.5 * self._INACTIVE, s, 0.0).amax(-1)
-        tol = self._planar_tol * scale
+        tol = self._qp_tol(s)
         st = planar_init(y0)
         for k in range(self._planar_graph_steps(s)):
             st = planar_step(y0, g, s, tol, st, k == 0)
@@ -780,6 +776,15 @@ class CBFShield(Transform):
                 state, u_raw, pre, out["u_qp"], out["solved"], pull_back=False
             )
         return out
+
+    def _qp_tol(self, s: Tensor) -> Tensor:
+        """``[Q]`` feasibility tolerance of the in-graph solvers on unit rows with slack
+        ``s`` (inactive rows at ``+1e300``): it scales with the feasible set around the
+        stop action, not with the nominal (a nominal 1e6 away must not loosen it to 1e-3)."""
+        scale = s.new_ones(s.shape[0])
+        if s.shape[-1]:
+            scale = scale + torch.where(s < 0.5 * self._INACTIVE, s, 0.0).amax(-1)
+        return self._fused_feas_tol * scale
 
     def _planar_graph_steps(self, s: Tensor) -> int:
         if not (self.compile and s.shape[-1]):
@@ -819,8 +824,14 @@ class CBFShield(Transform):
             sub, _ = planar_run(*args, sub, cap - taken, first=taken == 0)
             st = tuple(t.index_copy(0, idx, u) for t, u in zip(st, sub))
             _, u_qp, solved = self._planar_answer(pre, st)
+        return u_qp, solved, self._fused_info(pre, solved, n_cont, t0)
+
+    @staticmethod
+    def _fused_info(pre: dict[str, Tensor], solved: Tensor, n_cont: int, t0: float) -> dict:
+        """The QP stage's report of an in-graph solve (the keys :meth:`_solve` reports,
+        and ``qp_continued``: the problems solved further outside the graph)."""
         n_qp = int(pre["q_need"].sum())
-        info: dict[str, Any] = {
+        return {
             "n_qp": n_qp,
             "qp_solves": n_qp,
             "qp_calls": 1,
@@ -829,7 +840,6 @@ class CBFShield(Transform):
             "qp_continued": n_cont,
             "solve_time": time.perf_counter() - t0,
         }
-        return u_qp, solved, info
 
     #: Active-set steps of the joint QP inside the compiled graph, for batches up to 256
     #: envs and above (scenario (a), 1024 envs, random nominals: up to 12 steps, half the
@@ -851,21 +861,8 @@ class CBFShield(Transform):
         n = 2 * N
         A = self._dense(g, ia.expand(Q, m), ib.expand(Q, m), sb.expand(Q, m), N)
         y0 = (pre["q_nom"] - pre["q_stop"]).reshape(Q, n)
-        scale = torch.ones_like(y0[:, 0])
-        if m:
-            scale = scale + torch.where(s < 0.5 * self._INACTIVE, s, 0.0).amax(-1)
-        tol = self._planar_tol * scale
-        dt, dev = y0.dtype, y0.device
-        y = y0
-        S = torch.zeros(Q, n, n, dtype=dt, device=dev)
-        M = torch.eye(n, dtype=dt, device=dev).expand(Q, n, n) + 0.0
-        used = torch.zeros(Q, n, dtype=torch.bool, device=dev)
-        slot_row = torch.zeros(Q, n, dtype=torch.long, device=dev)
-        u = torch.zeros(Q, n, dtype=dt, device=dev)
-        active = torch.zeros(Q, m, dtype=torch.bool, device=dev)
-        p = torch.full((Q,), -1, dtype=torch.long, device=dev)
-        up = torch.zeros(Q, dtype=dt, device=dev)
-        code = torch.full((Q,), int(QPStatus.MAX_ITER), dtype=torch.long, device=dev)
+        tol = self._qp_tol(s)
+        y, S, M, used, slot_row, u, active, p, up, code = das_init(y0, s.new_zeros(Q, m).bool())
         running = pre["q_need"]
         steps = self._JOINT_GRAPH_STEPS[0 if Q <= 256 else 1] if m else 0
         for _ in range(steps):
@@ -906,17 +903,7 @@ class CBFShield(Transform):
         q_nom, q_stop = pre["q_nom"], pre["q_stop"]
         u_qp = torch.where(q_need.view(-1, 1, 1), q_stop + y.view_as(q_stop), q_nom)
         solved = (code == int(QPStatus.SOLVED)) | ~q_need
-        n_qp = int(q_need.sum())
-        info: dict[str, Any] = {
-            "n_qp": n_qp,
-            "qp_solves": n_qp,
-            "qp_calls": 1,
-            "qp_rows": m,
-            "qp_unsolved": int((~solved).sum()),
-            "qp_continued": n_cont,
-            "solve_time": time.perf_counter() - t0,
-        }
-        return u_qp, solved, info
+        return u_qp, solved, self._fused_info(pre, solved, n_cont, t0)
 
     def _kernel(self, name: str, fn):
         """``fn`` compiled with :func:`torch.compile` on first use (cached per shield).

@@ -61,6 +61,8 @@ __all__ = [
     "planar_projection",
     "planar_run",
     "dual_active_set",
+    "das_init",
+    "das_step",
     "interior_point",
 ]
 
@@ -621,7 +623,27 @@ def _primal_pass(
 # --------------------------------------------------------------------------------------
 
 
-def _das_step(
+def das_init(y0: Tensor, blocked: Tensor) -> tuple[Tensor, ...]:
+    """The start of :func:`dual_active_set` for ``y0 [L, n]`` (nothing active).
+
+    ``blocked [L, m]``: rows never to pick (zero rows). Returns
+    ``(y, S, M, used, slot_row, u, active, p, up, code)``, the state :func:`das_step` steps.
+    """
+    L, n = y0.shape
+    dtype, dev = y0.dtype, y0.device
+    S = torch.zeros(L, n, n, dtype=dtype, device=dev)  # active rows, one per slot
+    M = torch.eye(n, dtype=dtype, device=dev).expand(L, n, n) + 0.0  # (S S' + I_free)^-1
+    used = torch.zeros(L, n, dtype=torch.bool, device=dev)
+    slot_row = torch.zeros(L, n, dtype=torch.long, device=dev)
+    u = torch.zeros(L, n, dtype=dtype, device=dev)
+    active = blocked.clone()  # rows not to pick: zero rows and the active ones
+    p = torch.full((L,), -1, dtype=torch.long, device=dev)  # row being added (-1: none)
+    up = torch.zeros(L, dtype=dtype, device=dev)
+    code = torch.full((L,), _MAX_ITER, dtype=torch.long, device=dev)
+    return y0.clone(), S, M, used, slot_row, u, active, p, up, code
+
+
+def das_step(
     Aw: Tensor,
     bw: Tensor,
     tw: Tensor,
@@ -741,7 +763,7 @@ def dual_active_set(
             point (exact on its active rows, possibly violating others).
         feas_tol: feasibility tolerance on unit-norm rows, relative to
             ``1 + |y0| + max|b|``; ``None`` picks 1e-9 (float64) or 1e-5 (float32).
-        step_fn: replacement for the step kernel :func:`_das_step` (e.g. a compiled one).
+        step_fn: replacement for the step kernel :func:`das_step` (e.g. a compiled one).
 
     Returns:
         ``(y, mu, status, steps)``: ``[B, n]``, ``[B, m]`` multipliers of ``A y <= b``,
@@ -774,22 +796,13 @@ def dual_active_set(
     mu_out = torch.zeros(B, m, dtype=dtype, device=dev)
     status_out = torch.full((B,), _INFEASIBLE, dtype=torch.long, device=dev)
     steps_out = torch.zeros(B, dtype=torch.long, device=dev)
-    eye = torch.eye(n, dtype=dtype, device=dev)
-    step_fn = step_fn or _das_step
+    step_fn = step_fn or das_step
 
     # the working set: problems still running (compacted as they finish)
     ids = (~const_infeasible).nonzero().squeeze(-1)
     L = ids.numel()
     y, Aw, bw, tw = y0[ids], An[ids], bn[ids], tol[ids]
-    S = torch.zeros(L, n, n, dtype=dtype, device=dev)  # active rows, one per slot
-    M = eye.expand(L, n, n).clone()  # (S S' + I_free)^-1
-    used = torch.zeros(L, n, dtype=torch.bool, device=dev)
-    slot_row = torch.zeros(L, n, dtype=torch.long, device=dev)
-    u = torch.zeros(L, n, dtype=dtype, device=dev)
-    active = ~nonzero[ids]  # rows not to pick: zero rows and the active ones
-    p = torch.full((L,), -1, dtype=torch.long, device=dev)  # row being added (-1: none)
-    up = torch.zeros(L, dtype=dtype, device=dev)
-    code = torch.full((L,), _MAX_ITER, dtype=torch.long, device=dev)
+    y, S, M, used, slot_row, u, active, p, up, code = das_init(y, ~nonzero[ids])
     steps = torch.zeros(L, dtype=torch.long, device=dev)
     running = torch.ones(L, dtype=torch.bool, device=dev)
 
@@ -1304,7 +1317,7 @@ class TorchBackend(QPBackend):
                 h,
                 max_iter=self.settings["max_iter"],
                 feas_tol=self.settings["feas_tol"],
-                step_fn=self._kernel("active-set", _das_step),
+                step_fn=self._kernel("active-set", das_step),
             )
             extra["iterations"] = steps
         if identity:
