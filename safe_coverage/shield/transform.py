@@ -50,6 +50,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_coverage.shield import certificate as cert
+from safe_coverage.shield.backends.native import NativeBackend, native_compact
 from safe_coverage.shield.backends.planar import planar_init, planar_step
 from safe_coverage.shield.backends.torch_backend import (
     TorchBackend,
@@ -346,7 +347,10 @@ class CBFShield(Transform):
             and self.backend.settings["method"] in ("auto", "active-set")
             and self.backend.settings["ipm_dtype"] == "float64"
         )
-        if self._planar or self._joint_fused:
+        # joint + the native backend: its C kernel on the compact rows (never made dense),
+        # each problem to its own end (docs/shield.md, "the native joint solve")
+        self._joint_native = mode == "joint" and isinstance(self.backend, NativeBackend)
+        if self._planar or self._joint_fused or self._joint_native:
             ft = self.backend.settings["feas_tol"]
             self._fused_feas_tol = 1e-9 if ft is None else float(ft)
         self._needs_obstacles = self.obstacle_key is not None and any(
@@ -689,6 +693,15 @@ class CBFShield(Transform):
             self._report_unsafe(pre["unsafe"])
             t2 = time.perf_counter()
             u_qp, solved, info = self._solve_joint_fused(pre)
+        elif self._joint_native:
+            if self.compile:
+                pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
+            else:
+                state = self._state(x, v, obs)
+                pre = self._prepare(state, u_raw)
+            self._report_unsafe(pre["unsafe"])
+            t2 = time.perf_counter()
+            u_qp, solved, info = self._solve_joint_native(pre)
         else:
             if self.compile:
                 pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
@@ -904,6 +917,33 @@ class CBFShield(Transform):
         u_qp = torch.where(q_need.view(-1, 1, 1), q_stop + y.view_as(q_stop), q_nom)
         solved = (code == int(QPStatus.SOLVED)) | ~q_need
         return u_qp, solved, self._fused_info(pre, solved, n_cont, t0)
+
+    def _solve_joint_native(self, pre: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """The joint QPs that need a solve, by the native kernel on the compact rows
+        (:func:`~safe_coverage.shield.backends.native.native_compact`); returns what
+        :meth:`_solve` returns."""
+        t0 = time.perf_counter()
+        q_need, q_nom, q_stop, s = pre["q_need"], pre["q_nom"], pre["q_stop"], pre["s"]
+        Q, N = q_nom.shape[:2]
+        idx = q_need.nonzero().squeeze(-1)
+        u_qp = q_nom.clone()
+        solved = torch.ones(Q, dtype=torch.bool, device=q_nom.device)
+        if idx.numel():
+            si = s.index_select(0, idx)
+            d, status, _ = native_compact(
+                (q_nom - q_stop).index_select(0, idx).reshape(-1, 2 * N),
+                pre["g"].index_select(0, idx),
+                si,
+                pre["ia"],
+                pre["ib"],
+                pre["sb"],
+                self._qp_tol(si),
+                max_iter=self.backend.settings["max_iter"],
+                threads=self.backend.settings["threads"],
+            )
+            u_qp.index_copy_(0, idx, q_stop.index_select(0, idx) + d.view(-1, N, 2))
+            solved.index_copy_(0, idx, status == int(QPStatus.SOLVED))
+        return u_qp, solved, self._fused_info(pre, solved, 0, t0)
 
     def _kernel(self, name: str, fn):
         """``fn`` compiled with :func:`torch.compile` on first use (cached per shield).

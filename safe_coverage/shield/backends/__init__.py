@@ -34,6 +34,7 @@ __all__ = [
 #: Built-in backends: registry name -> ``"module:Class"`` (module relative to this package).
 _BUILTIN: dict[str, str] = {
     "torch": ".torch_backend:TorchBackend",
+    "native": ".native:NativeBackend",
     "proxqp-batch": ".proxqp_batch:ProxQPBatchBackend",
     "daqp": ".qpsolvers_backend:DAQPBackend",
     "proxqp": ".qpsolvers_backend:ProxQPBackend",

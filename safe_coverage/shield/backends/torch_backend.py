@@ -1268,19 +1268,7 @@ class TorchBackend(QPBackend):
             )
             info = {"method": "ipm", "iterations": iters, "polished": polished}
             return RawSolution(x.to(in_dtype), status, z.to(in_dtype), info)
-        # Projection form: y = L'x with P = LL' (L = I when P = I).
-        eye = torch.eye(n, dtype=P.dtype, device=P.device)
-        identity = bool((P == eye).all())
-        chol_ok = torch.ones(B, dtype=torch.bool, device=P.device)
-        if identity:
-            y0, A = -q, G
-        else:
-            L, info = torch.linalg.cholesky_ex(P)
-            chol_ok = info == 0
-            L = torch.where(chol_ok.view(B, 1, 1), L, eye.expand(B, n, n))
-            y0 = -torch.linalg.solve_triangular(L, q.unsqueeze(-1), upper=False).squeeze(-1)
-            # A = G L^{-T}  <=>  A' = L^{-1} G'
-            A = torch.linalg.solve_triangular(L, G.transpose(1, 2), upper=False).transpose(1, 2)
+        y0, A, L, chol_ok = projection_form(P, q, G)
         extra: dict[str, Any] = {}
         if m == 0:
             y, z = y0, torch.zeros(B, 0, dtype=P.dtype, device=P.device)
@@ -1320,11 +1308,36 @@ class TorchBackend(QPBackend):
                 step_fn=self._kernel("active-set", das_step),
             )
             extra["iterations"] = steps
-        if identity:
-            x = y
-        else:
-            x = torch.linalg.solve_triangular(
-                L.transpose(1, 2), y.unsqueeze(-1), upper=True
-            ).squeeze(-1)
+        x = from_projection(y, L)
         status = torch.where(chol_ok, status, torch.full_like(status, _ERROR))
         return RawSolution(x.to(in_dtype), status, z.to(in_dtype), {"method": method, **extra})
+
+
+def projection_form(
+    P: Tensor, q: Tensor, G: Tensor
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+    """``min 1/2 x'Px + q'x s.t. Gx <= h`` as the projection ``min |y - y0|^2 s.t. Ay <= h``.
+
+    ``y = L'x`` with ``P = LL'``. Returns ``(y0, A, L, chol_ok)``; ``L`` is ``None`` when
+    ``P = I`` (then ``y0 = -q``, ``A = G``); ``chol_ok [B]`` is false where ``P`` is not
+    positive definite (``L = I`` there: the caller reports ``ERROR``).
+    """
+    B, n = q.shape
+    eye = torch.eye(n, dtype=P.dtype, device=P.device)
+    chol_ok = torch.ones(B, dtype=torch.bool, device=P.device)
+    if bool((P == eye).all()):
+        return -q, G, None, chol_ok
+    L, info = torch.linalg.cholesky_ex(P)
+    chol_ok = info == 0
+    L = torch.where(chol_ok.view(B, 1, 1), L, eye.expand(B, n, n))
+    y0 = -torch.linalg.solve_triangular(L, q.unsqueeze(-1), upper=False).squeeze(-1)
+    # A = G L^{-T}  <=>  A' = L^{-1} G'
+    A = torch.linalg.solve_triangular(L, G.transpose(1, 2), upper=False).transpose(1, 2)
+    return y0, A, L, chol_ok
+
+
+def from_projection(y: Tensor, L: Tensor | None) -> Tensor:
+    """``x = L'^{-1} y``, the inverse of :func:`projection_form` (``L = None``: ``x = y``)."""
+    if L is None:
+        return y
+    return torch.linalg.solve_triangular(L.transpose(1, 2), y.unsqueeze(-1), upper=True).squeeze(-1)
