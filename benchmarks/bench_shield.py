@@ -23,7 +23,8 @@ call and is reported separately). In decentralized mode the torch shield solves 
 the planar method (compiled: in the same graph as the build and the certificate);
 ``torch(enum)`` and ``torch(enum)+compile`` are the previous path side by side
 (``backend_settings={"method": "enumerate"}``: row pruning, constraint generation and
-the backend's enumeration), unless ``--no-previous``.
+the backend's enumeration), unless ``--no-previous``. ``native+compile`` (joint mode)
+is the ``native`` backend's C kernel behind the compiled build graph.
 Then the connectivity linearisations side by side (``tangent``, the paper's, vs
 ``conservative``: fallback rate, mean correction, time), env + shield env-steps/s at
 ``--throughput-envs`` (median of ``--rollout-repeats`` rollouts) and the decentralized
@@ -161,9 +162,26 @@ def bench_filter(args, modes, backends, table):
                             )
                         prev.filter(*batches[0])
                         shields["torch(enum)"] = CBFShield.for_env(
-                            base, mode=mode, backend="torch", backend_settings={"method": "enumerate"}
+                            base,
+                            mode=mode,
+                            backend="torch",
+                            backend_settings={"method": "enumerate"},
                         )
                         shields["torch(enum)+compile"] = prev
+            if args.compile and "native" in backends and mode == "joint":
+                # the native kernel behind the compiled build graph
+                key = f"native/{B}"
+                sh = compiled.get("native")
+                if sh is None:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        sh = compiled["native"] = CBFShield.for_env(
+                            base, mode=mode, backend="native", compile=True
+                        )
+                t0 = time.perf_counter()
+                sh.filter(*batches[0])
+                compile_s[key] = time.perf_counter() - t0
+                shields["native+compile"] = sh
             ref_out = (
                 time_cell(shields[args.reference], batches, 1, 0.0)[3]
                 if args.reference in shields
@@ -215,6 +233,8 @@ def bench_filter(args, modes, backends, table):
                 }
                 if name == "torch+compile":
                     row["compile_s"] = compile_s.get(f"{mode}/{B}")
+                if name == "native+compile":
+                    row["compile_s"] = compile_s.get(f"native/{B}")
                 rows.append(row)
                 table(row)
     return rows
@@ -264,7 +284,7 @@ def bench_linearization(args, table):
 
 
 def bench_rollout(args):
-    """env + shield env-steps/s (torch backend) and the safety rates of long rollouts."""
+    """env + shield env-steps/s (torch backend; native in joint mode) and the safety rates."""
     B = args.throughput_envs
     out = {}
     raw = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
@@ -281,19 +301,23 @@ def bench_rollout(args):
     with torch.no_grad():
         raw.rollout(3, break_when_any_done=False)
         out["env_only_steps_per_s"], out["env_only_steps_per_s_all"], _ = timed(raw)
-    variants = [("joint", False), ("decentralized", False)]
+    variants = [("joint", "torch", False), ("decentralized", "torch", False)]
     if args.compile:
-        variants += [("joint", True), ("decentralized", True)]
-    for mode, comp in variants:
+        variants += [("joint", "torch", True), ("decentralized", "torch", True)]
+    if "native" in available_backends():
+        variants += [("joint", "native", False)] + (
+            [("joint", "native", True)] if args.compile else []
+        )
+    for mode, backend, comp in variants:
         base = CoverageEnv(config=make_config(args.scenario), num_envs=B, seed=args.seed)
         env = TransformedEnv(
             base,
-            CBFShield.for_env(base, mode=mode, backend="torch", compile=comp),
+            CBFShield.for_env(base, mode=mode, backend=backend, compile=comp),
         )
         with torch.no_grad():
             env.rollout(3, break_when_any_done=False)
             rate, rates, td = timed(env)
-        label = mode + ("+compile" if comp else "")
+        label = mode + ("" if backend == "torch" else f"/{backend}") + ("+compile" if comp else "")
         out[label] = {
             "steps_per_s": rate,
             "steps_per_s_all": rates,
@@ -306,7 +330,7 @@ def bench_rollout(args):
         }
         r = out[label]
         print(
-            f"  env + shield ({label:21s}, torch, {B} envs): {r['steps_per_s']:10.0f} env-steps/s   "
+            f"  env + shield ({label:21s}, {B} envs): {r['steps_per_s']:10.0f} env-steps/s   "
             f"collisions {r['collision_rate']:.2e}  disconnected {r['disconnected_rate']:.2e}  "
             f"fallback {r['fallback_rate']:.3f}"
         )
@@ -453,6 +477,9 @@ def main(argv=None) -> dict:
             )
         if jt:
             measured["joint_1024_ms" + suffix] = jt["median_ms_per_step"]
+        jn = cell("joint", label.replace("torch", "native"), 1024)
+        if jn:
+            measured["joint_1024_ms_native" + suffix] = jn["median_ms_per_step"]
     best_joint = min(
         (r for r in rows if r["mode"] == "joint" and r["num_envs"] == 1024),
         key=lambda r: r["median_ms_per_step"],
@@ -468,7 +495,7 @@ def main(argv=None) -> dict:
     print("\ngoals (measured side by side in this run):")
     verdict = {}
     for k, value in measured.items():
-        base_key = k.removesuffix("_compiled")
+        base_key = k.removesuffix("_compiled").removesuffix("_native")
         if base_key not in GOALS:
             continue
         goal = GOALS[base_key]

@@ -328,8 +328,12 @@ def test_torch_ipm_matches_enumeration_on_n2():
 
 
 def test_torch_auto_picks_active_set_above_two_variables():
-    assert get_backend("torch").solve(make_projection(8, 8, 10, seed=4)).info["method"] == "active-set"
-    assert get_backend("torch").solve(make_projection(8, 2, 10, seed=4)).info["method"] == "enumerate"
+    assert (
+        get_backend("torch").solve(make_projection(8, 8, 10, seed=4)).info["method"] == "active-set"
+    )
+    assert (
+        get_backend("torch").solve(make_projection(8, 2, 10, seed=4)).info["method"] == "enumerate"
+    )
 
 
 def test_torch_active_set_matches_enumeration_on_n2():
@@ -345,7 +349,9 @@ def test_torch_active_set_step_cap_reports_max_iter():
     # a box corner: the projection of (3, ..., 3) onto x <= 1 needs one step per row
     n = 6
     G = torch.eye(n, dtype=torch.float64).expand(5, n, n).contiguous()
-    p = QPProblem.projection(torch.full((5, n), 3.0, dtype=torch.float64), G, torch.ones(5, n, dtype=torch.float64))
+    p = QPProblem.projection(
+        torch.full((5, n), 3.0, dtype=torch.float64), G, torch.ones(5, n, dtype=torch.float64)
+    )
     capped = get_backend("torch", method="active-set", max_iter=3).solve(p)
     assert capped.status.tolist() == [int(QPStatus.MAX_ITER)] * 5
     assert bool(torch.isfinite(capped.x).all())
@@ -551,10 +557,16 @@ def test_torch_planar_detects_infeasible_problems_like_enumeration():
 def test_torch_planar_edge_cases_and_step_cap():
     f64 = torch.float64
     # m = 0: the point itself; n = 1: an interval
-    y, mu, status, steps = tb.planar_projection(torch.ones(3, 2, dtype=f64), torch.zeros(3, 0, 2, dtype=f64), torch.zeros(3, 0, dtype=f64))
-    assert y.tolist() == [[1.0, 1.0]] * 3 and status.tolist() == [0] * 3 and steps.tolist() == [0] * 3
+    y, mu, status, steps = tb.planar_projection(
+        torch.ones(3, 2, dtype=f64), torch.zeros(3, 0, 2, dtype=f64), torch.zeros(3, 0, dtype=f64)
+    )
+    assert (
+        y.tolist() == [[1.0, 1.0]] * 3 and status.tolist() == [0] * 3 and steps.tolist() == [0] * 3
+    )
     A1 = torch.tensor([[[1.0], [-1.0]]], dtype=f64).expand(4, 2, 1)
-    y, _, status, _ = tb.planar_projection(torch.tensor([[3.0], [-3.0], [0.5], [1.0]], dtype=f64), A1, torch.ones(4, 2, dtype=f64))
+    y, _, status, _ = tb.planar_projection(
+        torch.tensor([[3.0], [-3.0], [0.5], [1.0]], dtype=f64), A1, torch.ones(4, 2, dtype=f64)
+    )
     assert y.squeeze(-1).tolist() == [1.0, -1.0, 0.5, 1.0] and status.tolist() == [0] * 4
     # a zero row with b < 0 can never hold; with b >= 0 it is neutral
     A = torch.tensor([[[0.0, 0.0], [1.0, 0.0]], [[0.0, 0.0], [1.0, 0.0]]], dtype=f64)
@@ -562,7 +574,11 @@ def test_torch_planar_edge_cases_and_step_cap():
     _, _, status, _ = tb.planar_projection(torch.full((2, 2), 2.0, dtype=f64), A, b)
     assert status.tolist() == [int(QPStatus.INFEASIBLE), int(QPStatus.SOLVED)]
     # a corner needs two steps; capped at one it is reported, not returned as solved
-    corner = (torch.full((5, 2), 3.0, dtype=f64), torch.eye(2, dtype=f64).expand(5, 2, 2), torch.ones(5, 2, dtype=f64))
+    corner = (
+        torch.full((5, 2), 3.0, dtype=f64),
+        torch.eye(2, dtype=f64).expand(5, 2, 2),
+        torch.ones(5, 2, dtype=f64),
+    )
     y, _, status, steps = tb.planar_projection(*corner)
     assert y.tolist() == [[1.0, 1.0]] * 5 and steps.tolist() == [2] * 5
     _, _, status, _ = tb.planar_projection(*corner, max_steps=1)
@@ -598,3 +614,96 @@ def test_torch_planar_degenerate_vertices_match_reference():
     solved = status == int(QPStatus.SOLVED)
     assert bool((solved == ref.solved).all()) and 0 < int(solved.sum()) < B
     assert (y - ref.x)[solved].abs().max().item() <= 1e-9
+
+
+# --------------------------------------------------------------------------------------
+# native: the dual active set in C
+# --------------------------------------------------------------------------------------
+
+native_only = pytest.mark.skipif(
+    "native" not in BACKENDS,
+    reason=f"native backend unavailable: {unavailable_backends().get('native')}",
+)
+
+
+@native_only
+@pytest.mark.parametrize("n,m", [(2, 7), (8, 60), (8, 82), (20, 40)])
+def test_native_active_set_equals_the_torch_active_set(n, m):
+    """Same method, same steps: the C kernel and the torch lock-step agree to round-off,
+    multipliers, status and step counts included."""
+    from safe_coverage.shield.backends.native import native_dual_active_set
+
+    p = make_projection(300, n, m, seed=31 + n, inactive=0.2)
+    A = torch.where(p.mask.unsqueeze(-1), p.G, 0.0)
+    b = torch.where(p.mask, p.h, 1.0)
+    y, mu, status, steps = tb.dual_active_set(-p.q, A, b)
+    yn, mun, statusn, stepsn = native_dual_active_set(-p.q, A, b)
+    assert torch.equal(statusn, status) and bool((status == int(QPStatus.SOLVED)).all())
+    torch.testing.assert_close(yn, y, atol=1e-11, rtol=0)
+    torch.testing.assert_close(mun, mu, atol=1e-9, rtol=0)
+    assert torch.equal(stepsn, steps)
+    # threads split the batch; the answer does not depend on how
+    y1 = native_dual_active_set(-p.q, A, b, threads=1)[0]
+    y3 = native_dual_active_set(-p.q, A, b, threads=3)[0]
+    assert torch.equal(y1, y3)
+
+
+@native_only
+def test_native_infeasible_zero_rows_step_cap_and_bad_settings():
+    from safe_coverage.shield.backends.native import NMAX, native_dual_active_set
+
+    bad = infeasible_problem(16, 5)
+    sol = get_backend("native").solve(bad)
+    assert sol.status.tolist() == [int(QPStatus.INFEASIBLE)] * 16 and bool(
+        torch.isfinite(sol.x).all()
+    )
+    # a zero row with b < 0 is infeasible without a step; one with b >= 0 is neutral
+    y0 = torch.ones(2, 3, dtype=torch.float64)
+    A = torch.zeros(2, 2, 3, dtype=torch.float64)
+    A[:, 1, 0] = 1.0
+    b = torch.tensor([[-1.0, 0.5], [1.0, 0.5]], dtype=torch.float64)
+    y, mu, status, _ = native_dual_active_set(y0, A, b)
+    assert status.tolist() == [int(QPStatus.INFEASIBLE), int(QPStatus.SOLVED)]
+    assert y[1].tolist() == [0.5, 1.0, 1.0] and mu[1].tolist() == [0.0, 0.5]
+    # the step cap: the box corner needs one step per row (as the torch test above)
+    n = 6
+    G = torch.eye(n, dtype=torch.float64).expand(5, n, n).contiguous()
+    box = QPProblem.projection(
+        torch.full((5, n), 3.0, dtype=torch.float64), G, torch.ones(5, n, dtype=torch.float64)
+    )
+    capped = get_backend("native", max_iter=3).solve(box)
+    assert capped.status.tolist() == [int(QPStatus.MAX_ITER)] * 5
+    assert int((capped.x == 1.0).sum(-1).max()) == 3
+    assert box.dual_residual(capped.x, capped.z).max().item() <= 1e-12
+    with pytest.raises(ValueError, match="threads"):
+        get_backend("native", threads=0)
+    with pytest.raises(ValueError, match="at most"):
+        get_backend("native").solve(make_projection(2, NMAX + 1, 3))
+
+
+@native_only
+def test_native_general_qp_and_float32_through_the_projection_form():
+    g = torch.Generator().manual_seed(9)
+    R = torch.randn(64, 5, 5, generator=g, dtype=torch.float64)
+    P = R @ R.transpose(1, 2) + 0.5 * torch.eye(5, dtype=torch.float64)
+    q = torch.randn(64, 5, generator=g, dtype=torch.float64)
+    G = torch.randn(64, 12, 5, generator=g, dtype=torch.float64)
+    h = torch.rand(64, 12, generator=g, dtype=torch.float64)  # x = 0 feasible
+    p = QPProblem(P, q, G, h)
+    want = reference().solve(p)
+    got = get_backend("native").solve(p)
+    assert bool(got.solved.all())
+    torch.testing.assert_close(got.x, want.x, atol=1e-7, rtol=0)
+    got32 = get_backend("native").solve(p.to(dtype=torch.float32))
+    assert got32.x.dtype == torch.float32
+    torch.testing.assert_close(got32.x.double(), want.x, atol=1e-4, rtol=0)
+
+
+def test_native_without_a_compiler_is_listed_with_the_reason(monkeypatch):
+    from safe_coverage.shield.backends import native
+
+    monkeypatch.setattr(native, "_LIB", None)
+    monkeypatch.setattr(native, "_ERR", None)
+    monkeypatch.setattr(native, "_compiler", lambda: None)
+    ok, why = native.native_available()
+    assert not ok and "no C compiler" in why

@@ -30,6 +30,7 @@ from test_shield import (
 )
 
 from safe_coverage.shield import CBFShield, ConnectivityBuilder, ShieldState
+from safe_coverage.shield.backends import available_backends
 from safe_coverage.shield.constraints import (
     critical_edges,
     critical_pairs,
@@ -50,7 +51,8 @@ def _one_thread():
 def make_shield(mode: str, linearization: str = "conservative", n: int = 4, **kw) -> CBFShield:
     builders = paper_builders()
     builders[1] = ConnectivityBuilder(RC, REPS, linearization=linearization)
-    return CBFShield(builders, dynamics=DYN, n_agents=n, mode=mode, backend="torch", **kw)
+    kw.setdefault("backend", "torch")
+    return CBFShield(builders, dynamics=DYN, n_agents=n, mode=mode, **kw)
 
 
 # ----------------------------------------------------------------------------- the chord fan
@@ -224,9 +226,9 @@ def test_compiled_equals_eager(mode):
     assert not compiled._compile_failed and "prepare" in compiled._compiled
     assert set(compiled._compiled) <= stages
     assert compiled.backend.settings["compile"]  # the torch backend's kernels too
-    assert not make_shield(mode, compile=True, backend_settings={"compile": False}).backend.settings[
-        "compile"
-    ]
+    assert not make_shield(
+        mode, compile=True, backend_settings={"compile": False}
+    ).backend.settings["compile"]
     # a compiled shield pickles and deep-copies (ParallelEnv workers): recompiled lazily
     assert copy.deepcopy(compiled)._compiled == {}
     assert pickle.loads(pickle.dumps(compiled))._compiled == {}
@@ -378,7 +380,9 @@ def test_spanning_tree_edges_is_a_minimum_spanning_forest():
         assert not (tree & (d > RC)).any()  # only communication edges
         graph = d <= RC
         # the forest has the graph's components: same reachability, N - c edges
-        reach_g = torch.linalg.matrix_power((graph | torch.eye(n, dtype=torch.bool)).double(), n) > 0
+        reach_g = (
+            torch.linalg.matrix_power((graph | torch.eye(n, dtype=torch.bool)).double(), n) > 0
+        )
         eye = torch.eye(n, dtype=torch.bool)
         reach_t = torch.linalg.matrix_power((tree | eye).double(), n) > 0
         assert torch.equal(reach_g, reach_t)
@@ -422,3 +426,32 @@ def test_mst_edges_let_two_pairs_split_where_critical_edges_lock():
     kept_mst = {p for p, a in zip(pairs, mst[0].tolist()) if a}
     assert kept_crit == {(0, 2), (0, 3), (1, 2), (1, 3)}
     assert kept_mst == {(0, 1), (1, 2), (2, 3)}
+
+
+@pytest.mark.skipif(
+    "native" not in available_backends(), reason="native backend unavailable (no C compiler)"
+)
+@pytest.mark.parametrize("compile_", [False, True])
+def test_joint_native_solves_the_compact_rows_like_the_torch_active_set(compile_):
+    """joint + native: the C kernel on the shield's compact rows gives the torch active
+    set's actions (and DAQP's, whose QP is the same), eager and behind the compiled build."""
+    g = torch.Generator().manual_seed(23)
+    x, v, obs = safe_states(g, 48, 4, 2, 1.0)
+    native = make_shield("joint", backend="native", compile=compile_)
+    torch_ = make_shield("joint")
+    daqp = make_shield("joint", backend="daqp")
+    assert native._joint_native and not torch_._joint_native
+    total = 0
+    for kind in ("random", "collide", "scatter", "obstacle"):
+        u = adversarial(g, x, v, obs, kind)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            out = native.filter(u, x, v, obs)
+        want = torch_.filter(u, x, v, obs)
+        assert out.info["qp_unsolved"] == 0
+        total += out.info["n_qp"]
+        torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
+        torch.testing.assert_close(out.action, daqp.filter(u, x, v, obs).action, atol=1e-7, rtol=0)
+        assert torch.equal(out.fallback, want.fallback)
+        assert torch.equal(out.intervened, want.intervened)
+    assert total > 0
