@@ -455,3 +455,28 @@ def test_joint_native_solves_the_compact_rows_like_the_torch_active_set(compile_
         assert torch.equal(out.fallback, want.fallback)
         assert torch.equal(out.intervened, want.intervened)
     assert total > 0
+
+
+@pytest.mark.skipif(
+    "native" not in available_backends(), reason="native backend unavailable (no C compiler)"
+)
+def test_joint_native_errors_early_and_falls_back_if_the_kernel_raises(monkeypatch):
+    with pytest.raises(ValueError, match="n_agents <= 16"):
+        make_shield("joint", n=17, backend="native")
+    from safe_coverage.shield import transform
+
+    def broken(*args, **kwargs):
+        raise OSError("kernel gone")
+
+    monkeypatch.setattr(transform, "native_compact", broken)
+    g = torch.Generator().manual_seed(5)
+    x, v, obs = safe_states(g, 16, 4, 2, 1.0)
+    shield = make_shield("joint", backend="native")
+    u = adversarial(g, x, v, obs, "scatter")
+    with pytest.warns(RuntimeWarning, match="native kernel raised OSError"):
+        out = shield.filter(u, x, v, obs)
+    assert bool(torch.isfinite(out.action).all())
+    need = out.info["n_qp"]
+    assert need > 0 and int(out.fallback.sum()) >= 1
+    worst, broken_graph = shield.violations(out.action, x, v, obs)
+    assert float(worst.max()) <= 1e-9 and not bool(broken_graph.any())

@@ -50,6 +50,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_coverage.shield import certificate as cert
+from safe_coverage.shield.backends.native import NMAX as NATIVE_NMAX
 from safe_coverage.shield.backends.native import NativeBackend, native_compact
 from safe_coverage.shield.backends.planar import planar_init, planar_step
 from safe_coverage.shield.backends.torch_backend import (
@@ -350,6 +351,11 @@ class CBFShield(Transform):
         # joint + the native backend: its C kernel on the compact rows (never made dense),
         # each problem to its own end (docs/shield.md, "the native joint solve")
         self._joint_native = mode == "joint" and isinstance(self.backend, NativeBackend)
+        if self._joint_native and 2 * n_agents > NATIVE_NMAX:
+            raise ValueError(
+                f"CBFShield: backend='native' solves the joint QP over 2 * n_agents inputs, at most "
+                f"{NATIVE_NMAX} (n_agents <= {NATIVE_NMAX // 2}); got n_agents={n_agents}"
+            )
         if self._planar or self._joint_fused or self._joint_native:
             ft = self.backend.settings["feas_tol"]
             self._fused_feas_tol = 1e-9 if ft is None else float(ft)
@@ -693,15 +699,6 @@ class CBFShield(Transform):
             self._report_unsafe(pre["unsafe"])
             t2 = time.perf_counter()
             u_qp, solved, info = self._solve_joint_fused(pre)
-        elif self._joint_native:
-            if self.compile:
-                pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
-            else:
-                state = self._state(x, v, obs)
-                pre = self._prepare(state, u_raw)
-            self._report_unsafe(pre["unsafe"])
-            t2 = time.perf_counter()
-            u_qp, solved, info = self._solve_joint_native(pre)
         else:
             if self.compile:
                 pre = self._kernel("prepare", self._prepare_flat)(x, v, obs, u_raw)
@@ -710,7 +707,8 @@ class CBFShield(Transform):
                 pre = self._prepare(state, u_raw)
             self._report_unsafe(pre["unsafe"])
             t2 = time.perf_counter()
-            u_qp, solved, info = self._solve(pre)
+            solve = self._solve_joint_native if self._joint_native else self._solve
+            u_qp, solved, info = solve(pre)
         t3 = time.perf_counter()
         if post is not None:
             pass
@@ -930,19 +928,30 @@ class CBFShield(Transform):
         solved = torch.ones(Q, dtype=torch.bool, device=q_nom.device)
         if idx.numel():
             si = s.index_select(0, idx)
-            d, status, _ = native_compact(
-                (q_nom - q_stop).index_select(0, idx).reshape(-1, 2 * N),
-                pre["g"].index_select(0, idx),
-                si,
-                pre["ia"],
-                pre["ib"],
-                pre["sb"],
-                self._qp_tol(si),
-                max_iter=self.backend.settings["max_iter"],
-                threads=self.backend.settings["threads"],
-            )
-            u_qp.index_copy_(0, idx, q_stop.index_select(0, idx) + d.view(-1, N, 2))
-            solved.index_copy_(0, idx, status == int(QPStatus.SOLVED))
+            us = q_stop.index_select(0, idx)
+            try:
+                d, status, _ = native_compact(
+                    (q_nom.index_select(0, idx) - us).reshape(-1, 2 * N),
+                    pre["g"].index_select(0, idx),
+                    si,
+                    pre["ia"],
+                    pre["ib"],
+                    pre["sb"],
+                    self._qp_tol(si),
+                    max_iter=self.backend.settings["max_iter"],
+                    threads=self.backend.settings["threads"],
+                )
+                ok = status == int(QPStatus.SOLVED)
+                x = us + d.view(-1, N, 2)
+            except Exception as err:  # never raise mid-rollout: the stop action, flagged
+                self._warn_once(
+                    "backend",
+                    f"CBFShield: the native kernel raised {type(err).__name__}: {err}; using the "
+                    "stop action for these steps (warned once per shield)",
+                )
+                x, ok = us, torch.zeros_like(idx, dtype=torch.bool)
+            u_qp.index_copy_(0, idx, x)
+            solved.index_copy_(0, idx, ok)
         return u_qp, solved, self._fused_info(pre, solved, 0, t0)
 
     def _kernel(self, name: str, fn):
