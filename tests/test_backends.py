@@ -707,3 +707,33 @@ def test_native_without_a_compiler_is_listed_with_the_reason(monkeypatch):
     monkeypatch.setattr(native, "_compiler", lambda: None)
     ok, why = native.native_available()
     assert not ok and "no C compiler" in why
+
+
+@native_only
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_native_thread_pool_survives_a_fork():
+    """A forked child (e.g. a fork-started worker) must not submit to the parent's
+    pool, whose threads it does not have: it would wait forever."""
+    from safe_coverage.shield.backends.native import native_dual_active_set
+
+    p = make_projection(512, 8, 20, seed=3)
+    A, b = torch.where(p.mask.unsqueeze(-1), p.G, 0.0), torch.where(p.mask, p.h, 1.0)
+    want = native_dual_active_set(-p.q, A, b, threads=2)[0]  # the parent's pool exists now
+    pid = os.fork()
+    if pid == 0:  # child: solve with threads again, exit 0 if it matches
+        code = 1
+        try:
+            got = native_dual_active_set(-p.q, A, b, threads=2)[0]
+            code = 0 if torch.equal(got, want) else 2
+        finally:
+            os._exit(code)
+    deadline = __import__("time").monotonic() + 60
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if __import__("time").monotonic() > deadline:
+            os.kill(pid, 9)
+            pytest.fail("the forked child hung on the native thread pool")
+        __import__("time").sleep(0.05)
+    assert os.waitstatus_to_exitcode(status) == 0

@@ -140,6 +140,16 @@ def native_available() -> tuple[bool, str]:
     return True, ""
 
 
+def _forget_pool() -> None:
+    """In a forked child the pool's worker threads do not exist: start a new one there."""
+    global _POOL, _POOL_SIZE
+    _POOL, _POOL_SIZE = None, 0
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
 def _pool(threads: int) -> ThreadPoolExecutor:
     global _POOL, _POOL_SIZE
     if _POOL is None or _POOL_SIZE < threads:
