@@ -345,15 +345,17 @@ def plot(rows, goals, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    names = sorted({r["backend"] for r in rows})
+    color = {name: f"C{i % 10}" for i, name in enumerate(names)}  # one colour per backend
     for ax, mode in zip(axes, ("joint", "decentralized")):
-        for name in sorted({r["backend"] for r in rows}):
+        for name in names:
             pts = sorted(
                 (r["num_envs"], r["median_ms_per_step"])
                 for r in rows
                 if r["mode"] == mode and r["backend"] == name
             )
             if pts:
-                ax.plot(*zip(*pts), marker="o", label=name)
+                ax.plot(*zip(*pts), marker="o", label=name, color=color[name])
         goal = goals["joint_1024_ms"] if mode == "joint" else goals["decentralized_torch_1024_ms"]
         ax.axhline(goal, color="gray", ls="--", lw=0.8)
         ax.annotate(f"goal {goal:g} ms @1024", (1, goal), fontsize=8, color="gray", va="bottom")
@@ -363,7 +365,8 @@ def plot(rows, goals, path: Path) -> None:
         ax.set_title(f"{mode} shield, time per env step")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("median ms per step (whole batch)")
-    axes[1].legend(fontsize=8)
+    for ax in axes:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
