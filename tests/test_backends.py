@@ -737,3 +737,19 @@ def test_native_thread_pool_survives_a_fork():
             pytest.fail("the forked child hung on the native thread pool")
         __import__("time").sleep(0.05)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_native_cache_falls_back_to_a_temp_folder(monkeypatch, tmp_path):
+    from safe_coverage.shield.backends import native
+
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    monkeypatch.setenv("SAFE_COVERAGE_CACHE", str(blocked / "sub"))  # cannot be created
+    path = native._cache_dir()
+    assert (
+        path.is_dir()
+        and os.access(path, os.W_OK)
+        and str(path).startswith(__import__("tempfile").gettempdir())
+    )
+    monkeypatch.setenv("SAFE_COVERAGE_CACHE", str(tmp_path / "cache"))
+    assert native._cache_dir() == tmp_path / "cache"

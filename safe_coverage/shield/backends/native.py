@@ -63,8 +63,21 @@ _MIN_CHUNK = 64
 
 
 def _cache_dir() -> Path:
+    """``$SAFE_COVERAGE_CACHE``, else ``~/.cache/safe_coverage``; a per-user temp folder
+    where that cannot be created (a read-only home)."""
     root = os.environ.get("SAFE_COVERAGE_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "safe_coverage"
+    path = Path(root) if root else Path.home() / ".cache" / "safe_coverage"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        if os.access(path, os.W_OK):
+            return path
+    except OSError:
+        pass
+    fallback = (
+        Path(tempfile.gettempdir()) / f"safe_coverage_{os.getuid() if hasattr(os, 'getuid') else 0}"
+    )
+    fallback.mkdir(parents=True, exist_ok=True)
+    return fallback
 
 
 def _compiler() -> str | None:
