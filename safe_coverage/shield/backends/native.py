@@ -63,8 +63,8 @@ _MIN_CHUNK = 64
 
 
 def _cache_dir() -> Path:
-    """``$SAFE_COVERAGE_CACHE``, else ``~/.cache/safe_coverage``; a per-user temp folder
-    where that cannot be created (a read-only home)."""
+    """``$SAFE_COVERAGE_CACHE``, else ``~/.cache/safe_coverage``; where that cannot be
+    written (a read-only home), a private temp folder (``0700``, owned by this user)."""
     root = os.environ.get("SAFE_COVERAGE_CACHE")
     path = Path(root) if root else Path.home() / ".cache" / "safe_coverage"
     try:
@@ -73,10 +73,11 @@ def _cache_dir() -> Path:
             return path
     except OSError:
         pass
-    fallback = (
-        Path(tempfile.gettempdir()) / f"safe_coverage_{os.getuid() if hasattr(os, 'getuid') else 0}"
-    )
-    fallback.mkdir(parents=True, exist_ok=True)
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    fallback = Path(tempfile.gettempdir()) / f"safe_coverage_{uid}"
+    fallback.mkdir(mode=0o700, exist_ok=True)
+    if hasattr(os, "getuid") and fallback.stat().st_uid != uid:  # not ours: never load from it
+        return Path(tempfile.mkdtemp(prefix="safe_coverage_"))
     return fallback
 
 
