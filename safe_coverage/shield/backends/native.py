@@ -81,6 +81,19 @@ def _cache_dir() -> Path:
     return fallback
 
 
+def _cpu_tag() -> str:
+    """What ``-march=native`` builds for: the CPU's feature flags where the OS lists them
+    (a cache shared by machines with other CPUs must not load a build it cannot run)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _compiler() -> str | None:
     cc = os.environ.get("CC")
     if cc and shutil.which(cc.split()[0]):
@@ -122,7 +135,7 @@ def _load() -> ctypes.CDLL:
         errors = []
         for flags in (["-O3", "-march=native"], ["-O3"]):
             tag = hashlib.sha256(
-                src + " ".join([cc, *flags, platform.machine(), sys.platform]).encode()
+                src + " ".join([cc, *flags, platform.machine(), sys.platform, _cpu_tag()]).encode()
             ).hexdigest()[:16]
             out = _cache_dir() / f"native_gi_{tag}.so"
             try:
