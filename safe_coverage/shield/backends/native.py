@@ -51,6 +51,8 @@ from safe_coverage.shield.qp import QPProblem, QPStatus
 __all__ = ["NativeBackend", "native_available", "native_compact", "native_dual_active_set"]
 
 _SOURCE = Path(__file__).with_name("native_gi.c")
+# the kernel's status codes (GI_SOLVED ... in native_gi.c) are QPStatus's values
+assert [int(s) for s in QPStatus] == [0, 1, 2, 3]
 #: Largest number of variables the kernel accepts (its stack arrays).
 NMAX = 32
 _LIB: ctypes.CDLL | None = None
@@ -180,6 +182,8 @@ if hasattr(os, "register_at_fork"):
 def _pool(threads: int) -> ThreadPoolExecutor:
     global _POOL, _POOL_SIZE
     if _POOL is None or _POOL_SIZE < threads:
+        if _POOL is not None:
+            _POOL.shutdown(wait=False)
         _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="safe-coverage-gi")
         _POOL_SIZE = threads
     return _POOL
