@@ -281,6 +281,32 @@ def test_decentralized_planar_path_equals_the_backend_path(compile_, graph_steps
         assert continued == total
 
 
+def same_joint_actions(shield, ref, g, x, v, obs, also=None) -> tuple[int, int]:
+    """Filter the four adversarial nominal kinds with ``shield`` (no warning allowed) and
+    ``ref``: equal actions (1e-10), fallbacks and interventions, every QP solved; ``also``
+    ``(shield, atol)``: a second reference for the actions. Returns
+    ``(problems continued outside a graph, problems solved)``."""
+    continued = total = 0
+    for kind in ("random", "collide", "scatter", "obstacle"):
+        u = adversarial(g, x, v, obs, kind)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            out = shield.filter(u, x, v, obs)
+        want = ref.filter(u, x, v, obs)
+        assert out.info["qp_unsolved"] == 0
+        continued += out.info.get("qp_continued", 0)
+        total += out.info["n_qp"]
+        torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
+        if also is not None:
+            other, atol = also
+            torch.testing.assert_close(
+                out.action, other.filter(u, x, v, obs).action, atol=atol, rtol=0
+            )
+        assert torch.equal(out.fallback, want.fallback)
+        assert torch.equal(out.intervened, want.intervened)
+    return continued, total
+
+
 @pytest.mark.parametrize("graph_steps", [None, 2])
 def test_joint_compiled_active_set_in_the_graph_equals_eager(graph_steps):
     """joint + torch + compile: the first active-set steps run inside the build graph on
@@ -293,19 +319,7 @@ def test_joint_compiled_active_set_in_the_graph_equals_eager(graph_steps):
     assert not make_shield("joint", compile=True, backend_settings={"method": "ipm"})._joint_fused
     if graph_steps is not None:
         fused._JOINT_GRAPH_STEPS = (graph_steps, graph_steps)
-    continued = total = 0
-    for kind in ("random", "collide", "scatter", "obstacle"):
-        u = adversarial(g, x, v, obs, kind)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", RuntimeWarning)
-            out = fused.filter(u, x, v, obs)
-        want = eager.filter(u, x, v, obs)
-        assert out.info["qp_unsolved"] == 0
-        continued += out.info["qp_continued"]
-        total += out.info["n_qp"]
-        torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
-        assert torch.equal(out.fallback, want.fallback)
-        assert torch.equal(out.intervened, want.intervened)
+    continued, total = same_joint_actions(fused, eager, g, x, v, obs)
     assert total > 0
     if graph_steps is None:
         assert continued < 0.1 * total
@@ -441,19 +455,7 @@ def test_joint_native_solves_the_compact_rows_like_the_torch_active_set(compile_
     torch_ = make_shield("joint")
     daqp = make_shield("joint", backend="daqp")
     assert native._joint_native and not torch_._joint_native
-    total = 0
-    for kind in ("random", "collide", "scatter", "obstacle"):
-        u = adversarial(g, x, v, obs, kind)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", RuntimeWarning)
-            out = native.filter(u, x, v, obs)
-        want = torch_.filter(u, x, v, obs)
-        assert out.info["qp_unsolved"] == 0
-        total += out.info["n_qp"]
-        torch.testing.assert_close(out.action, want.action, atol=1e-10, rtol=0)
-        torch.testing.assert_close(out.action, daqp.filter(u, x, v, obs).action, atol=1e-7, rtol=0)
-        assert torch.equal(out.fallback, want.fallback)
-        assert torch.equal(out.intervened, want.intervened)
+    _, total = same_joint_actions(native, torch_, g, x, v, obs, also=(daqp, 1e-7))
     assert total > 0
 
 
