@@ -723,6 +723,10 @@ def test_native_thread_pool_survives_a_fork():
     if pid == 0:  # child: solve with threads again, exit 0 if it matches
         code = 1
         try:
+            # torch's own OpenMP pool does not survive a fork either (a torch op with two
+            # threads in the child hangs once the parent ran one): one torch thread here,
+            # so what is tested is the native pool alone
+            torch.set_num_threads(1)
             got = native_dual_active_set(-p.q, A, b, threads=2)[0]
             code = 0 if torch.equal(got, want) else 2
         finally:
