@@ -292,13 +292,52 @@ class CoverageEnv(EnvBase):
     def n_agents(self) -> int:
         return self.config.n_agents
 
+    STATE_FIELDS = ("position", "velocity", "obstacles", "poi", "coverage", "step")
+    """The fields of the true state: UAV ``position``/``velocity [B, N, 2]``,
+    ``obstacles [B, K, 2]``, ``poi [B, M, 2]``, ``coverage [B, M]``, ``step [B]``."""
+
+    _TD_KEYS = {"position": (AGENTS, "position"), "velocity": (AGENTS, "velocity"),
+                "obstacles": "obstacle_position", "poi": "poi_position",
+                "coverage": "poi_coverage", "step": "step_count"}
+
+    def get_state(self) -> TensorDictBase:
+        """A copy of the true state as a ``[B]`` TensorDict with the `STATE_FIELDS`.
+
+        With `set_state` this copies an env's state into another batched env, e.g. into
+        ``R`` copies per env for a planner that simulates ``R`` futures::
+
+            state = env.get_state()                       # [B]
+            sim = CoverageEnv(env.config, num_envs=B * R)
+            sim.set_state(**state.repeat_interleave(R, 0))  # env b -> sim b*R .. b*R+R-1
+        """
+        if not self._state:
+            self.reset()
+        return TensorDict({k: self._state[k].clone() for k in self.STATE_FIELDS},
+                          batch_size=self.batch_size, device=self.device)
+
+    @classmethod
+    def state_from_tensordict(cls, tensordict: TensorDictBase) -> TensorDictBase:
+        """The true state held in an env output (a reset or ``"next"`` tensordict), in the
+        `get_state` layout; what a policy that sees only the tensordict passes to
+        `set_state` of a simulation env."""
+        missing = [k for k in cls._TD_KEYS.values()
+                   if k not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"state_from_tensordict: missing key(s) {missing}")
+        step = tensordict.get("step_count")
+        return TensorDict(
+            {k: (tensordict.get(key).reshape(step.shape[:-1]) if k == "step"
+                 else tensordict.get(key)) for k, key in cls._TD_KEYS.items()},
+            batch_size=step.shape[:-1], device=step.device,
+        )
+
     def set_state(self, **state: torch.Tensor) -> TensorDictBase:
-        """Overwrite parts of the true state (``position``, ``velocity``, ``obstacles``,
-        ``poi``, ``coverage``, ``step``) for hand-made test states; returns the observation.
+        """Overwrite parts of the true state (the `STATE_FIELDS`) - hand-made test states,
+        or a state copied from another env with `get_state`; returns the observation.
 
         Shapes must match the batch; no safety check is made (shields flag unsafe states).
         """
-        valid = {"position", "velocity", "obstacles", "poi", "coverage", "step"}
+        valid = set(self.STATE_FIELDS)
         unknown = set(state) - valid
         if unknown:
             raise KeyError(f"unknown state field(s) {sorted(unknown)}; valid: {sorted(valid)}")

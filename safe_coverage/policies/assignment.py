@@ -1,0 +1,192 @@
+r"""Assignment controllers: every UAV flies at full speed to the uncovered PoI it is assigned.
+
+Both controllers re-plan every step from the true state. UAV ``i`` is charged, for PoI
+``j``, the cost
+
+$$
+c_{ij} = \|x_i - p_j\| + w_{coh}\, \|p_j - \bar x\|, \qquad \bar x = \frac{1}{N}\sum_i x_i ,
+$$
+
+the distance to fly plus a cohesion term that prefers PoIs near the team's centroid
+(a team that spreads out is held back by the connectivity barrier of a shield, so
+PoIs the team can reach together are worth more). Only uncovered PoIs
+(``Gamma_N(p_j) < C*``) take part.
+
+* `GreedyAssignmentPolicy` assigns the cheapest (UAV, PoI) pair, removes both, and
+  repeats until every UAV has a PoI (sequential greedy matching, batched over envs).
+* `HungarianAssignmentPolicy` solves the linear assignment problem
+  $\min \sum_i c_{i\sigma(i)}$ exactly (`scipy.optimize.linear_sum_assignment`, one
+  small problem per env).
+
+A UAV left without a PoI (fewer uncovered PoIs than UAVs) heads for its nearest
+uncovered PoI; when every PoI is covered it stops. The velocity command points at the
+target with speed ``min(v_max, d / dt)`` (it arrives and hovers), and is tracked by
+the acceleration ``u = clip((v_cmd - v) / dt, u_max)``. Neither controller looks at
+connectivity or collisions: put a shield (`CBFShield`) behind them for safety.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+
+from ..envs.config import CoverageConfig
+from ..envs.model import velocity_tracking_acceleration
+
+__all__ = ["AssignmentPolicy", "GreedyAssignmentPolicy", "HungarianAssignmentPolicy"]
+
+_INF = float("inf")
+
+
+class AssignmentPolicy(TensorDictModuleBase):
+    """Base of the assignment controllers: costs, targets and the velocity command.
+
+    Subclasses implement `assign`, which maps the cost ``[B, N, M]`` (``inf`` for covered
+    PoIs) to the PoI index ``[B, N]`` of every UAV (``-1``: none assigned).
+
+    Args:
+        config: the env's `CoverageConfig`.
+
+    Keyword Args:
+        cohesion: the weight $w_{coh}$ of the PoI's distance to the team centroid
+            (``>= 0``; ``0`` is plain nearest-PoI assignment).
+        action_key: where the acceleration is written.
+    """
+
+    def __init__(
+        self,
+        config: CoverageConfig,
+        *,
+        cohesion: float = 10.0,
+        action_key: tuple[str, ...] = ("agents", "action"),
+    ) -> None:
+        super().__init__()
+        if not isinstance(config, CoverageConfig):
+            raise TypeError(f"config must be a CoverageConfig, got {type(config).__name__}")
+        if config.action_type != "continuous":
+            raise ValueError(
+                f"{type(self).__name__} needs CoverageConfig.action_type='continuous', "
+                f"got {config.action_type!r}"
+            )
+        cohesion = float(cohesion)
+        if not (cohesion >= 0 and cohesion < _INF):
+            raise ValueError(f"cohesion={cohesion!r}: must be a finite number >= 0")
+        self.config = config
+        self.cohesion = cohesion
+        self.action_key = action_key
+        self.in_keys = [("agents", "position"), ("agents", "velocity"), "poi_position",
+                        "poi_coverage"]
+        self.out_keys = [action_key]
+
+    def cost(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
+        """``c_ij`` as ``[B, N, M]``, ``inf`` where PoI ``j`` is already covered."""
+        dist = torch.cdist(x, poi)  # [B,N,M]
+        centroid = x.mean(-2, keepdim=True)  # [B,1,2]
+        cohesion = torch.cdist(centroid, poi)  # [B,1,M]
+        c = dist + self.cohesion * cohesion
+        uncovered = (coverage < self.config.coverage_target).unsqueeze(1)
+        return torch.where(uncovered, c, torch.full_like(c, _INF))
+
+    def assign(self, cost: Tensor) -> Tensor:
+        """PoI index ``[B, N]`` per UAV (``-1``: no PoI left for it)."""
+        raise NotImplementedError
+
+    def targets(self, x: Tensor, poi: Tensor, coverage: Tensor) -> tuple[Tensor, Tensor]:
+        """Target point ``[B, N, 2]`` of every UAV and whether it has one ``[B, N]``."""
+        cost = self.cost(x, poi, coverage)
+        idx = self.assign(cost)
+        # unassigned UAVs: nearest uncovered PoI (claimed or not)
+        d = torch.where(torch.isinf(cost), torch.full_like(cost, _INF), torch.cdist(x, poi))
+        nearest = d.argmin(-1)
+        has_any = torch.isfinite(d).any(-1)
+        idx = torch.where(idx >= 0, idx, nearest)
+        target = torch.gather(poi, 1, idx.unsqueeze(-1).expand(*idx.shape, 2))
+        return target, has_any
+
+    def velocity_command(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
+        """``[B, N, 2]``: towards the target at ``min(v_max, d / dt)``; zero with none."""
+        cfg = self.config
+        target, has = self.targets(x, poi, coverage)
+        delta = target - x
+        d = delta.norm(dim=-1, keepdim=True)
+        speed = torch.clamp(d / cfg.dt, max=cfg.v_max)
+        v = delta / d.clamp_min(1e-9) * speed
+        return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
+
+    def action(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
+        """The acceleration ``[B, N, 2]`` from the true state (``x, v [B, N, 2]``,
+        ``poi [B, M, 2]``, ``coverage [B, M]``)."""
+        cfg = self.config
+        v_cmd = self.velocity_command(x, poi, coverage)
+        return velocity_tracking_acceleration(v_cmd, v, cfg.dt, cfg.v_max, cfg.u_max).to(x.dtype)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        u = self.action(tensordict.get(("agents", "position")),
+                        tensordict.get(("agents", "velocity")),
+                        tensordict.get("poi_position"), tensordict.get("poi_coverage"))
+        tensordict.set(self.action_key, u)
+        return tensordict
+
+
+class GreedyAssignmentPolicy(AssignmentPolicy):
+    """Sequential greedy matching: the cheapest (UAV, PoI) pair first, batched over envs.
+
+    ``N`` rounds of one ``argmin`` over ``[B, N * M]``; no Python loop over envs.
+
+    Examples:
+        >>> from safe_coverage.envs import CoverageEnv
+        >>> env = CoverageEnv(num_envs=4, seed=0)
+        >>> GreedyAssignmentPolicy(env.config)(env.reset())["agents", "action"].shape
+        torch.Size([4, 4, 2])
+    """
+
+    def assign(self, cost: Tensor) -> Tensor:
+        B, N, M = cost.shape
+        c = cost.clone()
+        idx = torch.full((B, N), -1, dtype=torch.long, device=cost.device)
+        rows = torch.arange(B, device=cost.device)
+        for _ in range(N):
+            flat = c.reshape(B, N * M)
+            best = flat.argmin(-1)
+            ok = torch.isfinite(flat[rows, best])
+            i, j = best // M, best % M
+            idx[rows[ok], i[ok]] = j[ok]
+            c[rows[ok], i[ok], :] = _INF  # the UAV is taken
+            c[rows[ok], :, j[ok]] = _INF  # the PoI is claimed
+        return idx
+
+
+class HungarianAssignmentPolicy(AssignmentPolicy):
+    """The optimal assignment of UAVs to uncovered PoIs (Kuhn-Munkres), per env.
+
+    Uses `scipy.optimize.linear_sum_assignment` on each env's ``N x M_uncovered`` cost
+    (a Python loop over envs on the CPU: ~20 us per env and step for N = 4, M = 20).
+
+    Examples:
+        >>> from safe_coverage.envs import CoverageEnv
+        >>> env = CoverageEnv(num_envs=4, seed=0)
+        >>> HungarianAssignmentPolicy(env.config)(env.reset())["agents", "action"].shape
+        torch.Size([4, 4, 2])
+    """
+
+    def __init__(self, config: CoverageConfig, **kwargs) -> None:
+        super().__init__(config, **kwargs)
+        try:
+            from scipy.optimize import linear_sum_assignment
+        except ImportError as exc:  # pragma: no cover - scipy is a dependency
+            raise ImportError(f"HungarianAssignmentPolicy needs scipy: {exc}") from exc
+        self._lsa = linear_sum_assignment
+
+    def assign(self, cost: Tensor) -> Tensor:
+        B, N, _ = cost.shape
+        c = cost.detach().to("cpu", torch.float64).numpy()
+        out = torch.full((B, N), -1, dtype=torch.long)
+        for b in range(B):
+            cols = (~torch.isinf(torch.from_numpy(c[b, 0]))).nonzero().flatten().numpy()
+            if cols.size == 0:
+                continue
+            r, k = self._lsa(c[b][:, cols])
+            out[b, torch.from_numpy(r)] = torch.from_numpy(cols[k])
+        return out.to(cost.device)
