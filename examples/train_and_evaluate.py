@@ -9,7 +9,7 @@ atomic checkpoints in ``cfg.logdir``.
 
 A budget of a few thousand frames learns nothing; this script checks the *machinery*:
 training runs, losses are finite, checkpoints load, and
-``safe_coverage.evaluation.table.evaluate_cell`` evaluates a checkpoint next to the
+``safe_coverage.experiments.evaluate_cell`` evaluates a checkpoint next to the
 gradient baseline with the Table I metrics. Whatever the policy learned, the shielded
 MARLSP policy has zero collisions and stays connected -- that is asserted.
 
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from safe_coverage.evaluation.table import TABLE_COLUMNS, evaluate_cell, write_table
+from safe_coverage.experiments import TABLE_COLUMNS, evaluate_cell, write_table
 from safe_coverage.training import Trainer, load_config
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

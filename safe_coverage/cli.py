@@ -1,86 +1,130 @@
-"""The ``safe-coverage`` command line.
+"""The `safe-coverage` command line: rollout, train, evaluate, ship, demo.
 
 Subcommands:
     rollout   run a controller on a scenario, print the metrics table, write JSON and
               a trajectory picture.
-    train     train MARLSP, MADDPG or IQL (presets, overrides, TensorBoard/CSV logs,
-              checkpoints, --resume).
+    train     train an algorithm (presets, typed overrides, TensorBoard/CSV logs,
+              checkpoints, --resume) into a run folder of its own.
     evaluate  Table I: every algorithm on every scenario, with 95% confidence intervals,
               next to the paper's values (Markdown, CSV, JSON).
-    demo      the shipped MARLSP policy on scenario (a): metrics, picture, animation.
+    ship      slim a run's checkpoint into a shippable policy with its provenance.
+    demo      a shipped (or given) policy on its scenario: metrics, picture, animation.
+
+User errors (a bad flag or value, a missing file, an invalid configuration) print one
+line, `safe-coverage: error: ...`, and exit with status 2; `--debug` shows the
+traceback instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
+from datetime import datetime
 from pathlib import Path
 
 import torch
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "format_table", "CLIError"]
+
+PROG = "safe-coverage"
 
 
-def _parse_overrides(items: list[str]) -> dict:
-    """``["max_steps=200", "n_pois=10"]`` -> typed dict (ints, floats, bools, None)."""
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"--set expects FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        for cast in (int, float):
-            try:
-                out[k] = cast(v)
-                break
-            except ValueError:
-                continue
-        else:
-            out[k] = {"true": True, "false": False, "none": None}.get(v.lower(), v)
-    return out
+class CLIError(Exception):
+    """A user error of the command line (printed as one line, exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: what is wrong and where to read more."""
+
+    def error(self, message: str) -> None:  # argparse's hook; never returns
+        self.exit(2, f"{PROG}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from .envs.config import ConfigError
+    from .overrides import OverrideError
+    from .training.checkpoint import CheckpointError
+    from .training.config import TrainConfigError
+
+    return CLIError, ConfigError, TrainConfigError, CheckpointError, OverrideError, FileNotFoundError
+
+
+def _say(args: argparse.Namespace, *lines: str) -> None:
+    if not getattr(args, "quiet", False):
+        for line in lines:
+            print(line, flush=True)
 
 
 def format_table(rows: dict[str, dict[str, dict[str, float]]], metrics: list[str]) -> str:
-    """A plain-text table: one row per name, ``mean ± ci95`` per metric."""
+    """A plain-text table: one row per name, ``mean ± ci95`` per metric (the mean and
+    ``n=1`` for a single episode)."""
+    from .evaluation import format_mean_ci
+
     head = ["name", *metrics]
-    body = [
-        [name] + [f"{agg[m]['mean']:.3f} ± {agg[m]['ci95']:.3f}" if m in agg else "-" for m in metrics]
-        for name, agg in rows.items()
-    ]
+    body = [[name] + [format_mean_ci(agg[m]) if m in agg else "-" for m in metrics]
+            for name, agg in rows.items()]
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
     line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths))  # noqa: E731
     return "\n".join([line(head), line(["-" * w for w in widths]), *map(line, body)])
 
 
-def _make_policy(name: str, env):
-    from .policies import GradientCoveragePolicy
+def _env_overrides(args: argparse.Namespace) -> dict:
+    from .training.config import parse_override_items
 
-    if name == "gradient":
-        return GradientCoveragePolicy(env.config)
+    return parse_override_items(args.set, scope="env")
+
+
+def _check_backend(name: str) -> None:
+    from .shield.backends import get_backend
+
+    try:
+        get_backend(name)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def _quiet_torchrl(args: argparse.Namespace) -> None:
+    """TorchRL logs INFO lines on first use; keep them out of progress bars and --quiet."""
+    import logging
+
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
+def _make_policy(name: str, env, shield_options: dict | None = None):
+    from .policies import controller_names, make_controller
+
+    if name in controller_names():
+        base = env.base_env if hasattr(env, "base_env") else env
+        return make_controller(name, base.config, shield_options=shield_options)
     if name == "random":
         return None
-    if name == "zero":
-        zero = env.full_action_spec.zero()
+    zero = env.full_action_spec.zero()
 
-        def policy(td):
-            return td.update(zero)
+    def policy(td):
+        return td.update(zero)
 
-        return policy
-    raise SystemExit(f"unknown policy {name!r}; choose from gradient, random, zero")
+    return policy
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
+    """Run a controller on a scenario; print and write its metrics and a picture."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
     from tqdm import tqdm
 
     from .envs import CoverageEnv, make_config
     from .evaluation import aggregate, episode_metrics
     from .viz import animate_trajectory, plot_trajectory
 
-    overrides = _parse_overrides(args.set)
+    overrides = _env_overrides(args)
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
     config = make_config(args.scenario, **overrides)
+    if args.shield != "none":
+        _check_backend(args.backend)
+    _quiet_torchrl(args)
     env = CoverageEnv(config, num_envs=args.episodes, device=args.device, seed=args.seed)
     if args.shield != "none":
         from torchrl.envs import TransformedEnv
@@ -88,27 +132,21 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         from .shield import CBFShield
 
         env = TransformedEnv(env, CBFShield.for_env(env, mode=args.shield, backend=args.backend))
-    policy = _make_policy(args.policy, env)
-    bar = tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
-               disable=args.quiet)
+    policy = _make_policy(args.policy, env, None if args.shield == "none"
+                          else {"mode": args.shield, "backend": args.backend})
     t0 = time.perf_counter()
-
-    class _Progress:
-        def __call__(self, env_, td):
-            bar.update(1)
-
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(config.max_steps, policy, break_when_any_done=False,
-                              callback=_Progress())
-    bar.close()
+    with tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
+              disable=args.quiet) as bar:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(config.max_steps, policy, break_when_any_done=False,
+                                  callback=lambda env_, td: bar.update(1))
+        bar.update(rollout.shape[1] - bar.n)  # the callback runs between steps, not after the last
     per_episode = episode_metrics(rollout, config.coverage_target)
     agg = aggregate(per_episode)
     elapsed = time.perf_counter() - t0
     names = list(per_episode)
-    print(format_table({f"{args.policy} ({args.scenario})": agg}, names[:4]))
-    print(format_table({f"{args.policy} ({args.scenario})": agg}, names[4:]))
+    label = f"{args.policy} ({args.scenario})"
+    _say(args, format_table({label: agg}, names[:4]), format_table({label: agg}, names[4:]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -129,20 +167,61 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     written = [out / "metrics.json", pic]
     if args.gif:
         written.append(animate_trajectory(rollout, config, out / "trajectory.gif"))
-    print("wrote " + ", ".join(str(p) for p in written))
+    _say(args, "wrote " + ", ".join(str(p) for p in written))
     return 0
 
 
+def _is_run_folder(path: Path) -> bool:
+    return (path / "config.json").is_file() or (path / "checkpoints").is_dir()
+
+
+def _run_folder(args: argparse.Namespace) -> Path:
+    """The run folder of ``train``: unique by default; a used one only with --resume or
+    --overwrite; --resume needs the folder's last checkpoint (and creates nothing)."""
+    if args.resume and args.overwrite:
+        raise CLIError("--resume continues a run and --overwrite deletes it; pass one of them")
+    if args.logdir is None:
+        if args.resume:
+            raise CLIError("--resume needs --logdir, the folder of the run to continue")
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        base = Path("runs") / f"{args.algo}_{args.scenario}_s{args.seed}_{stamp}"
+        logdir, k = base, 2
+        while logdir.exists():
+            logdir, k = Path(f"{base}-{k}"), k + 1
+        return logdir
+    logdir = Path(args.logdir)
+    if args.resume:
+        last = logdir / "checkpoints" / "last.pt"
+        if not last.is_file():
+            what = "does not exist" if not logdir.exists() else f"has no {last.relative_to(logdir)}"
+            raise CLIError(f"--resume: the run folder {logdir} {what}; nothing to continue")
+        return logdir
+    if logdir.exists() and any(logdir.iterdir()):
+        if not args.overwrite:
+            raise CLIError(f"the run folder {logdir} is already used; pass --resume to continue "
+                           "it, --overwrite to replace it, or another --logdir")
+        if not _is_run_folder(logdir):
+            raise CLIError(f"--overwrite: {logdir} is not a run folder (no config.json or "
+                           "checkpoints/); refusing to delete it")
+        shutil.rmtree(logdir)
+    return logdir
+
+
 def cmd_train(args: argparse.Namespace) -> int:
+    """Train one algorithm on one scenario into a run folder."""
     from .training import Trainer, load_config, parse_override_items
 
     overrides = parse_override_items(args.set)
-    overrides.update(algo=args.algo, scenario=args.scenario, seed=args.seed, logdir=args.logdir)
+    logdir = _run_folder(args)
+    overrides.update(algo=args.algo, scenario=args.scenario, seed=args.seed, logdir=str(logdir))
     if args.device:
         overrides["device"] = args.device
     if args.quiet:
         overrides["progress_bar"] = False
     cfg = load_config(args.preset, overrides)
+    if cfg.algo == "marlsp":
+        _check_backend(cfg.shield_backend)
+    _quiet_torchrl(args)
     t0 = time.perf_counter()
     result = Trainer(cfg).train(resume=args.resume)
     last = result.get("last", {})
@@ -153,35 +232,36 @@ def cmd_train(args: argparse.Namespace) -> int:
         "final": {k: v for k, v in last.items() if k.startswith(("eval/", "train/"))},
     }
     Path(cfg.logdir, "summary.json").write_text(json.dumps(summary, indent=2))
-    for k, v in sorted(summary["final"].items()):
-        print(f"{k:40s} {v:.4g}")
-    print(f"checkpoints in {Path(cfg.logdir, 'checkpoints')}")
+    _say(args, *(f"{k:40s} {v:.4g}" for k, v in sorted(summary["final"].items())),
+         f"run folder {cfg.logdir} (checkpoints in {Path(cfg.logdir, 'checkpoints')})")
     return 0
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation.table import evaluate_cell, write_table
+def _split_names(text: str) -> list[str]:
+    return [n.strip() for n in text.split(",") if n.strip()]
 
-    algos = [a for a in args.algos.split(",") if a]
-    scenarios = [s for s in args.scenarios.split(",") if s]
-    overrides = _parse_overrides(args.set)
-    ckpt = {}
-    if args.checkpoint_dir:
-        for a in algos:
-            for sc in scenarios:
-                f = Path(args.checkpoint_dir) / f"{a}_{sc}.pt"
-                if f.is_file():
-                    ckpt[(a, sc)] = f
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Table I: every algorithm on every scenario, next to the paper's values."""
+    from .experiments import check_names, evaluate_cell, find_checkpoints, write_table
+
+    algos, scenarios = _split_names(args.algos), _split_names(args.scenarios)
+    try:
+        check_names(algos, scenarios)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    overrides = _env_overrides(args)
+    checkpoints = find_checkpoints(algos, scenarios, args.checkpoint_dir)
+    _quiet_torchrl(args)
     out = Path(args.out)
     t0 = time.perf_counter()
     cells = []
     for sc in scenarios:
         panels = []
         for a in algos:
-            if not args.quiet:
-                print(f"evaluating {a} on ({sc}) ...", flush=True)
+            _say(args, f"evaluating {a} on ({sc}) ...")
             cell = evaluate_cell(a, sc, episodes=args.episodes, seed=args.seed,
-                                 checkpoint=ckpt.get((a, sc)), device=args.device,
+                                 checkpoint=checkpoints.get((a, sc)), device=args.device,
                                  gradient_max_steps=args.gradient_max_steps,
                                  env_overrides=overrides, keep_rollout=args.figures)
             if args.figures and cell.rollout is not None:
@@ -199,164 +279,229 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                             suptitle=f"scenario ({sc}){' - ' + what if what else ''}, episode 0, seed {args.seed}")
     md = write_table(cells, out, meta={
         "command": args.command_line, "episodes": args.episodes, "seed": args.seed,
-        "env_overrides": overrides, "wall_time_s": time.perf_counter() - t0},
+        "checkpoint_dir": args.checkpoint_dir, "env_overrides": overrides,
+        "wall_time_s": time.perf_counter() - t0},
         paper=not overrides)  # the paper's values are for its own environments only
-    print(md)
-    print(f"wrote {out}/table1.md, table1.csv, table1.json"
-          + (" and the trajectory figures" if args.figures else ""))
+    _say(args, md, f"wrote {out}/table1.md, table1.csv, table1.json"
+         + (" and the trajectory figures" if args.figures else ""))
     return 0
 
 
 def cmd_ship(args: argparse.Namespace) -> int:
     """Slim a run's checkpoint into a shippable policy with its provenance (JSON beside it)."""
-    from .evaluation.table import TABLE_COLUMNS, evaluate_cell
-    from .training import load_checkpoint
-    from .training.checkpoint import slim_checkpoint
+    from .experiments import ship_run
 
     run = Path(args.run)
-    src = run / "checkpoints" / args.checkpoint
-    if not src.is_file():
-        raise SystemExit(f"no checkpoint {src}; a run folder holds checkpoints/last.pt and final.pt")
-    data = load_checkpoint(src)
-    cfg = data["config"]
-    name = args.name or f"{cfg['algo']}_{cfg['scenario']}"
-    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
-    out = Path(args.out)
-    provenance = {
-        "checkpoint": f"{name}.pt",
-        "command": summary.get("command", "unknown (no summary.json in the run folder)"),
-        "seed": cfg["seed"], "scenario": cfg["scenario"], "algo": cfg["algo"],
-        "git_commit_of_training_code": data.get("git_commit", "unknown"),
-        "frames": data["counters"]["frames"], "updates": data["counters"]["updates"],
-        "wall_time_s": summary.get("wall_time_s"), "source": str(src), "note": args.note,
-    }
-    dst = slim_checkpoint(src, out / f"{name}.pt", **provenance)
-    cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=args.episodes, seed=args.seed,
-                         checkpoint=dst)
-    provenance["config"] = cfg
-    provenance[f"eval_{args.episodes}_episodes_seed{args.seed}"] = {
-        k: cell.metrics[m] for k, m in TABLE_COLUMNS.items()} if cell.metrics else cell.note
-    (out / f"{name}.json").write_text(json.dumps(provenance, indent=2) + "\n")
-    print(json.dumps({k: v for k, v in provenance.items() if k != "config"}, indent=2))
-    print(f"wrote {dst} ({dst.stat().st_size / 1024:.0f} KiB) and {out / (name + '.json')}")
+    out = Path(args.out) if args.out else run / "shipped"
+    _quiet_torchrl(args)
+    provenance = ship_run(run, out, checkpoint=args.checkpoint, name=args.name,
+                          episodes=args.episodes, seed=args.seed, note=args.note,
+                          command=args.command_line)
+    name = Path(provenance["checkpoint"]).stem
+    _say(args, json.dumps({k: v for k, v in provenance.items() if k != "config"}, indent=2),
+         f"wrote {out / (name + '.pt')} and {out / (name + '.json')}")
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    """A trained policy on its scenario: metrics, a picture and an animation."""
     from .evaluation import aggregate, run_episodes
-    from .evaluation.table import shipped_checkpoint
+    from .experiments import shipped_checkpoint
     from .training import load_trained
     from .viz import animate_trajectory, plot_trajectory
 
-    path = Path(args.checkpoint) if args.checkpoint else shipped_checkpoint("marlsp", args.scenario)
-    if path is None or not path.is_file():
-        raise SystemExit(
-            f"no MARLSP checkpoint for scenario ({args.scenario}) is shipped; train one with "
-            f"`safe-coverage train --algo marlsp --scenario {args.scenario}` and pass --checkpoint"
-        )
+    if args.checkpoint:
+        path = Path(args.checkpoint)
+        if not path.is_file():
+            raise CLIError(f"--checkpoint {path} does not exist")
+    else:
+        scenario = args.scenario or "a"
+        path = shipped_checkpoint("marlsp", scenario)
+        if path is None:
+            raise CLIError(
+                f"no MARLSP checkpoint is shipped for scenario ({scenario}); train one with "
+                f"`safe-coverage train --algo marlsp --scenario {scenario}` and pass --checkpoint")
+    overrides = _env_overrides(args)
+    _quiet_torchrl(args)
     t0 = time.perf_counter()
     trained = load_trained(path)
-    env = trained.make_env(num_envs=args.episodes, seed=args.seed)
+    algo, scenario = trained.config.algo, trained.config.scenario
+    if args.scenario is not None and args.scenario != scenario:
+        raise CLIError(f"--checkpoint {path.name} was trained on scenario ({scenario}), "
+                       f"not ({args.scenario}); drop --scenario or pass a checkpoint of ({args.scenario})")
+    env_kwargs = ({"env_overrides": {**trained.config.env_overrides, **overrides}}
+                  if overrides else {})
+    env = trained.make_env(num_envs=args.episodes, seed=args.seed, **env_kwargs)
     with torch.no_grad():
         metrics, rollout = run_episodes(env, trained.policy)
     agg = aggregate(metrics)
     cols = ["coverage_rate", "steps", "connectivity_episode", "collision_episode",
             "shield_intervention_rate", "shield_fallback_rate"]
-    print(f"MARLSP ({path.name}) on scenario ({args.scenario}), {args.episodes} episodes, seed {args.seed}")
-    print(format_table({"marlsp": agg}, [c for c in cols if c in agg]))
+    title = f"{algo.upper()} ({path.name})"
+    _say(args, f"{title} on scenario ({scenario}), {args.episodes} episodes, seed {args.seed}",
+         format_table({algo: agg}, [c for c in cols if c in agg]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = env.base_env.config if hasattr(env, "base_env") else env.config
     written = [plot_trajectory(rollout, cfg, out / "trajectory.png",
-                               title=f"MARLSP, scenario ({args.scenario}), episode 0"),
+                               title=f"{algo.upper()}, scenario ({scenario}), episode 0"),
                animate_trajectory(rollout, cfg, out / "trajectory.gif")]
     (out / "metrics.json").write_text(json.dumps(
-        {"checkpoint": str(path), "seed": args.seed, "metrics": agg}, indent=2))
-    print("wrote " + ", ".join(str(p) for p in [*written, out / "metrics.json"]))
-    print(f"done in {time.perf_counter() - t0:.1f} s")
+        {"command": args.command_line, "checkpoint": str(path), "algo": algo,
+         "scenario": scenario, "episodes": args.episodes, "seed": args.seed,
+         "env_overrides": overrides, "metrics": agg}, indent=2))
+    _say(args, "wrote " + ", ".join(str(p) for p in [*written, out / "metrics.json"]),
+         f"done in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .envs import scenario_names
+def _common() -> argparse.ArgumentParser:
+    c = argparse.ArgumentParser(add_help=False)
+    c.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show the traceback of an error")
+    return c
 
-    p = argparse.ArgumentParser(prog="safe-coverage", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("rollout", help="run a controller and report the metrics")
+
+def _add_set(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help=f"{what}; values are YAML, coerced to the field's type "
+                        "(e.g. n_pois=10, spawn_center=[5,5], poi_layout=scattered)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of every subcommand (the CLI reference page is generated from it)."""
+    from . import __version__
+    from .algorithms import ALGORITHMS
+    from .envs import scenario_names
+    from .policies import controller_names
+    from .training import preset_names
+
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    common = [_common()]
+    p = _Parser(prog=PROG, description=__doc__.splitlines()[0].replace("`", ""),
+                epilog="Run `safe-coverage COMMAND --help` for the options of a command.",
+                formatter_class=fmt, parents=common)
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+
+    r = sub.add_parser("rollout", help="run a controller and report the metrics",
+                       description="Run a controller on a scenario (all episodes as one batched "
+                                   "env); print the metrics, write metrics.json and a trajectory "
+                                   "picture.", formatter_class=fmt, parents=common)
     r.add_argument("--scenario", default="a", choices=scenario_names())
-    r.add_argument("--policy", default="gradient", choices=["gradient", "random", "zero"])
+    r.add_argument("--policy", default="gradient", choices=[*controller_names(), "random", "zero"],
+                   help="a registered controller (safe_coverage.policies), or random / zero "
+                        "accelerations")
     r.add_argument("--episodes", type=int, default=100, help="episodes, run as one batched env")
-    r.add_argument("--max-steps", type=int, default=None, help="horizon T (default: the scenario's)")
+    r.add_argument("--max-steps", type=int, default=None,
+                   help="horizon T (default: the scenario's)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--device", default="cpu")
     r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"])
     r.add_argument("--backend", default="torch", help="QP backend of the shield")
-    r.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="override CoverageConfig fields")
-    r.add_argument("--out", default="out/rollout")
+    _add_set(r, "CoverageConfig fields (FIELD or env.FIELD)")
+    r.add_argument("--out", default="out/rollout", help="output folder")
     r.add_argument("--gif", action="store_true", help="also write an animated GIF")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     r.set_defaults(func=cmd_rollout)
 
-    from .algorithms import ALGORITHMS
-
-    t = sub.add_parser("train", help="train MARLSP / MADDPG / IQL")
+    t = sub.add_parser("train", help="train an algorithm into a run folder",
+                       description="Train one algorithm on one scenario. Every run gets its own "
+                                   "folder: a used folder is refused unless --resume or "
+                                   "--overwrite.", formatter_class=fmt, parents=common)
     t.add_argument("--algo", default="marlsp", choices=sorted(ALGORITHMS))
     t.add_argument("--scenario", default="a", choices=scenario_names())
-    t.add_argument("--preset", default="fast", help="preset name (fast, paper) or a YAML file")
+    t.add_argument("--preset", default="fast",
+                   help=f"preset name ({', '.join(preset_names())}) or a YAML file")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--logdir", default="runs/default")
-    t.add_argument("--device", default=None)
-    t.add_argument("--resume", action="store_true", help="continue from LOGDIR/checkpoints/last.pt")
-    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="override TrainConfig keys (env.FIELD=VALUE for the env config)")
-    t.add_argument("--quiet", action="store_true")
+    t.add_argument("--logdir", default=None,
+                   help="run folder (default: a new runs/ALGO_SCENARIO_sSEED_TIMESTAMP)")
+    t.add_argument("--device", default=None, help="device of the networks and envs "
+                                                  "(default: the preset's)")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run in --logdir from its checkpoints/last.pt")
+    t.add_argument("--overwrite", action="store_true",
+                   help="delete the run already in --logdir and start again")
+    _add_set(t, "TrainConfig keys, env.FIELD for the env config, shield.KEY for the shield")
+    t.add_argument("--quiet", action="store_true", help="no progress bar, print nothing")
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("evaluate", help="reproduce Table I")
-    e.add_argument("--scenarios", default="a,b,c,d")
-    e.add_argument("--algos", default="marlsp,maddpg,iql,gradient")
+    e = sub.add_parser("evaluate", help="reproduce Table I",
+                       description="Every algorithm on every scenario with 95% confidence "
+                                   "intervals, next to the paper's values; each row names the "
+                                   "checkpoint it evaluated.", formatter_class=fmt, parents=common)
+    e.add_argument("--scenarios", default="a,b,c,d", help="comma-separated scenarios "
+                                                          f"({', '.join(scenario_names())})")
+    e.add_argument("--algos", default="marlsp,maddpg,iql,gradient",
+                   help="comma-separated algorithms (learned ones and controllers)")
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--checkpoint-dir", default=None,
-                   help="folder with ALGO_SCENARIO.pt files (default: the shipped ones)")
-    e.add_argument("--gradient-max-steps", type=int, default=200)
+                   help="folder holding ALGO_SCENARIO.pt for every learned cell "
+                        "(default: the shipped checkpoints)")
+    e.add_argument("--gradient-max-steps", type=int, default=200,
+                   help="horizon of the gradient controller")
     e.add_argument("--device", default="cpu")
-    e.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="override CoverageConfig fields, e.g. poi_layout=scattered (out of "
-                        "distribution)")
+    _add_set(e, "CoverageConfig fields (FIELD or env.FIELD), e.g. poi_layout=scattered for an "
+                "out-of-distribution test")
     e.add_argument("--figures", action="store_true",
                    help="also write each cell's episode-0 trajectory and a side-by-side "
                         "comparison per scenario (Fig. 7-9)")
-    e.add_argument("--out", default="out/table1")
-    e.add_argument("--quiet", action="store_true")
+    e.add_argument("--out", default="out/table1", help="output folder")
+    e.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     e.set_defaults(func=cmd_evaluate)
 
-    sh = sub.add_parser("ship", help="slim a run's checkpoint into a shippable policy + provenance")
+    sh = sub.add_parser("ship", help="slim a run's checkpoint into a shippable policy",
+                        description="Slim a run's checkpoint (config + policy weights) and write "
+                                    "its provenance and an evaluation beside it.",
+                        formatter_class=fmt, parents=common)
     sh.add_argument("run", help="the run folder (--logdir of safe-coverage train)")
-    sh.add_argument("--checkpoint", default="final.pt", help="final.pt or last.pt")
+    sh.add_argument("--checkpoint", default="final.pt", choices=["final.pt", "last.pt"])
     sh.add_argument("--name", default=None, help="file stem (default: ALGO_SCENARIO)")
-    sh.add_argument("--out", default="safe_coverage/checkpoints")
+    sh.add_argument("--out", default=None, help="output folder (default: RUN/shipped)")
     sh.add_argument("--episodes", type=int, default=100, help="evaluation episodes recorded")
     sh.add_argument("--seed", type=int, default=0)
-    sh.add_argument("--note", default="")
+    sh.add_argument("--note", default="", help="free text stored with the provenance")
+    sh.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     sh.set_defaults(func=cmd_ship)
 
-    d = sub.add_parser("demo", help="the shipped MARLSP policy on scenario (a)")
-    d.add_argument("--scenario", default="a", choices=scenario_names())
+    d = sub.add_parser("demo", help="a trained policy on its scenario",
+                       description="Run the shipped MARLSP policy (or --checkpoint) on its "
+                                   "scenario: metrics, a picture and an animated GIF.",
+                       formatter_class=fmt, parents=common)
+    d.add_argument("--scenario", default=None, choices=scenario_names(),
+                   help="scenario of the shipped MARLSP policy (default: a; with --checkpoint: "
+                        "the checkpoint's)")
     d.add_argument("--episodes", type=int, default=10)
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
-    d.add_argument("--out", default="out/demo")
+    d.add_argument("--checkpoint", default=None, help="a checkpoint file (default: shipped)")
+    _add_set(d, "CoverageConfig fields (FIELD or env.FIELD)")
+    d.add_argument("--out", default="out/demo", help="output folder")
+    d.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     d.set_defaults(func=cmd_demo)
     return p
 
 
+def _one_line(exc: BaseException) -> str:
+    return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip()) or repr(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (2 for a user error)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
-    args.command_line = " ".join(["safe-coverage", *argv])  # recorded with the outputs
-    return args.func(args)
+    debug = "--debug" in argv
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a parse error (already printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    args.command_line = " ".join([PROG, *argv])  # recorded with the outputs
+    try:
+        return args.func(args)
+    except _user_errors() as exc:
+        if debug:
+            raise
+        print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

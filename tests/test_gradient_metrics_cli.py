@@ -116,18 +116,22 @@ def test_cli_rollout_writes_metrics_and_picture(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_cli_rejects_unknown_override(tmp_path):
-    with pytest.raises(Exception, match="valid fields"):
-        main(["rollout", "--episodes", "2", "--set", "sensing_radus=2", "--out", str(tmp_path)])
+def test_cli_rejects_unknown_override(tmp_path, capsys):
+    assert main(["rollout", "--episodes", "2", "--set", "sensing_radus=2", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("safe-coverage: error: unknown CoverageConfig field(s) ['sensing_radus']")
+    assert "valid fields" in err and "sensing_radius" in err
 
 
 def test_table1_gradient_cells_and_files(tmp_path):
-    from safe_coverage.evaluation.table import PAPER_TABLE_I, evaluate_cell, write_table
+    from safe_coverage.experiments import PAPER_TABLE_I, Cell, evaluate_cell, write_table
+    from safe_coverage.training import CheckpointError
 
+    with pytest.raises(CheckpointError, match="missing.pt does not exist"):
+        evaluate_cell("maddpg", "d", episodes=2, checkpoint=tmp_path / "missing.pt")
     cells = [evaluate_cell("gradient", "d", episodes=6, seed=1, gradient_max_steps=60),
-             evaluate_cell("maddpg", "d", episodes=2, checkpoint=tmp_path / "missing.pt")]
-    assert cells[0].metrics["coverage_rate"]["n"] == 6
-    assert cells[1].metrics is None and "no checkpoint" in cells[1].note
+             Cell("maddpg", "d", None, note="no checkpoint shipped")]
+    assert cells[0].metrics["coverage_rate"]["n"] == 6 and cells[0].checkpoint is None
     md = write_table(cells, tmp_path / "t")
     assert "| (d) | gradient |" in md and "1, 121, 0, 0.03" in md
     rows = json.loads((tmp_path / "t" / "table1.json").read_text())["rows"]
@@ -150,10 +154,11 @@ def test_cli_evaluate_out_of_distribution_with_figures(tmp_path, capsys):
     assert data["rows"][0]["connectivity"] == 1.0 and data["rows"][0]["collision"] == 0.0
     for name in ("trajectory_marlsp_a.png", "trajectory_gradient_a.png", "compare_a.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
-    from safe_coverage.evaluation.table import evaluate_cell, shipped_checkpoint
+    from safe_coverage.experiments import evaluate_cell, shipped_checkpoint
+    from safe_coverage.training import CheckpointError
 
-    cell = evaluate_cell("marlsp", "b", episodes=2, checkpoint=shipped_checkpoint("marlsp", "a"))
-    assert cell.metrics is None and "trained on (a)" in cell.note
+    with pytest.raises(CheckpointError, match="holds scenario 'a', not 'b'"):
+        evaluate_cell("marlsp", "b", episodes=2, checkpoint=shipped_checkpoint("marlsp", "a"))
 
 
 def test_training_curves_from_csv_logs(tmp_path):

@@ -319,8 +319,7 @@ def test_cli_train_and_resume(tmp_path):
     assert prov["config"]["scenario"] == "d" and prov["note"] == "tiny"
     assert set(prov["eval_2_episodes_seed0"]) == {"coverage", "steps", "connectivity", "collision"}
     assert load_checkpoint(ship / "maddpg_d.pt")["provenance"]["seed"] == 0
-    with pytest.raises(SystemExit, match="no checkpoint"):
-        main(["ship", str(tmp_path / "nowhere")])
+    assert main(["ship", str(tmp_path / "nowhere")]) == 2  # one line on stderr, exit 2
 
 
 def test_slim_checkpoint_loads_as_trained_policy(tmp_path):
@@ -344,7 +343,7 @@ def test_slim_checkpoint_loads_as_trained_policy(tmp_path):
 
 
 def test_demo_runs_the_shipped_marlsp_policy(tmp_path):
-    from safe_coverage.evaluation.table import shipped_checkpoint
+    from safe_coverage.experiments import shipped_checkpoint
 
     ck = shipped_checkpoint("marlsp", "a")
     assert ck is not None, "the MARLSP checkpoint for scenario (a) must ship in the package"
@@ -367,7 +366,7 @@ def test_shipped_checkpoints_have_provenance_and_load(algo, scenario):
     """Every shipped policy: small, its command/seed/commit/config recorded, loads for its
     own scenario; the MARLSP ones keep a short shielded rollout safe."""
     from safe_coverage.evaluation import run_episodes
-    from safe_coverage.evaluation.table import shipped_checkpoint
+    from safe_coverage.experiments import shipped_checkpoint
     from safe_coverage.training import load_trained
 
     ck = shipped_checkpoint(algo, scenario)

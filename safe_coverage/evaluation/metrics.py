@@ -24,7 +24,8 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["episode_metrics", "aggregate", "run_episodes", "METRIC_NAMES", "first_episode_end"]
+__all__ = ["episode_metrics", "aggregate", "format_mean_ci", "run_episodes", "METRIC_NAMES",
+           "first_episode_end"]
 
 METRIC_NAMES = (
     "coverage_rate",
@@ -119,20 +120,29 @@ def aggregate(metrics: dict[str, torch.Tensor]) -> dict[str, dict[str, float]]:
     """Mean, standard deviation and the 95% confidence half-width of every metric.
 
     The half-width is ``1.96 * std / sqrt(n)`` (normal approximation; exact enough for
-    the paper's 100 episodes).
+    the paper's 100 episodes). With a single episode the spread is unknown: ``std`` and
+    ``ci95`` are ``None``.
     """
     out = {}
     for name, v in metrics.items():
         v = v.detach().to(torch.float64).cpu()
         k = v.numel()
-        std = float(v.std(unbiased=True)) if k > 1 else 0.0
+        std = float(v.std(unbiased=True)) if k > 1 else None
         out[name] = {
             "mean": float(v.mean()),
             "std": std,
-            "ci95": 1.96 * std / math.sqrt(k) if k > 1 else 0.0,
+            "ci95": 1.96 * std / math.sqrt(k) if std is not None else None,
             "n": k,
         }
     return out
+
+
+def format_mean_ci(agg: dict[str, float | None], digits: int = 3) -> str:
+    """``"mean ± ci95"`` of one `aggregate` entry; the mean alone (and ``n=1``) when the
+    spread is unknown."""
+    if agg.get("ci95") is None:
+        return f"{agg['mean']:.{digits}f} (n={agg.get('n', 1)})"
+    return f"{agg['mean']:.{digits}f} ± {agg['ci95']:.{digits}f}"
 
 
 def run_episodes(

@@ -10,6 +10,9 @@ from typing import Any, Literal
 
 import yaml
 
+from ..envs.config import CoverageConfig
+from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
+
 __all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError", "ALGOS"]
 
 ALGOS = ("marlsp", "maddpg", "iql")
@@ -135,6 +138,17 @@ class TrainConfig:
         def fail(name: str, msg: str) -> None:
             raise TrainConfigError(f"TrainConfig.{name}={getattr(self, name)!r}: {msg}")
 
+        # every field has its declared type (YAML's "1e-3" and 2e6 become 0.001 and 2000000)
+        for name, hint in field_types(TrainConfig).items():
+            try:
+                setattr(self, name, coerce(hint, getattr(self, name), f"TrainConfig.{name}"))
+            except OverrideError as exc:
+                raise TrainConfigError(str(exc)) from None
+        try:
+            self.env_overrides = coerce_fields(CoverageConfig, self.env_overrides, "env_overrides")
+        except OverrideError as exc:
+            raise TrainConfigError(str(exc)) from None
+
         if self.algo not in ALGOS:
             fail("algo", f"accepted values: {list(ALGOS)}")
         if self.shield_mode not in ("joint", "decentralized"):
@@ -241,22 +255,56 @@ def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -
     return TrainConfig(**data)
 
 
-def parse_override_items(items: list[str]) -> dict[str, Any]:
-    """``["batch_size=256", "env.observation_frame=relative"]`` -> typed overrides.
+def _mapping_field(prefix: str) -> str:
+    """The mapping field that ``--set PREFIX.KEY=VALUE`` writes into: ``PREFIX_overrides``
+    or ``PREFIX_options`` (``env.`` -> ``env_overrides``, ``shield.`` -> ``shield_options``)."""
+    fields = field_types(TrainConfig)
+    for name in (f"{prefix}_overrides", f"{prefix}_options"):
+        if name in fields:
+            return name
+    accepted = sorted(n.rsplit("_", 1)[0] + "." for n, t in fields.items() if t is dict[str, Any])
+    raise OverrideError(f"unknown prefix {prefix + '.'!r}; accepted: {accepted} or a TrainConfig key")
 
-    Values are parsed as YAML scalars; ``env.FIELD`` goes to ``env_overrides``,
-    ``shield.KEY`` to ``shield_options``.
+
+def parse_override_items(items: list[str], *, scope: Literal["train", "env"] = "train") -> dict[str, Any]:
+    """``KEY=VALUE`` items -> typed overrides; the one ``--set`` grammar of the CLI.
+
+    Each value is read as YAML and coerced to the type of the field it sets (see
+    `safe_coverage.overrides`): ``lr_actor=1e-3``, ``exploration_frames=2e6``,
+    ``env.spawn_center=[5,5]``, ``time_budget_s=none``.
+
+    Args:
+        items: ``["batch_size=256", "env.observation_frame=relative", ...]``.
+        scope: ``"train"``: a key is a `TrainConfig` field, ``env.FIELD`` a
+            `CoverageConfig` field (into ``env_overrides``), ``shield.KEY`` a
+            `CBFShield.for_env` keyword (into ``shield_options``). ``"env"`` (rollout,
+            evaluate): a key is a `CoverageConfig` field, with or without ``env.``; the
+            result is a flat dict of `CoverageConfig` overrides.
+
+    Raises:
+        TrainConfigError: an item without ``=``, an unknown key (the message lists the
+            valid ones) or a value that does not fit the field's type.
     """
     out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise TrainConfigError(f"override {item!r} must look like KEY=VALUE")
-        k, v = item.split("=", 1)
-        val = yaml.safe_load(v)
-        if k.startswith("env."):
-            out.setdefault("env_overrides", {})[k[4:]] = val
-        elif k.startswith("shield."):
-            out.setdefault("shield_options", {})[k[7:]] = val
-        else:
-            out[k] = val
+    try:
+        for item in items:
+            key, value = split_item(item)
+            prefix, dot, name = key.partition(".")
+            if scope == "env" or prefix == "env":
+                name = name if prefix == "env" and dot else key
+                (out if scope == "env" else out.setdefault("env_overrides", {})).update(
+                    coerce_fields(CoverageConfig, {name: value}, "--set"))
+            elif dot:
+                field_name = _mapping_field(prefix)
+                if prefix == "shield" and name not in shield_option_names():
+                    raise OverrideError(f"unknown shield option {name!r} in --set {item}; "
+                                        f"accepted: {shield_option_names()}")
+                out.setdefault(field_name, {})[name] = value
+            else:
+                if field_types(TrainConfig).get(key) is dict[str, Any]:
+                    raise OverrideError(f"--set {item}: {key} is a mapping; set one entry at a "
+                                        f"time, as PREFIX.KEY=VALUE")
+                out.update(coerce_fields(TrainConfig, {key: value}, "--set"))
+    except OverrideError as exc:
+        raise TrainConfigError(str(exc)) from None
     return out

@@ -1,0 +1,94 @@
+"""The policies shipped in the package, and `ship`: a run's checkpoint made shippable.
+
+A shipped policy is a slim checkpoint (config + policy weights, see
+`safe_coverage.training.checkpoint.slim_checkpoint`) named ``ALGO_SCENARIO.pt``, with a
+JSON file beside it that records how it was made: the command, seed, commit, frames,
+wall time and an evaluation. Paths in that record are relative to the run folder, so
+a shipped file says nothing about the machine that trained it.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ..training import load_checkpoint
+from ..training.checkpoint import CheckpointError, slim_checkpoint
+
+__all__ = ["shipped_checkpoint", "ship_run"]
+
+
+def shipped_checkpoint(algo: str, scenario: str) -> Path | None:
+    """The checkpoint shipped in the package for ``algo`` on ``scenario``, if any."""
+    f = resources.files("safe_coverage") / "checkpoints" / f"{algo}_{scenario}.pt"
+    return Path(str(f)) if f.is_file() else None
+
+
+def ship_run(
+    run: str | Path,
+    out: str | Path,
+    *,
+    checkpoint: str = "final.pt",
+    name: str | None = None,
+    episodes: int = 100,
+    seed: int = 0,
+    note: str = "",
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Slim ``run/checkpoints/<checkpoint>`` into ``out/NAME.pt`` and write ``out/NAME.json``.
+
+    The JSON holds the run's command (from its ``summary.json``), seed, scenario,
+    algorithm, training commit, frames, updates, wall time, the source checkpoint
+    relative to the run folder (``RUN_NAME/checkpoints/final.pt``), ``note``, the full
+    training config and the Table I columns of an ``episodes``-episode evaluation.
+
+    Args:
+        run: the run folder (``--logdir`` of ``safe-coverage train``).
+        out: the folder to write to (created).
+        checkpoint: ``final.pt`` or ``last.pt``.
+        name: file stem (default ``ALGO_SCENARIO``).
+        episodes: evaluation episodes recorded in the JSON.
+        seed: seed of the evaluation.
+        note: free text stored with the provenance.
+        command: the command line that shipped it (stored as ``ship_command``).
+
+    Returns:
+        The provenance written to the JSON file.
+
+    Raises:
+        CheckpointError: the run folder has no such checkpoint.
+    """
+    from .table import TABLE_COLUMNS, evaluate_cell
+
+    run = Path(run)
+    src = run / "checkpoints" / checkpoint
+    if not src.is_file():
+        raise CheckpointError(
+            f"no checkpoint {src}; a run folder holds checkpoints/last.pt and checkpoints/final.pt")
+    data = load_checkpoint(src)
+    cfg = data["config"]
+    name = name or f"{cfg['algo']}_{cfg['scenario']}"
+    summary_file = run / "summary.json"
+    summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+    out = Path(out)
+    provenance: dict[str, Any] = {
+        "checkpoint": f"{name}.pt",
+        "command": summary.get("command", "unknown (no summary.json in the run folder)"),
+        "seed": cfg["seed"], "scenario": cfg["scenario"], "algo": cfg["algo"],
+        "git_commit_of_training_code": data.get("git_commit", "unknown"),
+        "frames": data["counters"]["frames"], "updates": data["counters"]["updates"],
+        "wall_time_s": summary.get("wall_time_s"),
+        "source": f"{run.resolve().name}/checkpoints/{checkpoint}", "note": note,
+    }
+    if command:
+        provenance["ship_command"] = command
+    dst = slim_checkpoint(src, out / f"{name}.pt", **provenance)
+    cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=episodes, seed=seed,
+                         checkpoint=dst)
+    provenance["config"] = cfg
+    provenance[f"eval_{episodes}_episodes_seed{seed}"] = {
+        k: cell.metrics[m] for k, m in TABLE_COLUMNS.items()} if cell.metrics else cell.note
+    (out / f"{name}.json").write_text(json.dumps(provenance, indent=2) + "\n")
+    return provenance
