@@ -1,18 +1,41 @@
-"""Learning algorithms composed from TorchRL's multi-agent modules and losses."""
+"""Learning algorithms composed from TorchRL's multi-agent modules and losses.
+
+One module per algorithm; each registers its class with
+[`register_algorithm`][safe_coverage.algorithms.register_algorithm]. Every module of this
+package is imported here, so a new algorithm is one new file.
+"""
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
+
+from .base import (
+    ALGORITHMS,
+    Algorithm,
+    AlgorithmParts,
+    algorithm_names,
+    get_algorithm,
+    register_algorithm,
+)
 from .iql import IQL
-from .maddpg import MADDPG, AlgorithmParts
+from .maddpg import MADDPG
 from .marlsp import MARLSP
+from .ppo import IPPO, MAPPO
 
-__all__ = ["IQL", "MADDPG", "MARLSP", "AlgorithmParts", "ALGORITHMS", "get_algorithm"]
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")
 
-ALGORITHMS = {cls.name: cls for cls in (MARLSP, MADDPG, IQL)}
-
-
-def get_algorithm(name: str):
-    """The algorithm class registered as ``name``."""
-    if name not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {name!r}; available: {sorted(ALGORITHMS)}")
-    return ALGORITHMS[name]
+__all__ = [
+    "ALGORITHMS",
+    "IPPO",
+    "IQL",
+    "MADDPG",
+    "MAPPO",
+    "MARLSP",
+    "Algorithm",
+    "AlgorithmParts",
+    "algorithm_names",
+    "get_algorithm",
+    "register_algorithm",
+]

@@ -15,27 +15,29 @@ from torchrl.envs import EnvBase
 from torchrl.modules import EGreedyModule, MultiAgentMLP, QValueModule
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
-from .maddpg import GROUP, AlgorithmParts
+from .base import GROUP, AlgorithmParts, register_algorithm
+from .off_policy import OffPolicyAlgorithm
 
 __all__ = ["IQL"]
 
 
-class IQL:
-    """Builds independent DQN learners for the discrete-action coverage env."""
+@register_algorithm
+class IQL(OffPolicyAlgorithm):
+    """Independent DQN learners for the discrete-action coverage env."""
 
     name = "iql"
     uses_shield = False
 
-    @staticmethod
-    def supports_continuous_actions() -> bool:
+    @classmethod
+    def supports_continuous_actions(cls) -> bool:
         return False
 
-    @staticmethod
-    def supports_discrete_actions() -> bool:
+    @classmethod
+    def supports_discrete_actions(cls) -> bool:
         return True
 
-    @staticmethod
-    def has_centralized_critic() -> bool:
+    @classmethod
+    def has_centralized_critic(cls) -> bool:
         return False
 
     @classmethod

@@ -16,8 +16,6 @@ policy, so the env's action, the shield and the critic all see accelerations;
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
@@ -26,27 +24,10 @@ from torchrl.modules import MLP, AdditiveGaussianModule, MultiAgentMLP, TanhModu
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from ..envs.model import velocity_tracking_acceleration
+from .base import GROUP, AlgorithmParts, register_algorithm
+from .off_policy import OffPolicyAlgorithm
 
-__all__ = ["MADDPG", "AlgorithmParts", "GROUP", "STATE_KEYS", "make_critic"]
-
-GROUP = "agents"
-
-
-@dataclass
-class AlgorithmParts:
-    """What a trainer needs from an algorithm."""
-
-    policy: TensorDictModule
-    """Deterministic policy (evaluation / deployment)."""
-    exploration_policy: TensorDictModule
-    """Policy with exploration noise (collection)."""
-    exploration_module: nn.Module
-    """The annealed noise / epsilon module (``.step(frames)``)."""
-    loss: nn.Module
-    optimizers: dict[str, torch.optim.Optimizer]
-    target_updater: SoftUpdate
-    loss_keys: dict[str, str]
-    """Loss-output key per optimizer, e.g. ``{"actor": "loss_actor", "critic": "loss_value"}``."""
+__all__ = ["MADDPG", "AlgorithmParts", "GROUP", "STATE_KEYS", "make_actor", "make_critic"]
 
 
 class VelocityHead(nn.Module):
@@ -67,22 +48,31 @@ STATE_KEYS = [(GROUP, "position"), (GROUP, "velocity"), "poi_position", "poi_cov
 
 
 class StateActionFeatures(nn.Module):
-    """The global state and the joint action as one flat, normalised vector.
+    """The global state (and the joint action) as one flat, normalised vector.
 
     ``[x_1..x_N / W, v_1..v_N / v_max, p_1..p_M / W, remaining_m / C*, obstacles / W,
-    u_1..u_N / u_max]`` - every PoI once, in index order, whatever the agents observe.
+    u_1..u_N / u_max]`` - every PoI once, in index order, whatever the agents observe;
+    called without ``act`` (a state-value critic) the action block is left out.
     """
 
     def __init__(self, area_size: float, v_max: float, u_max: float, target: float) -> None:
         super().__init__()
         self.area_size, self.v_max, self.u_max, self.target = area_size, v_max, u_max, target
 
-    def forward(self, pos, vel, poi, cov, obst, act):
+    def forward(self, pos, vel, poi, cov, obst, act=None):
         flat = lambda t: t.flatten(-2)  # noqa: E731
         remaining = (self.target - cov).clamp_min(0) / self.target
-        return torch.cat([flat(pos) / self.area_size, flat(vel) / self.v_max,
-                          flat(poi) / self.area_size, remaining, flat(obst) / self.area_size,
-                          flat(act) / self.u_max], -1)
+        parts = [flat(pos) / self.area_size, flat(vel) / self.v_max,
+                 flat(poi) / self.area_size, remaining, flat(obst) / self.area_size]
+        if act is not None:
+            parts.append(flat(act) / self.u_max)
+        return torch.cat(parts, -1)
+
+
+def state_dim(env_config, n_agents: int) -> int:
+    """Length of [`StateActionFeatures`][safe_coverage.algorithms.maddpg.StateActionFeatures]'
+    state block: ``4 N + 3 M + 2 K``."""
+    return n_agents * 4 + env_config.n_pois * 3 + env_config.n_obstacles * 2
 
 
 class _PerAgentValue(nn.Module):
@@ -110,7 +100,7 @@ def make_critic(env: EnvBase, cfg, obs_dim: int, act_dim: int, n_agents: int, de
     if cfg.critic_input == "state":
         e = env.config
         feats = StateActionFeatures(e.area_size, e.v_max, e.u_max, e.coverage_target)
-        in_dim = n_agents * 4 + e.n_pois * 3 + e.n_obstacles * 2 + n_agents * act_dim
+        in_dim = state_dim(e, n_agents) + n_agents * act_dim
         return TensorDictSequential(
             TensorDictModule(feats, in_keys=[*STATE_KEYS, (GROUP, "action")],
                              out_keys=["state_action"]),
@@ -134,23 +124,71 @@ def make_critic(env: EnvBase, cfg, obs_dim: int, act_dim: int, n_agents: int, de
     )
 
 
-class MADDPG:
-    """Builds MADDPG for a multi-agent continuous-action env (group ``"agents"``)."""
+def make_actor(env: EnvBase, cfg, actor_net: MultiAgentMLP, out_key=(GROUP, "action"),
+               tanh: TanhModule | None = None) -> TensorDictSequential:
+    """The deterministic actor ``observation -> out_key`` around ``actor_net``.
+
+    ``cfg.actor_output == "velocity"`` (the paper, Section V-C): ``MultiAgentMLP ->
+    TanhModule`` (a desired velocity in ``[-v_max, v_max]`` at ``("agents",
+    "velocity_command")``) ``-> VelocityHead`` (``u = clip((v_des - v) / dt, u_max)`` at
+    ``out_key``); ``"acceleration"``: ``MultiAgentMLP -> TanhModule`` onto the action
+    spec's bounds at ``out_key``. Called twice with the same ``actor_net`` (and, for the
+    velocity output, the same ``tanh``) the two chains share their weights; this shape is
+    what [`AgentActor.from_policy`][safe_coverage.deploy.AgentActor.from_policy] exports.
+    """
+    act_spec = env.full_action_spec_unbatched[GROUP, "action"]
+    head = [TensorDictModule(actor_net, in_keys=[(GROUP, "observation")],
+                             out_keys=[(GROUP, "param")])]
+    if cfg.actor_output == "velocity":
+        env_cfg = env.config
+        head += [
+            tanh or TanhModule(in_keys=[(GROUP, "param")],
+                               out_keys=[(GROUP, "velocity_command")],
+                               low=-env_cfg.v_max, high=env_cfg.v_max),
+            TensorDictModule(
+                VelocityHead(env_cfg.dt, env_cfg.v_max, env_cfg.u_max),
+                in_keys=[(GROUP, "velocity_command"), (GROUP, "velocity")],
+                out_keys=[out_key],
+            ),
+        ]
+    else:
+        head.append(TanhModule(in_keys=[(GROUP, "param")], out_keys=[out_key], spec=act_spec))
+    return TensorDictSequential(*head)
+
+
+def make_actor_net(env: EnvBase, cfg, activation_class=nn.ReLU) -> MultiAgentMLP:
+    """The decentralised actor network ``o_i -> R^2`` (``share_params``, ``depth``, ``hidden``)."""
+    obs_spec = env.full_observation_spec_unbatched[GROUP, "observation"]
+    act_spec = env.full_action_spec_unbatched[GROUP, "action"]
+    return MultiAgentMLP(
+        n_agent_inputs=obs_spec.shape[-1], n_agent_outputs=act_spec.shape[-1],
+        n_agents=obs_spec.shape[-2], centralized=False, share_params=cfg.share_params,
+        device=torch.device(cfg.device), depth=cfg.depth, num_cells=cfg.hidden,
+        activation_class=activation_class,
+    )
+
+
+@register_algorithm
+class MADDPG(OffPolicyAlgorithm):
+    """MADDPG for a multi-agent continuous-action env (group ``"agents"``)."""
 
     name = "maddpg"
     uses_shield = False
 
-    @staticmethod
-    def supports_continuous_actions() -> bool:
+    @classmethod
+    def supports_continuous_actions(cls) -> bool:
         return True
 
-    @staticmethod
-    def supports_discrete_actions() -> bool:
+    @classmethod
+    def supports_discrete_actions(cls) -> bool:
         return False
 
-    @staticmethod
-    def has_centralized_critic() -> bool:
+    @classmethod
+    def has_centralized_critic(cls) -> bool:
         return True
+
+    def critic_state_keys(self) -> list:
+        return list(STATE_KEYS) if self.cfg.critic_input == "state" else []
 
     @classmethod
     def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
@@ -160,29 +198,8 @@ class MADDPG:
         n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]
         act_dim = act_spec.shape[-1]
         device = torch.device(cfg.device)
-        actor_net = MultiAgentMLP(
-            n_agent_inputs=obs_dim, n_agent_outputs=act_dim, n_agents=n_agents,
-            centralized=False, share_params=cfg.share_params, device=device,
-            depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.ReLU,
-        )
         u_max = float(act_spec.space.high.max())
-        head = [TensorDictModule(actor_net, in_keys=[(GROUP, "observation")],
-                                 out_keys=[(GROUP, "param")])]
-        if cfg.actor_output == "velocity":
-            env_cfg = env.config
-            head += [
-                TanhModule(in_keys=[(GROUP, "param")], out_keys=[(GROUP, "velocity_command")],
-                           low=-env_cfg.v_max, high=env_cfg.v_max),
-                TensorDictModule(
-                    VelocityHead(env_cfg.dt, env_cfg.v_max, env_cfg.u_max),
-                    in_keys=[(GROUP, "velocity_command"), (GROUP, "velocity")],
-                    out_keys=[(GROUP, "action")],
-                ),
-            ]
-        else:
-            head.append(TanhModule(in_keys=[(GROUP, "param")], out_keys=[(GROUP, "action")],
-                                   spec=act_spec))
-        policy = TensorDictSequential(*head)
+        policy = make_actor(env, cfg, make_actor_net(env, cfg))
         noise = AdditiveGaussianModule(
             spec=act_spec, sigma_init=cfg.sigma_init * u_max, sigma_end=cfg.sigma_end * u_max,
             annealing_num_steps=cfg.exploration_frames, action_key=(GROUP, "action"),

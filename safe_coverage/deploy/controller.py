@@ -162,11 +162,13 @@ class UAVController:
             if shield_options is None:
                 shield_options = policy.metadata.get("shield_options")
         if isinstance(policy, TrainedPolicy):
+            from ..algorithms import get_algorithm
+
             tcfg = policy.config
-            if tcfg.algo not in ("maddpg", "marlsp"):
+            if not get_algorithm(tcfg.algo).supports_continuous_actions():
                 raise ValueError(
-                    f"UAVController: {policy.path} is a {tcfg.algo!r} policy; only the continuous "
-                    "MADDPG / MARLSP actors are supported"
+                    f"UAVController: {policy.path} is a {tcfg.algo!r} policy; only continuous-"
+                    "action (acceleration) actors are supported"
                 )
             config = config or _trained_config(policy)
             if backend is None:

@@ -10,12 +10,11 @@ from typing import Any, Literal
 
 import yaml
 
+from ..algorithms import algorithm_names, get_algorithm
 from ..envs.config import CoverageConfig
 from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
 
-__all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError", "ALGOS"]
-
-ALGOS = ("marlsp", "maddpg", "iql")
+__all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError"]
 
 
 class TrainConfigError(ValueError):
@@ -26,8 +25,10 @@ class TrainConfigError(ValueError):
 class TrainConfig:
     """Everything a training run needs. Every field can be set from YAML or ``--set``."""
 
-    algo: Literal["marlsp", "maddpg", "iql"] = "marlsp"
-    """Algorithm: MARLSP (MADDPG + CBF shield), MADDPG (reward-only safety) or IQL."""
+    algo: str = "marlsp"
+    """A registered algorithm (`safe_coverage.algorithms.algorithm_names()`): MARLSP
+    (MADDPG + CBF shield), MADDPG (reward-only safety), IQL, and the on-policy shielded
+    MAPPO (centralised critic) and IPPO (local critic)."""
     scenario: str = "a"
     """Coverage scenario preset (a, b, c, d, lab)."""
     env_overrides: dict[str, Any] = field(default_factory=dict)
@@ -48,7 +49,9 @@ class TrainConfig:
     frames_per_batch: int = 1024
     """Env steps collected between rounds of updates."""
     init_random_frames: int = 4096
-    """Warm-up frames with uniformly random actions (shielded for MARLSP)."""
+    """Warm-up frames with uniformly random actions (shielded for MARLSP). Off-policy
+    algorithms only: MAPPO / IPPO collect with their own stochastic policy from the
+    first frame (a random action has no log-probability under it)."""
     buffer_size: int = 61_440
     """Replay-buffer capacity in transitions (paper: 1024 * 60)."""
     batch_size: int = 1024
@@ -75,7 +78,9 @@ class TrainConfig:
     the acceleration itself (MADDPG / MARLSP)."""
     critic_input: Literal["observations", "state", "local"] = "observations"
     """MADDPG / MARLSP critic input: every agent's observation and action (the paper),
-    the env's true state and the joint action, or each agent's own (IDDPG)."""
+    the env's true state and the joint action, or each agent's own (IDDPG). MAPPO's
+    value critic: every agent's observation or the env's true state (``"local"`` is
+    IPPO); IPPO's critic is always local."""
     share_params: bool = False
     """Share actor / critic parameters across the homogeneous UAVs."""
     lr_actor: float = 1e-3
@@ -97,7 +102,8 @@ class TrainConfig:
 
     # --- exploration ----------------------------------------------------------------------
     sigma_init: float = 0.5
-    """Initial std of the additive Gaussian noise, as a fraction of u_max (MADDPG, MARLSP)."""
+    """Initial std of the additive Gaussian noise, as a fraction of u_max (MADDPG, MARLSP);
+    for MAPPO / IPPO the initial std of the Gaussian policy, learned from there."""
     sigma_end: float = 0.05
     eps_init: float = 1.0
     """Initial epsilon of epsilon-greedy (IQL)."""
@@ -105,7 +111,30 @@ class TrainConfig:
     exploration_frames: int = 500_000
     """Frames over which sigma / epsilon anneal linearly."""
 
-    # --- shield (MARLSP) ---------------------------------------------------------------------
+    # --- on-policy: MAPPO / IPPO -------------------------------------------------------------
+    ppo_epochs: int = 4
+    """Passes over each collected batch (``frames_per_batch`` frames, then dropped)."""
+    minibatch_size: int = 1024
+    """Transitions per PPO gradient step; each pass takes ``frames_per_batch //
+    minibatch_size`` minibatches without replacement."""
+    clip_epsilon: float = 0.2
+    """PPO's ratio clip: ``clip(r, 1 - eps, 1 + eps)``."""
+    entropy_coef: float = 0.0
+    """Weight of the policy-entropy bonus in the PPO loss (0: no bonus)."""
+    critic_coef: float = 1.0
+    """Weight of the value loss in the PPO loss."""
+    gae_lambda: float = 0.95
+    """GAE's lambda (bias-variance trade-off of the advantage; 1 = Monte Carlo)."""
+    ppo_shield: bool = True
+    """MAPPO / IPPO act through the CBF shield (the shield is part of the environment);
+    ``false`` trains them unshielded (reward-only safety, as MADDPG)."""
+    init_policy_from: str | None = None
+    """A checkpoint (full or slim, e.g. from imitation) whose policy weights initialise
+    this run's policy before training starts (``None``: random initialisation). The
+    policy architecture must match (``hidden``, ``depth``, ``share_params``,
+    ``actor_output``, the observation size); ``--resume`` then restores the run's own."""
+
+    # --- shield (MARLSP, MAPPO, IPPO) -------------------------------------------------------
     shield_mode: Literal["joint", "decentralized"] = "joint"
     shield_backend: str = "torch"
     critic_actions: Literal["safe", "nominal", "both"] = "both"
@@ -149,8 +178,8 @@ class TrainConfig:
         except OverrideError as exc:
             raise TrainConfigError(str(exc)) from None
 
-        if self.algo not in ALGOS:
-            fail("algo", f"accepted values: {list(ALGOS)}")
+        if self.algo not in algorithm_names():
+            fail("algo", f"accepted values: {algorithm_names()}")
         if self.shield_mode not in ("joint", "decentralized"):
             fail("shield_mode", "accepted values: 'joint', 'decentralized'")
         if self.actor_output not in ("velocity", "acceleration"):
@@ -164,7 +193,7 @@ class TrainConfig:
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",
                      "updates_per_batch", "hidden", "depth", "target_update_interval",
                      "eval_every_frames", "eval_episodes", "checkpoint_every_frames",
-                     "exploration_frames", "n_steps"):
+                     "exploration_frames", "n_steps", "ppo_epochs", "minibatch_size"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 fail(name, "must be a positive integer")
@@ -176,9 +205,16 @@ class TrainConfig:
             fail("gamma", "must be in (0, 1]")
         if not 0 <= self.tau < 1:
             fail("tau", "must be in [0, 1)")
-        for name in ("lr_actor", "lr_critic", "max_grad_norm", "reward_scale"):
+        for name in ("lr_actor", "lr_critic", "max_grad_norm", "reward_scale", "clip_epsilon"):
             if not getattr(self, name) > 0:
                 fail(name, "must be > 0")
+        for name in ("entropy_coef", "critic_coef"):
+            if not getattr(self, name) >= 0:
+                fail(name, "must be >= 0")
+        if not 0 <= self.gae_lambda <= 1:
+            fail("gae_lambda", "must be in [0, 1]")
+        if self.init_policy_from is not None and not isinstance(self.init_policy_from, str):
+            fail("init_policy_from", "must be the path of a checkpoint, or None")
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             fail("time_budget_s", "must be > 0 seconds or None")
         if not isinstance(self.env_overrides, dict):
@@ -188,6 +224,7 @@ class TrainConfig:
         unknown = sorted(set(self.shield_options) - set(shield_option_names()))
         if unknown:
             fail("shield_options", f"unknown key(s) {unknown}; accepted: {shield_option_names()}")
+        get_algorithm(self.algo).validate_config(self, fail)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -1,5 +1,10 @@
-"""The training loop: TorchRL collector -> replay buffer -> loss updates, with logging,
-periodic evaluation, atomic checkpoints and exact resume of counters."""
+"""The training loop: TorchRL collector -> the algorithm's buffer -> its updates, with
+logging, periodic evaluation, atomic checkpoints and exact resume of counters.
+
+The loop is the same for every algorithm: it asks the run's
+[`Algorithm`][safe_coverage.algorithms.Algorithm] to turn each collected batch into
+training samples (``process_batch``), to store them (a replay buffer, or only the current
+batch for an on-policy algorithm) and to update (``ready``, ``update``)."""
 
 from __future__ import annotations
 
@@ -14,14 +19,11 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import AsyncCollector, Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.postprocs import MultiStep
-from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from ..algorithms import get_algorithm
-from ..algorithms.maddpg import STATE_KEYS
+from ..algorithms.marlsp import SAFE_KEY
 from ..envs import CoverageEnv, make_config
 from ..evaluation import aggregate, run_episodes
 from .checkpoint import (
@@ -32,22 +34,17 @@ from .checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from .config import TrainConfig
+from .config import TrainConfig, TrainConfigError
 from .logging import EpisodeTracker, RunLogger
 
-__all__ = ["Trainer", "make_env"]
+__all__ = ["SAFE_KEY", "Trainer", "load_policy_weights", "make_env"]
 
-G = "agents"
-SAFE_KEY = ("next", G, "action_safe")
-STEPS_KEY = "steps_to_next_obs"
-
-
-def _as_tuple(key) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
+_POLICY_FIELDS = ("algo", "hidden", "depth", "share_params", "actor_output")
 
 
 def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
-    """The training (or evaluation) env of ``cfg``: the coverage env, shielded for MARLSP."""
+    """The training (or evaluation) env of ``cfg``: the coverage env, behind the CBF shield
+    when the algorithm acts through it (``Algorithm.shielded(cfg)``)."""
     algo = get_algorithm(cfg.algo)
     overrides = dict(cfg.env_overrides)
     if algo.supports_discrete_actions() and not algo.supports_continuous_actions():
@@ -55,7 +52,7 @@ def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None 
     env_cfg = make_config(cfg.scenario, **overrides)
     env = CoverageEnv(env_cfg, num_envs=num_envs or cfg.num_envs, device=cfg.device,
                       seed=cfg.seed if seed is None else seed)
-    if algo.uses_shield:
+    if algo.shielded(cfg):
         from ..shield import CBFShield
 
         env = TransformedEnv(env, CBFShield.for_env(
@@ -63,6 +60,35 @@ def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None 
             intervention_penalty=cfg.intervention_penalty, **cfg.shield_options,
         ))
     return env
+
+
+def load_policy_weights(policy: torch.nn.Module, path: str | Path) -> None:
+    """Load only the policy weights of the checkpoint at ``path`` (``init_policy_from``).
+
+    The checkpoint may be a full training checkpoint or a slim (shipped, imitation) one;
+    critics, optimisers and counters are not touched.
+
+    Raises:
+        TrainConfigError: the file is not a usable checkpoint, holds no policy, or its
+            policy's architecture differs from ``policy``'s (the message names
+            ``TrainConfig.init_policy_from`` and the checkpoint's network fields).
+    """
+    where = f"TrainConfig.init_policy_from={str(path)!r}"
+    try:
+        data = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise TrainConfigError(f"{where}: {exc}") from exc
+    if "policy" not in data:
+        raise TrainConfigError(f"{where}: the checkpoint holds no policy weights")
+    try:
+        policy.load_state_dict(data["policy"])
+    except RuntimeError as exc:
+        stored = {k: data.get("config", {}).get(k) for k in _POLICY_FIELDS}
+        raise TrainConfigError(
+            f"{where}: the checkpoint's policy does not fit this run's (hidden, depth, "
+            f"share_params, actor_output and the observation size must match; the "
+            f"checkpoint was made with {stored}): {exc}"
+        ) from exc
 
 
 def _seed_everything(seed: int) -> None:
@@ -87,16 +113,11 @@ class Trainer:
         _seed_everything(cfg.seed)
         self.env = make_env(cfg)
         self.env_config = self._base(self.env).config
-        self.algo = get_algorithm(cfg.algo)
-        self.parts = self.algo.build(self.env, cfg)
-        self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(cfg.buffer_size, device=cfg.device),
-            sampler=RandomSampler(), batch_size=cfg.batch_size,
-        )
-        self.multi_step = (MultiStep(gamma=cfg.gamma, n_steps=cfg.n_steps)
-                           if cfg.n_steps > 1 else None)
-        if self.multi_step is not None:
-            self.multi_step.reward_keys = [(G, "reward")]
+        self.algorithm = get_algorithm(cfg.algo)(self.env, cfg)
+        self.parts = self.algorithm.parts
+        if cfg.init_policy_from is not None:
+            load_policy_weights(self.parts.policy, cfg.init_policy_from)
+        self.buffer = self.algorithm.make_buffer()
         self.counters = {"frames": 0, "updates": 0, "iterations": 0, "episodes": 0}
         self._eval_env: EnvBase | None = None
         self.history: list[dict[str, float]] = []
@@ -151,64 +172,12 @@ class Trainer:
 
     # ------------------------------------------------------------------ data
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """Collected ``[B, T]`` batch -> flat transitions for the replay buffer.
-
-        Expands ``done``/``terminated`` to the agents' reward shape (one place), scales
-        the reward, forms n-step transitions (``n_steps > 1``) and for MARLSP selects the
-        critic's action(s) (Algorithm 1).
-        """
-        keep = [(G, "observation"), (G, "velocity"), (G, "action"), ("next", G, "observation"),
-                ("next", G, "velocity"),
-                ("next", G, "reward"), ("next", G, "done"), ("next", G, "terminated"),
-                ("next", "done"), ("next", "terminated")]
-        if self.cfg.algo != "iql" and self.cfg.critic_input == "state":
-            keep += [k for key in STATE_KEYS for k in (key, ("next", *_as_tuple(key)))]
-        safe = None
-        if self.algo.uses_shield and SAFE_KEY in batch.keys(include_nested=True):
-            safe = batch.get(SAFE_KEY)  # the action executed at t (read before any shift)
-        if self.multi_step is not None:
-            batch = self.multi_step(batch.exclude(("collector", "mask")))
-            reward = batch.get(("next", G, "reward"))
-            k = batch.get(STEPS_KEY)  # [B, T], written by MultiStep
-            batch.set((G, STEPS_KEY), k.reshape(*k.shape, 1, 1).expand(reward.shape).clone())
-            keep.append((G, STEPS_KEY))
-        nxt = batch.get("next")
-        shape = nxt.get((G, "reward")).shape
-        for key in ("done", "terminated"):
-            nxt.set((G, key), nxt.get(key).unsqueeze(-2).expand(shape))
-        nxt.set((G, "reward"), nxt.get((G, "reward")) * self.cfg.reward_scale)
-        if safe is not None:
-            mode = self.cfg.critic_actions
-            out = batch.select(*keep)
-            if mode == "safe":
-                out.set((G, "action"), safe)
-            elif mode == "both":
-                safe_td = out.clone()
-                safe_td.set((G, "action"), safe)
-                out = torch.cat([out.reshape(-1), safe_td.reshape(-1)], 0)
-            return out.reshape(-1)
-        return batch.select(*keep).reshape(-1)
+        """Collected ``[B, T]`` batch -> training samples (the algorithm's ``process_batch``)."""
+        return self.algorithm.process_batch(batch)
 
     def update(self) -> dict[str, float]:
-        """``updates_per_batch`` gradient steps; returns the mean of each loss."""
-        p, cfg = self.parts, self.cfg
-        sums: dict[str, float] = {}
-        for _ in range(cfg.updates_per_batch):
-            sample = self.buffer.sample()
-            losses = p.loss(sample)
-            for opt_name, loss_key in p.loss_keys.items():
-                loss = losses.get(loss_key)
-                opt = p.optimizers[opt_name]
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                params = [q for g in opt.param_groups for q in g["params"]]
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                opt.step()
-                sums[loss_key] = sums.get(loss_key, 0.0) + float(loss.detach())
-            self.counters["updates"] += 1
-            if self.counters["updates"] % cfg.target_update_interval == 0:
-                p.target_updater.step()
-        return {k: v / cfg.updates_per_batch for k, v in sums.items()}
+        """One round of the algorithm's gradient steps; returns the mean of each loss."""
+        return self.algorithm.update(self.buffer, self.counters)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self) -> dict[str, float]:
@@ -235,7 +204,8 @@ class Trainer:
         cfg = self.cfg
         kwargs = dict(
             frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device,
-            init_random_frames=max(0, cfg.init_random_frames - self.counters["frames"]),
+            init_random_frames=(0 if self.algorithm.on_policy()
+                                else max(0, cfg.init_random_frames - self.counters["frames"])),
             exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
         )
         if cfg.collector == "sync":
@@ -279,9 +249,9 @@ class Trainer:
                 self.counters["iterations"] += 1
                 episodes = tracker.update(batch)
                 self.counters["episodes"] += episodes.get("n", 0)
-                self.buffer.extend(self.process_batch(batch))
+                self.algorithm.store(self.buffer, self.process_batch(batch))
                 losses = {}
-                if self.counters["frames"] >= cfg.init_random_frames and len(self.buffer) >= cfg.batch_size:
+                if self.algorithm.ready(self.counters["frames"], self.buffer):
                     losses = self.update()
                 p.exploration_module.step(frames)
                 collector.update_policy_weights_()
@@ -305,7 +275,8 @@ class Trainer:
                     bar.update(frames)
                     show = {k.split("/")[-1]: f"{v:.3g}" for k, v in last.items()
                             if k in ("train/coverage_rate", "train/collision_episode",
-                                     "eval/coverage_rate", "loss/loss_value", "loss/loss")}
+                                     "eval/coverage_rate", "loss/loss_value", "loss/loss",
+                                     "loss/loss_critic")}
                     bar.set_postfix(show)
                 if step >= next_ckpt:
                     self.save("last.pt")
