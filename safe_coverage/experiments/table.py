@@ -64,7 +64,7 @@ def controller_shield() -> dict[str, Any]:
     shield (joint QP, spanning-tree connectivity edges), on the ``native`` backend where
     a C compiler is available, else ``torch`` (every backend gives the same certified
     actions to the solver's tolerance)."""
-    from ..shield import available_backends
+    from ..shield.backends import available_backends
 
     backend = "native" if "native" in available_backends() else "torch"
     return {"mode": "joint", "backend": backend, "connectivity_edges": "mst"}
