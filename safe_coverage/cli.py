@@ -295,8 +295,7 @@ def cmd_ship(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else run / "shipped"
     _quiet_torchrl(args)
     provenance = ship_run(run, out, checkpoint=args.checkpoint, name=args.name,
-                          episodes=args.episodes, seed=args.seed, note=args.note,
-                          command=args.command_line)
+                          episodes=args.episodes, seed=args.seed, note=args.note)
     name = Path(provenance["checkpoint"]).stem
     _say(args, json.dumps({k: v for k, v in provenance.items() if k != "config"}, indent=2),
          f"wrote {out / (name + '.pt')} and {out / (name + '.json')}")

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from dataclasses import dataclass
 from typing import Any, Literal
+
+from .._warnings import warn_at_caller
 
 __all__ = ["CoverageConfig", "SCENARIOS", "make_config", "scenario_names", "ConfigError"]
 
@@ -205,12 +206,14 @@ class CoverageConfig:
             for p in self.obstacle_positions:
                 if len(p) != 2:
                     fail("obstacle_positions", "every entry must be a pair (x, y)")
+                if not all(isinstance(c, (int, float)) and 0 <= c <= self.area_size for c in p):
+                    fail("obstacle_positions",
+                         f"every centre must be finite and inside the area [0, {self.area_size}]^2")
         if self.v_max > (self.comm_radius - self.near_radius) / (6 * self.dt) + 1e-12:
-            warnings.warn(
+            warn_at_caller(
                 f"CoverageConfig.v_max={self.v_max} breaks Lemma 2's bound "
                 f"v_max <= (R_c - R_eps) / (6 dt) = {(self.comm_radius - self.near_radius) / (6 * self.dt):g}: "
-                "the critical-edge connectivity barrier no longer implies connectivity",
-                stacklevel=3,
+                "the critical-edge connectivity barrier no longer implies connectivity"
             )
 
     # --- derived quantities ---------------------------------------------------------------

@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ..training import load_checkpoint
+from ..training import load_checkpoint, save_checkpoint
 from ..training.checkpoint import CheckpointError, slim_checkpoint
 
 __all__ = ["shipped_checkpoint", "ship_run"]
@@ -35,7 +35,6 @@ def ship_run(
     episodes: int = 100,
     seed: int = 0,
     note: str = "",
-    command: str | None = None,
 ) -> dict[str, Any]:
     """Slim ``run/checkpoints/<checkpoint>`` into ``out/NAME.pt`` and write ``out/NAME.json``.
 
@@ -52,7 +51,6 @@ def ship_run(
         episodes: evaluation episodes recorded in the JSON.
         seed: seed of the evaluation.
         note: free text stored with the provenance.
-        command: the command line that shipped it (stored as ``ship_command``).
 
     Returns:
         The provenance written to the JSON file.
@@ -67,24 +65,30 @@ def ship_run(
     if not src.is_file():
         raise CheckpointError(
             f"no checkpoint {src}; a run folder holds checkpoints/last.pt and checkpoints/final.pt")
+    here = str(run.resolve())
+
+    def local(text: str) -> str:  # this machine's path of the run folder -> its name
+        return text.replace(here, run.resolve().name)
+
     data = load_checkpoint(src)
-    cfg = data["config"]
+    cfg = {**data["config"], "logdir": local(str(data["config"]["logdir"]))}
     name = name or f"{cfg['algo']}_{cfg['scenario']}"
     summary_file = run / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
     out = Path(out)
     provenance: dict[str, Any] = {
         "checkpoint": f"{name}.pt",
-        "command": summary.get("command", "unknown (no summary.json in the run folder)"),
+        "command": local(summary.get("command", "unknown (no summary.json in the run folder)")),
         "seed": cfg["seed"], "scenario": cfg["scenario"], "algo": cfg["algo"],
         "git_commit_of_training_code": data.get("git_commit", "unknown"),
         "frames": data["counters"]["frames"], "updates": data["counters"]["updates"],
         "wall_time_s": summary.get("wall_time_s"),
         "source": f"{run.resolve().name}/checkpoints/{checkpoint}", "note": note,
     }
-    if command:
-        provenance["ship_command"] = command
     dst = slim_checkpoint(src, out / f"{name}.pt", **provenance)
+    slim = load_checkpoint(dst)  # the slim copy keeps the run's config: without this machine's paths
+    slim["config"] = cfg
+    save_checkpoint(dst, {k: v for k, v in slim.items() if k not in ("format", "version")})
     cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=episodes, seed=seed,
                          checkpoint=dst)
     provenance["config"] = cfg

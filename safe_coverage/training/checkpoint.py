@@ -23,13 +23,42 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: corrupt, not ours, or for another run."""
 
 
-def git_commit() -> str:
+def _git(cwd: Path, *args: str) -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, timeout=5)
-        return out.stdout.strip() if out.returncode == 0 else "unknown"
-    except Exception:
-        return "unknown"
+        out = subprocess.run(["git", *args], capture_output=True, text=True, cwd=cwd, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def project_commit(package_dir: str | Path) -> str | None:
+    """The commit of safe-coverage's own checkout holding ``package_dir``, else ``None``.
+
+    ``package_dir`` belongs to a checkout of the project when its parent holds the
+    project's ``pyproject.toml`` and that folder is the top of a git work tree
+    (``git rev-parse --show-toplevel``). A package installed into some other repository
+    (a virtual environment inside a user's project) is not: that repository's commit
+    says nothing about this code.
+    """
+    root = Path(package_dir).resolve().parent
+    pyproject = root / "pyproject.toml"
+    if not pyproject.is_file() or 'name = "safe-coverage"' not in pyproject.read_text():
+        return None
+    top = _git(root, "rev-parse", "--show-toplevel")
+    if top is None or Path(top).resolve() != root:
+        return None
+    return _git(root, "rev-parse", "HEAD")
+
+
+def git_commit() -> str:
+    """The commit of the code that runs: safe-coverage's checkout, or for an installed
+    package ``"unknown (safe-coverage VERSION)"``."""
+    commit = project_commit(Path(__file__).resolve().parents[1])
+    if commit:
+        return commit
+    from .. import __version__
+
+    return f"unknown (safe-coverage {__version__})"
 
 
 def rng_state() -> dict[str, Any]:

@@ -7,16 +7,26 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["RunLogger", "EpisodeTracker"]
+__all__ = ["RunLogger", "EpisodeTracker", "CSV_HEADER"]
+
+
+CSV_HEADER = "frames,value"
+"""First line of every scalar's CSV file (``csv/scalars/NAME.csv``): columns frames, value."""
 
 
 class RunLogger:
-    """Writes every scalar to TensorBoard and CSV through TorchRL's loggers."""
+    """Writes every scalar to TensorBoard and CSV through TorchRL's loggers.
+
+    TorchRL's CSVLogger appends ``step,value`` lines to ``csv/scalars/NAME.csv``; this
+    logger starts every new file with the header `CSV_HEADER`.
+    """
 
     def __init__(self, logdir: str | Path) -> None:
         from torchrl.record.loggers.csv import CSVLogger
 
         logdir = Path(logdir)
+        self.csv_dir = logdir / "csv" / "scalars"
+        self._headed: set[str] = set()
         self.loggers = [CSVLogger(exp_name="csv", log_dir=str(logdir))]
         try:
             from torchrl.record.loggers.tensorboard import TensorboardLogger
@@ -27,6 +37,12 @@ class RunLogger:
 
     def log(self, row: dict[str, float], step: int) -> None:
         for name, value in row.items():
+            if name not in self._headed:
+                f = self.csv_dir / f"{name}.csv"
+                if not f.is_file() or f.stat().st_size == 0:  # a resumed run keeps its file
+                    f.parent.mkdir(parents=True, exist_ok=True)
+                    f.write_text(CSV_HEADER + "\n")
+                self._headed.add(name)
             for lg in self.loggers:
                 lg.log_scalar(name, float(value), step=step)
 

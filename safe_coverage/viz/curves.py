@@ -28,6 +28,7 @@ def read_scalar(logdir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray]:
 
     ``logdir`` is a run folder (``logdir/csv/scalars/NAME.csv``) or a copy of its
     ``csv`` folder's content (``logdir/scalars/NAME.csv``, as in ``docs/results_data``).
+    A first line ``frames,value`` (the header the training logger writes) is skipped.
     """
     f = Path(logdir) / "csv" / "scalars" / f"{name}.csv"
     if not f.is_file():
@@ -35,7 +36,10 @@ def read_scalar(logdir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     if not f.is_file():
         return np.zeros(0), np.zeros(0)
     with open(f) as fh:
-        rows = [(float(a), float(b)) for a, b in csv.reader(fh)]
+        lines = list(csv.reader(fh))
+    if lines and lines[0] == ["frames", "value"]:  # the header (older logs have none)
+        lines = lines[1:]
+    rows = [(float(a), float(b)) for a, b in lines]
     if not rows:
         return np.zeros(0), np.zeros(0)
     arr = np.asarray(rows)
