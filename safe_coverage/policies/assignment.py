@@ -115,18 +115,19 @@ class AssignmentPolicy(TensorDictModuleBase):
         v = delta / d.clamp_min(1e-9) * speed
         return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
 
-    def action(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
-        """The acceleration ``[B, N, 2]`` from the true state (``x, v [B, N, 2]``,
-        ``poi [B, M, 2]``, ``coverage [B, M]``)."""
+    def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """The velocity command and the acceleration that tracks it, both ``[B, N, 2]``,
+        from the true-state keys of ``tensordict`` (what an imitation learner copies)."""
         cfg = self.config
-        v_cmd = self.velocity_command(x, poi, coverage)
-        return velocity_tracking_acceleration(v_cmd, v, cfg.dt, cfg.v_max, cfg.u_max).to(x.dtype)
+        x = tensordict.get(("agents", "position"))
+        v_cmd = self.velocity_command(x, tensordict.get("poi_position"),
+                                      tensordict.get("poi_coverage"))
+        u = velocity_tracking_acceleration(v_cmd, tensordict.get(("agents", "velocity")),
+                                           cfg.dt, cfg.v_max, cfg.u_max)
+        return v_cmd.to(x.dtype), u.to(x.dtype)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        u = self.action(tensordict.get(("agents", "position")),
-                        tensordict.get(("agents", "velocity")),
-                        tensordict.get("poi_position"), tensordict.get("poi_coverage"))
-        tensordict.set(self.action_key, u)
+        tensordict.set(self.action_key, self.command(tensordict)[1])
         return tensordict
 
 

@@ -1,6 +1,6 @@
 """A centralised lookahead planner over assignment rules (model-predictive rule selection).
 
-Every ``replan_every`` steps the planner copies each env's true state into ``R`` copies
+Every ``replan_every`` steps (one clock for the whole batch) the planner copies each env's true state into ``R`` copies
 of a simulation env (`CoverageEnv.get_state` / `CoverageEnv.set_state`; the planner
 sees only the tensordict, so it uses `CoverageEnv.state_from_tensordict`), runs each of
 its ``R`` candidate rules (assignment controllers with different weights) ``horizon``
@@ -98,15 +98,19 @@ class LookaheadPlanner(TensorDictModuleBase):
         self.in_keys = [("agents", "position"), ("agents", "velocity"), "poi_position",
                         "poi_coverage", "obstacle_position", "step_count"]
         self.out_keys = [action_key]
-        self._sim = None
+        self._sims: dict = {}
         self._choice: Tensor | None = None
+        self._clock = 0
+        self._usual = torch.zeros((), dtype=torch.long)
 
     # ------------------------------------------------------------------ simulation
     def _sim_env(self, n: int, device: torch.device, dtype: torch.dtype):
-        if self._sim is None or self._sim.batch_size[0] != n:
+        """The simulation env of ``n`` envs (cached per size)."""
+        key = (n, str(device), dtype)
+        if key not in self._sims:
             from ..envs import CoverageEnv
 
-            env = CoverageEnv(self.config.replace(max_steps=10**9), num_envs=n, device=device,
+            env = CoverageEnv(self.config.replace(max_steps=2**62), num_envs=n, device=device,
                               dtype=dtype, seed=0)
             if self.shield_options is not None:
                 from torchrl.envs import TransformedEnv
@@ -117,12 +121,8 @@ class LookaheadPlanner(TensorDictModuleBase):
                 env = TransformedEnv(env, CBFShield.for_env(
                     env, mode=opts.pop("mode", "joint"), backend=opts.pop("backend", "torch"),
                     **opts))
-            self._sim = env
-        return self._sim
-
-    def _actions(self, x: Tensor, v: Tensor, poi: Tensor, cov: Tensor) -> Tensor:
-        """Every candidate's action ``[B, R, N, 2]``."""
-        return torch.stack([c.action(x, v, poi, cov) for c in self.candidates], 1)
+            self._sims[key] = env
+        return self._sims[key]
 
     def scores(self, tensordict: TensorDictBase) -> Tensor:
         """The score ``J_r`` ``[B, R]`` of every candidate from the state in ``tensordict``."""
@@ -135,39 +135,47 @@ class LookaheadPlanner(TensorDictModuleBase):
         base = sim.base_env if hasattr(sim, "base_env") else sim
         td = base.set_state(**state.repeat_interleave(R, 0))
         target = self.config.coverage_target
-        finished_at = torch.full((B, R), float(H), device=x0.device)
+        finished_at = torch.full((B, R), float(H), dtype=x0.dtype, device=x0.device)
         for k in range(H):
-            x = td.get(("agents", "position")).reshape(B, R, -1, 2)
-            v = td.get(("agents", "velocity")).reshape(B, R, -1, 2)
-            poi = td.get("poi_position").reshape(B, R, -1, 2)[:, 0]
-            cov = td.get("poi_coverage").reshape(B, R, -1)
-            u = torch.stack([c.action(x[:, r], v[:, r], poi, cov[:, r])
-                             for r, c in enumerate(self.candidates)], 1)
-            td.set(("agents", "action"), u.reshape(B * R, -1, 2))
+            view = td.reshape(B, R)
+            u = torch.stack([c.command(view[:, r])[1] for r, c in enumerate(self.candidates)], 1)
+            td.set(("agents", "action"), u.reshape(B * R, *u.shape[2:]))
             td = sim.step(td).get("next")
             done = (td.get("poi_coverage") >= target).all(-1).reshape(B, R)
             finished_at = torch.where(done & (finished_at == H), float(k + 1), finished_at)
         cov = td.get("poi_coverage").reshape(B, R, -1)
         n_cov = (cov >= target).sum(-1).to(x0.dtype)
         err = (target - cov).clamp_min(0).sum(-1)
-        bonus = torch.where(finished_at < H, (H - finished_at) / H, 0.0).to(x0.dtype)
+        bonus = torch.where(finished_at < H, (H - finished_at) / H, 0.0)
         return n_cov + bonus - 1e-3 * err
 
     # ------------------------------------------------------------------ policy
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """The chosen rule's velocity command and acceleration, both ``[B, N, 2]``.
+
+        Re-plans every env every ``replan_every`` calls (one clock for the batch, which
+        restarts when every env is at step 0, i.e. after a full reset). An env whose
+        episode restarts between re-plans (a partial reset, as in a collector) runs the
+        rule chosen most often at the last re-plan until the next one, so the simulation
+        always runs the whole batch at once.
+        """
         x = tensordict.get(("agents", "position"))
         B = x.shape[0]
-        step = tensordict.get("step_count").reshape(B)
-        replan = step % self.replan_every == 0
-        if self._choice is None or self._choice.shape[0] != B:
+        fresh = tensordict.get("step_count").reshape(B) == 0
+        if self._choice is None or self._choice.shape[0] != B or bool(fresh.all()):
             self._choice = torch.zeros(B, dtype=torch.long, device=x.device)
-            replan = torch.ones_like(replan)
-        if bool(replan.any()):
+            self._clock = 0
+        if self._clock % self.replan_every == 0:
             with torch.no_grad():
-                best = self.scores(tensordict).argmax(-1)
-            self._choice = torch.where(replan, best, self._choice)
-        u = self._actions(x, tensordict.get(("agents", "velocity")),
-                          tensordict.get("poi_position"), tensordict.get("poi_coverage"))
-        chosen = u[torch.arange(B, device=x.device), self._choice]
-        tensordict.set(self.action_key, chosen)
+                self._choice = self.scores(tensordict).argmax(-1)
+            self._usual = torch.bincount(self._choice, minlength=len(self.candidates)).argmax()
+        elif bool(fresh.any()):
+            self._choice = torch.where(fresh, self._usual, self._choice)
+        self._clock += 1
+        v_cmd, u = zip(*(c.command(tensordict) for c in self.candidates))
+        rows = torch.arange(B, device=x.device)
+        return (torch.stack(v_cmd, 1)[rows, self._choice], torch.stack(u, 1)[rows, self._choice])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.action_key, self.command(tensordict)[1])
         return tensordict
