@@ -220,24 +220,69 @@ def test_time_budget_stops_with_an_evaluation_and_checkpoint(tmp_path):
     assert load_checkpoint(tmp_path / "maddpg" / "checkpoints" / "final.pt")["counters"]["frames"] == 64
 
 
-def test_resume_continues_counters_exactly(tmp_path):
+def _flat_state(obj) -> list[torch.Tensor]:
+    """Every tensor of a (nested) state dict, in a fixed order."""
+    if isinstance(obj, torch.Tensor):
+        return [obj]
+    if isinstance(obj, dict):
+        return [t for k in sorted(obj, key=str) for t in _flat_state(obj[k])]
+    if isinstance(obj, (list, tuple)):
+        return [t for v in obj for t in _flat_state(v)]
+    return []
+
+
+def _assert_same_state(a, b, what):
+    ta, tb = _flat_state(a), _flat_state(b)
+    assert len(ta) == len(tb) and ta, what
+    for x, y in zip(ta, tb):
+        assert torch.equal(x, y), what
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "iql"])
+def test_resume_mid_episode_continues_bit_for_bit(algo, tmp_path):
+    """256 frames straight == 128 frames, a checkpoint taken mid-episode, --resume, 128
+    more: the same weights, critic and targets, optimiser moments, exploration state,
+    replay buffer and counters, bit for bit."""
+    kw = {"save_replay_buffer": True, "eval_every_frames": 10**9}
+    straight = Trainer(tiny(algo, tmp_path / "straight", **kw))
+    straight.train()
+    Trainer(tiny(algo, tmp_path / "resumed", total_frames=128, **kw)).train()
+    ck = load_checkpoint(tmp_path / "resumed" / algo / "checkpoints" / "last.pt")
+    assert ck["counters"]["frames"] == 128
+    steps = ck["rollout"]["env_state"]["step"]
+    assert (steps > 0).all(), "the checkpoint must fall inside the episodes (the hard case)"
+    resumed = Trainer(tiny(algo, tmp_path / "resumed", **kw))
+    resumed.train(resume=True)
+    a, b = straight.parts, resumed.parts
+    assert straight.counters == resumed.counters
+    _assert_same_state(a.policy.state_dict(), b.policy.state_dict(), "policy")
+    _assert_same_state(a.loss.state_dict(), b.loss.state_dict(), "critic and target networks")
+    _assert_same_state(a.exploration_module.state_dict(), b.exploration_module.state_dict(),
+                       "exploration")
+    for name in a.optimizers:
+        _assert_same_state(a.optimizers[name].state_dict(), b.optimizers[name].state_dict(),
+                           f"optimizer {name}")
+    assert len(straight.buffer) == len(resumed.buffer)
+    _assert_same_state(straight.buffer[:].to_dict(), resumed.buffer[:].to_dict(), "replay buffer")
+    _assert_same_state(Trainer._base(straight.env).get_state().to_dict(),
+                       Trainer._base(resumed.env).get_state().to_dict(), "env state")
+
+
+def test_fresh_trainer_loads_every_part_of_a_checkpoint(tmp_path):
+    """``Trainer.load`` restores the weights, critic, targets, optimisers, exploration
+    state and counters of a different trainer's checkpoint (not its own)."""
     cfg = tiny("maddpg", tmp_path, total_frames=128)
-    Trainer(cfg).train()
-    ck1 = load_checkpoint(tmp_path / "maddpg" / "checkpoints" / "last.pt")
-    assert ck1["counters"]["frames"] == 128
-    cfg2 = tiny("maddpg", tmp_path, total_frames=256)
-    tr = Trainer(cfg2)
-    out = tr.train(resume=True)
-    c = out["counters"]
-    assert c["frames"] == 256
-    assert c["iterations"] == ck1["counters"]["iterations"] + 2
-    assert c["updates"] == ck1["counters"]["updates"] + 2 * cfg2.updates_per_batch
-    # the restored weights were the saved ones: a fresh trainer loads the same state
-    fresh = Trainer(cfg2)
-    fresh.load(tmp_path / "maddpg" / "checkpoints" / "last.pt")
-    for (k, a), (_, b) in zip(fresh.parts.policy.state_dict().items(),
-                              tr.parts.policy.state_dict().items()):
-        assert torch.equal(a, b), k
+    src = Trainer(cfg)
+    src.train()
+    dst = Trainer(tiny("maddpg", tmp_path, total_frames=256, seed=1))
+    dst.load(tmp_path / "maddpg" / "checkpoints" / "last.pt")
+    assert dst.counters == src.counters
+    _assert_same_state(dst.parts.policy.state_dict(), src.parts.policy.state_dict(), "policy")
+    _assert_same_state(dst.parts.loss.state_dict(), src.parts.loss.state_dict(), "loss")
+    _assert_same_state(dst.parts.exploration_module.state_dict(),
+                       src.parts.exploration_module.state_dict(), "exploration")
+    for name, opt in src.parts.optimizers.items():
+        _assert_same_state(dst.parts.optimizers[name].state_dict(), opt.state_dict(), name)
 
 
 def test_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path):

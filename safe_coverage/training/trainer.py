@@ -119,6 +119,7 @@ class Trainer:
             load_policy_weights(self.parts.policy, cfg.init_policy_from)
         self.buffer = self.algorithm.make_buffer()
         self.counters = {"frames": 0, "updates": 0, "iterations": 0, "episodes": 0}
+        self._resumed: dict[str, Any] | None = None  # a loaded checkpoint until it resumes
         self._eval_env: EnvBase | None = None
         self.history: list[dict[str, float]] = []
 
@@ -140,8 +141,42 @@ class Trainer:
             "counters": dict(self.counters),
             "rng": rng_state(),
             "env_generator": self._base(self.env)._generator.get_state(),
+            "rollout": self._rollout_state(),
             "git_commit": git_commit(),
         }
+
+    def _rollout_state(self) -> dict[str, Any] | None:
+        """Where the sync collector stands between two batches: the env's true state
+        (episodes in flight) and the collector's carried tensordict (the next step's
+        input). ``None`` before the first collector or with ``collector="async"``."""
+        carrier = getattr(self, "_carrier", None)
+        if carrier is None:
+            return None
+        return {"env_state": self._base(self.env).get_state().to_dict(),
+                "carrier": {k: v.clone() for k, v in carrier.flatten_keys("/").items()}}
+
+    def _hold_carrier(self, batch: TensorDictBase) -> None:
+        """The sync collector's ``post_collect_hook``: keep its carried tensordict (the
+        next step's input), which outlives the collector's shutdown here."""
+        self._carrier = self._collector._carrier
+
+    def _restore_streams(self, collector: Collector | None = None) -> None:
+        """Put back the loaded checkpoint's RNG states, env generator and (with the sync
+        ``collector`` that will continue the run) the env's state and the carried
+        tensordict; a collector's construction resets the env, so it is called again
+        once the collector exists."""
+        data = self._resumed
+        if data is None:
+            return
+        rollout = data.get("rollout")
+        if collector is not None:
+            if rollout is not None:
+                self._base(self.env).set_state(**rollout["env_state"])
+                for key, value in rollout["carrier"].items():
+                    collector._carrier.set(tuple(key.split("/")), value.clone())
+            self._resumed = None
+        set_rng_state(data["rng"])
+        self._base(self.env)._generator.set_state(data["env_generator"])
 
     def save(self, name: str = "last.pt") -> Path:
         path = save_checkpoint(self.logdir / "checkpoints" / name, self.state())
@@ -164,8 +199,8 @@ class Trainer:
         except (RuntimeError, KeyError) as exc:
             raise CheckpointError(f"checkpoint {path} does not fit this model: {exc}") from exc
         self.counters = dict(data["counters"])
-        set_rng_state(data["rng"])
-        self._base(self.env)._generator.set_state(data["env_generator"])
+        self._resumed = data
+        self._restore_streams()
         rb = Path(path).parent / "replay_buffer"
         if self.cfg.save_replay_buffer and rb.exists():
             self.buffer.loads(rb)
@@ -209,7 +244,12 @@ class Trainer:
             exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
         )
         if cfg.collector == "sync":
-            return Collector(self.env, self.parts.exploration_policy, **kwargs)
+            self._collector = Collector(self.env, self.parts.exploration_policy,
+                                        post_collect_hook=self._hold_carrier, **kwargs)
+            self._restore_streams(self._collector)
+            return self._collector
+        self._restore_streams()
+        self._resumed, self._carrier = None, None
         seed = cfg.seed + self.counters["iterations"]
         return AsyncCollector(
             functools.partial(make_env, cfg, seed=seed), self.parts.exploration_policy,
