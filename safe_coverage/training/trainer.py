@@ -82,7 +82,7 @@ def load_policy_weights(policy: torch.nn.Module, path: str | Path) -> None:
         raise TrainConfigError(f"{where}: the checkpoint holds no policy weights")
     try:
         policy.load_state_dict(data["policy"])
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError, KeyError) as exc:
         stored = {k: data.get("config", {}).get(k) for k in _POLICY_FIELDS}
         raise TrainConfigError(
             f"{where}: the checkpoint's policy does not fit this run's (hidden, depth, "
