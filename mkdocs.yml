@@ -25,6 +25,7 @@ nav:
   - The coverage task: coverage.md
   - The shield: shield.md
   - QP backends: backends.md
+  - Hand-made controllers: controllers.md
   - Training: training.md
   - Results: results.md
   - Deployment: deployment.md

@@ -11,6 +11,7 @@ from typing import Any, Literal
 import yaml
 
 from ..algorithms import algorithm_names, get_algorithm
+from ..algorithms.encoders import validate_actor_encoder
 from ..envs.config import CoverageConfig
 from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
 
@@ -23,7 +24,7 @@ class TrainConfigError(ValueError):
 
 @dataclass
 class TrainConfig:
-    """Everything a training run needs. Every field can be set from YAML or ``--set``."""
+    """Everything a training run needs. Every field can be set from YAML or `--set`."""
 
     algo: str = "marlsp"
     """A registered algorithm (`safe_coverage.algorithms.algorithm_names()`): MARLSP
@@ -32,13 +33,13 @@ class TrainConfig:
     scenario: str = "a"
     """Coverage scenario preset (a, b, c, d, lab)."""
     env_overrides: dict[str, Any] = field(default_factory=dict)
-    """CoverageConfig fields to override (e.g. ``{observation_frame: relative}``)."""
+    """CoverageConfig fields to override (e.g. `{observation_frame: relative}`)."""
     seed: int = 0
     """Seed of torch, numpy, python and the env generators."""
     device: str = "cpu"
     """Device of the networks and the envs."""
     num_threads: int | None = None
-    """torch intra-op threads (``None``: torch's default). On a shared 2-core machine 1
+    """torch intra-op threads (`None`: torch's default). On a shared 2-core machine 1
     avoids the oversubscription that makes small ops 10x slower."""
 
     # --- data -------------------------------------------------------------------------
@@ -59,13 +60,13 @@ class TrainConfig:
     updates_per_batch: int = 16
     """Gradient steps per collected batch."""
     collector: Literal["sync", "async"] = "sync"
-    """``"sync"``: TorchRL's ``Collector`` in the training process (collect, then update).
-    ``"async"``: TorchRL's ``AsyncCollector``, the env (and shield) in a worker process
+    """`"sync"`: TorchRL's `Collector` in the training process (collect, then update).
+    `"async"`: TorchRL's `AsyncCollector`, the env (and shield) in a worker process
     that keeps collecting while this process updates: on two cores the collection is
     nearly free. The worker reads the trainer's current weights from shared memory (a
-    batch can span an update), and ``--resume`` restores models, optimisers and counters
-    but restarts the worker's env stream from ``seed + iterations``. The worker is
-    spawned: a script that trains with it needs ``if __name__ == "__main__":`` (see
+    batch can span an update), and `--resume` restores models, optimisers and counters
+    but restarts the worker's env stream from `seed + iterations`. The worker is
+    spawned: a script that trains with it needs `if __name__ == "__main__":` (see
     docs/training.md)."""
 
     # --- networks and optimisation ----------------------------------------------------
@@ -79,10 +80,16 @@ class TrainConfig:
     critic_input: Literal["observations", "state", "local"] = "observations"
     """MADDPG / MARLSP critic input: every agent's observation and action (the paper),
     the env's true state and the joint action, or each agent's own (IDDPG). MAPPO's
-    value critic: every agent's observation or the env's true state (``"local"`` is
+    value critic: every agent's observation or the env's true state (`"local"` is
     IPPO); IPPO's critic is always local."""
     share_params: bool = False
     """Share actor / critic parameters across the homogeneous UAVs."""
+    actor_encoder: Literal["mlp", "deepsets"] = "mlp"
+    """The actor network (every continuous-action algorithm): `"mlp"`, a
+    `MultiAgentMLP` over the whole observation (the paper; one N, M and K), or
+    `"deepsets"`, a permutation-invariant encoder of the PoI, UAV and obstacle items
+    (`safe_coverage.algorithms.encoders.DeepSetsActor`) that runs on any M and K; it
+    needs `share_params: true` and `env.observation_frame: relative`."""
     lr_actor: float = 1e-3
     lr_critic: float = 1e-3
     max_grad_norm: float = 10.0
@@ -95,9 +102,9 @@ class TrainConfig:
     reward_scale: float = 1.0
     """Rewards are multiplied by this before learning (logged rewards are unscaled)."""
     n_steps: int = 1
-    """Return horizon of the TD target (paper: 1). ``n > 1`` stores n-step transitions
-    (TorchRL's ``MultiStep``: the discounted sum of up to ``n`` rewards, the observation
-    ``k <= n`` steps later and ``gamma**k`` for the bootstrap), cut at episode ends and at
+    """Return horizon of the TD target (paper: 1). `n > 1` stores n-step transitions
+    (TorchRL's `MultiStep`: the discounted sum of up to `n` rewards, the observation
+    `k <= n` steps later and `gamma**k` for the bootstrap), cut at episode ends and at
     the end of each collected batch."""
 
     # --- exploration ----------------------------------------------------------------------
@@ -113,12 +120,12 @@ class TrainConfig:
 
     # --- on-policy: MAPPO / IPPO -------------------------------------------------------------
     ppo_epochs: int = 4
-    """Passes over each collected batch (``frames_per_batch`` frames, then dropped)."""
+    """Passes over each collected batch (`frames_per_batch` frames, then dropped)."""
     minibatch_size: int = 1024
-    """Transitions per PPO gradient step; each pass takes ``frames_per_batch //
-    minibatch_size`` minibatches without replacement."""
+    """Transitions per PPO gradient step; each pass takes `frames_per_batch //
+    minibatch_size` minibatches without replacement."""
     clip_epsilon: float = 0.2
-    """PPO's ratio clip: ``clip(r, 1 - eps, 1 + eps)``."""
+    """PPO's ratio clip: `clip(r, 1 - eps, 1 + eps)`."""
     entropy_coef: float = 0.0
     """Weight of the policy-entropy bonus in the PPO loss (0: no bonus)."""
     critic_coef: float = 1.0
@@ -127,12 +134,26 @@ class TrainConfig:
     """GAE's lambda (bias-variance trade-off of the advantage; 1 = Monte Carlo)."""
     ppo_shield: bool = True
     """MAPPO / IPPO act through the CBF shield (the shield is part of the environment);
-    ``false`` trains them unshielded (reward-only safety, as MADDPG)."""
+    `false` trains them unshielded (reward-only safety, as MADDPG)."""
     init_policy_from: str | None = None
     """A checkpoint (full or slim, e.g. from imitation) whose policy weights initialise
-    this run's policy before training starts (``None``: random initialisation). The
-    policy architecture must match (``hidden``, ``depth``, ``share_params``,
-    ``actor_output``, the observation size); ``--resume`` then restores the run's own."""
+    this run's policy before training starts (`None`: random initialisation). The
+    policy architecture must match (`hidden`, `depth`, `share_params`,
+    `actor_output`, the observation size); `--resume` then restores the run's own."""
+
+    # --- imitation: DAgger ----------------------------------------------------------------
+    expert: str = "lookahead"
+    """DAgger's expert: a controller name of `safe_coverage.policies.CONTROLLERS`
+    (`lookahead`, `hungarian`, `greedy`, `gradient`)."""
+    expert_options: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the expert controller (`horizon`, `replan_every`,
+    `cohesion`, ...; `--set expert.KEY=VALUE`). The lookahead planner simulates behind
+    the run's own shield."""
+    expert_mix_init: float = 1.0
+    """DAgger's beta at the start: the probability that the expert's action is executed
+    at a step of an env (else the learner's); 1 = the first data is the expert's."""
+    expert_mix_end: float = 0.0
+    """beta after `exploration_frames` (linear anneal)."""
 
     # --- shield (MARLSP, MAPPO, IPPO) -------------------------------------------------------
     shield_mode: Literal["joint", "decentralized"] = "joint"
@@ -143,8 +164,8 @@ class TrainConfig:
     intervention_penalty: float = 0.0
     """Shield intervention penalty added to the reward (per unit correction norm)."""
     shield_options: dict[str, Any] = field(default_factory=dict)
-    """Other keyword arguments of ``CBFShield.for_env`` (``connectivity_edges``, ``eta``,
-    ``boundary``, ...; ``--set shield.KEY=VALUE``). Evaluation and the UAV controller
+    """Other keyword arguments of `CBFShield.for_env` (`connectivity_edges`, `eta`,
+    `boundary`, ...; `--set shield.KEY=VALUE`). Evaluation and the UAV controller
     build the run's shield with them."""
 
     # --- evaluation, logging, checkpoints ------------------------------------------------------
@@ -157,7 +178,7 @@ class TrainConfig:
     logdir: str = "runs/default"
     progress_bar: bool = True
     time_budget_s: float | None = None
-    """Stop (evaluate, checkpoint) once training has run this many seconds; ``None``: no
+    """Stop (evaluate, checkpoint) once training has run this many seconds; `None`: no
     limit. A resumed run counts only its own time."""
 
     def __post_init__(self) -> None:
@@ -224,6 +245,7 @@ class TrainConfig:
         unknown = sorted(set(self.shield_options) - set(shield_option_names()))
         if unknown:
             fail("shield_options", f"unknown key(s) {unknown}; accepted: {shield_option_names()}")
+        validate_actor_encoder(self, fail)
         get_algorithm(self.algo).validate_config(self, fail)
 
     def to_dict(self) -> dict[str, Any]:
@@ -231,8 +253,8 @@ class TrainConfig:
 
 
 def shield_option_names() -> list[str]:
-    """The ``CBFShield.for_env`` keywords ``shield_options`` may set, and ``compile``
-    (a ``CBFShield`` keyword that ``for_env`` passes on)."""
+    """The `CBFShield.for_env` keywords `shield_options` may set, and `compile`
+    (a `CBFShield` keyword that `for_env` passes on)."""
     import inspect
 
     from ..shield import CBFShield
@@ -276,15 +298,15 @@ def _read_yaml(path_or_preset: str) -> tuple[dict[str, Any], str]:
 
 
 def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """A preset (name or YAML path) with ``overrides`` applied; unknown keys fail.
+    """A preset (name or YAML path) with `overrides` applied; unknown keys fail.
 
-    ``env_overrides`` and ``shield_options`` merge key by key (an override adds to the
-    preset's).
+    The mapping fields (`env_overrides`, `shield_options`, `expert_options`) merge
+    key by key (an override adds to the preset's).
     """
     data, _ = _read_yaml(preset)
     overrides = dict(overrides or {})
     _check_keys(overrides, "overrides")
-    for name in ("env_overrides", "shield_options"):
+    for name in (n for n, t in field_types(TrainConfig).items() if t == dict[str, Any]):
         merged = dict(data.get(name) or {})
         merged.update(overrides.pop(name, None) or {})
         data[name] = merged
@@ -293,33 +315,33 @@ def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -
 
 
 def _mapping_field(prefix: str) -> str:
-    """The mapping field that ``--set PREFIX.KEY=VALUE`` writes into: ``PREFIX_overrides``
-    or ``PREFIX_options`` (``env.`` -> ``env_overrides``, ``shield.`` -> ``shield_options``)."""
+    """The mapping field that `--set PREFIX.KEY=VALUE` writes into: `PREFIX_overrides`
+    or `PREFIX_options` (`env.` -> `env_overrides`, `shield.` -> `shield_options`)."""
     fields = field_types(TrainConfig)
     for name in (f"{prefix}_overrides", f"{prefix}_options"):
         if name in fields:
             return name
-    accepted = sorted(n.rsplit("_", 1)[0] + "." for n, t in fields.items() if t is dict[str, Any])
+    accepted = sorted(n.rsplit("_", 1)[0] + "." for n, t in fields.items() if t == dict[str, Any])
     raise OverrideError(f"unknown prefix {prefix + '.'!r}; accepted: {accepted} or a TrainConfig key")
 
 
 def parse_override_items(items: list[str], *, scope: Literal["train", "env"] = "train") -> dict[str, Any]:
-    """``KEY=VALUE`` items -> typed overrides; the one ``--set`` grammar of the CLI.
+    """`KEY=VALUE` items -> typed overrides; the one `--set` grammar of the CLI.
 
     Each value is read as YAML and coerced to the type of the field it sets (see
-    `safe_coverage.overrides`): ``lr_actor=1e-3``, ``exploration_frames=2e6``,
-    ``env.spawn_center=[5,5]``, ``time_budget_s=none``.
+    `safe_coverage.overrides`): `lr_actor=1e-3`, `exploration_frames=2e6`,
+    `env.spawn_center=[5,5]`, `time_budget_s=none`.
 
     Args:
-        items: ``["batch_size=256", "env.observation_frame=relative", ...]``.
-        scope: ``"train"``: a key is a `TrainConfig` field, ``env.FIELD`` a
-            `CoverageConfig` field (into ``env_overrides``), ``shield.KEY`` a
-            `CBFShield.for_env` keyword (into ``shield_options``). ``"env"`` (rollout,
-            evaluate): a key is a `CoverageConfig` field, with or without ``env.``; the
+        items: `["batch_size=256", "env.observation_frame=relative", ...]`.
+        scope: `"train"`: a key is a `TrainConfig` field, `env.FIELD` a
+            `CoverageConfig` field (into `env_overrides`), `shield.KEY` a
+            `CBFShield.for_env` keyword (into `shield_options`). `"env"` (rollout,
+            evaluate): a key is a `CoverageConfig` field, with or without `env.`; the
             result is a flat dict of `CoverageConfig` overrides.
 
     Raises:
-        TrainConfigError: an item without ``=``, an unknown key (the message lists the
+        TrainConfigError: an item without `=`, an unknown key (the message lists the
             valid ones) or a value that does not fit the field's type.
     """
     out: dict[str, Any] = {}
@@ -338,7 +360,7 @@ def parse_override_items(items: list[str], *, scope: Literal["train", "env"] = "
                                         f"accepted: {shield_option_names()}")
                 out.setdefault(field_name, {})[name] = value
             else:
-                if field_types(TrainConfig).get(key) is dict[str, Any]:
+                if field_types(TrainConfig).get(key) == dict[str, Any]:
                     raise OverrideError(f"--set {item}: {key} is a mapping; set one entry at a "
                                         f"time, as PREFIX.KEY=VALUE")
                 out.update(coerce_fields(TrainConfig, {key: value}, "--set"))

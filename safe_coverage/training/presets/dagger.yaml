@@ -1,0 +1,35 @@
+# DAgger: MARLSP's actor (shared 256x2, velocity output) imitates the lookahead planner
+# behind the joint spanning-tree shield; the expert acts with probability beta, annealed
+# from 1 to 0 over the first 150k frames, and labels every visited state.
+algo: dagger
+expert: lookahead
+expert_options:
+  horizon: 40
+  replan_every: 8
+expert_mix_init: 1.0
+expert_mix_end: 0.0
+exploration_frames: 150000
+hidden: 256
+depth: 2
+share_params: true
+actor_output: velocity
+num_envs: 64
+frames_per_batch: 1024
+init_random_frames: 0
+buffer_size: 1000000
+batch_size: 256
+updates_per_batch: 32
+lr_actor: 0.001
+total_frames: 12000000
+time_budget_s: 3600
+num_threads: 1
+shield_backend: native
+eval_every_frames: 20480
+eval_episodes: 32
+checkpoint_every_frames: 20480
+shield_options:
+  connectivity_edges: mst
+env_overrides:
+  observation_frame: relative
+  poi_order: nearest
+  observe_agent_id: true

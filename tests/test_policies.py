@@ -1,0 +1,264 @@
+"""Hand-made controllers (assignment rules, lookahead planner), env state copies, DAgger."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from safe_coverage import CBFShield, CoverageEnv
+from safe_coverage.envs import make_config
+from safe_coverage.policies import (
+    GreedyAssignmentPolicy,
+    HungarianAssignmentPolicy,
+    LookaheadPlanner,
+    controller_names,
+    make_controller,
+)
+
+CFG = make_config("a")
+
+
+def _td(x, poi, cov=None, v=None):
+    """A one-env tensordict with the true-state keys the controllers read."""
+    x = torch.tensor(x, dtype=torch.float32).unsqueeze(0)
+    poi = torch.tensor(poi, dtype=torch.float32).unsqueeze(0)
+    env = CoverageEnv(CFG.replace(n_agents=x.shape[1], n_pois=poi.shape[1]), num_envs=1, seed=0)
+    env.reset()
+    state = {"position": x, "poi": poi,
+             "coverage": torch.zeros(1, poi.shape[1]) if cov is None else torch.tensor([cov]),
+             "velocity": torch.zeros_like(x) if v is None else torch.tensor([v])}
+    return env, env.set_state(**state)
+
+
+# A greedy trap: UAV 1 is nearest to PoI 0, so greedy gives it PoI 0 and sends UAV 0
+# far to PoI 1 (0.9 + 3.05); the optimum is UAV 0 -> PoI 0, UAV 1 -> PoI 1 (1.1 + 1.05).
+TRAP_X = [[5.0, 10.0], [7.0, 10.0]]
+TRAP_POI = [[6.1, 10.0], [8.05, 10.0]]
+
+
+def test_greedy_takes_the_cheapest_pair_first_and_hungarian_the_optimum():
+    _, td = _td(TRAP_X, TRAP_POI)
+    for cls, want in ((GreedyAssignmentPolicy, [1, 0]), (HungarianAssignmentPolicy, [0, 1])):
+        pol = cls(td_cfg := CFG.replace(n_agents=2, n_pois=2), cohesion=0.0)
+        x, poi, cov = td["agents", "position"], td["poi_position"], td["poi_coverage"]
+        assert pol.assign(pol.cost(x, poi, cov)).tolist() == [want], cls.__name__
+        assert td_cfg.n_agents == 2
+
+
+def test_hungarian_matches_brute_force_on_random_instances():
+    g = torch.Generator().manual_seed(0)
+    cfg = CFG.replace(n_agents=3, n_pois=5)
+    pol = HungarianAssignmentPolicy(cfg, cohesion=2.0)
+    x = torch.rand(16, 3, 2, generator=g) * 20
+    poi = torch.rand(16, 5, 2, generator=g) * 20
+    cov = torch.where(torch.rand(16, 5, generator=g) < 0.3, 10.0, 0.0)  # some covered
+    cost = pol.cost(x, poi, cov)
+    idx = pol.assign(cost)
+    for b in range(16):
+        free = [j for j in range(5) if cov[b, j] < cfg.coverage_target]
+        k = min(3, len(free))
+        best = min(
+            sum(cost[b, i, j] for i, j in zip(rows, cols))
+            for rows in itertools.combinations(range(3), k)
+            for cols in itertools.permutations(free, k)
+        )
+        got = sum(cost[b, i, idx[b, i]] for i in range(3) if idx[b, i] >= 0)
+        assert abs(float(got) - float(best)) < 1e-4
+        assigned = [int(j) for j in idx[b] if j >= 0]
+        assert len(assigned) == len(set(assigned)) == k
+        assert all(j in free for j in assigned)
+
+
+def test_greedy_never_gives_a_poi_twice_and_skips_covered_ones():
+    g = torch.Generator().manual_seed(1)
+    cfg = CFG.replace(n_agents=4, n_pois=6)
+    pol = GreedyAssignmentPolicy(cfg, cohesion=10.0)
+    x, poi = torch.rand(32, 4, 2, generator=g) * 20, torch.rand(32, 6, 2, generator=g) * 20
+    cov = torch.where(torch.rand(32, 6, generator=g) < 0.5, 10.0, 0.0)
+    idx = pol.assign(pol.cost(x, poi, cov))
+    for b in range(32):
+        free = {j for j in range(6) if cov[b, j] < cfg.coverage_target}
+        got = [int(j) for j in idx[b] if j >= 0]
+        assert len(got) == len(set(got)) == min(4, len(free))
+        assert set(got) <= free
+
+
+def test_velocity_command_arrives_and_stops_when_everything_is_covered():
+    cfg = CFG.replace(n_agents=2, n_pois=1)
+    pol = GreedyAssignmentPolicy(cfg, cohesion=0.0)
+    x = torch.tensor([[[1.0, 1.0], [1.0, 15.0]]])
+    near = torch.tensor([[[1.2, 1.0]]])  # 0.2 m from UAV 0: it arrives in one step
+    v = pol.velocity_command(x, near, torch.zeros(1, 1))
+    assert torch.allclose(v[0, 0], torch.tensor([0.2 / cfg.dt, 0.0]), atol=1e-6)
+    # UAV 1 has no PoI of its own: it heads for the nearest uncovered one at v_max
+    assert torch.allclose(v[0, 1].norm(), torch.tensor(cfg.v_max), atol=1e-6)
+    v = pol.velocity_command(x, near, torch.full((1, 1), 99.0))
+    assert torch.equal(v, torch.zeros_like(v))
+    # a stop command is tracked by the stop action u = -v / dt
+    vel = torch.tensor([[[0.3, 0.0], [0.0, -0.4]]])
+    td = {"agents": {"position": x, "velocity": vel}}
+    from tensordict import TensorDict
+
+    td = TensorDict({("agents", "position"): x, ("agents", "velocity"): vel,
+                     "poi_position": near, "poi_coverage": torch.full((1, 1), 99.0)},
+                    batch_size=[1])
+    assert torch.allclose(pol.command(td)[1], -vel / cfg.dt)
+
+
+def test_controller_registry_and_option_errors():
+    assert {"gradient", "greedy", "hungarian", "lookahead"} <= set(controller_names())
+    assert make_controller("greedy", CFG, cohesion=3.0).cohesion == 3.0
+    with pytest.raises(ValueError, match="unknown controller 'gredy'.*greedy"):
+        make_controller("gredy", CFG)
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['foo'\].*cohesion"):
+        make_controller("hungarian", CFG, foo=1)
+    with pytest.raises(ValueError, match="cohesion"):
+        GreedyAssignmentPolicy(CFG, cohesion=-1.0)
+    with pytest.raises(ValueError, match="horizon"):
+        LookaheadPlanner(CFG, horizon=0)
+
+
+def test_env_state_copy_into_a_larger_batch_replays_the_same_future():
+    env = CoverageEnv(CFG, num_envs=3, seed=4)
+    td = env.reset()
+    R = 2
+    sim = CoverageEnv(CFG, num_envs=3 * R, seed=99)
+    sim.set_state(**env.get_state().repeat_interleave(R, 0))
+    assert torch.equal(CoverageEnv.state_from_tensordict(td)["poi"], env.get_state()["poi"])
+    pol = GreedyAssignmentPolicy(CFG)
+    for _ in range(5):
+        u = pol(td)["agents", "action"]
+        td = env.step(td.set(("agents", "action"), u))["next"]
+        sim.step(TensorDict({("agents", "action"): u.repeat_interleave(R, 0)}, batch_size=[3 * R]))
+    for k in ("position", "velocity", "coverage", "step"):
+        assert torch.equal(sim.get_state()[k], env.get_state()[k].repeat_interleave(R, 0)), k
+
+
+def test_lookahead_scores_are_the_candidates_simulated_one_by_one():
+    cfg = CFG
+    opts = {"mode": "joint", "backend": "torch", "connectivity_edges": "mst"}
+    cands = [GreedyAssignmentPolicy(cfg, cohesion=0.0), GreedyAssignmentPolicy(cfg, cohesion=20.0)]
+    planner = LookaheadPlanner(cfg, candidates=cands, horizon=6, shield_options=opts)
+    env = CoverageEnv(cfg, num_envs=2, seed=5)
+    td = env.reset()
+    scores = planner.scores(td)
+    for r, c in enumerate(cands):
+        one = CoverageEnv(cfg, num_envs=2, seed=0)
+        one.reset()
+        one.set_state(**env.get_state())
+        shielded = TransformedEnv(one, CBFShield.for_env(one, mode="joint", backend="torch",
+                                                         connectivity_edges="mst"))
+        s = shielded.base_env.set_state(**env.get_state())
+        for _ in range(6):
+            s = shielded.step(c(s))["next"]
+        cov = s["poi_coverage"]
+        want = (cov >= cfg.coverage_target).sum(-1) - 1e-3 * (cfg.coverage_target - cov).clamp_min(0).sum(-1)
+        assert torch.allclose(scores[:, r], want.to(scores.dtype), atol=1e-4), r
+    # the planner executes the best-scoring rule's action at a re-plan step
+    v_cmd, u = planner.command(td)
+    best = scores.argmax(-1)
+    for b in range(2):
+        assert torch.allclose(u[b], cands[int(best[b])].command(td)[1][b])
+
+
+def test_shielded_controller_rows_are_safe_and_timed():
+    from safe_coverage.experiments.table import controller_names as rows
+    from safe_coverage.experiments.table import rollout_cell
+
+    assert "greedy+shield" in rows() and "greedy" in rows()
+    metrics, rollout, _ = rollout_cell("greedy+shield", "a", episodes=4, seed=3)
+    assert bool(rollout["next", "connected"].all())
+    assert not bool(rollout["next", "collision"].any())
+    assert (metrics["wall_s_per_episode"] > 0).all()
+    unshielded, _, _ = rollout_cell("greedy", "a", episodes=4, seed=3)
+    assert unshielded["connectivity_episode"].mean() < 1.0  # the shield is what keeps it connected
+
+
+# ---------------------------------------------------------------- DAgger
+def _dagger_parts(mix_init, mix_end=None):
+    from safe_coverage.algorithms import get_algorithm
+    from safe_coverage.training import load_config, make_env
+
+    cfg = load_config("dagger", {"num_envs": 4, "frames_per_batch": 64, "expert": "greedy",
+                                 "expert_options": {}, "expert_mix_init": mix_init,
+                                 "expert_mix_end": mix_init if mix_end is None else mix_end,
+                                 "batch_size": 32, "progress_bar": False})
+    env = make_env(cfg)
+    return cfg, env, get_algorithm("dagger")(env, cfg)
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0])
+def test_dagger_mixture_executes_expert_or_learner_and_always_labels(beta):
+    cfg, env, algo = _dagger_parts(beta)
+    td = env.reset()
+    expert = GreedyAssignmentPolicy(env.base_env.config, cohesion=10.0)
+    v_star, u_star = expert.command(td)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = algo.parts.exploration_policy(td.clone())
+    learner = algo.parts.policy(td.clone())["agents", "action"]
+    assert torch.allclose(out["agents", "expert_velocity_command"], v_star)
+    assert torch.allclose(out["agents", "action"], u_star if beta == 1.0 else learner)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        det = algo.parts.exploration_policy(td.clone())
+    assert torch.allclose(det["agents", "action"], learner)
+
+
+def test_dagger_regression_reduces_the_imitation_loss_and_loads_into_marlsp(tmp_path):
+    from safe_coverage.algorithms import get_algorithm
+    from safe_coverage.training import Trainer, load_config, make_env
+
+    cfg, env, algo = _dagger_parts(1.0)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        batch = env.rollout(16, algo.parts.exploration_policy, break_when_any_done=False)
+    buf = algo.make_buffer()
+    algo.store(buf, algo.process_batch(batch))
+    counters = {"updates": 0}
+    first = algo.parts.loss(buf.sample()).get("loss_imitation").item()
+    for _ in range(10):
+        algo.update(buf, counters)
+    assert counters["updates"] == 10 * cfg.updates_per_batch
+    after = algo.parts.loss(buf[:]).get("loss_imitation").item()
+    assert after < first
+    # the learner is MARLSP's actor: its weights initialise a MARLSP run
+    tr = Trainer(load_config("dagger", {"num_envs": 4, "frames_per_batch": 64, "expert": "greedy",
+                                        "expert_options": {}, "logdir": str(tmp_path / "d"),
+                                        "progress_bar": False}))
+    tr.parts.policy.load_state_dict(algo.parts.policy.state_dict())
+    path = tr.save("last.pt")
+    marlsp_cfg = load_config("fast", {"num_envs": 4, "frames_per_batch": 64,
+                                      "init_policy_from": str(path),
+                                      "logdir": str(tmp_path / "m"), "progress_bar": False})
+    m = Trainer(marlsp_cfg)
+    td = make_env(marlsp_cfg).reset()
+    a = m.parts.policy(td.clone())["agents", "action"]
+    b = algo.parts.policy(td.clone())["agents", "action"]
+    assert get_algorithm("marlsp").uses_shield
+    assert torch.allclose(a, b)
+
+
+def test_dagger_config_errors_name_the_field():
+    from safe_coverage.training import TrainConfigError, load_config
+
+    with pytest.raises(TrainConfigError, match="expert.*accepted"):
+        load_config("dagger", {"expert": "oracle"})
+    with pytest.raises(TrainConfigError, match="expert_mix_init"):
+        load_config("dagger", {"expert_mix_init": 1.5})
+    with pytest.raises(TrainConfigError, match="actor_output"):
+        load_config("dagger", {"actor_output": "acceleration"})
+
+
+def test_mapping_overrides_merge_with_the_preset_and_are_named_in_errors():
+    from safe_coverage.training import TrainConfigError, load_config
+    from safe_coverage.training.config import parse_override_items
+
+    cfg = load_config("dagger", parse_override_items(["expert.horizon=20"]))
+    assert cfg.expert_options == {"horizon": 20, "replan_every": 8}  # merged, not replaced
+    with pytest.raises(TrainConfigError, match="shield_options is a mapping"):
+        parse_override_items(["shield_options=3"])
+    with pytest.raises(TrainConfigError, match=r"accepted: \['env\.', 'expert\.', 'shield\.'\]"):
+        parse_override_items(["foo.x=3"])
