@@ -4,6 +4,7 @@ import functools
 import math
 import warnings
 
+import _geometry as ref
 import pytest
 import torch
 from tensordict import TensorDict
@@ -377,12 +378,88 @@ def test_layout_helper_standalone():
     assert list(layout.slices)[0] == "own_position"
 
 
-def test_device_float64_and_cuda_if_available():
+def test_float64_state():
     env = CoverageEnv(num_envs=2, dtype=torch.float64, seed=0)
     assert env.rollout(2)["agents", "position"].dtype == torch.float64
-    if torch.cuda.is_available():
-        env = CoverageEnv(num_envs=2, device="cuda", seed=0)
-        check_env_specs(env)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_env_specs_and_rollout_match_cpu():
+    env = CoverageEnv(num_envs=2, device="cuda", seed=0)
+    check_env_specs(env)
+    cpu = CoverageEnv(num_envs=2, seed=0, dtype=DT).rollout(3)
+    gpu = CoverageEnv(num_envs=2, device="cuda", seed=0, dtype=DT).rollout(3)
+    assert gpu["next", "agents", "position"].device.type == "cuda"
+    torch.testing.assert_close(gpu["next", "agents", "position"].cpu(),
+                               cpu["next", "agents", "position"])
+
+
+# ----------------------------------------------------------------------------- safety flags
+def _flags(env, pos, obstacles=None):
+    state = {"position": pos, "velocity": torch.zeros_like(pos)}
+    if obstacles is not None:
+        state["obstacles"] = obstacles
+    td = env.set_state(**state)
+    return td["connected"].squeeze(-1), td["collision"].squeeze(-1)
+
+
+def test_connected_flag_on_built_states():
+    """``connected`` is the disc graph's connectivity on the true positions (R_c inclusive),
+    on states built to be connected, split in two components, or with one UAV away."""
+    env = make(n_envs=5, n_agents=4)
+    rc = env.config.comm_radius
+    chain = torch.tensor([[0.0, 0.0], [rc, 0.0], [2 * rc, 0.0], [3 * rc, 0.0]], dtype=DT)
+    pos = (chain + 1.0).expand(5, 4, 2).clone()
+    pos[1, 3, 0] += 1e-6  # the last link just beyond R_c
+    pos[2, 2:, 0] += 0.5  # two components {0, 1} and {2, 3}
+    pos[3, 0] = torch.tensor([1.0, 1.0 + rc + 1e-3], dtype=DT)  # UAV 0 off the chain's end
+    pos[4, 0] = pos[4, 1] + torch.tensor([0.0, rc], dtype=DT)  # UAV 0 on a branch at R_c
+    connected, collision = _flags(env, pos)
+    assert connected.tolist() == [True, False, False, False, True]
+    assert not collision.any()
+    assert connected.tolist() == ref.connected(pos, rc).tolist()
+
+
+def test_collision_flag_on_built_states():
+    """``collision``: a pair closer than 2 R_m or a UAV closer than R_o to an obstacle
+    (strict), on states built to collide; the lambda2 key agrees with ``connected``."""
+    env = make(n_envs=6, n_agents=3, n_obstacles=1, obstacle_positions=((15.0, 15.0),))
+    rm, ro = env.config.uav_radius, env.config.obstacle_safe_distance
+    # on y = 0 the distances 2 R_m and R_o are exact in floating point
+    pos = torch.tensor([[5.0, 0.0], [7.0, 0.0], [9.0, 0.0]], dtype=DT).expand(6, 3, 2).clone()
+    obst = torch.tensor([[[15.0, 15.0]]], dtype=DT).expand(6, 1, 2).clone()
+    pos[1, 2] = pos[1, 0] + torch.tensor([2 * rm - 1e-6, 0.0], dtype=DT)  # pair (0, 2) overlaps
+    pos[2, 2] = pos[2, 1] + torch.tensor([0.0, 2 * rm], dtype=DT)  # touching is not a collision
+    obst[3, 0] = pos[3, 1] + torch.tensor([0.0, ro - 1e-6], dtype=DT)  # UAV 1 inside R_o
+    obst[4, 0] = pos[4, 1] + torch.tensor([ro, 0.0], dtype=DT)  # on R_o: not a collision
+    pos[5, 1] = pos[5, 0]  # two UAVs at the same point
+    connected, collision = _flags(env, pos, obst)
+    assert collision.tolist() == [False, True, False, True, False, True]
+    expect = (ref.min_pair_distance(pos) < 2 * rm) | (ref.min_obstacle_distance(pos, obst) < ro)
+    assert collision.tolist() == expect.tolist()
+    assert connected.all()
+
+
+def test_flags_match_the_referee_on_random_states():
+    """On random states (a third of them disconnected, some colliding) both flags equal
+    the independent numpy check, and ``lambda2 > 0`` exactly where connected."""
+    g = torch.Generator().manual_seed(7)
+    env = make(n_envs=256, n_agents=4, n_obstacles=2, obstacle_positions=((3.0, 17.0), (17.0, 3.0)))
+    pos = 4.0 + 9.0 * torch.rand(256, 4, 2, generator=g, dtype=DT)
+    pos[:32, 1] = pos[:32, 0] + 0.1 * torch.rand(32, 2, generator=g, dtype=DT)
+    obst = 4.0 + 9.0 * torch.rand(256, 2, 2, generator=g, dtype=DT)
+    td = env.set_state(position=pos, velocity=torch.zeros_like(pos), obstacles=obst)
+    want_conn = ref.connected(pos, env.config.comm_radius)
+    want_col = ((ref.min_pair_distance(pos) < 2 * env.config.uav_radius)
+                | (ref.min_obstacle_distance(pos, obst) < env.config.obstacle_safe_distance))
+    assert 0.2 < want_conn.mean() < 0.8 and 0.1 < want_col.mean() < 0.9
+    assert td["connected"].squeeze(-1).numpy().tolist() == want_conn.tolist()
+    assert td["collision"].squeeze(-1).numpy().tolist() == want_col.tolist()
+    assert ((td["lambda2"].squeeze(-1) > 1e-9).numpy() == want_conn).all()
+    # the flags of a step are those of the state the step lands in
+    step = env.step(TensorDict({("agents", "action"): torch.zeros(256, 4, 2, dtype=DT)}, [256]))
+    assert step["next", "connected"].squeeze(-1).numpy().tolist() == want_conn.tolist()
+    assert step["next", "collision"].squeeze(-1).numpy().tolist() == want_col.tolist()
 
 
 def test_relative_observation_frame():

@@ -387,6 +387,40 @@ def test_slim_checkpoint_loads_as_trained_policy(tmp_path):
     assert torch.allclose(a, b)
 
 
+@pytest.mark.parametrize("algo", ["maddpg", "iql"])
+def test_load_trained_acts_with_the_saved_weights(algo, tmp_path):
+    """``load_trained`` of a full and of a slim checkpoint: the policy's parameters are the
+    stored ones and its actions on fixed inputs are the training policy's, bit for bit,
+    where a freshly initialised policy acts differently."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from safe_coverage.training import load_trained
+    from safe_coverage.training.checkpoint import slim_checkpoint
+
+    tr = Trainer(tiny(algo, tmp_path, total_frames=128))
+    tr.train()
+    full = tmp_path / algo / "checkpoints" / "final.pt"
+    slim = slim_checkpoint(full, tmp_path / "ship" / f"{algo}_a.pt")
+    fresh = Trainer(tiny(algo, tmp_path / "fresh", total_frames=64, seed=5)).parts.policy
+    g = torch.Generator().manual_seed(0)
+    for path in (full, slim):
+        trained = load_trained(path)
+        stored = trained.checkpoint["policy"]
+        assert stored and trained.policy.state_dict().keys() == stored.keys()
+        for k, v in trained.policy.state_dict().items():
+            assert torch.equal(v, stored[k]), k
+        td = trained.make_env(num_envs=6, seed=3).reset()
+        obs = td["agents", "observation"]
+        td["agents", "observation"] = obs + torch.randn(obs.shape, generator=g, dtype=obs.dtype)
+
+        def act(policy, td=td):
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                return policy(td.clone())["agents", "action"]
+
+        assert torch.equal(act(trained.policy), act(tr.parts.policy))
+        assert not torch.equal(act(trained.policy), act(fresh))
+
+
 def test_demo_runs_the_shipped_marlsp_policy(tmp_path):
     from safe_coverage.experiments import shipped_checkpoint
 
@@ -422,6 +456,8 @@ def test_shipped_checkpoints_have_provenance_and_load(algo, scenario):
     assert meta["seed"] == 0 and len(meta["git_commit_of_training_code"]) == 40
     assert meta["config"]["algo"] == algo and meta["config"]["scenario"] == scenario
     trained = load_trained(ck)
+    for k, v in trained.policy.state_dict().items():  # the stored weights, not an initialisation
+        assert torch.equal(v, trained.checkpoint["policy"][k]), k
     if algo == "marlsp":
         env = trained.make_env(num_envs=2, seed=1)
         with torch.no_grad():
