@@ -180,14 +180,22 @@ def test_shielded_controller_rows_are_safe_and_timed():
 
 
 # ---------------------------------------------------------------- DAgger
+def _dagger_cfg(**fields):
+    """The dagger preset with the greedy expert (no planner options) and tiny sizes."""
+    from safe_coverage.training import TrainConfig, load_config
+
+    d = load_config("dagger").to_dict()
+    d.update({"num_envs": 4, "frames_per_batch": 64, "expert": "greedy", "expert_options": {},
+              "batch_size": 32, "progress_bar": False}, **fields)
+    return TrainConfig(**d)
+
+
 def _dagger_parts(mix_init, mix_end=None):
     from safe_coverage.algorithms import get_algorithm
-    from safe_coverage.training import load_config, make_env
+    from safe_coverage.training import make_env
 
-    cfg = load_config("dagger", {"num_envs": 4, "frames_per_batch": 64, "expert": "greedy",
-                                 "expert_options": {}, "expert_mix_init": mix_init,
-                                 "expert_mix_end": mix_init if mix_end is None else mix_end,
-                                 "batch_size": 32, "progress_bar": False})
+    cfg = _dagger_cfg(expert_mix_init=mix_init,
+                      expert_mix_end=mix_init if mix_end is None else mix_end)
     env = make_env(cfg)
     return cfg, env, get_algorithm("dagger")(env, cfg)
 
@@ -225,9 +233,7 @@ def test_dagger_regression_reduces_the_imitation_loss_and_loads_into_marlsp(tmp_
     after = algo.parts.loss(buf[:]).get("loss_imitation").item()
     assert after < first
     # the learner is MARLSP's actor: its weights initialise a MARLSP run
-    tr = Trainer(load_config("dagger", {"num_envs": 4, "frames_per_batch": 64, "expert": "greedy",
-                                        "expert_options": {}, "logdir": str(tmp_path / "d"),
-                                        "progress_bar": False}))
+    tr = Trainer(_dagger_cfg(logdir=str(tmp_path / "d")))
     tr.parts.policy.load_state_dict(algo.parts.policy.state_dict())
     path = tr.save("last.pt")
     marlsp_cfg = load_config("fast", {"num_envs": 4, "frames_per_batch": 64,
