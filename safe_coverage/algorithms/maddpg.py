@@ -156,8 +156,14 @@ def make_actor(env: EnvBase, cfg, actor_net: MultiAgentMLP, out_key=(GROUP, "act
     return TensorDictSequential(*head)
 
 
-def make_actor_net(env: EnvBase, cfg, activation_class=nn.ReLU) -> MultiAgentMLP:
-    """The decentralised actor network ``o_i -> R^2`` (``share_params``, ``depth``, ``hidden``)."""
+def make_actor_net(env: EnvBase, cfg, activation_class=nn.ReLU) -> nn.Module:
+    """The decentralised actor network ``o_i -> R^2`` (``share_params``, ``depth``, ``hidden``):
+    a ``MultiAgentMLP``, or for ``cfg.actor_encoder == "deepsets"`` the permutation-invariant
+    [`DeepSetsActor`][safe_coverage.algorithms.encoders.DeepSetsActor]."""
+    if cfg.actor_encoder == "deepsets":
+        from .encoders import make_deepsets_actor_net
+
+        return make_deepsets_actor_net(env, cfg, activation_class)
     obs_spec = env.full_observation_spec_unbatched[GROUP, "observation"]
     act_spec = env.full_action_spec_unbatched[GROUP, "action"]
     return MultiAgentMLP(

@@ -92,8 +92,13 @@ class CoverageConfig:
     """Side of the start square [m]; spawn_size * sqrt(2) < R_c keeps the team connected."""
     spawn_margin: float = 0.2
     """Extra clearance of the initial state beyond 2 R_m (UAVs) and R_o (obstacles) [m]."""
-    poi_layout: Literal["uniform", "clustered", "scattered", "boundary"] = "uniform"
-    """How PoIs are drawn: uniform (paper), clustered / scattered (Fig. 9), boundary."""
+    spawn_region: Literal["fixed", "random"] = "fixed"
+    """Where the start square lies: `fixed` at `spawn_center`, or `random`: its centre
+    drawn per episode and env, uniformly where every UAV stays inside the area (and, with
+    fixed `obstacle_positions`, clear of the obstacles); training on randomised spawns."""
+    poi_layout: Literal["uniform", "clustered", "scattered", "boundary", "mixed"] = "uniform"
+    """How PoIs are drawn: uniform (paper), clustered / scattered (Fig. 9), boundary, or
+    mixed: one of those four per episode and env (training on randomised layouts)."""
     poi_margin: float = 0.0
     """PoIs are drawn at least this far from the area border [m]."""
     obstacle_positions: tuple[tuple[float, float], ...] | None = None
@@ -162,8 +167,18 @@ class CoverageConfig:
             )
         if self.laplacian_weights not in ("binary", "linear"):
             fail("laplacian_weights", "accepted values: 'binary', 'linear'")
-        if self.poi_layout not in ("uniform", "clustered", "scattered", "boundary"):
-            fail("poi_layout", "accepted values: 'uniform', 'clustered', 'scattered', 'boundary'")
+        if self.poi_layout not in ("uniform", "clustered", "scattered", "boundary", "mixed"):
+            fail("poi_layout",
+                 "accepted values: 'uniform', 'clustered', 'scattered', 'boundary', 'mixed'")
+        if self.spawn_region not in ("fixed", "random"):
+            fail("spawn_region", "accepted values: 'fixed', 'random'")
+        if self.spawn_region == "random":
+            if self.spawn_center is not None:
+                fail("spawn_center", "must be None with spawn_region='random' (the centre is "
+                                     "drawn per episode)")
+            if self.spawn_size + 2 * self.uav_radius > self.area_size:
+                fail("spawn_size", f"spawn_size + 2 R_m must be <= area_size = {self.area_size} "
+                                   "for a random start square")
         if self.observation_frame not in ("absolute", "relative"):
             fail("observation_frame", "accepted values: 'absolute', 'relative'")
         if self.poi_order not in ("index", "nearest"):

@@ -12,7 +12,14 @@ from torchrl.envs import EnvBase
 
 from .config import CoverageConfig, make_config
 from .graph import adjacency, algebraic_connectivity, reachability, squared_distance
-from .layout import obstacle_clearance, sample_obstacles, sample_pois, sample_uavs, spawn_center
+from .layout import (
+    obstacle_clearance,
+    sample_obstacles,
+    sample_pois,
+    sample_spawn_centers,
+    sample_uavs,
+    spawn_center,
+)
 from .model import (
     clip_norm,
     collision_flags,
@@ -180,8 +187,9 @@ class CoverageEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         cfg, B = self.config, self.batch_size[0]
         gen, dev, dt = self._generator, self.device, self.dtype
-        pos = sample_uavs(cfg, B, gen, dev, dt)
-        obst = sample_obstacles(cfg, B, gen, dev, dt)
+        center = sample_spawn_centers(cfg, B, gen, dev, dt)
+        pos = sample_uavs(cfg, B, gen, dev, dt, center=center)
+        obst = sample_obstacles(cfg, B, gen, dev, dt, center=center)
         poi = sample_pois(cfg, B, gen, dev, dt)
         vel = torch.zeros_like(pos)
         cov = sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius).sum(-2)  # eq. (6), t0

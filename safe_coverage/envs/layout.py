@@ -7,6 +7,10 @@ obstacle lies at least ``R_o + spawn_margin`` outside that square. Rejection sam
 is vectorised over the batch; envs that still fail after ``max_tries`` rounds fall back
 to a deterministic grid, which satisfies the spacing by construction (its capacity is
 checked by :class:`~safe_coverage.envs.CoverageConfig`).
+With `spawn_region="random"` the start square's centre is drawn per episode, uniformly
+among the centres that keep every UAV's disc (radius R_m) inside the area; with fixed
+`obstacle_positions` a centre is redrawn until the square clears every obstacle by
+`R_o + spawn_margin`, falling back to the area's centre (checked at construction).
 """
 
 from __future__ import annotations
@@ -18,10 +22,16 @@ from torch import Tensor
 
 from .config import CoverageConfig
 
-__all__ = ["spawn_center", "sample_uavs", "sample_obstacles", "sample_pois"]
+__all__ = ["POI_LAYOUTS", "spawn_center", "sample_spawn_centers", "sample_uavs", "sample_obstacles",
+           "sample_pois"]
+
+POI_LAYOUTS = ("uniform", "clustered", "scattered", "boundary")
+"""The PoI layouts `poi_layout="mixed"` draws from, one per env and episode."""
 
 
 def spawn_center(cfg: CoverageConfig) -> tuple[float, float]:
+    """The fixed centre of the start square: `spawn_center`, or the area's centre (also
+    the fallback of `spawn_region="random"`)."""
     if cfg.spawn_center is None:
         return (cfg.area_size / 2, cfg.area_size / 2)
     return (float(cfg.spawn_center[0]), float(cfg.spawn_center[1]))
@@ -31,23 +41,68 @@ def _uniform(shape, low, high, gen, device, dtype) -> Tensor:
     return low + (high - low) * torch.rand(shape, generator=gen, device=device, dtype=dtype)
 
 
-def _grid(cfg: CoverageConfig, device, dtype) -> Tensor:
+def _fixed_center(cfg: CoverageConfig, batch: int, device, dtype) -> Tensor:
+    return torch.tensor(spawn_center(cfg), device=device, dtype=dtype).expand(batch, 2)
+
+
+def _grid(cfg: CoverageConfig, center: Tensor) -> Tensor:
+    """The fallback grid `[batch, N, 2]` around every centre `[batch, 2]`."""
     per_side = int(math.floor(cfg.spawn_size / cfg.spawn_spacing + 1e-9)) + 1
     step = cfg.spawn_size / (per_side - 1) if per_side > 1 else 0.0
-    cx, cy = spawn_center(cfg)
     ij = [(i, j) for i in range(per_side) for j in range(per_side)][: cfg.n_agents]
-    pts = [(cx - cfg.spawn_size / 2 + i * step, cy - cfg.spawn_size / 2 + j * step) for i, j in ij]
-    return torch.tensor(pts, device=device, dtype=dtype)
+    pts = [(-cfg.spawn_size / 2 + i * step, -cfg.spawn_size / 2 + j * step) for i, j in ij]
+    return center.unsqueeze(1) + torch.tensor(pts, device=center.device, dtype=center.dtype)
+
+
+def _square_clearance(p: Tensor, cfg: CoverageConfig, center: Tensor) -> Tensor:
+    """Euclidean distance from points `[batch, n, 2]` to the start squares (centres `[batch, 2]`)."""
+    q = ((p - center.unsqueeze(1)).abs() - cfg.spawn_size / 2).clamp_min(0.0)
+    return q.norm(dim=-1)
+
+
+def sample_spawn_centers(
+    cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64
+) -> Tensor:
+    """Centres `[batch, 2]` of the start squares.
+
+    `spawn_region="fixed"`: `spawn_center` (draws no random numbers). `"random"`: uniform
+    in $[s/2 + R_m, W - s/2 - R_m]^2$ (side $s$ = `spawn_size`, area side $W$), so every
+    UAV's disc lies inside the area; with fixed `obstacle_positions`, centres whose square
+    comes closer than `R_o + spawn_margin` to an obstacle are redrawn (`max_tries`
+    rounds), then fall back to `spawn_center`.
+    """
+    if cfg.spawn_region == "fixed":
+        return _fixed_center(cfg, batch, device, dtype).clone()
+    lo = cfg.spawn_size / 2 + cfg.uav_radius
+    center = _uniform((batch, 2), lo, cfg.area_size - lo, gen, device, dtype)
+    if cfg.obstacle_positions is None or cfg.n_obstacles == 0:
+        return center
+    fixed = torch.tensor(cfg.obstacle_positions, device=device, dtype=dtype).view(1, -1, 2)
+    need = obstacle_clearance(cfg)
+
+    def bad(c: Tensor) -> Tensor:
+        return (_square_clearance(fixed.expand(batch, -1, 2), cfg, c) < need).any(-1)
+
+    for _ in range(max_tries):
+        redo = bad(center)
+        if not bool(redo.any()):
+            return center
+        fresh = _uniform((batch, 2), lo, cfg.area_size - lo, gen, device, dtype)
+        center = torch.where(redo.unsqueeze(-1), fresh, center)
+    return torch.where(bad(center).unsqueeze(-1), _fixed_center(cfg, batch, device, dtype), center)
 
 
 def sample_uavs(
-    cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64
+    cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64,
+    center: Tensor | None = None,
 ) -> Tensor:
-    """UAV start positions ``[batch, N, 2]``, pairwise at least ``spawn_spacing`` apart."""
+    """UAV start positions `[batch, N, 2]`, pairwise at least `spawn_spacing` apart, in the
+    start squares around `center [batch, 2]` (default: `spawn_center`)."""
     n = cfg.n_agents
-    cx, cy = spawn_center(cfg)
+    if center is None:
+        center = _fixed_center(cfg, batch, device, dtype)
+    center = center.unsqueeze(1)  # [batch, 1, 2]
     half = cfg.spawn_size / 2
-    center = torch.tensor([cx, cy], device=device, dtype=dtype)
     eye = torch.eye(n, dtype=torch.bool, device=device)
     pos = center + _uniform((batch, n, 2), -half, half, gen, device, dtype)
     for _ in range(max_tries):
@@ -62,15 +117,7 @@ def sample_uavs(
         pos = torch.where(redo.unsqueeze(-1), fresh, pos)
     d = (pos.unsqueeze(2) - pos.unsqueeze(1)).norm(dim=-1).masked_fill(eye, math.inf)
     failed = (d < cfg.spawn_spacing).flatten(1).any(-1)
-    return torch.where(failed.view(-1, 1, 1), _grid(cfg, device, dtype).expand(batch, n, 2), pos)
-
-
-def _square_clearance(p: Tensor, cfg: CoverageConfig) -> Tensor:
-    """Euclidean distance from points ``[..., 2]`` to the start square."""
-    cx, cy = spawn_center(cfg)
-    c = torch.tensor([cx, cy], device=p.device, dtype=p.dtype)
-    q = ((p - c).abs() - cfg.spawn_size / 2).clamp_min(0.0)
-    return q.norm(dim=-1)
+    return torch.where(failed.view(-1, 1, 1), _grid(cfg, center.squeeze(1)), pos)
 
 
 def obstacle_clearance(cfg: CoverageConfig) -> float:
@@ -78,47 +125,58 @@ def obstacle_clearance(cfg: CoverageConfig) -> float:
 
 
 def sample_obstacles(
-    cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64
+    cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64,
+    center: Tensor | None = None,
 ) -> Tensor:
-    """Obstacle centres ``[batch, K, 2]`` outside the start square (clearance R_o + margin)."""
+    """Obstacle centres `[batch, K, 2]` outside the start squares around `center [batch, 2]`
+    (default: `spawn_center`), clearance R_o + margin."""
     k = cfg.n_obstacles
     if cfg.obstacle_positions is not None:
         fixed = torch.tensor(cfg.obstacle_positions, device=device, dtype=dtype).view(k, 2)
         return fixed.expand(batch, k, 2).clone()
     if k == 0:
         return torch.zeros(batch, 0, 2, device=device, dtype=dtype)
+    if center is None:
+        center = _fixed_center(cfg, batch, device, dtype)
     need = obstacle_clearance(cfg)
     pos = _uniform((batch, k, 2), 0.0, cfg.area_size, gen, device, dtype)
     for _ in range(max_tries):
-        bad = _square_clearance(pos, cfg) < need
+        bad = _square_clearance(pos, cfg, center) < need
         if not bool(bad.any()):
             return pos
         fresh = _uniform((batch, k, 2), 0.0, cfg.area_size, gen, device, dtype)
         pos = torch.where(bad.unsqueeze(-1), fresh, pos)
     # push any remaining offender radially out of the inflated square
-    cx, cy = spawn_center(cfg)
-    c = torch.tensor([cx, cy], device=device, dtype=dtype)
-    bad = _square_clearance(pos, cfg) < need
+    c = center.unsqueeze(1)
+    bad = _square_clearance(pos, cfg, center) < need
     rel = pos - c
     scale = (cfg.spawn_size / 2 + need + 1e-3) / rel.abs().amax(-1, keepdim=True).clamp_min(1e-6)
     return torch.where(bad.unsqueeze(-1), c + rel * scale.clamp_min(1.0), pos)
 
 
-def sample_pois(cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype) -> Tensor:
-    """PoI positions ``[batch, M, 2]`` for ``cfg.poi_layout``.
+def sample_pois(cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype,
+                layout: str | None = None) -> Tensor:
+    """PoI positions `[batch, M, 2]` for `layout` (default `cfg.poi_layout`).
 
-    * ``uniform``: uniform in ``[margin, L - margin]^2`` (the paper's setting).
-    * ``clustered``: three Gaussian clusters (std L/20) with uniform centres.
-    * ``scattered``: four tight groups near the four corners, far from each other and
+    * `uniform`: uniform in `[margin, L - margin]^2` (the paper's setting).
+    * `clustered`: three Gaussian clusters (std L/20) with uniform centres.
+    * `scattered`: four tight groups near the four corners, far from each other and
       from the start (the spirit of Fig. 9).
-    * ``boundary``: uniform along a 1 m strip inside the border.
+    * `boundary`: uniform along a 1 m strip inside the border.
+    * `mixed`: one of the four above per env, drawn uniformly from `gen`.
     """
+    layout = cfg.poi_layout if layout is None else layout
+    if layout == "mixed":
+        which = torch.randint(0, len(POI_LAYOUTS), (batch,), generator=gen, device=device)
+        draws = torch.stack([sample_pois(cfg, batch, gen, device, dtype, layout=name)
+                             for name in POI_LAYOUTS])  # [layouts, batch, M, 2]
+        return draws[which, torch.arange(batch, device=device)]
     m, L, lo = cfg.n_pois, cfg.area_size, cfg.poi_margin
     hi = L - lo
-    if cfg.poi_layout == "uniform":
+    if layout == "uniform":
         return _uniform((batch, m, 2), lo, hi, gen, device, dtype)
-    if cfg.poi_layout in ("clustered", "scattered"):
-        if cfg.poi_layout == "clustered":
+    if layout in ("clustered", "scattered"):
+        if layout == "clustered":
             centers = _uniform((batch, 3, 2), lo + L / 10, hi - L / 10, gen, device, dtype)
             std = L / 20
         else:

@@ -56,6 +56,29 @@ class ObservationLayout:
     def from_config(cls, config: CoverageConfig) -> ObservationLayout:
         return cls(config.n_agents, config.n_pois, config.n_obstacles, config.observe_agent_id)
 
+    @classmethod
+    def from_dim(cls, dim: int, n_agents: int, n_obstacles: int,
+                 agent_id: bool = False) -> ObservationLayout:
+        """The layout whose vector has `dim` entries, given N, K and the id flag.
+
+        The PoI count is the one unknown: $M = (dim - 5N - 3K + 1 - N_{id}) / 3$ with
+        $N_{id} = N$ for `agent_id` else 0 (every other part's size is fixed by N and K).
+
+        Raises:
+            ValueError: `dim` leaves no whole, positive number of PoIs.
+
+        Examples:
+            >>> ObservationLayout.from_dim(88, n_agents=4, n_obstacles=0).n_pois
+            23
+        """
+        rest = dim - (5 * n_agents - 1 + 3 * n_obstacles + (n_agents if agent_id else 0))
+        if rest < 3 or rest % 3:
+            raise ValueError(
+                f"an observation of {dim} dims does not fit N={n_agents} UAVs, K={n_obstacles} "
+                f"obstacles{' and an agent id' if agent_id else ''}: it needs 5N - 1 + 3K"
+                f"{' + N' if agent_id else ''} + 3M dims for some M >= 1")
+        return cls(n_agents, rest // 3, n_obstacles, agent_id)
+
     @property
     def sizes(self) -> dict[str, int]:
         n, m, k = self.n_agents, self.n_pois, self.n_obstacles

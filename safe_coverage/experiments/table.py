@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ..algorithms import ALGORITHMS
+from ..algorithms.encoders import fit_policy_to_env
 from ..envs import CoverageEnv, make_config, scenario_names
 from ..evaluation.metrics import aggregate, format_mean_ci, run_episodes
 from ..training import load_trained
@@ -176,15 +177,18 @@ def rollout_cell(
     ``wall_s_per_episode``, the rollout's wall-clock time divided by ``episodes``. Seeds are fixed, so the same
     ``seed`` gives the same PoI layouts for every algorithm. ``env_overrides`` (e.g.
     ``{"poi_layout": "scattered"}``) change the env for out-of-distribution tests; a
-    learned policy needs the observation size it was trained with (same N, M, K).
+    learned policy with an MLP actor needs the observation size it was trained with
+    (same N, M, K), a deepsets actor (``actor_encoder="deepsets"``) runs on any M and K
+    (`fit_policy_to_env`).
 
     Returns:
         ``(per-episode metrics, rollout, env config)``.
 
     Raises:
         ValueError: ``algo`` or ``scenario`` is unknown.
-        CheckpointError: a learned algorithm without a readable ``checkpoint``, or a
-            checkpoint of another algorithm or scenario.
+        CheckpointError: a learned algorithm without a readable ``checkpoint``, a
+            checkpoint of another algorithm or scenario, or a policy that cannot read
+            the overridden env's observations.
     """
     check_names([algo], [scenario])
     overrides = dict(env_overrides or {})
@@ -217,11 +221,15 @@ def rollout_cell(
     if overrides:
         tr_overrides["env_overrides"] = {**trained.config.env_overrides, **overrides}
     env = trained.make_env(num_envs=episodes, seed=seed, **tr_overrides)
+    base = env.base_env if hasattr(env, "base_env") else env
+    try:
+        fit_policy_to_env(trained.policy, base.config)
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {checkpoint}: {exc}") from None
     t0 = time.perf_counter()
     with torch.no_grad():
         metrics, rollout = run_episodes(env, trained.policy)
     metrics["wall_s_per_episode"] = _wall_per_episode(t0, episodes)
-    base = env.base_env if hasattr(env, "base_env") else env
     return metrics, rollout, base.config
 
 
