@@ -12,7 +12,6 @@ import yaml
 
 from ..algorithms import algorithm_names, get_algorithm
 from ..algorithms.encoders import validate_actor_encoder
-from ..algorithms.encoders import validate_actor_encoder
 from ..envs.config import CoverageConfig
 from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
 
@@ -85,12 +84,6 @@ class TrainConfig:
     IPPO); IPPO's critic is always local."""
     share_params: bool = False
     """Share actor / critic parameters across the homogeneous UAVs."""
-    actor_encoder: Literal["mlp", "deepsets"] = "mlp"
-    """The actor network (every continuous-action algorithm): `"mlp"`, a
-    `MultiAgentMLP` over the whole observation (the paper; one N, M and K), or
-    `"deepsets"`, a permutation-invariant encoder of the PoI, UAV and obstacle items
-    (`safe_coverage.algorithms.encoders.DeepSetsActor`) that runs on any M and K; it
-    needs `share_params: true` and `env.observation_frame: relative`."""
     actor_encoder: Literal["mlp", "deepsets"] = "mlp"
     """The actor network (every continuous-action algorithm): `"mlp"`, a
     `MultiAgentMLP` over the whole observation (the paper; one N, M and K), or
@@ -252,7 +245,6 @@ class TrainConfig:
         unknown = sorted(set(self.shield_options) - set(shield_option_names()))
         if unknown:
             fail("shield_options", f"unknown key(s) {unknown}; accepted: {shield_option_names()}")
-        validate_actor_encoder(self, fail)
         validate_actor_encoder(self, fail)
         get_algorithm(self.algo).validate_config(self, fail)
 
