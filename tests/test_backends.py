@@ -23,6 +23,7 @@ from safe_coverage.shield.backends import (
     unavailable_backends,
 )
 from safe_coverage.shield.backends import torch_backend as tb
+from safe_coverage.shield.backends.kernels import enumeration
 from safe_coverage.shield.qp import QPProblem, QPStatus
 
 BACKENDS = available_backends()
@@ -383,7 +384,7 @@ def test_torch_enumeration_buckets_by_row_count():
     y0 = -p.q
     yb, mub, fb = tb.enumerate_projection(y0, A, b)
     yp, mup, fp = tb.enumerate_projection(y0, A, b, bucket=False)
-    assert tb._bucket_edges(torch.bincount(mask.sum(-1), minlength=21).tolist()) != [20]
+    assert enumeration._bucket_edges(torch.bincount(mask.sum(-1), minlength=21).tolist()) != [20]
     torch.testing.assert_close(yb, yp, atol=1e-12, rtol=0)
     torch.testing.assert_close(mub, mup, atol=1e-10, rtol=0)
     assert bool((fb == fp).all()) and bool(fb.all())
@@ -392,7 +393,7 @@ def test_torch_enumeration_buckets_by_row_count():
 @settings(max_examples=50, deadline=None)
 @given(hist=st.lists(st.integers(0, 3000), min_size=1, max_size=40))
 def test_bucket_edges_cover_every_row_count(hist):
-    edges = tb._bucket_edges(hist)
+    edges = enumeration._bucket_edges(hist)
     assert edges == sorted(set(edges)) and all(1 <= e <= len(hist) - 1 for e in edges)
     lo = 0
     covered = set()
@@ -407,7 +408,7 @@ def test_torch_enumeration_primal_pass_agrees_with_dual_pass(monkeypatch):
     dual = get_backend("torch").solve(p)
     # A dual pass that finds nothing leaves y0, which is infeasible for most of these
     # problems, so they all go through the full primal check instead.
-    monkeypatch.setattr(tb, "_dual_chunk", lambda *args: args[5])
+    monkeypatch.setattr(enumeration, "_dual_chunk", lambda *args: args[5])
     primal = get_backend("torch").solve(p)
     assert bool(dual.solved.all()) and bool(primal.solved.all())
     torch.testing.assert_close(primal.x, dual.x, atol=1e-12, rtol=0)
@@ -459,8 +460,8 @@ def test_torch_compile_failure_falls_back_to_eager(monkeypatch):
         return call
 
     monkeypatch.setattr(torch, "compile", broken_compile)
-    monkeypatch.setattr(tb, "_COMPILED", {})
-    monkeypatch.setattr(tb, "_COMPILE_FAILED", {})
+    monkeypatch.setattr(tb._KERNELS, "compiled", {})
+    monkeypatch.setattr(tb._KERNELS, "failed", {})
     p = make_projection(16, 2, 6, seed=1)
     with pytest.warns(RuntimeWarning, match="running eager"):
         sol = get_backend("torch", compile=True).solve(p)

@@ -31,6 +31,8 @@ from test_shield import (
 
 from safe_coverage.shield import CBFShield, ConnectivityBuilder, ShieldState
 from safe_coverage.shield.backends import available_backends
+from safe_coverage.shield.backends.native_strategy import NativeCompact
+from safe_coverage.shield.backends.torch_strategies import ActiveSetInGraph, PlanarStrategy
 from safe_coverage.shield.constraints import (
     critical_edges,
     critical_pairs,
@@ -223,15 +225,20 @@ def test_compiled_equals_eager(mode):
         assert torch.equal(out_c.info["pass_through"], out_e.info["pass_through"])
     # decentralized: one graph certifies too; "finish" only compiles if a solve continued
     stages = {"prepare", "finish"} if mode == "decentralized" else {"prepare"}
-    assert not compiled._compile_failed and "prepare" in compiled._compiled
-    assert set(compiled._compiled) <= stages
+    assert not compiled._compiler.failed and "prepare" in compiled._compiler.compiled
+    assert set(compiled._compiler.compiled) <= stages
     assert compiled.backend.settings["compile"]  # the torch backend's kernels too
     assert not make_shield(
         mode, compile=True, backend_settings={"compile": False}
     ).backend.settings["compile"]
     # a compiled shield pickles and deep-copies (ParallelEnv workers): recompiled lazily
-    assert copy.deepcopy(compiled)._compiled == {}
-    assert pickle.loads(pickle.dumps(compiled))._compiled == {}
+    assert copy.deepcopy(compiled)._compiler.compiled == {}
+    assert pickle.loads(pickle.dumps(compiled))._compiler.compiled == {}
+
+
+def uses_planar(shield, n_problems: int) -> bool:
+    """The shield solves a step of ``n_problems`` by the torch backend's planar strategy."""
+    return isinstance(shield._strategy_for(n_problems), PlanarStrategy)
 
 
 @pytest.mark.parametrize("compile_, graph_steps", [(False, None), (True, None), (True, 1)])
@@ -246,12 +253,12 @@ def test_decentralized_planar_path_equals_the_backend_path(compile_, graph_steps
     settings = None if compile_ else {"method": "planar"}
     planar = make_shield("decentralized", compile=compile_, backend_settings=settings)
     if graph_steps is not None:
-        planar._PLANAR_GRAPH_STEPS = graph_steps
+        planar._strategy.graph_steps = graph_steps
     ref = make_shield("decentralized", backend_settings={"method": "enumerate"})
-    assert planar._use_planar(48 * 4) and not ref._use_planar(1 << 20)
+    assert uses_planar(planar, 48 * 4) and not uses_planar(ref, 1 << 20)
     auto = make_shield("decentralized")
-    assert not auto._use_planar(1023) and auto._use_planar(1024)
-    assert not make_shield("joint")._planar
+    assert not uses_planar(auto, 1023) and uses_planar(auto, 1024)
+    assert not uses_planar(make_shield("joint"), 1 << 20)
     continued = total = 0
     for kind in ("random", "collide", "scatter", "obstacle", "huge"):
         u = adversarial(g, x, v, obs, kind)
@@ -274,7 +281,7 @@ def test_decentralized_planar_path_equals_the_backend_path(compile_, graph_steps
         assert torch.equal(out.fallback, want.fallback)
         assert torch.equal(out.intervened, want.intervened)
     if graph_steps == 1:  # the continuation and the second graph ran
-        assert 0 < continued <= total and "finish" in planar._compiled
+        assert 0 < continued <= total and "finish" in planar._compiler.compiled
     elif compile_:  # most problems end within the graph's steps
         assert continued < 0.5 * total
     else:  # eager: every problem is stepped outside
@@ -315,10 +322,12 @@ def test_joint_compiled_active_set_in_the_graph_equals_eager(graph_steps):
     x, v, obs = safe_states(g, 32, 4, 2, 1.0)
     eager = make_shield("joint")
     fused = make_shield("joint", compile=True)
-    assert fused._joint_fused and not eager._joint_fused
-    assert not make_shield("joint", compile=True, backend_settings={"method": "ipm"})._joint_fused
+    assert isinstance(fused._strategy, ActiveSetInGraph)
+    assert not isinstance(eager._strategy, ActiveSetInGraph)
+    ipm = make_shield("joint", compile=True, backend_settings={"method": "ipm"})
+    assert not isinstance(ipm._strategy, ActiveSetInGraph)
     if graph_steps is not None:
-        fused._JOINT_GRAPH_STEPS = (graph_steps, graph_steps)
+        fused._strategy.graph_steps = (graph_steps, graph_steps)
     continued, total = same_joint_actions(fused, eager, g, x, v, obs)
     assert total > 0
     if graph_steps is None:
@@ -337,7 +346,7 @@ def test_compiled_decentralized_redoes_the_certificate_when_an_agent_fails():
     u = adversarial(g, x, v, obs, "scatter")
     out, want = fused.filter(u, x, v, obs), eager.filter(u, x, v, obs)
     assert bool(want.info["fallback_agent"].any())  # some agent was pulled back
-    assert "finish" in fused._compiled  # ... so the graph's certificate was redone
+    assert "finish" in fused._compiler.compiled  # ... so the graph's certificate was redone
     torch.testing.assert_close(out.action, want.action, atol=1e-12, rtol=0)
     torch.testing.assert_close(out.info["alpha"], want.info["alpha"], atol=1e-12, rtol=0)
     assert torch.equal(out.fallback, want.fallback)
@@ -454,7 +463,8 @@ def test_joint_native_solves_the_compact_rows_like_the_torch_active_set(compile_
     native = make_shield("joint", backend="native", compile=compile_)
     torch_ = make_shield("joint")
     daqp = make_shield("joint", backend="daqp")
-    assert native._joint_native and not torch_._joint_native
+    assert isinstance(native._strategy, NativeCompact)
+    assert not isinstance(torch_._strategy, NativeCompact)
     _, total = same_joint_actions(native, torch_, g, x, v, obs, also=(daqp, 1e-7))
     assert total > 0
 
@@ -465,12 +475,12 @@ def test_joint_native_solves_the_compact_rows_like_the_torch_active_set(compile_
 def test_joint_native_errors_early_and_falls_back_if_the_kernel_raises(monkeypatch):
     with pytest.raises(ValueError, match="n_agents <= 16"):
         make_shield("joint", n=17, backend="native")
-    from safe_coverage.shield import transform
+    from safe_coverage.shield.backends import native
 
     def broken(*args, **kwargs):
         raise OSError("kernel gone")
 
-    monkeypatch.setattr(transform, "native_compact", broken)
+    monkeypatch.setattr(native, "native_compact", broken)
     g = torch.Generator().manual_seed(5)
     x, v, obs = safe_states(g, 16, 4, 2, 1.0)
     shield = make_shield("joint", backend="native")

@@ -1,10 +1,13 @@
 """The discrete-time CBF shield (paper Section IV-C) as a TorchRL transform.
 
-- :class:`CBFShield` -- the transform (joint or decentralized QP + exact certificate).
-- :class:`DoubleIntegrator` -- the prediction model (eq. 4, 13).
-- :mod:`~safe_coverage.shield.constraints` -- the constraint builders.
-- :mod:`~safe_coverage.shield.certificate` -- the exact check and the line search.
-- :mod:`~safe_coverage.shield.qp` -- the batched QP types every backend shares.
+- `CBFShield` (`transform`) -- the transform: keys, specs, the inverse pass, the penalty.
+- its stages, in order: `build` (nominal check and QP rows), `solve` (the backend's
+  strategy, else constraint generation), `certify` (exact check, outputs);
+  `presets` -- the paper's barriers from an env's config (`CBFShield.for_env`).
+- `DoubleIntegrator` -- the prediction model (eq. 4, 13).
+- `constraints` -- the constraint builders.
+- `certificate` -- the exact check and the line search.
+- `qp` -- the batched QP types every backend shares; `backends` -- the QP backends.
 """
 
 from __future__ import annotations

@@ -1,24 +1,24 @@
 """Exact check of the discrete-time CBF conditions and the line search back to safety.
 
-The QP (:mod:`safe_coverage.shield.transform`) works on rows linearised at the stop
-action :math:`u_{stop} = -v / \\Delta t`. Its answer :math:`u_{qp}` may violate an exact
-condition: the connectivity barrier is concave in ``u`` (its linearisation is not
+The QP (`safe_coverage.shield.transform`) works on rows linearised at the stop
+action $u_{stop} = -v / \\Delta t$. Its answer $u_{qp}$ may violate an exact
+condition: the connectivity barrier is concave in `u` (its linearisation is not
 conservative), a backend has a tolerance, or the QP may be reported infeasible or
 unsolved. The certificate evaluates every exact condition along the segment
 
-.. math::
+$$
+u(\\alpha) = u_{stop} + \\alpha\\,(u_{qp} - u_{stop}), \\qquad \\alpha \\in [0, 1],
+$$
 
-    u(\\alpha) = u_{stop} + \\alpha\\,(u_{qp} - u_{stop}), \\qquad \\alpha \\in [0, 1],
-
-where each condition is a quadratic :math:`q(\\alpha) = a\\alpha^2 + b\\alpha + c` with
-:math:`q(0) = c \\ge 0` whenever the current state is safe (the paper's Theorem 1:
-the stop action keeps every barrier at :math:`\\eta\\, h(\\xi_k) \\ge 0`). The largest
-:math:`\\alpha` with every :math:`q \\ge 0` on :math:`[0, \\alpha]` is computed in closed
-form (:func:`~safe_coverage.shield.constraints.first_crossing`), verified, and used.
+where each condition is a quadratic $q(\\alpha) = a\\alpha^2 + b\\alpha + c$ with
+$q(0) = c \\ge 0$ whenever the current state is safe (the paper's Theorem 1:
+the stop action keeps every barrier at $\\eta\\, h(\\xi_k) \\ge 0$). The largest
+$\\alpha$ with every $q \\ge 0$ on $[0, \\alpha]$ is computed in closed
+form (`first_crossing`), verified, and used.
 In joint mode builders may add a global requirement (the predicted communication graph
-stays connected, :meth:`ConnectivityBuilder.joint_requirement`), which can only pull
-:math:`\\alpha` back further. So the joint output is exactly safe, whatever the QP
-backend's accuracy; ``alpha < 1`` is reported as the step's ``shield_fallback``.
+stays connected, `ConnectivityBuilder.joint_requirement`), which can only pull
+$\\alpha$ back further. So the joint output is exactly safe, whatever the QP
+backend's accuracy; `alpha < 1` is reported as the step's `shield_fallback`.
 """
 
 from __future__ import annotations
@@ -52,10 +52,10 @@ class Certified:
     """Result of a certification.
 
     Attributes:
-        action: ``[B, N, 2]`` the certified action.
-        alpha: ``[B]`` (joint) or ``[B, N]`` (local) the step along the segment used.
+        action: `[B, N, 2]` the certified action.
+        alpha: `[B]` (joint) or `[B, N]` (local) the step along the segment used.
         exact_ok: where the candidate itself satisfied every exact condition.
-        pulled_back: where ``alpha < 1``.
+        pulled_back: where `alpha < 1`.
     """
 
     action: Tensor
@@ -71,11 +71,11 @@ def stack_quadratics(
     *,
     local: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Concatenate every builder's condition coefficients along ``u_stop + alpha * direction``.
+    """Concatenate every builder's condition coefficients along `u_stop + alpha * direction`.
 
     Returns:
-        ``(a, b, c)``: ``[B, C]`` (joint, every condition of the batch element) or
-        ``[B, N, C]`` (``local=True``: the conditions agent ``i`` certifies alone).
+        `(a, b, c)`: `[B, C]` (joint, every condition of the batch element) or
+        `[B, N, C]` (`local=True`: the conditions agent `i` certifies alone).
     """
     parts_a, parts_b, parts_c = [], [], []
     for builder in builders:
@@ -97,8 +97,8 @@ def stack_quadratics(
 
 
 def _holds(a: Tensor, b: Tensor, c: Tensor, alpha: Tensor) -> Tensor:
-    """Every ``q_k(alpha) >= 0`` (reduces the last dim; a float ``amin`` is much cheaper
-    on CPU than a bool ``all`` over a short last dim)."""
+    """Every `q_k(alpha) >= 0` (reduces the last dim; a float `amin` is much cheaper
+    on CPU than a bool `all` over a short last dim)."""
     if a.shape[-1] == 0:
         return torch.ones(a.shape[:-1], dtype=torch.bool, device=a.device)
     al = alpha.unsqueeze(-1)
@@ -106,9 +106,9 @@ def _holds(a: Tensor, b: Tensor, c: Tensor, alpha: Tensor) -> Tensor:
 
 
 def largest_alpha(a: Tensor, b: Tensor, c: Tensor) -> Tensor:
-    """Largest ``alpha in [0, 1]`` with every ``q_k >= 0`` on ``[0, alpha]`` (reduces the last dim).
+    """Largest `alpha in [0, 1]` with every `q_k >= 0` on `[0, alpha]` (reduces the last dim).
 
-    Closed form, then verified by evaluating every ``q_k`` at the result; where the check
+    Closed form, then verified by evaluating every `q_k` at the result; where the check
     fails (rounding next to a root) a slightly smaller alpha is tried, then 0.
     """
     if a.shape[-1] == 0:
@@ -127,7 +127,7 @@ def largest_alpha(a: Tensor, b: Tensor, c: Tensor) -> Tensor:
 def joint_requirement(
     builders: Sequence[ConstraintBuilder], state: ShieldState, direction: Tensor, alpha: Tensor
 ) -> Tensor:
-    """Apply every builder's :meth:`~ConstraintBuilder.joint_requirement` in turn, ``[B]``."""
+    """Apply every builder's `joint_requirement` in turn, `[B]`."""
     for builder in builders:
         alpha = builder.joint_requirement(state, direction, alpha)
     return alpha
@@ -136,7 +136,7 @@ def joint_requirement(
 def requirement_holds(
     builders: Sequence[ConstraintBuilder], state: ShieldState, direction: Tensor, alpha: Tensor
 ) -> Tensor:
-    """``[B]`` bool: every builder's joint requirement holds at ``alpha`` itself."""
+    """`[B]` bool: every builder's joint requirement holds at `alpha` itself."""
     ok = torch.ones(state.batch_size, dtype=torch.bool, device=state.device)
     for builder in builders:
         ok = ok & builder.requirement_holds(state, direction, alpha)
@@ -144,7 +144,7 @@ def requirement_holds(
 
 
 def _pull_back(a: Tensor, b: Tensor, c: Tensor, ok_rows: Tensor, ones: Tensor) -> Tensor:
-    """``1`` where ``ok_rows``, else :func:`largest_alpha` (eager: on the failing subset only)."""
+    """`1` where `ok_rows`, else `largest_alpha` (eager: on the failing subset only)."""
     if torch.compiler.is_compiling():
         return torch.where(ok_rows, ones, largest_alpha(a, b, c))
     bad = (~ok_rows).reshape(-1).nonzero().squeeze(-1)
@@ -167,12 +167,12 @@ def certify_joint(
     Args:
         builders: the constraint builders.
         state: the step's state.
-        candidate: ``[B, N, 2]`` the QP's answer (finite).
-        trusted: ``[B]`` bool, where the backend reported ``SOLVED`` (only used for the
+        candidate: `[B, N, 2]` the QP's answer (finite).
+        trusted: `[B]` bool, where the backend reported `SOLVED` (only used for the
             report: an untrusted candidate that passes every exact check is kept).
 
     Returns:
-        :class:`Certified` with ``alpha [B]``; ``alpha < 1`` only where a check failed.
+        `Certified` with `alpha [B]`; `alpha < 1` only where a check failed.
     """
     direction = candidate - state.u_stop
     a, b, c = stack_quadratics(builders, state, direction)
@@ -204,15 +204,15 @@ def certify_local(
     trusted: Tensor | None = None,
     pull_back: bool = True,
 ) -> Certified:
-    """Certify every agent's action on its own (decentralized mode), ``alpha [B, N]``.
+    """Certify every agent's action on its own (decentralized mode), `alpha [B, N]`.
 
-    Agent ``i`` checks only the conditions it is responsible for
-    (:meth:`~ConstraintBuilder.local_margin`): its agent-level conditions, half of every
+    Agent `i` checks only the conditions it is responsible for
+    (`local_margin`): its agent-level conditions, half of every
     convex pairwise row, the midpoint disc of every maintained edge. If every agent
     satisfies its own, every exact pairwise condition holds jointly.
 
-    ``pull_back=False`` skips the line search: an agent whose candidate fails gets
-    ``alpha = 0`` (the stop action). A compiled graph that expects no failures uses it
+    `pull_back=False` skips the line search: an agent whose candidate fails gets
+    `alpha = 0` (the stop action). A compiled graph that expects no failures uses it
     and certifies again, with the line search, only if some agent failed.
     """
     direction = candidate - state.u_stop
@@ -234,7 +234,7 @@ def certify_local(
 def joint_margins(
     builders: Sequence[ConstraintBuilder], state: ShieldState, u: Tensor
 ) -> dict[str, Tensor]:
-    """Every builder's exact margins at ``u`` (direct evaluation), ``{name: [B, C]}``."""
+    """Every builder's exact margins at `u` (direct evaluation), `{name: [B, C]}`."""
     out: dict[str, Tensor] = {}
     for builder in builders:
         key = builder.name
@@ -247,10 +247,10 @@ def joint_margins(
 def joint_violation(
     builders: Sequence[ConstraintBuilder], state: ShieldState, u: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """Diagnostics: ``(max violation [B] >= 0, predicted graph requirement broken [B])``.
+    """Diagnostics: `(max violation [B] >= 0, predicted graph requirement broken [B])`.
 
-    The violation is ``max(0, -min margin)`` over every exact condition (direct
-    evaluation); the requirement flag is each builder's joint requirement at ``alpha = 1``.
+    The violation is `max(0, -min margin)` over every exact condition (direct
+    evaluation); the requirement flag is each builder's joint requirement at `alpha = 1`.
     """
     margins = joint_margins(builders, state, u)
     if margins:

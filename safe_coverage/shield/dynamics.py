@@ -1,26 +1,26 @@
 """The discrete-time double integrator the shield predicts with (paper eq. 4, 13).
 
-.. math::
+$$
+x_{k+1} = x_k + \\Delta t\\, v_k, \\qquad v_{k+1} = v_k + \\Delta t\\, u_k .
+$$
 
-    x_{k+1} = x_k + \\Delta t\\, v_k, \\qquad v_{k+1} = v_k + \\Delta t\\, u_k .
-
-The shield reasons on the velocity-compensated position :math:`\\xi = x + \\Delta t\\, v`
+The shield reasons on the velocity-compensated position $\\xi = x + \\Delta t\\, v$
 (eq. 13), whose one-step prediction is affine in the input,
 
-.. math::
+$$
+\\xi_{k+1} = \\xi_k + \\Delta t\\, v_k + \\Delta t^2 u_k ,
+$$
 
-    \\xi_{k+1} = \\xi_k + \\Delta t\\, v_k + \\Delta t^2 u_k ,
-
-and equals :math:`\\xi_k` under the stop action :math:`u = -v/\\Delta t` (Remark 4).
-Note that :math:`x_{k+1} = \\xi_k`: whatever the shield certifies about :math:`\\xi_k`
+and equals $\\xi_k$ under the stop action $u = -v/\\Delta t$ (Remark 4).
+Note that $x_{k+1} = \\xi_k$: whatever the shield certifies about $\\xi_k$
 holds for the true position one step later.
 """
 
 from __future__ import annotations
 
-import math
-
 from torch import Tensor
+
+from safe_coverage.shield._checks import check_positive
 
 __all__ = ["DoubleIntegrator"]
 
@@ -29,14 +29,14 @@ class DoubleIntegrator:
     """Double-integrator model with speed and acceleration bounds.
 
     Args:
-        dt: control period :math:`\\Delta t` [s].
-        v_max: speed bound :math:`\\|v\\| \\le v_{max}` [m/s].
-        u_max: acceleration bound :math:`\\|u\\| \\le u_{max}` [m/s^2]; must be
-            ``>= v_max / dt`` so that the stop action is always admissible.
+        dt: control period $\\Delta t$ [s].
+        v_max: speed bound $\\|v\\| \\le v_{max}$ [m/s].
+        u_max: acceleration bound $\\|u\\| \\le u_{max}$ [m/s^2]; must be
+            `>= v_max / dt` so that the stop action is always admissible.
 
     Raises:
         ValueError: naming the offending field, for a non-positive or non-finite value
-            or ``u_max < v_max / dt``.
+            or `u_max < v_max / dt`.
 
     Examples:
         >>> import torch
@@ -51,14 +51,7 @@ class DoubleIntegrator:
 
     def __init__(self, dt: float, v_max: float, u_max: float) -> None:
         for name, value in (("dt", dt), ("v_max", v_max), ("u_max", u_max)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(
-                    f"DoubleIntegrator.{name}={value!r}: must be a positive finite number"
-                )
-            if not math.isfinite(value) or value <= 0:
-                raise ValueError(
-                    f"DoubleIntegrator.{name}={value!r}: must be a positive finite number"
-                )
+            check_positive("DoubleIntegrator", name, value)
         if u_max < v_max / dt * (1 - 1e-12):
             raise ValueError(
                 f"DoubleIntegrator.u_max={u_max!r}: must be >= v_max / dt = {v_max / dt:g} so that "
@@ -72,17 +65,17 @@ class DoubleIntegrator:
         return f"DoubleIntegrator(dt={self.dt}, v_max={self.v_max}, u_max={self.u_max})"
 
     def compensated(self, position: Tensor, velocity: Tensor) -> Tensor:
-        """Eq. (13): :math:`\\xi = x + \\Delta t\\, v`, ``[..., N, 2]``."""
+        """Eq. (13): $\\xi = x + \\Delta t\\, v$, `[..., N, 2]`."""
         return position + self.dt * velocity
 
     def predict(self, xi: Tensor, velocity: Tensor, action: Tensor) -> Tensor:
-        """One-step prediction :math:`\\xi_{k+1} = \\xi_k + \\Delta t v_k + \\Delta t^2 u_k`."""
+        """One-step prediction $\\xi_{k+1} = \\xi_k + \\Delta t v_k + \\Delta t^2 u_k$."""
         return xi + self.dt * velocity + (self.dt * self.dt) * action
 
     def stop_action(self, velocity: Tensor) -> Tensor:
-        """The stop action :math:`u = -v / \\Delta t` (zero velocity after one step)."""
+        """The stop action $u = -v / \\Delta t$ (zero velocity after one step)."""
         return velocity * (-1.0 / self.dt)
 
     def step(self, position: Tensor, velocity: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-        """Eq. (4) without clipping: ``(x + dt v, v + dt u)``."""
+        """Eq. (4) without clipping: `(x + dt v, v + dt u)`."""
         return position + self.dt * velocity, velocity + self.dt * action

@@ -1,17 +1,17 @@
 """Batched quadratic programs: the problem and solution types every QP backend shares.
 
-A :class:`QPProblem` is a batch of ``B`` independent, equally sized QPs
+A `QPProblem` is a batch of `B` independent, equally sized QPs
 
-.. math::
+$$
+\\min_{u \\in \\mathbb{R}^n} \\; \\tfrac12 u^\\top P u + q^\\top u
+\\quad \\text{s.t.} \\quad G u \\le h ,
+$$
 
-    \\min_{u \\in \\mathbb{R}^n} \\; \\tfrac12 u^\\top P u + q^\\top u
-    \\quad \\text{s.t.} \\quad G u \\le h ,
-
-where only the rows with ``mask == True`` are active (a batch has a fixed number of
-rows ``m``; a problem with fewer constraints marks the rest inactive). Building a QP is
-pure (see :mod:`safe_coverage.shield.constraints`); solving it is a backend's job
-(:mod:`safe_coverage.shield.backends`), and any backend's answer can be checked the same
-way with :meth:`QPProblem.primal_residual` and :meth:`QPProblem.objective`.
+where only the rows with `mask == True` are active (a batch has a fixed number of
+rows `m`; a problem with fewer constraints marks the rest inactive). Building a QP is
+pure (see `safe_coverage.shield.constraints`); solving it is a backend's job
+(`safe_coverage.shield.backends`), and any backend's answer can be checked the same
+way with `QPProblem.primal_residual` and `QPProblem.objective`.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ __all__ = ["QPStatus", "QPProblem", "QPSolution", "NoSolutionFound", "rowdot", "
 
 
 def rowdot(G: Tensor, x: Tensor) -> Tensor:
-    """``G x`` per problem, ``[B, m]`` from ``G [B, m, n]`` and ``x [B, n]``.
+    """`G x` per problem, `[B, m]` from `G [B, m, n]` and `x [B, n]`.
 
-    For ``n <= 2`` (the shield's per-agent QPs) elementwise products: on CPU they
+    For `n <= 2` (the shield's per-agent QPs) elementwise products: on CPU they
     cost a fraction of a batched matmul with such a tiny inner dimension, and a sum
-    over a last dimension of size 2 is slower still. Larger ``n``: a batched matmul.
+    over a last dimension of size 2 is slower still. Larger `n`: a batched matmul.
     """
     if G.shape[-1] <= 2:
         out = G[..., 0] * x[:, None, 0]
@@ -39,7 +39,7 @@ def rowdot(G: Tensor, x: Tensor) -> Tensor:
 
 
 def rownorm(G: Tensor) -> Tensor:
-    """``||G_r||`` per row, ``[B, m]`` from ``G [B, m, n]`` (unrolled for ``n <= 2``,
+    """`||G_r||` per row, `[B, m]` from `G [B, m, n]` (unrolled for `n <= 2`,
     where a reduction over the last dimension costs several times more)."""
     if G.shape[-1] <= 2:
         sq = G[..., 0] * G[..., 0]
@@ -50,10 +50,10 @@ def rownorm(G: Tensor) -> Tensor:
 
 
 def true_first(mask: Tensor) -> Tensor:
-    """Stable permutation ``[B, m]`` that moves each row's ``True`` entries to the front.
+    """Stable permutation `[B, m]` that moves each row's `True` entries to the front.
 
-    ``mask.gather(1, true_first(mask))`` is ``True`` then ``False``, both in their
-    original order (what a stable sort of ``~mask`` gives), from one cumulative sum and
+    `mask.gather(1, true_first(mask))` is `True` then `False`, both in their
+    original order (what a stable sort of `~mask` gives), from one cumulative sum and
     one scatter.
     """
     m = mask.shape[-1]
@@ -74,14 +74,14 @@ class QPStatus(enum.IntEnum):
 
 @dataclass
 class QPProblem:
-    """A batch of QPs ``min 0.5 u'Pu + q'u  s.t.  G u <= h`` (rows where ``mask``).
+    """A batch of QPs `min 0.5 u'Pu + q'u  s.t.  G u <= h` (rows where `mask`).
 
     Args:
-        P: ``[B, n, n]`` symmetric positive definite Hessians.
-        q: ``[B, n]`` linear terms.
-        G: ``[B, m, n]`` inequality matrices (``m`` may be 0).
-        h: ``[B, m]`` inequality bounds.
-        mask: ``[B, m]`` bool, ``True`` where the row is active. ``None`` means all rows.
+        P: `[B, n, n]` symmetric positive definite Hessians.
+        q: `[B, n]` linear terms.
+        G: `[B, m, n]` inequality matrices (`m` may be 0).
+        h: `[B, m]` inequality bounds.
+        mask: `[B, m]` bool, `True` where the row is active. `None` means all rows.
 
     All tensors share one dtype and device. Inactive rows are ignored by every backend
     and by the residuals; their values may be anything finite.
@@ -116,7 +116,7 @@ class QPProblem:
     def projection(
         cls, u_nominal: Tensor, G: Tensor, h: Tensor, mask: Tensor | None = None
     ) -> QPProblem:
-        """The shield's QP: ``min ||u - u_nominal||^2`` (i.e. ``P = I``, ``q = -u_nominal``)."""
+        """The shield's QP: `min ||u - u_nominal||^2` (i.e. `P = I`, `q = -u_nominal`)."""
         B, n = u_nominal.shape
         P = torch.eye(n, dtype=u_nominal.dtype, device=u_nominal.device).expand(B, n, n)
         return cls(P=P, q=-u_nominal, G=G, h=h, mask=mask)
@@ -148,7 +148,7 @@ class QPProblem:
         return QPProblem(cv(self.P), cv(self.q), cv(self.G), cv(self.h), cv(self.mask))
 
     def numpy64(self):
-        """``(P, q, G, h, mask)`` as float64 (bool for the mask) CPU NumPy arrays.
+        """`(P, q, G, h, mask)` as float64 (bool for the mask) CPU NumPy arrays.
 
         The one conversion every native (NumPy-based) backend starts from.
         """
@@ -156,41 +156,41 @@ class QPProblem:
         return f(self.P), f(self.q), f(self.G), f(self.h), self.mask.detach().cpu().numpy()
 
     def objective(self, x: Tensor) -> Tensor:
-        """``0.5 x'Px + q'x`` per problem, ``[B]``."""
+        """`0.5 x'Px + q'x` per problem, `[B]`."""
         return 0.5 * torch.einsum("bi,bij,bj->b", x, self.P, x) + (self.q * x).sum(-1)
 
     def constraint_violation(self, x: Tensor) -> Tensor:
-        """``max(G x - h, 0)`` on active rows, ``[B, m]`` (zero on inactive rows)."""
+        """`max(G x - h, 0)` on active rows, `[B, m]` (zero on inactive rows)."""
         viol = (rowdot(self.G, x) - self.h).clamp_min(0.0)
         return torch.where(self.mask, viol, torch.zeros_like(viol))
 
     def primal_residual(self, x: Tensor) -> Tensor:
-        """Largest violation of an active inequality per problem, ``[B]`` (0 if none)."""
+        """Largest violation of an active inequality per problem, `[B]` (0 if none)."""
         if self.n_constraints == 0:
             return torch.zeros(self.batch_size, dtype=x.dtype, device=x.device)
         return self.constraint_violation(x).amax(-1)
 
     def dual_residual(self, x: Tensor, z: Tensor) -> Tensor:
-        """Stationarity residual ``||P x + q + G' z||_inf`` per problem, ``[B]``."""
+        """Stationarity residual `||P x + q + G' z||_inf` per problem, `[B]`."""
         z = torch.where(self.mask, z, torch.zeros_like(z))
         r = torch.einsum("bij,bj->bi", self.P, x) + self.q + torch.einsum("bmn,bm->bn", self.G, z)
         return r.abs().amax(-1)
 
     def __getitem__(self, index) -> QPProblem:
-        """Sub-batch (``index`` is anything that indexes dim 0)."""
+        """Sub-batch (`index` is anything that indexes dim 0)."""
         return QPProblem(self.P[index], self.q[index], self.G[index], self.h[index], self.mask[index])
 
 
 @dataclass
 class QPSolution:
-    """What a backend returns for a :class:`QPProblem`.
+    """What a backend returns for a `QPProblem`.
 
     Attributes:
-        x: ``[B, n]`` primal solutions (finite everywhere; where ``status`` is not
-            ``SOLVED`` the value is the backend's best effort and must not be trusted).
-        status: ``[B]`` ``int64`` :class:`QPStatus` codes.
-        z: ``[B, m]`` multipliers of the inequalities (zeros if the backend has none).
-        primal_residual: ``[B]`` largest active-row violation of ``x``.
+        x: `[B, n]` primal solutions (finite everywhere; where `status` is not
+            `SOLVED` the value is the backend's best effort and must not be trusted).
+        status: `[B]` `int64` `QPStatus` codes.
+        z: `[B, m]` multipliers of the inequalities (zeros if the backend has none).
+        primal_residual: `[B]` largest active-row violation of `x`.
         solve_time: wall-clock seconds for the whole batch.
         backend: the backend's registry name.
     """
@@ -205,7 +205,7 @@ class QPSolution:
 
     @property
     def solved(self) -> Tensor:
-        """``[B]`` bool, ``True`` where the backend reports an optimal solution."""
+        """`[B]` bool, `True` where the backend reports an optimal solution."""
         return self.status == int(QPStatus.SOLVED)
 
 

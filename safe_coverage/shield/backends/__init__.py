@@ -1,10 +1,10 @@
 """Registry of batched QP backends.
 
-Every backend is a :class:`QPBackend` subclass in its own module. The built-in ones are
-listed once in :data:`_BUILTIN` (``name -> "module:Class"``) and registered by one loop
+Every backend is a `QPBackend` subclass in its own module. The built-in ones are
+listed once in `_BUILTIN` (`name -> "module:Class"`) and registered by one loop
 the first time the registry is consulted. A backend whose module or native solver fails
-to import is *not* an error: it is recorded in :func:`unavailable_backends` with the
-import error's text, and :func:`get_backend` reports that text if you ask for it.
+to import is *not* an error: it is recorded in `unavailable_backends` with the
+import error's text, and `get_backend` reports that text if you ask for it.
 
 Examples:
     >>> from safe_coverage.shield.backends import available_backends, get_backend
@@ -31,7 +31,7 @@ __all__ = [
     "unavailable_backends",
 ]
 
-#: Built-in backends: registry name -> ``"module:Class"`` (module relative to this package).
+#: Built-in backends: registry name -> `"module:Class"` (module relative to this package).
 _BUILTIN: dict[str, str] = {
     "torch": ".torch_backend:TorchBackend",
     "native": ".native:NativeBackend",
@@ -69,13 +69,13 @@ def register_backend(name: str, cls: type[QPBackend], *, overwrite: bool = False
     """Add a backend class to the registry.
 
     Args:
-        name: registry name (what :func:`get_backend` takes).
-        cls: a :class:`QPBackend` subclass; its ``name`` is set to ``name`` if empty.
+        name: registry name (what `get_backend` takes).
+        cls: a `QPBackend` subclass; its `name` is set to `name` if empty.
         overwrite: replace an existing entry of that name instead of raising.
 
     Raises:
-        TypeError: if ``cls`` is not a :class:`QPBackend` subclass.
-        ValueError: if ``name`` is taken and ``overwrite`` is false.
+        TypeError: if `cls` is not a `QPBackend` subclass.
+        ValueError: if `name` is taken and `overwrite` is false.
 
     Examples:
         >>> from safe_coverage.shield.backends import register_backend, get_backend
@@ -104,7 +104,7 @@ def available_backends() -> list[str]:
     """Names of the backends that imported and can run here, in registry order.
 
     Returns:
-        A list of names accepted by :func:`get_backend`.
+        A list of names accepted by `get_backend`.
     """
     _load_builtins()
     return list(_REGISTRY)
@@ -114,7 +114,7 @@ def unavailable_backends() -> dict[str, str]:
     """Backends that failed to import, with the import error's text.
 
     Returns:
-        ``{name: "ImportError: ..."}``; empty when everything imported.
+        `{name: "ImportError: ..."}`; empty when everything imported.
     """
     _load_builtins()
     return dict(_UNAVAILABLE)
@@ -124,14 +124,14 @@ def get_backend(name: str, **settings: Any) -> QPBackend:
     """Instantiate a registered backend.
 
     Args:
-        name: a name from :func:`available_backends`.
-        **settings: backend settings (see each backend's ``default_settings``).
+        name: a name from `available_backends`.
+        **settings: backend settings (see each backend's `default_settings`).
 
     Returns:
-        A ready :class:`QPBackend`.
+        A ready `QPBackend`.
 
     Raises:
-        ValueError: if ``name`` is unknown or its solver did not import (the message
+        ValueError: if `name` is unknown or its solver did not import (the message
             lists the available backends and why the others are missing), or if a
             setting is unknown (the message lists the valid ones).
 

@@ -1,15 +1,15 @@
 """The one base class every QP backend derives from.
 
-A backend turns a batched :class:`~safe_coverage.shield.qp.QPProblem` into a
-:class:`~safe_coverage.shield.qp.QPSolution`. :meth:`QPBackend.solve` is the only
+A backend turns a batched `QPProblem` into a
+`QPSolution`. `QPBackend.solve` is the only
 entry point; it validates the problem, screens out problems with non-finite data,
-times the call, calls the backend's :meth:`QPBackend._solve`, and then guarantees the
+times the call, calls the backend's `QPBackend._solve`, and then guarantees the
 contract every caller relies on:
 
-- ``x`` is finite everywhere (a non-finite entry is replaced and the problem marked
-  :attr:`~safe_coverage.shield.qp.QPStatus.ERROR`),
-- ``status`` is a ``[B]`` ``int64`` tensor of :class:`QPStatus` codes,
-- ``primal_residual`` is filled with :meth:`QPProblem.primal_residual`,
+- `x` is finite everywhere (a non-finite entry is replaced and the problem marked
+  `ERROR`),
+- `status` is a `[B]` `int64` tensor of `QPStatus` codes,
+- `primal_residual` is filled with `QPProblem.primal_residual`,
 - a numerically bad or infeasible problem never raises; only programmer errors
   (wrong dtype, mixed devices, unknown settings) do.
 """
@@ -20,24 +20,27 @@ import abc
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor
 
 from safe_coverage.shield.qp import QPProblem, QPSolution, QPStatus
 
+if TYPE_CHECKING:
+    from safe_coverage.shield.solve import SolveStrategy
+
 __all__ = ["QPBackend", "RawSolution"]
 
 
 @dataclass
 class RawSolution:
-    """What :meth:`QPBackend._solve` returns; :meth:`QPBackend.solve` finishes it.
+    """What `QPBackend._solve` returns; `QPBackend.solve` finishes it.
 
     Attributes:
-        x: ``[B, n]`` primal iterate (may contain non-finite entries; they are fixed).
-        status: ``[B]`` integer :class:`QPStatus` codes.
-        z: ``[B, m]`` inequality multipliers (zero on inactive rows), or ``None``.
+        x: `[B, n]` primal iterate (may contain non-finite entries; they are fixed).
+        status: `[B]` integer `QPStatus` codes.
+        z: `[B, m]` inequality multipliers (zero on inactive rows), or `None`.
         info: backend-specific extras (iterations, native status strings, ...).
     """
 
@@ -50,12 +53,12 @@ class RawSolution:
 class QPBackend(abc.ABC):
     """Base class of a batched QP backend.
 
-    Subclasses set :attr:`name` (the registry name), :attr:`default_settings` (the
-    settings and their defaults) and implement :meth:`_solve`.
+    Subclasses set `name` (the registry name), `default_settings` (the
+    settings and their defaults) and implement `_solve`.
 
     Args:
-        **settings: overrides of :attr:`default_settings`. Names outside
-            :meth:`valid_settings` raise ``ValueError`` listing the valid ones.
+        **settings: overrides of `default_settings`. Names outside
+            `valid_settings` raise `ValueError` listing the valid ones.
 
     Examples:
         >>> from safe_coverage.shield.backends import get_backend
@@ -69,6 +72,9 @@ class QPBackend(abc.ABC):
     default_settings: ClassVar[Mapping[str, Any]] = {}
     #: Whether the backend solves the batch natively (no Python loop per QP).
     batched: ClassVar[bool] = False
+    #: The setting that compiles the backend's own kernels (`None`: it has none);
+    #: `CBFShield(compile=True)` turns it on unless the shield's `backend_settings` set it.
+    compile_setting: ClassVar[str | None] = None
 
     def __init__(self, **settings: Any) -> None:
         accepted = self.valid_settings()
@@ -88,16 +94,36 @@ class QPBackend(abc.ABC):
 
     @classmethod
     def valid_settings(cls) -> frozenset[str]:
-        """Every setting name this backend accepts (default: :attr:`default_settings`).
+        """Every setting name this backend accepts (default: `default_settings`).
 
         Backends that forward settings to a native solver extend this with the
         solver's own setting names, so any native knob can be passed but a typo cannot.
         """
         return frozenset(cls.default_settings)
 
+    def solve_strategy(self, mode: str, *, n_agents: int, compile: bool) -> SolveStrategy | None:
+        """The strategy by which the CBF shield solves its QPs with this backend.
+
+        The shield asks once, at construction. A backend whose own method can do better
+        than a call of `solve` per batch (solve in place on the shield's compact rows,
+        run its first steps inside the shield's compiled build graph) returns a
+        `safe_coverage.shield.solve.SolveStrategy`; it may also raise `ValueError` for
+        a shield it cannot serve.
+
+        Args:
+            mode: `"joint"` or `"decentralized"`.
+            n_agents: the shield's `N` (a joint problem has `2 N` inputs).
+            compile: the shield compiles its pure stages.
+
+        Returns:
+            The strategy, or `None` (default): the shield then solves by constraint
+            generation over `solve` (`safe_coverage.shield.solve.ConstraintGeneration`).
+        """
+        return None
+
     @classmethod
     def check_available(cls) -> None:
-        """Raise ``ImportError`` (with the reason) if the backend cannot run here.
+        """Raise `ImportError` (with the reason) if the backend cannot run here.
 
         The registry calls this once; the default accepts. Backends wrapping an
         optional native solver import it here.
@@ -109,21 +135,21 @@ class QPBackend(abc.ABC):
         """Solve a validated batch whose data is finite (inactive rows arbitrary).
 
         Args:
-            problem: the batch, with ``mask`` set.
+            problem: the batch, with `mask` set.
 
         Returns:
-            The raw solution; :meth:`solve` makes ``x`` finite and adds residuals.
+            The raw solution; `solve` makes `x` finite and adds residuals.
         """
 
     def solve(self, problem: QPProblem) -> QPSolution:
         """Solve every QP of the batch.
 
         Args:
-            problem: a batch of ``B`` QPs with ``n`` variables and ``m`` rows.
+            problem: a batch of `B` QPs with `n` variables and `m` rows.
 
         Returns:
-            A :class:`QPSolution` on the problem's dtype and device. ``x`` is always
-            finite; only problems with ``status == SOLVED`` are trustworthy.
+            A `QPSolution` on the problem's dtype and device. `x` is always
+            finite; only problems with `status == SOLVED` are trustworthy.
 
         Raises:
             TypeError: if the problem's tensors are not floating point or do not
@@ -189,12 +215,12 @@ def _validate(problem: QPProblem) -> None:
 def _screen_nonfinite(problem: QPProblem) -> tuple[QPProblem, Tensor]:
     """Neutralise inactive rows and replace problems with non-finite data.
 
-    Inactive rows become ``0 u <= 1``; a problem with a non-finite ``P``, ``q`` or
-    active row becomes ``min 0.5 |u|^2`` without rows (it is reported as ``ERROR``).
+    Inactive rows become `0 u <= 1`; a problem with a non-finite `P`, `q` or
+    active row becomes `min 0.5 |u|^2` without rows (it is reported as `ERROR`).
     No host synchronisation happens here, so this is cheap on CUDA.
 
     Returns:
-        ``(clean_problem, bad)`` where ``bad`` is ``[B]`` bool.
+        `(clean_problem, bad)` where `bad` is `[B]` bool.
     """
     B, n = problem.batch_size, problem.n_vars
     G = problem.G

@@ -1,23 +1,22 @@
-"""``native``: the dual active set in C, one problem at a time (CPU).
+"""`native`: the dual active set in C, one problem at a time (CPU).
 
-The method is :func:`~safe_coverage.shield.backends.torch_backend.dual_active_set`'s
+The method is `dual_active_set`'s
 (Goldfarb-Idnani on the projection form, same steps, same tolerances), written as a
-small C99 kernel (``native_gi.c``) that runs each problem to its own end. The torch
+small C99 kernel (`native_gi.c`) that runs each problem to its own end. The torch
 version runs a batch in lock-step, so every problem pays for the slowest one's steps
-(the joint shield's QPs take 4.6 steps on average and up to 12-15) and each step is a
-handful of batched kernels; here a problem costs only its own steps. The batch is split
-over ``threads`` worker threads (the ctypes call releases the GIL).
+and each step is a handful of batched kernels; here a problem costs only its own steps. The batch is split
+over `threads` worker threads (the ctypes call releases the GIL).
 
-The kernel is compiled on first use with the system C compiler (``$CC``, else ``cc``,
-``gcc`` or ``clang``; ``-O3``, with ``-march=native`` where the compiler accepts it)
-into a per-user cache keyed by the source and the flags (``$SAFE_COVERAGE_CACHE``,
-else ``~/.cache/safe_coverage``), and loaded with :mod:`ctypes`. Without a compiler the
+The kernel is compiled on first use with the system C compiler (`$CC`, else `cc`,
+`gcc` or `clang`; `-O3`, with `-march=native` where the compiler accepts it)
+into a per-user cache keyed by the source and the flags (`$SAFE_COVERAGE_CACHE`,
+else `~/.cache/safe_coverage`), and loaded with `ctypes`. Without a compiler the
 backend is listed as unavailable with the reason. It is CPU-only and float64: other
 problems are copied to CPU float64 and the answer is copied back.
 
-Two row layouts: dense rows (:func:`native_dual_active_set`, what the backend's
-``solve`` uses), and the joint CBF shield's compact rows (:func:`native_compact`: a row
-``g_r . (d_ia + sb_r d_ib)`` over ``2 N`` inputs), which the shield calls directly so
+Two row layouts: dense rows (`native_dual_active_set`, what the backend's
+`solve` uses), and the joint CBF shield's compact rows (`native_compact`: a row
+`g_r . (d_ia + sb_r d_ib)` over `2 N` inputs), which the shield calls directly so
 its rows are never made dense.
 """
 
@@ -34,19 +33,23 @@ import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor
 
+from safe_coverage.shield._checks import check_int
 from safe_coverage.shield.backends.base import QPBackend, RawSolution
-from safe_coverage.shield.backends.torch_backend import (
-    _default_tol,
-    _unit_rows,
+from safe_coverage.shield.backends.kernels.projection import (
+    default_tol,
     from_projection,
     projection_form,
+    unit_rows,
 )
 from safe_coverage.shield.qp import QPProblem, QPStatus
+
+if TYPE_CHECKING:
+    from safe_coverage.shield.solve import SolveStrategy
 
 __all__ = ["NativeBackend", "native_available", "native_compact", "native_dual_active_set"]
 
@@ -65,8 +68,8 @@ _MIN_CHUNK = 64
 
 
 def _cache_dir() -> Path:
-    """``$SAFE_COVERAGE_CACHE``, else ``~/.cache/safe_coverage``; where that cannot be
-    written (a read-only home), a private temp folder (``0700``, owned by this user)."""
+    """`$SAFE_COVERAGE_CACHE`, else `~/.cache/safe_coverage`; where that cannot be
+    written (a read-only home), a private temp folder (`0700`, owned by this user)."""
     root = os.environ.get("SAFE_COVERAGE_CACHE")
     path = Path(root) if root else Path.home() / ".cache" / "safe_coverage"
     try:
@@ -84,7 +87,7 @@ def _cache_dir() -> Path:
 
 
 def _cpu_tag() -> str:
-    """What ``-march=native`` builds for: the CPU's feature flags where the OS lists them
+    """What `-march=native` builds for: the CPU's feature flags where the OS lists them
     (a cache shared by machines with other CPUs must not load a build it cannot run)."""
     try:
         with open("/proc/cpuinfo") as f:
@@ -120,7 +123,7 @@ def _build(cc: str, flags: list[str], out: Path) -> None:
 
 
 def _load() -> ctypes.CDLL:
-    """The compiled kernel (built on first use, cached); raises ``ImportError`` with why not."""
+    """The compiled kernel (built on first use, cached); raises `ImportError` with why not."""
     global _LIB, _ERR
     if _LIB is not None:
         return _LIB
@@ -161,7 +164,7 @@ def _load() -> ctypes.CDLL:
 
 
 def native_available() -> tuple[bool, str]:
-    """``(True, "")`` if the kernel compiles and loads here, else ``(False, why)``."""
+    """`(True, "")` if the kernel compiles and loads here, else `(False, why)`."""
     try:
         _load()
     except ImportError as err:
@@ -267,10 +270,10 @@ def native_dual_active_set(
     feas_tol: float | None = None,
     threads: int | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`~safe_coverage.shield.backends.torch_backend.dual_active_set` in C.
+    """`dual_active_set` in C.
 
-    Same arguments, tolerances and returns ``(y, mu, status, steps)`` (on ``y0``'s device
-    and dtype), plus ``threads`` (``None``: ``torch.get_num_threads()``). Solved in
+    Same arguments, tolerances and returns `(y, mu, status, steps)` (on `y0`'s device
+    and dtype), plus `threads` (`None`: `torch.get_num_threads()`). Solved in
     float64 on the CPU.
 
     Examples:
@@ -291,10 +294,10 @@ def native_dual_active_set(
     if m == 0:
         zero = torch.zeros(B, dtype=torch.long, device=dev)
         return y0.clone(), A.new_zeros(B, 0), zero + int(QPStatus.SOLVED), zero
-    tol_rel = feas_tol if feas_tol is not None else _default_tol(dtype, 1e-9, 1e-5)
-    lin_tol = _default_tol(dtype, 1e-10, 1e-5)
+    tol_rel = feas_tol if feas_tol is not None else default_tol(dtype, 1e-9, 1e-5)
+    lin_tol = default_tol(dtype, 1e-10, 1e-5)
     cap = max_iter if max_iter is not None else 4 * (n + 8)
-    An, bn, inv, nonzero, const_infeasible, tol = _unit_rows(y0c, Ac, bc, tol_rel)
+    An, bn, inv, nonzero, const_infeasible, tol = unit_rows(y0c, Ac, bc, tol_rel)
     y, mu, status, steps = _run(
         n,
         m,
@@ -330,15 +333,15 @@ def native_compact(
     max_iter: int | None = None,
     threads: int | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """The projection ``argmin_d |d - y0|^2`` s.t. ``g_r . (d_ia + sb_r d_ib) <= s_r``.
+    """The projection `argmin_d |d - y0|^2` s.t. `g_r . (d_ia + sb_r d_ib) <= s_r`.
 
-    The joint shield's rows, never made dense: ``y0 [L, 2N]``, unit rows
-    ``g [L, m, 2]`` (unit norm over the joint input), slack ``s [L, m]`` (an inactive row
-    at ``+1e300`` is never violated), the layout ``ia, ib, sb [m]`` shared by the batch,
-    and the feasibility tolerance ``tol [L]``.
+    The joint shield's rows, never made dense: `y0 [L, 2N]`, unit rows
+    `g [L, m, 2]` (unit norm over the joint input), slack `s [L, m]` (an inactive row
+    at `+1e300` is never violated), the layout `ia, ib, sb [m]` shared by the batch,
+    and the feasibility tolerance `tol [L]`.
 
     Returns:
-        ``(d [L, 2N], status [L], steps [L])`` (``status``: :class:`QPStatus` codes).
+        `(d [L, 2N], status [L], steps [L])` (`status`: `QPStatus` codes).
     """
     L, n = y0.shape
     m = s.shape[1]
@@ -359,7 +362,7 @@ def native_compact(
         y0=_f64(y0),
         tol=_f64(tol),
         blocked=None,
-        lin_tol=_default_tol(torch.float64, 1e-10, 1e-5),
+        lin_tol=default_tol(torch.float64, 1e-10, 1e-5),
         cap=cap,
         want_mu=False,
         threads=threads,
@@ -368,18 +371,18 @@ def native_compact(
 
 
 class NativeBackend(QPBackend):
-    """The dual active set in C (:func:`native_dual_active_set`), CPU, float64.
+    """The dual active set in C (`native_dual_active_set`), CPU, float64.
 
-    Any convex QP with ``n <= 32`` variables, through the torch backend's projection
-    form (:func:`~safe_coverage.shield.backends.torch_backend.projection_form`); the
-    decentralized 2-variable QPs too. The joint :class:`~safe_coverage.shield.CBFShield`
-    calls the kernel on its compact rows directly (:func:`native_compact`).
+    Any convex QP with `n <= 32` variables, through the torch backend's projection
+    form (`projection_form`); the
+    decentralized 2-variable QPs too. The joint `CBFShield`
+    calls the kernel on its compact rows directly (`native_compact`).
 
     Args:
-        feas_tol: feasibility tolerance on unit-norm rows (``None``: 1e-9 float64,
+        feas_tol: feasibility tolerance on unit-norm rows (`None`: 1e-9 float64,
             1e-5 float32), relative to the problem's scale.
-        max_iter: step cap per problem (``None``: ``4 (n + 8)``).
-        threads: worker threads (``None``: ``torch.get_num_threads()``).
+        max_iter: step cap per problem (`None`: `4 (n + 8)`).
+        threads: worker threads (`None`: `torch.get_num_threads()`).
 
     Examples:
         >>> import torch
@@ -401,17 +404,21 @@ class NativeBackend(QPBackend):
 
     def __init__(self, **settings: Any) -> None:
         super().__init__(**settings)
-        threads = self.settings["threads"]
-        if threads is not None and (
-            isinstance(threads, bool) or not isinstance(threads, int) or threads < 1
-        ):
-            raise ValueError(
-                f"NativeBackend threads must be None or an integer >= 1, got {threads!r}"
-            )
+        if self.settings["threads"] is not None:
+            check_int("NativeBackend", "threads", self.settings["threads"], minimum=1)
 
     @classmethod
     def check_available(cls) -> None:
         _load()
+
+    def solve_strategy(self, mode: str, *, n_agents: int, compile: bool) -> SolveStrategy | None:
+        """Joint: the kernel on the shield's compact rows (`NativeCompact`); decentralized:
+        the shield's constraint generation over `solve`."""
+        if mode != "joint":
+            return None
+        from safe_coverage.shield.backends.native_strategy import NativeCompact
+
+        return NativeCompact(self, n_agents=n_agents)
 
     def _solve(self, problem: QPProblem) -> RawSolution:
         n = problem.n_vars

@@ -1,9 +1,9 @@
-"""``proxqp-batch``: ProxQP's native parallel batch, ``proxqp.dense.solve_in_parallel``.
+"""`proxqp-batch`: ProxQP's native parallel batch, `proxqp.dense.solve_in_parallel`.
 
-Same method as the ``proxqp`` backend (Bambade et al., "PROX-QP: Yet another quadratic
+Same method as the `proxqp` backend (Bambade et al., "PROX-QP: Yet another quadratic
 programming solver for robotics and beyond", RSS 2022), but the batch is handed to
-proxsuite at once: the QPs are set up in a :class:`proxsuite.proxqp.dense.BatchQP`
-(one ``init`` per QP, inactive rows dropped) and solved by proxsuite's OpenMP loop,
+proxsuite at once: the QPs are set up in a `proxsuite.proxqp.dense.BatchQP`
+(one `init` per QP, inactive rows dropped) and solved by proxsuite's OpenMP loop,
 which releases the GIL. Only the setup and the read-back are Python loops.
 """
 
@@ -32,12 +32,12 @@ class ProxQPBatchBackend(QPBackend):
     """ProxQP (dense) solving the whole batch in parallel native threads.
 
     Args:
-        **settings: the ``proxqp`` backend's settings (``eps_abs``, ``eps_rel``,
-            ``eps_primal_inf``, ``eps_dual_inf``, ``check_duality_gap``,
-            ``eps_duality_gap_abs``, ``eps_duality_gap_rel``, ``max_iter``,
-            ``initial_guess``, with the same defaults and reasons, and any other
-            ``proxqp.dense.QP.settings`` attribute) plus ``num_threads`` (native threads;
-            ``None``: ``torch.get_num_threads()``).
+        **settings: the `proxqp` backend's settings (`eps_abs`, `eps_rel`,
+            `eps_primal_inf`, `eps_dual_inf`, `check_duality_gap`,
+            `eps_duality_gap_abs`, `eps_duality_gap_rel`, `max_iter`,
+            `initial_guess`, with the same defaults and reasons, and any other
+            `proxqp.dense.QP.settings` attribute) plus `num_threads` (native threads;
+            `None`: `torch.get_num_threads()`).
 
     Examples:
         >>> from safe_coverage.shield.backends import get_backend

@@ -1,27 +1,27 @@
-"""Per-QP backends through :func:`qpsolvers.solve_problem`.
+"""Per-QP backends through `qpsolvers.solve_problem`.
 
 Each QP of the batch is solved in a Python loop (these solvers take one problem at a
-time). ``proxqp`` is the exception to the qpsolvers route: it drives
-``proxsuite.proxqp.dense.QP`` itself, because qpsolvers cannot pass ProxQP's
-``eps_primal_inf`` (see :class:`ProxQPBackend`). For every problem, its inactive rows (``mask == False``) are dropped, the data is converted to
-``float64`` NumPy on the CPU, and the answer is moved back to the problem's dtype and
-device. A problem without active rows is solved directly (``x = -P^{-1} q`` via a
+time). `proxqp` is the exception to the qpsolvers route: it drives
+`proxsuite.proxqp.dense.QP` itself, because qpsolvers cannot pass ProxQP's
+`eps_primal_inf` (see `ProxQPBackend`). For every problem, its inactive rows (`mask == False`) are dropped, the data is converted to
+`float64` NumPy on the CPU, and the answer is moved back to the problem's dtype and
+device. A problem without active rows is solved directly (`x = -P^{-1} q` via a
 Cholesky factor) instead of being handed to a solver.
 
 The default settings of each class were chosen so that every backend agrees with a
-tight reference (DAQP at 1e-12 tolerances, and exact enumeration for ``n = 2``) on the
-shield's own projection problems; the measurements are in ``docs/backends.md``.
+tight reference (DAQP at 1e-12 tolerances, and exact enumeration for `n = 2`) on the
+shield's own projection problems; the measurements are in `docs/backends.md`.
 
 Backends:
-    - ``daqp``: dual active-set (Arnström, Bemporad, Axehill, "A dual active-set solver
+    - `daqp`: dual active-set (Arnström, Bemporad, Axehill, "A dual active-set solver
       for embedded quadratic programming using recursive LDL' updates", IEEE TAC 2022).
-    - ``proxqp``: proximal augmented Lagrangian (Bambade et al., "PROX-QP: Yet another
+    - `proxqp`: proximal augmented Lagrangian (Bambade et al., "PROX-QP: Yet another
       quadratic programming solver for robotics and beyond", RSS 2022).
-    - ``piqp``: proximal interior point (Schwan, Jiang, Kuhn, Jones, "PIQP: A proximal
+    - `piqp`: proximal interior point (Schwan, Jiang, Kuhn, Jones, "PIQP: A proximal
       interior-point quadratic programming solver", IEEE CDC 2023).
-    - ``osqp``: operator splitting / ADMM (Stellato et al., "OSQP: an operator splitting
+    - `osqp`: operator splitting / ADMM (Stellato et al., "OSQP: an operator splitting
       solver for quadratic programs", Math. Prog. Comp. 2020).
-    - ``clarabel``: homogeneous-embedding interior point (Goulart, Chen, "Clarabel: An
+    - `clarabel`: homogeneous-embedding interior point (Goulart, Chen, "Clarabel: An
       interior-point solver for conic programs with quadratic objectives", 2024).
 """
 
@@ -53,14 +53,14 @@ __all__ = [
 
 
 class QPSolversBackend(QPBackend):
-    """Loop over the batch, one :func:`qpsolvers.solve_problem` call per QP.
+    """Loop over the batch, one `qpsolvers.solve_problem` call per QP.
 
-    Subclasses set :attr:`solver` (the qpsolvers name), :attr:`native_module` (the
-    module whose import decides availability) and :attr:`default_settings` (forwarded
+    Subclasses set `solver` (the qpsolvers name), `native_module` (the
+    module whose import decides availability) and `default_settings` (forwarded
     to the solver as keyword arguments).
 
     Args:
-        **settings: native solver settings overriding :attr:`default_settings`.
+        **settings: native solver settings overriding `default_settings`.
     """
 
     solver: ClassVar[str] = ""
@@ -99,11 +99,11 @@ class QPSolversBackend(QPBackend):
         return frozenset(cls.default_settings) | native
 
     def solver_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments forwarded to :func:`qpsolvers.solve_problem`."""
+        """Keyword arguments forwarded to `qpsolvers.solve_problem`."""
         return dict(self.settings)
 
     def _status(self, solution: Any) -> QPStatus:
-        """Map a :class:`qpsolvers.Solution` to a :class:`QPStatus`."""
+        """Map a `qpsolvers.Solution` to a `QPStatus`."""
         if solution.found:
             return QPStatus.SOLVED
         return _status_from_text(_native_status_text(solution))
@@ -111,10 +111,10 @@ class QPSolversBackend(QPBackend):
     def _solve_one(
         self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray
     ) -> tuple[np.ndarray | None, np.ndarray | None, QPStatus, float]:
-        """Solve one QP (active rows only, ``G`` has at least one row).
+        """Solve one QP (active rows only, `G` has at least one row).
 
         Returns:
-            ``(x or None, z or None, status, native solve seconds)``.
+            `(x or None, z or None, status, native solve seconds)`.
         """
         from qpsolvers import Problem, solve_problem
 
@@ -171,7 +171,7 @@ class QPSolversBackend(QPBackend):
 
 
 def _unconstrained(P: np.ndarray, q: np.ndarray) -> np.ndarray | None:
-    """``argmin 0.5 x'Px + q'x`` without constraints, or ``None`` if ``P`` is not PD."""
+    """`argmin 0.5 x'Px + q'x` without constraints, or `None` if `P` is not PD."""
     try:
         L = np.linalg.cholesky(P)
     except np.linalg.LinAlgError:
@@ -188,7 +188,7 @@ def _best_effort(P: np.ndarray, q: np.ndarray, n: int) -> np.ndarray:
 
 @contextlib.contextmanager
 def _stdout_fd_silenced() -> Iterator[None]:
-    """Point file descriptor 1 at ``/dev/null`` (silences C ``printf``); no-op if unusable."""
+    """Point file descriptor 1 at `/dev/null` (silences C `printf`); no-op if unusable."""
     try:
         sys.stdout.flush()
         saved = os.dup(1)
@@ -218,7 +218,7 @@ def _native_status_text(solution: Any) -> str:
 
 
 def _status_from_text(text: str) -> QPStatus:
-    """Classify a native status string (``"PROXQP_PRIMAL_INFEASIBLE"``, ``"MaxIterations"``)."""
+    """Classify a native status string (`"PROXQP_PRIMAL_INFEASIBLE"`, `"MaxIterations"`)."""
     t = text.lower()
     if "infeas" in t:
         return QPStatus.INFEASIBLE
@@ -236,7 +236,7 @@ class DAQPBackend(QPSolversBackend):
 
     Exact up to round-off on small dense QPs, which makes it the reference here (at
     1e-12 tolerances). The defaults tighten DAQP's primal tolerance from 1e-6 to 1e-10:
-    DAQP accepts a point once no row is violated by more than ``primal_tol``, so this
+    DAQP accepts a point once no row is violated by more than `primal_tol`, so this
     bounds the violation the shield can inherit. At its defaults DAQP already agreed
     with the reference to ~1e-14 on every shield shape measured.
 
@@ -290,15 +290,15 @@ def proxqp_dense_qp(
     settings: dict[str, Any],
     qp: Any = None,
 ) -> Any:
-    """Build (or fill ``qp``, e.g. a slot of a ``BatchQP``) a ``proxqp.dense.QP`` for ``G x <= h``.
+    """Build (or fill `qp`, e.g. a slot of a `BatchQP`) a `proxqp.dense.QP` for `G x <= h`.
 
     Args:
         P, q, G, h: one QP's data (float64, active rows only).
-        settings: ``proxqp.dense.QP.settings`` attributes to set.
+        settings: `proxqp.dense.QP.settings` attributes to set.
         qp: an existing, correctly sized QP object to fill instead of a new one.
 
     Returns:
-        The initialised QP object (call ``.solve()`` on it).
+        The initialised QP object (call `.solve()` on it).
     """
     import proxsuite
 
@@ -313,7 +313,7 @@ def proxqp_dense_qp(
 
 
 def proxqp_status(results: Any) -> QPStatus:
-    """Map ``proxqp`` results to a :class:`QPStatus`."""
+    """Map `proxqp` results to a `QPStatus`."""
     import proxsuite
 
     st = results.info.status
@@ -325,16 +325,16 @@ def proxqp_status(results: Any) -> QPStatus:
 class ProxQPBackend(QPSolversBackend):
     """ProxQP (dense), a primal-dual proximal augmented Lagrangian (Bambade et al. 2022).
 
-    Unlike the other loop backends this one drives ``proxsuite.proxqp.dense.QP``
-    directly instead of :func:`qpsolvers.solve_problem`: qpsolvers calls
-    ``proxqp.dense.solve(...)``, which does not accept ``eps_primal_inf``, and
-    ProxQP's default ``eps_primal_inf = 1e-4`` declares ~1% of feasible shield QPs
+    Unlike the other loop backends this one drives `proxsuite.proxqp.dense.QP`
+    directly instead of `qpsolvers.solve_problem`: qpsolvers calls
+    `proxqp.dense.solve(...)`, which does not accept `eps_primal_inf`, and
+    ProxQP's default `eps_primal_inf = 1e-4` declares ~1% of feasible shield QPs
     primal infeasible (1e-12 removes most of that). The defaults also tighten
-    ``eps_abs`` (1e-5 -> 1e-9), turn on the duality-gap check (without it "solved"
+    `eps_abs` (1e-5 -> 1e-9), turn on the duality-gap check (without it "solved"
     answers were up to ~1.7 off), and start from no initial guess: with the default
     equality-constrained guess a few feasible QPs in 10^4 were still declared
-    infeasible at ``x ~ 0``. ``initial_guess`` may be given as a
-    ``proxsuite.proxqp.InitialGuess`` member or its name.
+    infeasible at `x ~ 0`. `initial_guess` may be given as a
+    `proxsuite.proxqp.InitialGuess` member or its name.
 
     Examples:
         >>> from safe_coverage.shield.backends import get_backend
@@ -366,7 +366,7 @@ class ProxQPBackend(QPSolversBackend):
 class PIQPBackend(QPSolversBackend):
     """PIQP (dense), a proximal interior-point method (Schwan et al. 2023).
 
-    At its defaults (``eps_abs = 1e-8``, ``eps_rel = 1e-9``, duality gap 1e-8) PIQP
+    At its defaults (`eps_abs = 1e-8`, `eps_rel = 1e-9`, duality gap 1e-8) PIQP
     is ~2e-5 off on shield QPs; 1e-12 on the residuals and the gap brings it to ~1e-9
     at no measurable cost (interior point: a few more iterations).
 
@@ -398,15 +398,15 @@ class PIQPBackend(QPSolversBackend):
 class OSQPBackend(QPSolversBackend):
     """OSQP, ADMM operator splitting with solution polishing (Stellato et al. 2020).
 
-    At its defaults (``eps_abs = eps_rel = 1e-3``, no polish) OSQP is ~3e-2 off on
+    At its defaults (`eps_abs = eps_rel = 1e-3`, no polish) OSQP is ~3e-2 off on
     shield QPs. The defaults here tighten the tolerances to 1e-9, turn polishing on
-    (which recovers the active set's exact solution), adapt ``rho`` every 25
+    (which recovers the active set's exact solution), adapt `rho` every 25
     iterations instead of 50 (with 50, ~0.1% of shield QPs stalled at the iteration
     cap; with 25 they solve in ~300 iterations) and allow 100000 iterations (with
     20000, 1 in 2048 joint-shield QPs of 16 variables still hit the cap).
 
     OSQP's C library prints "Polishing not needed" on stdout even when not verbose,
-    so the batch loop runs with file descriptor 1 pointed at ``/dev/null``.
+    so the batch loop runs with file descriptor 1 pointed at `/dev/null`.
 
     Examples:
         >>> from safe_coverage.shield.backends import get_backend
@@ -442,7 +442,7 @@ class ClarabelBackend(QPSolversBackend):
 
     Clarabel's defaults (1e-8) are ~2e-7 off on shield QPs; 1e-11 on the feasibility
     and gap tolerances gives ~4e-8. Tighter (1e-12) made ~1% of them stop early
-    (not ``Solved``), so 1e-11 it is.
+    (not `Solved`), so 1e-11 it is.
 
     Examples:
         >>> from safe_coverage.shield.backends import get_backend

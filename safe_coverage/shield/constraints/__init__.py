@@ -1,9 +1,9 @@
 """Constraint builders of the CBF shield: one module per barrier family.
 
-Each builder turns the step's :class:`ShieldState` into linear QP rows
-(:meth:`ConstraintBuilder.linearize`, at the stop action) and evaluates its exact
-discrete-time CBF condition (:meth:`ConstraintBuilder.margin`). See
-:mod:`safe_coverage.shield.constraints.base` for how to write a new one.
+Each builder turns the step's `ShieldState` into linear QP rows
+(`ConstraintBuilder.linearize`, at the stop action) and evaluates its exact
+discrete-time CBF condition (`ConstraintBuilder.margin`). See
+`safe_coverage.shield.constraints.base` for how to write a new one.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ import math
 import torch
 from torch import Tensor
 
+from .._checks import check_int
 from .base import clamp_tiny
 
 #: Circumradius factor of the QP polygons: a QP answer at a vertex keeps a margin of
@@ -15,9 +16,9 @@ POLYGON_SHRINK = 1.0 - 1e-9
 
 
 def polygon_normals(sides: int, dtype=torch.float64) -> Tensor:
-    """``[M, 2]`` outward unit normals of a regular ``M``-gon with a vertex at angle 0.
+    """`[M, 2]` outward unit normals of a regular `M`-gon with a vertex at angle 0.
 
-    The polygon inscribed in the disc of radius ``r`` is ``{z : n_m . z <= r cos(pi/M)}``.
+    The polygon inscribed in the disc of radius `r` is `{z : n_m . z <= r cos(pi/M)}`.
     """
     k = torch.arange(sides, dtype=dtype)
     ang = (2 * k + 1) * math.pi / sides
@@ -25,9 +26,9 @@ def polygon_normals(sides: int, dtype=torch.float64) -> Tensor:
 
 
 def rotate_to(normals: Tensor, direction: Tensor) -> Tensor:
-    """Rotate ``normals [M, 2]`` so the polygon's vertex points along ``direction [..., 2]``.
+    """Rotate `normals [M, 2]` so the polygon's vertex points along `direction [..., 2]`.
 
-    Returns ``[..., M, 2]``. A zero direction keeps the vertex at angle 0.
+    Returns `[..., M, 2]`. A zero direction keeps the vertex at angle 0.
     """
     dx, dy = direction[..., 0], direction[..., 1]
     n2 = dx * dx + dy * dy
@@ -38,7 +39,7 @@ def rotate_to(normals: Tensor, direction: Tensor) -> Tensor:
 
 
 def _rotate(cx: Tensor, cy: Tensor, nx: Tensor, ny: Tensor) -> Tensor:
-    """``(cx + i cy) (nx + i ny)`` as ``[..., 2]`` (broadcast)."""
+    """`(cx + i cy) (nx + i ny)` as `[..., 2]` (broadcast)."""
     if torch.compiler.is_compiling():
         # inductor has no complex code generation (eager kernels would split the graph)
         return torch.stack((cx * nx - cy * ny, cx * ny + cy * nx), -1)
@@ -47,46 +48,44 @@ def _rotate(cx: Tensor, cy: Tensor, nx: Tensor, ny: Tensor) -> Tensor:
 
 
 def check_sides(owner: str, sides: int) -> int:
-    if isinstance(sides, bool) or not isinstance(sides, int) or sides < 3:
-        raise ValueError(f"{owner}.sides={sides!r}: must be an integer >= 3")
-    return sides
+    return check_int(owner, "sides", sides, minimum=3)
 
 
 def chord_fan(
     axis: Tensor, dist: Tensor, radius: Tensor, reach: Tensor | float, chords: int
 ) -> tuple[Tensor, Tensor]:
-    """Conservative linear rows for the disc constraint ``||z - c|| <= radius`` around ``z = 0``.
+    """Conservative linear rows for the disc constraint `||z - c|| <= radius` around `z = 0`.
 
-    ``z = 0`` lies inside the disc at distance ``dist`` from its centre ``c``, and
-    ``axis`` points from ``c`` towards ``z = 0`` (any vector along it; its norm is
-    ignored). Only points with ``||z|| <= reach`` matter (the rest of the QP keeps the
-    answer there). The rows are the ``2 K`` chords (``K = chords``) of a polygon
-    inscribed in the circle, its vertices at angles ``0, +-phi, ..., +-K phi`` from the
-    axis, with ``K phi = theta_E`` the angle at which the circle leaves the ball
-    ``||z|| <= reach`` (``pi``: the whole inscribed ``2K``-gon). The vertex on the axis
-    lies on the circle, the others at ``(1 - 1e-9) radius``: every chord end away from
-    that vertex keeps a margin against rounding, and ``z = 0`` (between the centre and
-    the vertex on the axis) satisfies every row with slack ``>= 0`` -- exactly ``0`` when
-    ``dist = radius``, without any clamping that would push a chord outward.
+    `z = 0` lies inside the disc at distance `dist` from its centre `c`, and
+    `axis` points from `c` towards `z = 0` (any vector along it; its norm is
+    ignored). Only points with `||z|| <= reach` matter (the rest of the QP keeps the
+    answer there). The rows are the `2 K` chords (`K = chords`) of a polygon
+    inscribed in the circle, its vertices at angles `0, +-phi, ..., +-K phi` from the
+    axis, with `K phi = theta_E` the angle at which the circle leaves the ball
+    `||z|| <= reach` (`pi`: the whole inscribed `2K`-gon). The vertex on the axis
+    lies on the circle, the others at `(1 - 1e-9) radius`: every chord end away from
+    that vertex keeps a margin against rounding, and `z = 0` (between the centre and
+    the vertex on the axis) satisfies every row with slack `>= 0` -- exactly `0` when
+    `dist = radius`, without any clamping that would push a chord outward.
 
     Why it is conservative: each chord joins two points of the closed disc, so inside its
-    angular sector (``phi < pi``) its row keeps ``||z - c|| <= radius``; beyond
-    ``theta_E`` a point outside the disc is farther than ``reach`` from ``z = 0``
-    (``||c + s e(theta)||`` grows with ``s >= radius >= dist`` and with ``theta``). The
+    angular sector (`phi < pi`) its row keeps `||z - c|| <= radius`; beyond
+    `theta_E` a point outside the disc is farther than `reach` from `z = 0`
+    (`||c + s e(theta)||` grows with `s >= radius >= dist` and with `theta`). The
     angles come from half-angle formulas (square roots only).
 
     Args:
-        axis: ``[..., 2]``.
-        dist: ``[...]`` distance of ``z = 0`` from the centre, ``<= radius``.
-        radius: ``[...]`` disc radius.
-        reach: ``[...]`` or a float (``inf``: the whole circle).
-        chords: ``K >= 1`` chords per side. With ``K = 1`` and an unbounded reach the
-            fan is a thin wedge around the axis (``theta_E`` is capped just below
-            ``pi``), inner except far behind the centre.
+        axis: `[..., 2]`.
+        dist: `[...]` distance of `z = 0` from the centre, `<= radius`.
+        radius: `[...]` disc radius.
+        reach: `[...]` or a float (`inf`: the whole circle).
+        chords: `K >= 1` chords per side. With `K = 1` and an unbounded reach the
+            fan is a thin wedge around the axis (`theta_E` is capped just below
+            `pi`), inner except far behind the centre.
 
     Returns:
-        ``(normals [..., 2K, 2], slack [..., 2K])``: unit rows ``normals . z <= slack``,
-        the ``K`` chords on the positive side first (inner to outer), then their mirrors.
+        `(normals [..., 2K, 2], slack [..., 2K])`: unit rows `normals . z <= slack`,
+        the `K` chords on the positive side first (inner to outer), then their mirrors.
     """
     tiny = torch.finfo(dist.dtype).tiny ** 0.5
     d = dist.clamp_min(tiny)

@@ -1,9 +1,9 @@
 """Keep-inside-the-area barrier (optional; not in the paper).
 
-For the box :math:`[lo + \\mu, hi - \\mu]^2` (margin :math:`\\mu`), four linear barriers
-per agent, e.g. :math:`h(\\xi_i) = (hi_x - \\mu) - \\xi_{i,x}`, with
-:math:`h(\\xi_{k+1}) \\ge (1 - \\eta) h(\\xi_k)`. Linear in ``u``, so the QP rows are exact.
-Since :math:`x_{k+1} = \\xi_k`, the true positions stay in the box too.
+For the box $[lo + \\mu, hi - \\mu]^2$ (margin $\\mu$), four linear barriers
+per agent, e.g. $h(\\xi_i) = (hi_x - \\mu) - \\xi_{i,x}$, with
+$h(\\xi_{k+1}) \\ge (1 - \\eta) h(\\xi_k)$. Linear in `u`, so the QP rows are exact.
+Since $x_{k+1} = \\xi_k$, the true positions stay in the box too.
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ _NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
 
 
 class BoundaryBuilder(ConstraintBuilder):
-    """Keeps every :math:`\\xi_i` inside an axis-aligned box.
+    """Keeps every $\\xi_i$ inside an axis-aligned box.
 
     Args:
-        low: ``(x, y)`` lower corner [m].
-        high: ``(x, y)`` upper corner [m].
+        low: `(x, y)` lower corner [m].
+        high: `(x, y)` upper corner [m].
 
     Keyword Args:
         margin: distance kept from the walls [m].
@@ -74,7 +74,7 @@ class BoundaryBuilder(ConstraintBuilder):
         self.register_buffer("bounds", torch.tensor(bounds, dtype=torch.float64))
 
     def barrier(self, state: ShieldState) -> Tensor:
-        """``[B, N, 4]`` distances inside the box (+x, -x, +y, -y walls)."""
+        """`[B, N, 4]` distances inside the box (+x, -x, +y, -y walls)."""
         n, b = self.normals.to(state.xi), self.bounds.to(state.xi)
         return b - state.xi @ n.T
 

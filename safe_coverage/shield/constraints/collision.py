@@ -1,12 +1,12 @@
 """Pairwise collision avoidance between UAVs (paper eq. 15, 19).
 
-.. math::
+$$
+h^a_{ij}(\\xi) = \\|\\xi_{ij}\\|^2 - 4 R_m^2, \\qquad
+h^a_{ij}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^a_{ij}(\\xi_k), \\quad j \\in \\tilde{\\mathcal N}_i ,
+$$
 
-    h^a_{ij}(\\xi) = \\|\\xi_{ij}\\|^2 - 4 R_m^2, \\qquad
-    h^a_{ij}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^a_{ij}(\\xi_k), \\quad j \\in \\tilde{\\mathcal N}_i ,
-
-with :math:`\\tilde{\\mathcal N}_i = \\{j : \\|\\xi_{ij}\\| \\le R_c\\}` the neighbours on
-the velocity-compensated positions. The condition is convex in ``u``, so its
+with $\\tilde{\\mathcal N}_i = \\{j : \\|\\xi_{ij}\\| \\le R_c\\}$ the neighbours on
+the velocity-compensated positions. The condition is convex in `u`, so its
 linearisation at the stop action is conservative.
 """
 
@@ -23,14 +23,14 @@ __all__ = ["CollisionBuilder"]
 
 
 class CollisionBuilder(ConstraintBuilder):
-    """Keeps every pair of UAVs at least ``2 * uav_radius`` apart (on :math:`\\xi`).
+    """Keeps every pair of UAVs at least `2 * uav_radius` apart (on $\\xi$).
 
     Args:
-        uav_radius: :math:`R_m`, the UAV's physical radius [m].
+        uav_radius: $R_m$, the UAV's physical radius [m].
 
     Keyword Args:
-        neighbour_radius: only pairs with :math:`\\|\\xi_{ij}\\| \\le` this radius are
-            constrained (the paper's :math:`R_c`); ``None`` constrains every pair.
+        neighbour_radius: only pairs with $\\|\\xi_{ij}\\| \\le$ this radius are
+            constrained (the paper's $R_c$); `None` constrains every pair.
         eta: the CBF rate in (0, 1].
 
     Examples:
@@ -65,11 +65,11 @@ class CollisionBuilder(ConstraintBuilder):
         self.neighbour_radius = neighbour_radius
 
     def barrier(self, state: ShieldState) -> Tensor:
-        """:math:`h^a_{ij}(\\xi_k)` for every pair, ``[B, P]``."""
+        """$h^a_{ij}(\\xi_k)$ for every pair, `[B, P]`."""
         return state.pair_dist2 - (2 * self.uav_radius) ** 2
 
     def active(self, state: ShieldState) -> Tensor:
-        """``[B, P]`` bool: the pair is constrained this step."""
+        """`[B, P]` bool: the pair is constrained this step."""
 
         def build() -> Tensor:
             if self.neighbour_radius is None:
@@ -116,7 +116,7 @@ class CollisionBuilder(ConstraintBuilder):
 
     # --- decentralized: the half rows, directly in slot form (cheaper than the generic split)
     def _local_geometry(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
-        """``(d = xi_i - xi_o [B, N, N-1, 2], eta h / 2 [B, N, N-1], active)`` per agent slot."""
+        """`(d = xi_i - xi_o [B, N, N-1, 2], eta h / 2 [B, N, N-1], active)` per agent slot."""
 
         def build():
             c = (0.5 * self.eta) * state.to_slots(self.barrier(state))
@@ -125,7 +125,7 @@ class CollisionBuilder(ConstraintBuilder):
         return state.memo(f"collision_local/{id(self)}", build)
 
     def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
-        """Agent ``i``'s half row ``eta h / 2 + 2 dt^2 xi_io . delta_i >= 0``, ``[B, N, N-1]``."""
+        """Agent `i`'s half row `eta h / 2 + 2 dt^2 xi_io . delta_i >= 0`, `[B, N, N-1]`."""
         d, c, act = self._local_geometry(state)
         m = c + (2.0 * state.dt2) * dot(d, (u - state.u_stop).unsqueeze(-2))
         return torch.where(act, m, math.inf)
@@ -139,7 +139,7 @@ class CollisionBuilder(ConstraintBuilder):
         return zero, torch.where(act, b, zero), torch.where(act, c, math.inf)
 
     def local_rows(self, state: ShieldState, share: float = 0.5) -> Rows:
-        """Unit half rows ``-d_hat . delta_i <= share * eta h / (2 dt^2 |d|)`` per agent slot."""
+        """Unit half rows `-d_hat . delta_i <= share * eta h / (2 dt^2 |d|)` per agent slot."""
         if share != 0.5:
             return super().local_rows(state, share)
 

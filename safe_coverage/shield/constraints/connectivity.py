@@ -1,52 +1,52 @@
 """Connectivity maintenance on critical edges (paper eq. 14, 18, Definition 1, Remark 2).
 
-.. math::
-
-    h^c_{ij}(\\xi) = R_c^2 - \\|\\xi_{ij}\\|^2, \\qquad
-    h^c_{ij}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^c_{ij}(\\xi_k), \\quad
-    \\tilde e_{ij} \\in \\tilde E^c_i \\setminus \\tilde E^a_i .
+$$
+h^c_{ij}(\\xi) = R_c^2 - \\|\\xi_{ij}\\|^2, \\qquad
+h^c_{ij}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^c_{ij}(\\xi_k), \\quad
+\\tilde e_{ij} \\in \\tilde E^c_i \\setminus \\tilde E^a_i .
+$$
 
 **Critical robots** (Definition 1, on velocity-compensated positions, near radius
-:math:`R_\\epsilon`): ``j`` is critical for ``i`` if it is a *far* neighbour,
-:math:`R_\\epsilon < \\|\\xi_{ij}\\| \\le R_c`, and ``i`` and ``j`` share no common
-*near* neighbour (:math:`\\|\\xi_{iq}\\| \\le R_\\epsilon` and
-:math:`\\|\\xi_{jq}\\| \\le R_\\epsilon`). The relation is symmetric.
+$R_\\epsilon$): `j` is critical for `i` if it is a *far* neighbour,
+$R_\\epsilon < \\|\\xi_{ij}\\| \\le R_c$, and `i` and `j` share no common
+*near* neighbour ($\\|\\xi_{iq}\\| \\le R_\\epsilon$ and
+$\\|\\xi_{jq}\\| \\le R_\\epsilon$). The relation is symmetric.
 
-**Edge selection** (Remark 2): in a triangle ``i, j, k`` whose three edges are all
-critical, the strictly shortest edge is dropped (the other two keep ``i`` and ``j``
-connected through ``k``).
+**Edge selection** (Remark 2): in a triangle `i, j, k` whose three edges are all
+critical, the strictly shortest edge is dropped (the other two keep `i` and `j`
+connected through `k`).
 
-Lemma 2 (with :math:`v_{max} \\le (R_c - R_\\epsilon) / (6 \\Delta t)`) makes the
+Lemma 2 (with $v_{max} \\le (R_c - R_\\epsilon) / (6 \\Delta t)$) makes the
 maintained edges a sufficient proxy for connectivity; joint mode additionally
-checks the predicted graph itself (:meth:`ConnectivityBuilder.joint_requirement`).
+checks the predicted graph itself (`ConnectivityBuilder.joint_requirement`).
 
-The condition is *concave* in ``u``: its linearisation at the stop action is not
+The condition is *concave* in `u`: its linearisation at the stop action is not
 conservative (the certificate covers that). For decentralized mode each agent
 certifies the midpoint disc
 
-.. math::
-
-    \\big\\|\\tfrac12 \\xi_{ij} + \\Delta t^2 (u_i - u_{stop,i})\\big\\|^2
-    \\le \\tfrac14 \\big(\\|\\xi_{ij}\\|^2 + \\eta\\, h^c_{ij}(\\xi_k)\\big),
+$$
+\\big\\|\\tfrac12 \\xi_{ij} + \\Delta t^2 (u_i - u_{stop,i})\\big\\|^2
+\\le \\tfrac14 \\big(\\|\\xi_{ij}\\|^2 + \\eta\\, h^c_{ij}(\\xi_k)\\big),
+$$
 
 which both agents satisfying implies the exact pairwise condition (triangle
 inequality), and whose linearisation is exactly half of the pair's linear row.
 
-**Linearisation** (``linearization=``). Since
-:math:`\\xi_{ij}(k+1) = \\xi_{ij} + \\Delta t^2 (\\delta_i - \\delta_j)` with
-:math:`\\delta = u - u_{stop}`, the exact condition is the disc
-:math:`\\|\\xi_{ij} + \\Delta t^2 (\\delta_i - \\delta_j)\\|^2 \\le \\|\\xi_{ij}\\|^2 + \\eta\\, h^c_{ij}`
+**Linearisation** (`linearization=`). Since
+$\\xi_{ij}(k+1) = \\xi_{ij} + \\Delta t^2 (\\delta_i - \\delta_j)$ with
+$\\delta = u - u_{stop}$, the exact condition is the disc
+$\\|\\xi_{ij} + \\Delta t^2 (\\delta_i - \\delta_j)\\|^2 \\le \\|\\xi_{ij}\\|^2 + \\eta\\, h^c_{ij}$
 (and the midpoint disc above for one agent).
 
-- ``"tangent"`` (the paper): its tangent at the stop action, one row per edge. Not
+- `"tangent"` (the paper): its tangent at the stop action, one row per edge. Not
   conservative: tangential motion passes the row and breaks the disc, so the
   certificate pulls back (with random actions, 40-70 % of steps fall back).
-- ``"conservative"`` (default): ``2 * chords`` chords of a polygon inscribed in the disc,
-  its vertices at angles ``0, +-phi, ..., +-chords*phi`` from the stop action's
-  direction, spread over the arc that the QP can reach this step (``reach``, from the
+- `"conservative"` (default): `2 * chords` chords of a polygon inscribed in the disc,
+  its vertices at angles `0, +-phi, ..., +-chords*phi` from the stop action's
+  direction, spread over the arc that the QP can reach this step (`reach`, from the
   speed and acceleration bounds; the whole circle without them). Every point the QP
   may return satisfies the disc, so the certificate rarely acts; the stop action stays
-  feasible (see :func:`~safe_coverage.shield.constraints._polygon.chord_fan`).
+  feasible (see `chord_fan`).
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ import math
 import torch
 from torch import Tensor
 
+from .._checks import check_int
 from ._polygon import chord_fan
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, first_crossing, sqnorm
 
@@ -69,15 +70,15 @@ __all__ = [
     "LINEARIZATIONS",
 ]
 
-#: Accepted values of ``ConnectivityBuilder(linearization=...)``.
+#: Accepted values of `ConnectivityBuilder(linearization=...)`.
 LINEARIZATIONS = ("conservative", "tangent")
 
-#: Accepted values of ``ConnectivityBuilder(edges=...)``.
+#: Accepted values of `ConnectivityBuilder(edges=...)`.
 EDGE_RULES = ("critical", "all", "mst")
 
 
 def graph_connected(adj: Tensor) -> Tensor:
-    """``[B]`` bool: the undirected graph with bool adjacency ``[B, N, N]`` is connected."""
+    """`[B]` bool: the undirected graph with bool adjacency `[B, N, N]` is connected."""
     n = adj.shape[-1]
     if n <= 1:
         return torch.ones(adj.shape[:-2], dtype=torch.bool, device=adj.device)
@@ -93,16 +94,16 @@ def graph_connected(adj: Tensor) -> Tensor:
 def spanning_tree_edges(dist2: Tensor, radius: float) -> Tensor:
     """The minimum spanning forest of the communication graph (batched Prim).
 
-    Edges are the pairs with ``dist2 <= radius**2``, weighted by their distance; ties go
-    to the lower agent index. Keeping every forest edge within ``R_c`` keeps each
+    Edges are the pairs with `dist2 <= radius**2`, weighted by their distance; ties go
+    to the lower agent index. Keeping every forest edge within `R_c` keeps each
     connected component connected, and any other edge may break.
 
     Args:
-        dist2: ``[B, N, N]`` squared distances (zero diagonal).
+        dist2: `[B, N, N]` squared distances (zero diagonal).
         radius: the communication radius [m].
 
     Returns:
-        bool ``[B, N, N]``, symmetric: the forest's edges (``N - c`` per env with ``c``
+        bool `[B, N, N]`, symmetric: the forest's edges (`N - c` per env with `c`
         components).
 
     Examples:
@@ -146,16 +147,16 @@ def critical_edges(
     """Critical robots (Definition 1) and the Remark 2 edge selection.
 
     Args:
-        dist2: ``[B, N, N]`` squared distances on :math:`\\xi` (zero diagonal).
-        comm_radius: :math:`R_c` [m].
-        near_radius: :math:`R_\\epsilon` [m].
+        dist2: `[B, N, N]` squared distances on $\\xi$ (zero diagonal).
+        comm_radius: $R_c$ [m].
+        near_radius: $R_\\epsilon$ [m].
 
     Keyword Args:
         triangle_rule: drop the shortest edge of every all-critical triangle.
 
     Returns:
-        ``(critical, kept)``: bool ``[B, N, N]`` symmetric matrices; ``kept`` is
-        ``critical`` minus the dropped edges.
+        `(critical, kept)`: bool `[B, N, N]` symmetric matrices; `kept` is
+        `critical` minus the dropped edges.
     """
     n = dist2.shape[-1]
     eye = torch.eye(n, dtype=torch.bool, device=dist2.device)
@@ -185,20 +186,20 @@ def critical_pairs(
     *,
     triangle_rule: bool = True,
 ) -> tuple[Tensor, Tensor]:
-    """:func:`critical_edges` on the pairs ``i < j`` (same result, no ``[B, N, N, N]`` tensors).
+    """`critical_edges` on the pairs `i < j` (same result, no `[B, N, N, N]` tensors).
 
     Args:
-        pair_dist2: ``[B, P]`` squared distances of the pairs on :math:`\\xi`.
-        third_ik, third_jk: ``[P, N-2]`` for pair ``(i, j)`` and each third agent ``k``,
-            the pairs ``(i, k)`` and ``(j, k)`` (:class:`PairIndex`).
-        comm_radius: :math:`R_c` [m].
-        near_radius: :math:`R_\\epsilon` [m].
+        pair_dist2: `[B, P]` squared distances of the pairs on $\\xi$.
+        third_ik, third_jk: `[P, N-2]` for pair `(i, j)` and each third agent `k`,
+            the pairs `(i, k)` and `(j, k)` (`PairIndex`).
+        comm_radius: $R_c$ [m].
+        near_radius: $R_\\epsilon$ [m].
 
     Keyword Args:
         triangle_rule: drop the shortest edge of every all-critical triangle.
 
     Returns:
-        ``(critical, kept)``: bool ``[B, P]``.
+        `(critical, kept)`: bool `[B, P]`.
     """
     B, P = pair_dist2.shape
     T = third_ik.shape[-1]
@@ -225,23 +226,23 @@ class ConnectivityBuilder(ConstraintBuilder):
     """Maintains the critical communication edges (and, in joint mode, connectivity).
 
     Args:
-        comm_radius: :math:`R_c` [m].
-        near_radius: :math:`R_\\epsilon` [m], ``0 < R_eps < R_c``.
+        comm_radius: $R_c$ [m].
+        near_radius: $R_\\epsilon$ [m], `0 < R_eps < R_c`.
 
     Keyword Args:
-        edges: ``"critical"`` (the paper: critical edges minus Remark 2's dropped ones),
-            ``"all"`` (every current edge; stronger, restricts coverage more) or
-            ``"mst"`` (the edges of the minimum spanning forest of the current graph on
-            :math:`\\xi_k`: ``N - 1`` edges for a connected team, any other edge may
+        edges: `"critical"` (the paper: critical edges minus Remark 2's dropped ones),
+            `"all"` (every current edge; stronger, restricts coverage more) or
+            `"mst"` (the edges of the minimum spanning forest of the current graph on
+            $\\xi_k$: `N - 1` edges for a connected team, any other edge may
             break; not the paper's, see docs/shield.md "Which edges are kept").
-        triangle_rule: apply Remark 2's edge selection (``edges="critical"`` only).
+        triangle_rule: apply Remark 2's edge selection (`edges="critical"` only).
         check_graph: in joint mode, also require the predicted graph on
-            :math:`\\xi_{k+1}` to be connected (the requirement, not only its proxy).
-        linearization: the QP rows, ``"conservative"`` (chords of an inscribed polygon of
+            $\\xi_{k+1}$ to be connected (the requirement, not only its proxy).
+        linearization: the QP rows, `"conservative"` (chords of an inscribed polygon of
             the exact disc, over the arc the QP can reach: inner, the certificate rarely
-            acts) or ``"tangent"`` (the paper's tangent at the stop action, one row per
+            acts) or `"tangent"` (the paper's tangent at the stop action, one row per
             edge: not conservative, the certificate pulls back). See the module docstring.
-        chords: chords per side of the conservative fan (``2 * chords`` rows per edge).
+        chords: chords per side of the conservative fan (`2 * chords` rows per edge).
         eta: the CBF rate in (0, 1].
 
     Examples:
@@ -301,14 +302,24 @@ class ConnectivityBuilder(ConstraintBuilder):
             raise ValueError(
                 f"ConnectivityBuilder.linearization={linearization!r}; accepted values: {list(LINEARIZATIONS)}"
             )
-        if isinstance(chords, bool) or not isinstance(chords, int) or chords < 1:
-            raise ValueError(f"ConnectivityBuilder.chords={chords!r}: must be an integer >= 1")
         self.linearization = linearization
-        self.chords = chords
+        self.chords = check_int("ConnectivityBuilder", "chords", chords, minimum=1)
+
+    def check_dynamics(self, dynamics) -> str | None:
+        """Lemma 2: the critical edges are a sufficient proxy for connectivity when
+        $v_{max} \\le (R_c - R_\\epsilon) / (6 \\Delta t)$; the text of the warning otherwise."""
+        bound = (self.comm_radius - self.near_radius) / (6 * dynamics.dt)
+        if dynamics.v_max <= bound + 1e-12:
+            return None
+        return (
+            f"v_max={dynamics.v_max} breaks Lemma 2's bound v_max <= (R_c - R_eps)/(6 dt) = "
+            f"{bound:g}; the critical-edge barrier is then not a sufficient proxy for "
+            "connectivity (joint mode still checks the graph)"
+        )
 
     # --- which edges ------------------------------------------------------------------------
     def critical_pairs(self, state: ShieldState) -> tuple[Tensor, Tensor]:
-        """``(critical, kept)`` bool ``[B, P]`` on :math:`\\xi_k` (see :func:`critical_pairs`)."""
+        """`(critical, kept)` bool `[B, P]` on $\\xi_k$ (see `critical_pairs`)."""
         return state.memo(
             f"critical/{id(self)}",
             lambda: critical_pairs(
@@ -322,12 +333,12 @@ class ConnectivityBuilder(ConstraintBuilder):
         )
 
     def critical_matrix(self, state: ShieldState) -> tuple[Tensor, Tensor]:
-        """``(critical, kept)`` bool ``[B, N, N]`` on :math:`\\xi_k` (see :func:`critical_edges`)."""
+        """`(critical, kept)` bool `[B, N, N]` on $\\xi_k$ (see `critical_edges`)."""
         crit, kept = self.critical_pairs(state)
         return state.pairs_to_matrix(crit, False), state.pairs_to_matrix(kept, False)
 
     def active(self, state: ShieldState) -> Tensor:
-        """``[B, P]`` bool: the pair's edge is maintained this step."""
+        """`[B, P]` bool: the pair's edge is maintained this step."""
 
         def build() -> Tensor:
             if self.edges == "all":
@@ -340,17 +351,17 @@ class ConnectivityBuilder(ConstraintBuilder):
         return state.memo(f"connectivity_active/{id(self)}", build)
 
     def allowed_decrease(self, state: ShieldState) -> Tensor:
-        """How much ``h`` may drop this step: ``eta * max(h(xi_k), 0)``, ``[B, P]``.
+        """How much `h` may drop this step: `eta * max(h(xi_k), 0)`, `[B, P]`.
 
-        For ``h >= 0`` this is eq. (18). An edge inside the safety-margin band
-        (``R_c - margin < ||xi_ij|| <= neighbour_radius``, so ``h < 0`` for the barrier at
-        ``R_c - margin`` while the env's own edge still exists) must merely not decrease:
+        For `h >= 0` this is eq. (18). An edge inside the safety-margin band
+        (`R_c - margin < ||xi_ij|| <= neighbour_radius`, so `h < 0` for the barrier at
+        `R_c - margin` while the env's own edge still exists) must merely not decrease:
         the stop action satisfies that, so such a state is not "unsafe".
         """
         return self.eta * self.barrier(state).clamp_min(0.0)
 
     def barrier(self, state: ShieldState) -> Tensor:
-        """:math:`h^c_{ij}(\\xi_k)` for every pair, ``[B, P]``."""
+        """$h^c_{ij}(\\xi_k)$ for every pair, `[B, P]`."""
         return self.comm_radius**2 - state.pair_dist2
 
     # --- the builder protocol -----------------------------------------------------------------
@@ -378,11 +389,11 @@ class ConnectivityBuilder(ConstraintBuilder):
         return self.u_form(state, self.stop_rows(state))
 
     def local_rows(self, state: ShieldState, share: float = 0.5) -> Rows:
-        """Per-agent rows for decentralized mode (see :meth:`ConstraintBuilder.local_rows`).
+        """Per-agent rows for decentralized mode (see `ConstraintBuilder.local_rows`).
 
-        ``"tangent"``: half of the pair row (the tangent of the midpoint disc).
-        ``"conservative"``: the chord fan of agent ``i``'s midpoint disc
-        :math:`\\|\\tfrac12 \\xi_{ij} + \\Delta t^2 \\delta_i\\|^2 \\le \\tfrac14 (\\|\\xi_{ij}\\|^2 + \\eta h)`.
+        `"tangent"`: half of the pair row (the tangent of the midpoint disc).
+        `"conservative"`: the chord fan of agent `i`'s midpoint disc
+        $\\|\\tfrac12 \\xi_{ij} + \\Delta t^2 \\delta_i\\|^2 \\le \\tfrac14 (\\|\\xi_{ij}\\|^2 + \\eta h)$.
         """
         if self.linearization == "tangent":
             return super().local_rows(state, share)
@@ -453,14 +464,14 @@ class ConnectivityBuilder(ConstraintBuilder):
 
     # --- the requirement itself (joint mode) ------------------------------------------------------
     def joint_requirement(self, state: ShieldState, direction: Tensor, alpha: Tensor) -> Tensor:
-        """Largest ``alpha' <= alpha`` keeping the predicted graph connected, ``[B]``.
+        """Largest `alpha' <= alpha` keeping the predicted graph connected, `[B]`.
 
-        Applies where the graph on :math:`\\xi_k` is connected. If the graph on
-        :math:`\\xi_{k+1}(u_{stop} + \\alpha d)` is disconnected, ``alpha`` is pulled back
+        Applies where the graph on $\\xi_k$ is connected. If the graph on
+        $\\xi_{k+1}(u_{stop} + \\alpha d)$ is disconnected, `alpha` is pulled back
         to the bottleneck of the edges present now: every current edge stays within
-        :math:`R_c` on an interval :math:`[0, t_{ij}]` (a concave quadratic in alpha),
-        and the graph of edges with :math:`t_{ij} \\ge \\tau` is connected for the
-        largest such :math:`\\tau` -- exactly, no bisection.
+        $R_c$ on an interval $[0, t_{ij}]$ (a concave quadratic in alpha),
+        and the graph of edges with $t_{ij} \\ge \\tau$ is connected for the
+        largest such $\\tau$ -- exactly, no bisection.
         """
         if not self.check_graph or state.n_agents < 2:
             return alpha
@@ -475,8 +486,8 @@ class ConnectivityBuilder(ConstraintBuilder):
         return alpha.index_copy(0, idx, sub)
 
     def _disconnects(self, state: ShieldState, direction: Tensor, alpha: Tensor):
-        """``(present [B, P], bad [B], dd [B, P, 2])``: ``bad`` where the graph on
-        :math:`\\xi_k` is connected and the predicted one at ``alpha`` is not."""
+        """`(present [B, P], bad [B], dd [B, P, 2])`: `bad` where the graph on
+        $\\xi_k$ is connected and the predicted one at `alpha` is not."""
         present = state.pair_dist2 <= self.neighbour_radius**2  # [B, P]
         now = state.memo(
             f"connected_now/{id(self)}",
@@ -488,7 +499,7 @@ class ConnectivityBuilder(ConstraintBuilder):
         return present, now & ~pred, dd
 
     def requirement_holds(self, state: ShieldState, direction: Tensor, alpha: Tensor) -> Tensor:
-        """``[B]`` bool: the predicted graph at ``alpha`` stays connected (no bottleneck)."""
+        """`[B]` bool: the predicted graph at `alpha` stays connected (no bottleneck)."""
         if not self.check_graph or state.n_agents < 2:
             return torch.ones(state.batch_size, dtype=torch.bool, device=state.device)
         return ~self._disconnects(state, direction, alpha)[1]
@@ -496,8 +507,8 @@ class ConnectivityBuilder(ConstraintBuilder):
     def _bottleneck(
         self, state: ShieldState, dd: Tensor, present: Tensor, alpha: Tensor, idx=None
     ) -> Tensor:
-        """``min(alpha, tau*)``: the largest ``tau`` whose current edges with ``t_ij >= tau``
-        connect the graph (``t_ij``: when edge ``ij`` leaves :math:`R_c` along the line)."""
+        """`min(alpha, tau*)`: the largest `tau` whose current edges with `t_ij >= tau`
+        connect the graph (`t_ij`: when edge `ij` leaves $R_c$ along the line)."""
         xi = state.pair_diff if idx is None else state.pair_diff[idx]
         d2 = state.pair_dist2 if idx is None else state.pair_dist2[idx]
         a = -(state.dt2 * state.dt2) * sqnorm(dd)

@@ -1,12 +1,12 @@
-"""Acceleration bound :math:`\\|u_i\\| \\le u_{max}`.
+"""Acceleration bound $\\|u_i\\| \\le u_{max}$.
 
-.. math::
-
-    m(u) = \\max(u_{max}^2, \\|u_{stop,i}\\|^2) - \\|u_i\\|^2 \\ge 0 .
+$$
+m(u) = \\max(u_{max}^2, \\|u_{stop,i}\\|^2) - \\|u_i\\|^2 \\ge 0 .
+$$
 
 A plain bound (no rate eta). The stop action is always admitted (Remark 4): with
-``u_max >= v_max / dt`` (validated by :class:`DoubleIntegrator`) the max only matters
-for a speed above ``v_max`` by rounding. The QP uses the inscribed regular polygon
+`u_max >= v_max / dt` (validated by `DoubleIntegrator`) the max only matters
+for a speed above `v_max` by rounding. The QP uses the inscribed regular polygon
 with one vertex along the stop action, so the stop action stays QP-feasible even when
 it lies on the disc; the certificate checks the exact disc.
 """
@@ -25,7 +25,7 @@ __all__ = ["InputBound"]
 
 
 class InputBound(ConstraintBuilder):
-    """Keeps :math:`\\|u_i\\| \\le u_{max}` for every agent.
+    """Keeps $\\|u_i\\| \\le u_{max}$ for every agent.
 
     Args:
         u_max: acceleration bound [m/s^2].
@@ -49,7 +49,7 @@ class InputBound(ConstraintBuilder):
         self.register_buffer("normals", polygon_normals(self.sides))
 
     def _radius2(self, state: ShieldState) -> Tensor:
-        """``max(u_max^2, ||u_stop||^2)``, ``[B, N]``."""
+        """`max(u_max^2, ||u_stop||^2)`, `[B, N]`."""
         return sqnorm(state.u_stop).clamp_min(self.u_max**2)
 
     def stop_rows(self, state: ShieldState) -> Rows:
@@ -66,7 +66,7 @@ class InputBound(ConstraintBuilder):
         return self.u_form(state, self.stop_rows(state))
 
     def reach(self, state: ShieldState) -> Tensor:
-        """The polygon is inscribed in ``||u|| <= r``: ``||u - u_stop|| <= r + ||u_stop||``."""
+        """The polygon is inscribed in `||u|| <= r`: `||u - u_stop|| <= r + ||u_stop||`."""
         s2 = sqnorm(state.u_stop)
         return s2.clamp_min(self.u_max**2).sqrt() + s2.sqrt()
 

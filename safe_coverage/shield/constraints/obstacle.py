@@ -1,13 +1,13 @@
 """Obstacle avoidance within sensing range (paper eq. 16, 20).
 
-.. math::
+$$
+h^o_{il}(\\xi) = \\|\\xi_i - p^{ob}_l\\|^2 - R_o^2, \\qquad
+h^o_{il}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^o_{il}(\\xi_k), \\quad
+l \\in \\check{\\mathcal N}_i = \\{l : \\|\\xi_i - p^{ob}_l\\| \\le R_s\\}.
+$$
 
-    h^o_{il}(\\xi) = \\|\\xi_i - p^{ob}_l\\|^2 - R_o^2, \\qquad
-    h^o_{il}(\\xi_{k+1}) \\ge (1 - \\eta)\\, h^o_{il}(\\xi_k), \\quad
-    l \\in \\check{\\mathcal N}_i = \\{l : \\|\\xi_i - p^{ob}_l\\| \\le R_s\\}.
-
-Obstacles are static point centres ``[B, K, 2]``; rows with non-finite coordinates are
-treated as absent (so a fixed ``K`` can be padded with NaN). Convex in ``u``.
+Obstacles are static point centres `[B, K, 2]`; rows with non-finite coordinates are
+treated as absent (so a fixed `K` can be padded with NaN). Convex in `u`.
 """
 
 from __future__ import annotations
@@ -23,14 +23,14 @@ __all__ = ["ObstacleBuilder"]
 
 
 class ObstacleBuilder(ConstraintBuilder):
-    """Keeps every UAV at least ``safe_distance`` from every sensed obstacle centre.
+    """Keeps every UAV at least `safe_distance` from every sensed obstacle centre.
 
     Args:
-        safe_distance: :math:`R_o` [m].
+        safe_distance: $R_o$ [m].
 
     Keyword Args:
-        sensing_radius: :math:`R_s` [m]; only obstacles within it (on :math:`\\xi`)
-            are constrained. ``None`` constrains every obstacle.
+        sensing_radius: $R_s$ [m]; only obstacles within it (on $\\xi$)
+            are constrained. `None` constrains every obstacle.
         eta: the CBF rate in (0, 1].
 
     Examples:
@@ -46,6 +46,7 @@ class ObstacleBuilder(ConstraintBuilder):
 
     name = "obstacle"
     coupling = "agent"
+    reads_obstacles = True
     convex = True
 
     def __init__(
@@ -72,14 +73,14 @@ class ObstacleBuilder(ConstraintBuilder):
         return state.memo(f"obstacle_geometry/{id(self)}", build)
 
     def barrier(self, state: ShieldState) -> Tensor:
-        """:math:`h^o_{il}(\\xi_k)`, ``[B, N, K]`` (absent obstacles: ``+inf``)."""
+        """$h^o_{il}(\\xi_k)$, `[B, N, K]` (absent obstacles: `+inf`)."""
         _, e, _ = self._geometry(state)
         h = sqnorm(e) - self.safe_distance**2
         valid = torch.isfinite(state.obstacles).all(-1).unsqueeze(-2)
         return torch.where(valid, h, math.inf)
 
     def active(self, state: ShieldState) -> Tensor:
-        """``[B, N, K]`` bool: obstacle ``l`` is sensed by UAV ``i``."""
+        """`[B, N, K]` bool: obstacle `l` is sensed by UAV `i`."""
         return self._geometry(state)[2]
 
     def stop_rows(self, state: ShieldState) -> Rows:

@@ -1,13 +1,13 @@
-"""Speed limit after the step: :math:`\\|v_k + \\Delta t\\, u_k\\| \\le v_{max}`.
+"""Speed limit after the step: $\\|v_k + \\Delta t\\, u_k\\| \\le v_{max}$.
 
-.. math::
-
-    m(u) = v_{max}^2 - \\|v_k + \\Delta t\\, u\\|^2 \\ge 0 .
+$$
+m(u) = v_{max}^2 - \\|v_k + \\Delta t\\, u\\|^2 \\ge 0 .
+$$
 
 A plain bound (no rate eta). The QP uses the inscribed regular polygon
-(``sides`` rows per agent, centred at the stop action, one vertex along the nominal
+(`sides` rows per agent, centred at the stop action, one vertex along the nominal
 action's desired velocity change), so every QP-feasible point satisfies the exact
-disc, which the certificate checks. Keeping :math:`\\|v_{k+1}\\| \\le v_{max}` also
+disc, which the certificate checks. Keeping $\\|v_{k+1}\\| \\le v_{max}$ also
 means an env that clips the speed never alters the shielded prediction.
 """
 
@@ -25,14 +25,14 @@ __all__ = ["VelocityLimit"]
 
 
 class VelocityLimit(ConstraintBuilder):
-    """Keeps :math:`\\|v_{k+1}\\| \\le v_{max}` for every agent.
+    """Keeps $\\|v_{k+1}\\| \\le v_{max}$ for every agent.
 
     Args:
         v_max: speed bound [m/s].
 
     Keyword Args:
         sides: rows of the inscribed polygon in the QP (>= 3; the QP keeps
-            :math:`\\cos(\\pi / sides)` of the radius in the worst direction).
+            $\\cos(\\pi / sides)$ of the radius in the worst direction).
 
     Examples:
         >>> VelocityLimit(1.0, sides=8).normals.shape
@@ -68,7 +68,7 @@ class VelocityLimit(ConstraintBuilder):
         return self.u_form(state, self.stop_rows(state))
 
     def reach(self, state: ShieldState) -> float:
-        """The polygon is inscribed in ``||u - u_stop|| <= v_max / dt``."""
+        """The polygon is inscribed in `||u - u_stop|| <= v_max / dt`."""
         return self.v_max / state.dt
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
