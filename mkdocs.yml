@@ -7,6 +7,8 @@ repo_name: safe-coverage
 docs_dir: docs
 site_dir: site
 strict: true
+exclude_docs: |
+  gen_cli_reference.py
 
 theme:
   name: material
@@ -47,6 +49,7 @@ nav:
       - Policies: api/policies.md
       - Evaluation: api/evaluation.md
       - Training: api/training.md
+      - Algorithms: api/algorithms.md
       - Deployment: api/deploy.md
       - Command line: api/cli.md
 
@@ -68,9 +71,10 @@ markdown_extensions:
       base_path: ["."]
       check_paths: true
 
+# MathJax 3.2.2 (npm package mathjax, Apache-2.0), bundled: formulas render offline
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax/tex-svg.js
 
 plugins:
   - search

@@ -2,9 +2,9 @@
 
 Public API:
 
-- :class:`CoverageEnv`, :class:`CoverageConfig`, :func:`make_config` -- the coverage task.
-- :class:`CBFShield`, :class:`DoubleIntegrator` -- the discrete-time CBF shield transform.
-- :class:`GradientCoveragePolicy` -- the gradient baseline (eq. 28).
+- `CoverageEnv`, `CoverageConfig`, `make_config` -- the coverage task.
+- `CBFShield`, `DoubleIntegrator` -- the discrete-time CBF shield transform.
+- `GradientCoveragePolicy` -- the gradient baseline (eq. 28).
 """
 
 from __future__ import annotations

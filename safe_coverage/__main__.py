@@ -1,4 +1,4 @@
-"""``python -m safe_coverage``: the `safe-coverage` command line."""
+"""`python -m safe_coverage`: the `safe-coverage` command line."""
 
 from __future__ import annotations
 

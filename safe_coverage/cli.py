@@ -43,6 +43,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{PROG}: error: {message} (see `{self.prog} --help`)\n")
 
 
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that shows every default worth showing (not those of flags or empty ones)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default in (None, False, "", [], argparse.SUPPRESS):
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
 def _user_errors() -> tuple[type[BaseException], ...]:
     from .envs.config import ConfigError
     from .overrides import OverrideError
@@ -59,8 +68,8 @@ def _say(args: argparse.Namespace, *lines: str) -> None:
 
 
 def format_table(rows: dict[str, dict[str, dict[str, float]]], metrics: list[str]) -> str:
-    """A plain-text table: one row per name, ``mean ± ci95`` per metric (the mean and
-    ``n=1`` for a single episode)."""
+    """A plain-text table: one row per name, `mean ± ci95` per metric (the mean and
+    `n=1` for a single episode)."""
     from .evaluation import format_mean_ci
 
     head = ["name", *metrics]
@@ -176,7 +185,7 @@ def _is_run_folder(path: Path) -> bool:
 
 
 def _run_folder(args: argparse.Namespace) -> Path:
-    """The run folder of ``train``: unique by default; a used one only with --resume or
+    """The run folder of `train`: unique by default; a used one only with --resume or
     --overwrite; --resume needs the folder's last checkpoint (and creates nothing)."""
     if args.resume and args.overwrite:
         raise CLIError("--resume continues a run and --overwrite deletes it; pass one of them")
@@ -375,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .policies import controller_names
     from .training import preset_names
 
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = _Formatter
     common = [_common()]
     p = _Parser(prog=PROG, description=__doc__.splitlines()[0].replace("`", ""),
                 epilog="Run `safe-coverage COMMAND --help` for the options of a command.",
@@ -387,16 +396,17 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a controller on a scenario (all episodes as one batched "
                                    "env); print the metrics, write metrics.json and a trajectory "
                                    "picture.", formatter_class=fmt, parents=common)
-    r.add_argument("--scenario", default="a", choices=scenario_names())
+    r.add_argument("--scenario", default="a", choices=scenario_names(), help="scenario preset")
     r.add_argument("--policy", default="gradient", choices=[*controller_names(), "random", "zero"],
                    help="a registered controller (safe_coverage.policies), or random / zero "
                         "accelerations")
     r.add_argument("--episodes", type=int, default=100, help="episodes, run as one batched env")
     r.add_argument("--max-steps", type=int, default=None,
                    help="horizon T (default: the scenario's)")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--device", default="cpu")
-    r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"])
+    r.add_argument("--seed", type=int, default=0, help="seed of the env generator")
+    r.add_argument("--device", default="cpu", help="device of the env (and the shield)")
+    r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"],
+                   help="CBF shield mode (none: unshielded)")
     r.add_argument("--backend", default="torch", help="QP backend of the shield")
     _add_set(r, "CoverageConfig fields (FIELD or env.FIELD)")
     r.add_argument("--out", default="out/rollout", help="output folder")
@@ -408,11 +418,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train one algorithm on one scenario. Every run gets its own "
                                    "folder: a used folder is refused unless --resume or "
                                    "--overwrite.", formatter_class=fmt, parents=common)
-    t.add_argument("--algo", default="marlsp", choices=sorted(ALGORITHMS))
-    t.add_argument("--scenario", default="a", choices=scenario_names())
+    t.add_argument("--algo", default="marlsp", choices=sorted(ALGORITHMS), help="algorithm")
+    t.add_argument("--scenario", default="a", choices=scenario_names(), help="scenario preset")
     t.add_argument("--preset", default="fast",
                    help=f"preset name ({', '.join(preset_names())}) or a YAML file")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=0, help="seed of torch, numpy, python and the envs")
     t.add_argument("--logdir", default=None,
                    help="run folder (default: a new runs/ALGO_SCENARIO_sSEED_TIMESTAMP)")
     t.add_argument("--device", default=None, help="device of the networks and envs "
@@ -433,14 +443,14 @@ def build_parser() -> argparse.ArgumentParser:
                                                           f"({', '.join(scenario_names())})")
     e.add_argument("--algos", default="marlsp,maddpg,iql,gradient",
                    help="comma-separated algorithms (learned ones and controllers)")
-    e.add_argument("--episodes", type=int, default=100)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--episodes", type=int, default=100, help="episodes per cell")
+    e.add_argument("--seed", type=int, default=0, help="seed of the PoI layouts (same for every cell)")
     e.add_argument("--checkpoint-dir", default=None,
                    help="folder holding ALGO_SCENARIO.pt for every learned cell "
                         "(default: the shipped checkpoints)")
     e.add_argument("--gradient-max-steps", type=int, default=200,
                    help="horizon of the gradient controller")
-    e.add_argument("--device", default="cpu")
+    e.add_argument("--device", default="cpu", help="device of the envs and policies")
     _add_set(e, "CoverageConfig fields (FIELD or env.FIELD), e.g. poi_layout=scattered for an "
                 "out-of-distribution test")
     e.add_argument("--figures", action="store_true",
@@ -455,11 +465,12 @@ def build_parser() -> argparse.ArgumentParser:
                                     "its provenance and an evaluation beside it.",
                         formatter_class=fmt, parents=common)
     sh.add_argument("run", help="the run folder (--logdir of safe-coverage train)")
-    sh.add_argument("--checkpoint", default="final.pt", choices=["final.pt", "last.pt"])
+    sh.add_argument("--checkpoint", default="final.pt", choices=["final.pt", "last.pt"],
+                    help="which checkpoint of the run")
     sh.add_argument("--name", default=None, help="file stem (default: ALGO_SCENARIO)")
     sh.add_argument("--out", default=None, help="output folder (default: RUN/shipped)")
     sh.add_argument("--episodes", type=int, default=100, help="evaluation episodes recorded")
-    sh.add_argument("--seed", type=int, default=0)
+    sh.add_argument("--seed", type=int, default=0, help="seed of the recorded evaluation")
     sh.add_argument("--note", default="", help="free text stored with the provenance")
     sh.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     sh.set_defaults(func=cmd_ship)
@@ -471,8 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scenario", default=None, choices=scenario_names(),
                    help="scenario of the shipped MARLSP policy (default: a; with --checkpoint: "
                         "the checkpoint's)")
-    d.add_argument("--episodes", type=int, default=10)
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--episodes", type=int, default=10, help="episodes, run as one batched env")
+    d.add_argument("--seed", type=int, default=0, help="seed of the env generator")
     d.add_argument("--checkpoint", default=None, help="a checkpoint file (default: shipped)")
     _add_set(d, "CoverageConfig fields (FIELD or env.FIELD)")
     d.add_argument("--out", default="out/demo", help="output folder")

@@ -1,14 +1,14 @@
-"""Typed ``KEY=VALUE`` overrides of the config dataclasses.
+"""Typed `KEY=VALUE` overrides of the config dataclasses.
 
-One grammar serves every place a user types a setting (``--set`` of each subcommand,
+One grammar serves every place a user types a setting (`--set` of each subcommand,
 YAML presets): the value is read as YAML, then coerced to the type the dataclass
 field declares (`typing.get_type_hints`), so that
 
-- ``lr_actor=1e-3`` is a float (YAML 1.1 reads ``1e-3`` as a string),
-- ``exploration_frames=2e6`` is the integer 2000000 (integral values only),
-- ``spawn_center=[5,5]`` is the tuple ``(5.0, 5.0)``,
-- ``time_budget_s=none`` is ``None`` where the field allows it,
-- ``gamma=high`` fails with the field's name and the type it expects.
+- `lr_actor=1e-3` is a float (YAML 1.1 reads `1e-3` as a string),
+- `exploration_frames=2e6` is the integer 2000000 (integral values only),
+- `spawn_center=[5,5]` is the tuple `(5.0, 5.0)`,
+- `time_budget_s=none` is `None` where the field allows it,
+- `gamma=high` fails with the field's name and the type it expects.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ __all__ = ["OverrideError", "coerce", "coerce_fields", "describe", "field_types"
 
 
 class OverrideError(ValueError):
-    """A ``KEY=VALUE`` override that does not parse or does not fit its field's type."""
+    """A `KEY=VALUE` override that does not parse or does not fit its field's type."""
 
 
 _NONE_WORDS = ("none", "null", "~")
@@ -150,10 +150,10 @@ def _coerce(hint: Any, value: Any) -> Any:
 
 
 def coerce(hint: Any, value: Any, where: str = "value") -> Any:
-    """``value`` converted to the type ``hint`` (see the module docstring).
+    """`value` converted to the type `hint` (see the module docstring).
 
     Raises:
-        OverrideError: naming ``where``, the value and the expected type.
+        OverrideError: naming `where`, the value and the expected type.
     """
     try:
         return _coerce(hint, value)
@@ -163,13 +163,13 @@ def coerce(hint: Any, value: Any, where: str = "value") -> Any:
 
 @functools.cache
 def field_types(cls: type) -> dict[str, Any]:
-    """``{field: type}`` of a dataclass, with its string annotations resolved."""
+    """`{field: type}` of a dataclass, with its string annotations resolved."""
     hints = typing.get_type_hints(cls)
     return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls)}
 
 
 def coerce_fields(cls: type, data: dict[str, Any], where: str | None = None) -> dict[str, Any]:
-    """Every ``data`` entry coerced to the type of the field of ``cls`` it names.
+    """Every `data` entry coerced to the type of the field of `cls` it names.
 
     Raises:
         OverrideError: an unknown field (the message lists the valid ones), or a value
@@ -185,10 +185,10 @@ def coerce_fields(cls: type, data: dict[str, Any], where: str | None = None) -> 
 
 
 def split_item(item: str) -> tuple[str, Any]:
-    """``"KEY=VALUE"`` -> ``(KEY, VALUE read as YAML)``.
+    """`"KEY=VALUE"` -> `(KEY, VALUE read as YAML)`.
 
     Raises:
-        OverrideError: no ``=``, an empty key, or a value that is not valid YAML.
+        OverrideError: no `=`, an empty key, or a value that is not valid YAML.
     """
     key, sep, text = item.partition("=")
     key = key.strip()

@@ -166,3 +166,32 @@ def test_shell_block_commands_are_valid(page, line, lang, body, markers):
             assert (ROOT / argv[1]).is_file(), f"{where}: {argv[1]} does not exist"
         elif argv[0] == "python" and argv[1:3] == ["-m", "safe_coverage"]:
             _check_safe_coverage(argv[3:], where)
+
+
+def test_cli_reference_page_is_generated_from_the_parser():
+    import subprocess
+    import sys
+
+    # a fresh process: the blocks above may register extra algorithms in this one
+    proc = subprocess.run([sys.executable, str(ROOT / "docs" / "gen_cli_reference.py"), "--stdout"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
+    for name in ("rollout", "train", "evaluate", "ship", "demo"):
+        assert f"## `safe-coverage {name}`" in text
+    assert "`--checkpoint-dir`" in text and "`--overwrite`" in text
+    assert (ROOT / "docs" / "api" / "cli.md").read_text() == text, (
+        "docs/api/cli.md is out of date: run `python docs/gen_cli_reference.py`")
+
+
+def test_docs_render_offline_and_speak_markdown():
+    """MathJax is bundled (no CDN) and no docstring holds RST roles or ``.. math::``."""
+    mk = (ROOT / "mkdocs.yml").read_text()
+    assert "http" not in mk.split("extra_javascript:", 1)[1].split("\n\n", 1)[0]
+    assert (ROOT / "docs" / "javascripts" / "mathjax" / "tex-svg.js").stat().st_size > 1_000_000
+    role = re.compile(r":(class|func|meth|mod|attr|data|obj|exc):`|\.\. math::|``")
+    pending = ("safe_coverage/shield/", "safe_coverage/algorithms/")  # converted by their owners
+    found = [f"{p.relative_to(ROOT)}:{i}" for p in sorted((ROOT / "safe_coverage").rglob("*.py"))
+             if not str(p.relative_to(ROOT)).startswith(pending)
+             for i, line in enumerate(p.read_text().splitlines(), 1) if role.search(line)]
+    assert not found, f"RST markup left (write Markdown: `X`, $$...$$): {found[:20]}"

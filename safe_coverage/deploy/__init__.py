@@ -1,12 +1,12 @@
 """Deployment: one UAV's policy + decentralized shield, and policy export (Section V-D).
 
-- :class:`UAVController` - the piece a ROS / PX4 bridge calls every control period.
-- :class:`AgentActor` - one agent's actor as a plain ``nn.Module``.
-- :func:`export_actor` / :func:`load_exported_actor` - ``torch.export`` (or TorchScript)
+- `UAVController` - the piece a ROS / PX4 bridge calls every control period.
+- `AgentActor` - one agent's actor as a plain `nn.Module`.
+- `export_actor` / `load_exported_actor` - `torch.export` (or TorchScript)
   files of an actor, with the metadata a bridge needs.
-- :func:`local_information` / :func:`local_observation` - what a UAV knows, and its
+- `local_information` / `local_observation` - what a UAV knows, and its
   observation built by the env's own builder.
-- :class:`DecentralizedTeam` - N controllers as a TorchRL policy, for closed-loop tests.
+- `DecentralizedTeam` - N controllers as a TorchRL policy, for closed-loop tests.
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
-"""One UAV's deterministic actor as a plain ``nn.Module`` (no TensorDict, no vmap).
+"""One UAV's deterministic actor as a plain `nn.Module` (no TensorDict, no vmap).
 
-A trained MADDPG / MARLSP policy is a TorchRL ``TensorDictSequential``: a
-``MultiAgentMLP`` (``observation -> param``), a ``TanhModule`` (``param -> velocity
-command`` or ``-> action``) and, for the paper's velocity output (Section V-C), the
-:class:`~safe_coverage.algorithms.maddpg.VelocityHead` that turns the desired velocity
-into the acceleration tracking it in one step. :class:`AgentActor` is that chain for
+A trained MADDPG / MARLSP policy is a TorchRL `TensorDictSequential`: a
+`MultiAgentMLP` (`observation -> param`), a `TanhModule` (`param -> velocity
+command` or `-> action`) and, for the paper's velocity output (Section V-C), the
+`VelocityHead` that turns the desired velocity
+into the acceleration tracking it in one step. `AgentActor` is that chain for
 *one* agent: with shared parameters every agent has the same weights, with per-agent
-parameters it holds agent ``i``'s slice. It is what :class:`~safe_coverage.deploy.UAVController`
-runs and what :func:`~safe_coverage.deploy.export_actor` exports.
+parameters it holds agent `i`'s slice. It is what `UAVController`
+runs and what `export_actor` exports.
 """
 
 from __future__ import annotations
@@ -32,12 +32,12 @@ OUTPUTS = ("velocity", "acceleration")
 
 @dataclass(frozen=True)
 class ActorSpec:
-    """What an :class:`AgentActor` computes, in numbers a deployment needs.
+    """What an `AgentActor` computes, in numbers a deployment needs.
 
     Attributes:
-        obs_dim: length of the observation vector (``ObservationLayout.dim``).
-        output: ``"velocity"`` (tanh desired velocity, tracked by an acceleration) or
-            ``"acceleration"`` (tanh acceleration).
+        obs_dim: length of the observation vector (`ObservationLayout.dim`).
+        output: `"velocity"` (tanh desired velocity, tracked by an acceleration) or
+            `"acceleration"` (tanh acceleration).
         dt: control period [s] of the velocity head.
         v_max: speed bound [m/s] of the velocity head.
         u_max: acceleration bound [m/s^2] of the velocity head.
@@ -58,10 +58,10 @@ class ActorSpec:
 
 
 def plain_mlp(mlp: MultiAgentMLP, agent: int, *, allow_centralized: bool = False) -> nn.Sequential:
-    """Agent ``agent``'s network of a ``MultiAgentMLP`` as a plain ``nn.Sequential``.
+    """Agent `agent`'s network of a `MultiAgentMLP` as a plain `nn.Sequential`.
 
     With shared parameters every agent gets the same weights. A centralised network
-    (a MADDPG critic) is refused unless ``allow_centralized``: its input is then the
+    (a MADDPG critic) is refused unless `allow_centralized`: its input is then the
     concatenation of all agents' inputs.
     """
     if mlp.centralized and not allow_centralized:
@@ -96,18 +96,18 @@ def plain_mlp(mlp: MultiAgentMLP, agent: int, *, allow_centralized: bool = False
 
 
 class AgentActor(nn.Module):
-    """One agent's deterministic policy: ``(observation, velocity) -> acceleration``.
+    """One agent's deterministic policy: `(observation, velocity) -> acceleration`.
 
     Computes exactly what the TorchRL policy computes for that agent:
-    ``param = MLP(o_i)``, ``c = low + (high - low) (tanh(param) + 1) / 2`` and, for the
-    velocity output, ``u = clip(clip(c, v_max) - v_i) / dt, u_max)`` (norm clips), else
-    ``u = c``.
+    `param = MLP(o_i)`, `c = low + (high - low) (tanh(param) + 1) / 2` and, for the
+    velocity output, `u = clip(clip(c, v_max) - v_i) / dt, u_max)` (norm clips), else
+    `u = c`.
 
     Args:
-        mlp: the agent's network ``[..., obs_dim] -> [..., 2]``.
-        low: ``[2]`` lower bound of the tanh map.
-        high: ``[2]`` upper bound of the tanh map.
-        spec: the :class:`ActorSpec`.
+        mlp: the agent's network `[..., obs_dim] -> [..., 2]`.
+        low: `[2]` lower bound of the tanh map.
+        high: `[2]` upper bound of the tanh map.
+        spec: the `ActorSpec`.
 
     Examples:
         >>> actor = AgentActor.from_policy(policy, agent=0)  # doctest: +SKIP
@@ -129,7 +129,7 @@ class AgentActor(nn.Module):
         self.velocity_output = spec.output == "velocity"
 
     def forward(self, observation: Tensor, velocity: Tensor) -> Tensor:
-        """Acceleration ``[..., 2]`` from ``observation [..., obs_dim]`` and ``velocity [..., 2]``."""
+        """Acceleration `[..., 2]` from `observation [..., obs_dim]` and `velocity [..., 2]`."""
         param = self.mlp(observation)
         c = self.low + (self.high - self.low) * (param.tanh() + 1) / 2
         if self.velocity_output:
@@ -140,18 +140,18 @@ class AgentActor(nn.Module):
     def from_policy(
         cls, policy: TensorDictSequential, agent: int, config: CoverageConfig | None = None
     ) -> AgentActor:
-        """Agent ``agent``'s actor from a MADDPG / MARLSP policy.
+        """Agent `agent`'s actor from a MADDPG / MARLSP policy.
 
         Args:
-            policy: the deterministic policy (``TrainedPolicy.policy`` or
-                ``AlgorithmParts.policy``): ``MultiAgentMLP`` -> ``TanhModule`` [->
-                ``VelocityHead``].
-            agent: the agent index in ``[0, n_agents)``.
+            policy: the deterministic policy (`TrainedPolicy.policy` or
+                `AlgorithmParts.policy`): `MultiAgentMLP` -> `TanhModule` [->
+                `VelocityHead`].
+            agent: the agent index in `[0, n_agents)`.
             config: the env config; only used to check that the network fits it.
 
         Raises:
             ValueError: for a policy of another structure (e.g. IQL's Q-network), an agent
-                index out of range, or a network that does not fit ``config``.
+                index out of range, or a network that does not fit `config`.
         """
         mods = list(policy.module) if isinstance(policy, TensorDictSequential) else [policy]
         if (

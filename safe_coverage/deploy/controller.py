@@ -1,10 +1,10 @@
 """The per-UAV controller of the physical experiment (paper Section V-D), in software.
 
-One :class:`UAVController` runs on one UAV. Each control period it takes what that UAV
+One `UAVController` runs on one UAV. Each control period it takes what that UAV
 knows (its own state, the states of the UAVs it hears from, the obstacles it senses,
 the PoIs), builds the observation exactly as the env does, runs that UAV's actor and
 the *decentralized* CBF shield, and returns a safe acceleration and the velocity
-setpoint ``v + dt u`` that a ROS / PX4 bridge forwards to the flight controller.
+setpoint `v + dt u` that a ROS / PX4 bridge forwards to the flight controller.
 """
 
 from __future__ import annotations
@@ -33,20 +33,20 @@ ArrayLike = Tensor | np.ndarray | Sequence[float] | Sequence[Sequence[float]]
 
 @dataclass
 class ControlOutput:
-    """What :meth:`UAVController.step` returns for one UAV and one control period.
+    """What `UAVController.step` returns for one UAV and one control period.
 
     Attributes:
-        acceleration: ``[2]`` the safe acceleration u_i [m/s^2] (hold for ``dt``).
-        velocity_setpoint: ``[2]`` ``v_i + dt u_i`` [m/s], the velocity at the end of
+        acceleration: `[2]` the safe acceleration u_i [m/s^2] (hold for `dt`).
+        velocity_setpoint: `[2]` `v_i + dt u_i` [m/s], the velocity at the end of
             the period; what a velocity-controlled flight stack tracks.
         intervened: the shield changed the policy's acceleration.
         fallback: the shield's certificate pulled the action back towards the stop
-            action ``-v_i/dt`` (or the state was already unsafe, or an input was
+            action `-v_i/dt` (or the state was already unsafe, or an input was
             non-finite); the output is safe, but not the closest safe action.
-        nominal: ``[2]`` the policy's own acceleration.
-        observation: ``[obs_dim]`` the observation the policy saw.
-        info: the shield's diagnostics (``time``, ``solve_time``, ``n_qp``, ...) and
-            ``team``: the agent indices of the local team the shield saw.
+        nominal: `[2]` the policy's own acceleration.
+        observation: `[obs_dim]` the observation the policy saw.
+        info: the shield's diagnostics (`time`, `solve_time`, `n_qp`, ...) and
+            `team`: the agent indices of the local team the shield saw.
     """
 
     acceleration: Tensor
@@ -99,7 +99,7 @@ def _trained_config(trained: Any) -> CoverageConfig:
 
 
 def _load(path: Path, device: str, load_trained) -> Any:
-    """An :func:`export_actor` file or a training checkpoint (``load_trained``) at ``path``."""
+    """An `export_actor` file or a training checkpoint (`load_trained`) at `path`."""
     if is_exported_file(path):
         return load_exported_actor(path)
     return load_trained(path, device=device)
@@ -108,29 +108,29 @@ def _load(path: Path, device: str, load_trained) -> Any:
 class UAVController:
     """One UAV's policy + decentralized CBF shield, on plain tensors.
 
-    The shield is :meth:`CBFShield.for_env <safe_coverage.shield.CBFShield.for_env>` in
-    ``mode="decentralized"`` for the *local team*: this UAV and the neighbours it knows
+    The shield is `CBFShield.for_env` in
+    `mode="decentralized"` for the *local team*: this UAV and the neighbours it knows
     (in index order). In decentralized mode every agent's QP and certificate use only
-    the state (no other agent's action), so the output equals agent ``i``'s row of the
-    team-level decentralized shield whenever the UAV knows the agents within ``R_c``
-    and their near neighbours (see ``docs/deployment.md``).
+    the state (no other agent's action), so the output equals agent `i`'s row of the
+    team-level decentralized shield whenever the UAV knows the agents within `R_c`
+    and their near neighbours (see `docs/deployment.md`).
 
     Args:
-        policy: a checkpoint path (``runs/<run>/checkpoints/last.pt``), a file of
-            :func:`~safe_coverage.deploy.export_actor` (or its :class:`ExportedActor`), a
-            :class:`~safe_coverage.training.TrainedPolicy`, a MADDPG/MARLSP
-            ``TensorDictSequential`` policy, or an :class:`AgentActor`.
-        agent: this UAV's index ``i`` in ``[0, n_agents)`` (its slot in the team; with
-            per-agent parameters it picks agent ``i``'s weights).
+        policy: a checkpoint path (`runs/<run>/checkpoints/last.pt`), a file of
+            `export_actor` (or its `ExportedActor`), a
+            `TrainedPolicy`, a MADDPG/MARLSP
+            `TensorDictSequential` policy, or an `AgentActor`.
+        agent: this UAV's index `i` in `[0, n_agents)` (its slot in the team; with
+            per-agent parameters it picks agent `i`'s weights).
 
     Keyword Args:
-        config: the env config (required for a bare policy or an :class:`AgentActor`;
+        config: the env config (required for a bare policy or an `AgentActor`;
             taken from the checkpoint or the exported file otherwise).
-        backend: the QP backend name (default: the run's ``shield_backend``, else
-            ``"torch"``).
-        shield_options: keyword arguments of ``CBFShield.for_env`` (``eta``,
-            ``boundary``, ``sides``, ...); the same on every UAV (default: the run's
-            ``shield_options``, or those stored by ``export_actor``).
+        backend: the QP backend name (default: the run's `shield_backend`, else
+            `"torch"`).
+        shield_options: keyword arguments of `CBFShield.for_env` (`eta`,
+            `boundary`, `sides`, ...); the same on every UAV (default: the run's
+            `shield_options`, or those stored by `export_actor`).
         device: where the actor runs.
 
     Examples:
@@ -226,7 +226,7 @@ class UAVController:
 
     # ------------------------------------------------------------------------------
     def shield(self, team_size: int):
-        """The decentralized shield for a local team of ``team_size`` UAVs (cached)."""
+        """The decentralized shield for a local team of `team_size` UAVs (cached)."""
         sh = self._shields.get(team_size)
         if sh is None:
             from ..shield import CBFShield
@@ -313,25 +313,25 @@ class UAVController:
         """One control period: observation -> actor -> decentralized shield.
 
         Args:
-            own_position: ``[2]`` x_i [m].
-            own_velocity: ``[2]`` v_i [m/s].
-            neighbour_positions: ``[N-1, 2]`` x_j for the other agents ``j != i`` in index
-                order (:func:`~safe_coverage.deploy.other_agents`); NaN rows (or
-                ``neighbour_known = False``) for UAVs this one does not hear from.
-            neighbour_velocities: ``[N-1, 2]`` v_j, same slots.
-            obstacles: ``[K, 2]`` obstacle centres in the env's obstacle order, NaN rows
-                for obstacles not sensed; ``None`` when ``K = 0``. Obstacles beyond
-                ``R_s`` of ``own_position`` are not observed (as in the env) but are
+            own_position: `[2]` x_i [m].
+            own_velocity: `[2]` v_i [m/s].
+            neighbour_positions: `[N-1, 2]` x_j for the other agents `j != i` in index
+                order (`other_agents`); NaN rows (or
+                `neighbour_known = False`) for UAVs this one does not hear from.
+            neighbour_velocities: `[N-1, 2]` v_j, same slots.
+            obstacles: `[K, 2]` obstacle centres in the env's obstacle order, NaN rows
+                for obstacles not sensed; `None` when `K = 0`. Obstacles beyond
+                `R_s` of `own_position` are not observed (as in the env) but are
                 shielded against.
-            poi_positions: ``[M, 2]`` p_m [m].
-            poi_remaining: ``[M]`` remaining coverage C* - Gamma_N(p_m).
+            poi_positions: `[M, 2]` p_m [m].
+            poi_remaining: `[M]` remaining coverage C* - Gamma_N(p_m).
 
         Keyword Args:
-            neighbour_known: ``[N-1]`` bool, which slots are known (default: the finite
+            neighbour_known: `[N-1]` bool, which slots are known (default: the finite
                 rows).
 
         Returns:
-            :class:`ControlOutput` (tensors in the actor's dtype).
+            `ControlOutput` (tensors in the actor's dtype).
 
         Raises:
             ValueError: a shape that does not fit the config, a non-finite own state or

@@ -1,21 +1,21 @@
 """Export one agent's actor to a file a deployment loads without TorchRL.
 
-The exported function is :meth:`AgentActor.forward`:
+The exported function is `AgentActor.forward`:
 
 ======================  ================  ==================================================
 argument / result       shape, dtype      meaning
 ======================  ================  ==================================================
-``observation``         ``[B, obs_dim]``  the UAV's observation, layout of
-                        float32           :class:`~safe_coverage.envs.ObservationLayout`
-                                          (build it with :func:`local_observation`)
-``velocity``            ``[B, 2]``        its current velocity v_i [m/s] (used by the
+`observation`         `[B, obs_dim]`  the UAV's observation, layout of
+                        float32           `ObservationLayout`
+                                          (build it with `local_observation`)
+`velocity`            `[B, 2]`        its current velocity v_i [m/s] (used by the
                         float32           velocity head; ignored by an acceleration actor)
-result                  ``[B, 2]``        the nominal acceleration u_i [m/s^2], *before*
+result                  `[B, 2]`        the nominal acceleration u_i [m/s^2], *before*
                         float32           the shield
 ======================  ================  ==================================================
 
-``B`` is dynamic (1 to 4096) in a ``torch.export`` file. The file also stores
-``safe_coverage.json``: the :class:`ActorSpec`, the env config (every radius and
+`B` is dynamic (1 to 4096) in a `torch.export` file. The file also stores
+`safe_coverage.json`: the `ActorSpec`, the env config (every radius and
 bound the shield needs), the observation layout (slice per part) and this table.
 """
 
@@ -92,26 +92,26 @@ def export_actor(
     format: str = "export",
     verify: bool = True,
 ) -> Path:
-    """Write ``actor`` to ``path`` with ``torch.export`` (``.pt2``) or TorchScript.
+    """Write `actor` to `path` with `torch.export` (`.pt2`) or TorchScript.
 
     Args:
-        actor: the :class:`AgentActor` (e.g. ``AgentActor.from_policy(policy, i)``).
+        actor: the `AgentActor` (e.g. `AgentActor.from_policy(policy, i)`).
         path: the output file.
 
     Keyword Args:
         config: the env config, stored as metadata (needed to build a
-            :class:`~safe_coverage.deploy.UAVController` from the file alone).
-        shield_options: the ``CBFShield.for_env`` keywords the policy was trained with
-            (a run's ``TrainConfig.shield_options``), stored so that the controller
+            `UAVController` from the file alone).
+        shield_options: the `CBFShield.for_env` keywords the policy was trained with
+            (a run's `TrainConfig.shield_options`), stored so that the controller
             builds the same shield from the file alone.
-        format: ``"export"`` (``torch.export.export`` with a dynamic batch dimension,
-            ``torch.export.save``) or ``"torchscript"`` (``torch.jit.trace``, the
-            fallback for runtimes without ``torch.export``).
+        format: `"export"` (`torch.export.export` with a dynamic batch dimension,
+            `torch.export.save`) or `"torchscript"` (`torch.jit.trace`, the
+            fallback for runtimes without `torch.export`).
         verify: reload the file and check it reproduces the actor on random inputs
-            (batch 1 and 7); raises ``RuntimeError`` if not (max difference > 1e-6).
+            (batch 1 and 7); raises `RuntimeError` if not (max difference > 1e-6).
 
     Returns:
-        ``path``.
+        `path`.
 
     Examples:
         >>> actor = AgentActor.from_policy(trained.policy, agent=0)  # doctest: +SKIP
@@ -165,12 +165,12 @@ def export_actor(
 
 @dataclass
 class ExportedActor:
-    """An actor loaded from an exported file; call it like :meth:`AgentActor.forward`.
+    """An actor loaded from an exported file; call it like `AgentActor.forward`.
 
     Attributes:
-        module: the loaded callable (``ExportedProgram.module()`` or a ScriptModule).
-        spec: the :class:`ActorSpec` stored with it.
-        metadata: the stored metadata (``format``, ``signature``, ``config``, ``layout``).
+        module: the loaded callable (`ExportedProgram.module()` or a ScriptModule).
+        spec: the `ActorSpec` stored with it.
+        metadata: the stored metadata (`format`, `signature`, `config`, `layout`).
         path: the file.
     """
 
@@ -192,7 +192,7 @@ class ExportedActor:
         return getattr(torch, self.metadata.get("dtype", "float32"))
 
     def config(self) -> CoverageConfig:
-        """The env config stored with the actor (``KeyError`` if it was exported without)."""
+        """The env config stored with the actor (`KeyError` if it was exported without)."""
         if "config" not in self.metadata:
             raise KeyError(f"{self.path}: exported without config=...; pass the config explicitly")
         d = dict(self.metadata["config"])
@@ -203,7 +203,7 @@ class ExportedActor:
 
 
 def is_exported_file(path: str | Path) -> bool:
-    """``True`` if ``path`` is a zip archive holding :func:`export_actor`'s metadata."""
+    """`True` if `path` is a zip archive holding `export_actor`'s metadata."""
     try:
         with zipfile.ZipFile(path) as archive:
             return any(n.endswith(f"/extra/{METADATA_FILE}") for n in archive.namelist())
@@ -212,12 +212,12 @@ def is_exported_file(path: str | Path) -> bool:
 
 
 def load_exported_actor(path: str | Path) -> ExportedActor:
-    """Load a file written by :func:`export_actor` (either format, detected).
+    """Load a file written by `export_actor` (either format, detected).
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: the file is neither a ``torch.export`` nor a TorchScript file of
-            :func:`export_actor`.
+        ValueError: the file is neither a `torch.export` nor a TorchScript file of
+            `export_actor`.
     """
     path = Path(path)
     if not path.is_file():

@@ -1,19 +1,19 @@
 """What one UAV knows, and its observation built from that alone.
 
-:func:`local_observation` builds agent ``i``'s observation vector with the env's own
-builder (:func:`safe_coverage.envs.observation.build_observation`), so the layout, the
+`local_observation` builds agent `i`'s observation vector with the env's own
+builder (`safe_coverage.envs.observation.build_observation`), so the layout, the
 frame (absolute / relative), the PoI order and the normalisation are the env's by
-construction. :func:`local_information` is the simulation stand-in for motion capture
-and the radio: from the true team state it extracts exactly what UAV ``i`` may use.
+construction. `local_information` is the simulation stand-in for motion capture
+and the radio: from the true team state it extracts exactly what UAV `i` may use.
 
-What a UAV knows (the env's observation rule, ``docs/deployment.md``):
+What a UAV knows (the env's observation rule, `docs/deployment.md`):
 
 - its own position and velocity;
 - position and velocity of every UAV in its *connected component* of the
-  communication graph (``||x_i - x_j|| <= R_c``, relayed over several hops), in the
-  observation's slots ``j != i`` in index order; the others are unknown;
-- the obstacles within ``R_s`` of its position (the others are unknown);
-- every PoI's position and remaining coverage ``C* - Gamma_N(p_m)`` (shared over the
+  communication graph (`||x_i - x_j|| <= R_c`, relayed over several hops), in the
+  observation's slots `j != i` in index order; the others are unknown;
+- the obstacles within `R_s` of its position (the others are unknown);
+- every PoI's position and remaining coverage `C* - Gamma_N(p_m)` (shared over the
   radio, as the paper's state s_i).
 """
 
@@ -32,7 +32,7 @@ __all__ = ["LocalInformation", "local_information", "local_observation", "other_
 
 
 def other_agents(n_agents: int, agent: int) -> list[int]:
-    """The agent indices of the observation's neighbour slots: ``j != agent`` in index order.
+    """The agent indices of the observation's neighbour slots: `j != agent` in index order.
 
     Examples:
         >>> other_agents(4, 2)
@@ -43,17 +43,17 @@ def other_agents(n_agents: int, agent: int) -> list[int]:
 
 @dataclass
 class LocalInformation:
-    """What UAV ``agent`` knows at one step (unbatched; see the module docstring).
+    """What UAV `agent` knows at one step (unbatched; see the module docstring).
 
     Attributes:
-        own_position: ``[2]`` x_i [m].
-        own_velocity: ``[2]`` v_i [m/s].
-        neighbour_positions: ``[N-1, 2]`` x_j for the slots ``j != i`` (index order);
+        own_position: `[2]` x_i [m].
+        own_velocity: `[2]` v_i [m/s].
+        neighbour_positions: `[N-1, 2]` x_j for the slots `j != i` (index order);
             rows of unknown UAVs are NaN.
-        neighbour_velocities: ``[N-1, 2]`` v_j, NaN where unknown.
-        obstacles: ``[K, 2]`` obstacle centres, NaN where not sensed.
-        poi_positions: ``[M, 2]`` p_m [m].
-        poi_remaining: ``[M]`` C* - Gamma_N(p_m) (not clipped).
+        neighbour_velocities: `[N-1, 2]` v_j, NaN where unknown.
+        obstacles: `[K, 2]` obstacle centres, NaN where not sensed.
+        poi_positions: `[M, 2]` p_m [m].
+        poi_remaining: `[M]` C* - Gamma_N(p_m) (not clipped).
     """
 
     own_position: Tensor
@@ -65,7 +65,7 @@ class LocalInformation:
     poi_remaining: Tensor
 
     def as_kwargs(self) -> dict[str, Tensor]:
-        """The keyword arguments of :meth:`UAVController.step`."""
+        """The keyword arguments of `UAVController.step`."""
         return dict(self.__dict__)
 
 
@@ -78,19 +78,19 @@ def local_information(
     poi_position: Tensor,
     poi_coverage: Tensor,
 ) -> LocalInformation:
-    """Extract UAV ``agent``'s local information from the true (unbatched) team state.
+    """Extract UAV `agent`'s local information from the true (unbatched) team state.
 
-    Uses the env's graph functions (disc graph of radius ``R_c`` on the true positions,
-    connected components) and sensing rule (``||x_i - p_l|| <= R_s``).
+    Uses the env's graph functions (disc graph of radius `R_c` on the true positions,
+    connected components) and sensing rule (`||x_i - p_l|| <= R_s`).
 
     Args:
         config: the env config.
         agent: the UAV index.
-        position: ``[N, 2]`` true positions.
-        velocity: ``[N, 2]`` true velocities.
-        obstacles: ``[K, 2]`` obstacle centres.
-        poi_position: ``[M, 2]``.
-        poi_coverage: ``[M]`` Gamma_N(p_m).
+        position: `[N, 2]` true positions.
+        velocity: `[N, 2]` true velocities.
+        obstacles: `[K, 2]` obstacle centres.
+        poi_position: `[M, 2]`.
+        poi_coverage: `[M]` Gamma_N(p_m).
 
     Examples:
         >>> from safe_coverage.envs import CoverageEnv
@@ -143,11 +143,11 @@ def local_observation(
     poi_positions: Tensor,
     poi_remaining: Tensor,
 ) -> Tensor:
-    """UAV ``agent``'s observation ``[obs_dim]``, built by the env's observation builder.
+    """UAV `agent`'s observation `[obs_dim]`, built by the env's observation builder.
 
-    The inputs are already validated (see :meth:`UAVController.step`): neighbour rows
-    in slot order with ``neighbour_known [N-1]`` bool, ``obstacles [K, 2]`` with NaN for
-    unknown ones (an obstacle farther than ``R_s`` from ``own_position`` is left out of
+    The inputs are already validated (see `UAVController.step`): neighbour rows
+    in slot order with `neighbour_known [N-1]` bool, `obstacles [K, 2]` with NaN for
+    unknown ones (an obstacle farther than `R_s` from `own_position` is left out of
     the observation, as in the env). The team tensors handed to the builder hold the
     UAV at its own slot and the known neighbours at theirs; unknown slots are zeros and
     masked out by the builder.

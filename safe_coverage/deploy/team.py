@@ -1,6 +1,6 @@
-"""N :class:`UAVController` s as one TorchRL policy: the closed loop of a deployment.
+"""N `UAVController`s as one TorchRL policy: the closed loop of a deployment.
 
-Each controller sees only :func:`local_information` of the true state (the stand-in
+Each controller sees only `local_information` of the true state (the stand-in
 for motion capture and the radio) and runs its own actor and decentralized shield; the
 team writes the executed (already safe) accelerations, so the env runs *without* a
 shield transform.
@@ -22,18 +22,18 @@ G = "agents"
 
 
 class DecentralizedTeam:
-    """A TorchRL policy that runs one :class:`UAVController` per UAV on local information.
+    """A TorchRL policy that runs one `UAVController` per UAV on local information.
 
     Writes, for every env of the batch (aligned with the step's action, at the root):
-    ``("agents", "action")`` the executed safe acceleration ``[B, N, 2]``,
-    ``("agents", "nominal_action")`` the actors' accelerations, ``("agents",
-    "velocity_setpoint")``, ``("agents", "shield_intervened")`` /
-    ``("agents", "shield_correction")`` ``[B, N, 1]``, ``("agents", "shield_fallback")``
-    ``[B, N, 1]``, ``shield_fallback`` ``[B, 1]`` (any agent) and ``("agents",
-    "local_observation")`` (what each controller fed its actor).
+    `("agents", "action")` the executed safe acceleration `[B, N, 2]`,
+    `("agents", "nominal_action")` the actors' accelerations, `("agents",
+    "velocity_setpoint")`, `("agents", "shield_intervened")` /
+    `("agents", "shield_correction")` `[B, N, 1]`, `("agents", "shield_fallback")`
+    `[B, N, 1]`, `shield_fallback` `[B, 1]` (any agent) and `("agents",
+    "local_observation")` (what each controller fed its actor).
 
     Args:
-        controllers: one controller per agent, ``controllers[i].agent == i``, sharing
+        controllers: one controller per agent, `controllers[i].agent == i`, sharing
             one config.
 
     Examples:

@@ -1,9 +1,9 @@
 """The validated configuration of the coverage task and its scenario presets.
 
 Every radius, gain and size of the paper's model (Section III, V-A) is a field of
-:class:`CoverageConfig`, with the paper's symbol in its docstring. Scenario presets
-(``"a"``, ``"b"``, ``"c"``, ``"d"``, ``"lab"``) are :class:`CoverageConfig` instances;
-:func:`make_config` builds one and applies overrides, rejecting unknown fields.
+`CoverageConfig`, with the paper's symbol in its docstring. Scenario presets
+(`"a"`, `"b"`, `"c"`, `"d"`, `"lab"`) are `CoverageConfig` instances;
+`make_config` builds one and applies overrides, rejecting unknown fields.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class CoverageConfig:
-    """Configuration of :class:`~safe_coverage.envs.CoverageEnv` (units: m, s).
+    """Configuration of `CoverageEnv` (units: m, s).
 
-    Defaults are the paper's scenario (a) with the open choices of ``docs/coverage.md``.
+    Defaults are the paper's scenario (a) with the open choices of `docs/coverage.md`.
     """
 
     # --- team, task, area --------------------------------------------------------
@@ -67,7 +67,7 @@ class CoverageConfig:
     connectivity_threshold: float = 0.1
     """epsilon, desired algebraic connectivity (reward threshold epsilon + buffer)."""
     laplacian_weights: Literal["binary", "linear"] = "binary"
-    """Edge weights a_ij of the Laplacian: ``binary`` (1 within R_c) or ``linear`` (1 - d/R_c)."""
+    """Edge weights a_ij of the Laplacian: `binary` (1 within R_c) or `linear` (1 - d/R_c)."""
 
     # --- rewards (eq. 24-25) -------------------------------------------------------
     reward_complete: float = 1500.0
@@ -87,7 +87,7 @@ class CoverageConfig:
 
     # --- initial state and layout -------------------------------------------------------
     spawn_center: tuple[float, float] | None = None
-    """Centre of the square the UAVs start in; ``None`` means the centre of the area."""
+    """Centre of the square the UAVs start in; `None` means the centre of the area."""
     spawn_size: float = 3.0
     """Side of the start square [m]; spawn_size * sqrt(2) < R_c keeps the team connected."""
     spawn_margin: float = 0.2
@@ -102,26 +102,26 @@ class CoverageConfig:
     poi_margin: float = 0.0
     """PoIs are drawn at least this far from the area border [m]."""
     obstacle_positions: tuple[tuple[float, float], ...] | None = None
-    """Fixed obstacle centres; ``None`` draws n_obstacles at random each episode."""
+    """Fixed obstacle centres; `None` draws n_obstacles at random each episode."""
 
     # --- observation and actions ------------------------------------------------------
     normalize_observations: bool = True
     """Scale positions by area_size, velocities by v_max, remaining coverage by C*."""
     observation_frame: Literal["absolute", "relative"] = "absolute"
-    """``absolute`` positions (the paper), or ``relative``: obstacles, other UAVs and PoIs
+    """`absolute` positions (the paper), or `relative`: obstacles, other UAVs and PoIs
     as offsets from the observing UAV (its own position stays absolute)."""
     poi_order: Literal["index", "nearest"] = "index"
-    """PoI slots in the observation: fixed ``index`` order (the paper), or per observer
-    ``nearest`` first with uncovered PoIs before covered ones."""
+    """PoI slots in the observation: fixed `index` order (the paper), or per observer
+    `nearest` first with uncovered PoIs before covered ones."""
     observe_agent_id: bool = False
     """Append the UAV's one-hot index (N dims) to its observation, so that actors with
     shared parameters can take different roles (not in the paper; off by default)."""
     action_type: Literal["continuous", "discrete"] = "continuous"
-    """``continuous`` accelerations, or ``discrete`` (zero + n_action_directions) for IQL."""
+    """`continuous` accelerations, or `discrete` (zero + n_action_directions) for IQL."""
     n_action_directions: int = 8
     """Number of acceleration directions of the discrete variant (plus the zero action)."""
     discrete_action_magnitude: float | None = None
-    """Acceleration of a discrete action [m/s^2]; ``None`` means v_max / dt."""
+    """Acceleration of a discrete action [m/s^2]; `None` means v_max / dt."""
 
     def __post_init__(self) -> None:
         self._validate()
@@ -239,7 +239,7 @@ class CoverageConfig:
 
     @property
     def spawn_capacity(self) -> int:
-        """How many UAVs a square grid at :attr:`spawn_spacing` fits in the start square."""
+        """How many UAVs a square grid at `spawn_spacing` fits in the start square."""
         per_side = int(math.floor(self.spawn_size / self.spawn_spacing + 1e-9)) + 1
         return per_side * per_side
 
@@ -265,7 +265,7 @@ class CoverageConfig:
         return self.obs_core_dim + (self.n_agents - 1) + self.n_obstacles
 
     def replace(self, **overrides: Any) -> CoverageConfig:
-        """A copy with ``overrides`` applied (unknown fields fail, see :func:`make_config`)."""
+        """A copy with `overrides` applied (unknown fields fail, see `make_config`)."""
         _check_fields(overrides)
         return dataclasses.replace(self, **overrides)
 
@@ -310,7 +310,7 @@ def scenario_names() -> list[str]:
 
 
 def make_config(scenario: str | CoverageConfig = "a", **overrides: Any) -> CoverageConfig:
-    """The preset ``scenario`` (or a given config) with ``overrides`` applied.
+    """The preset `scenario` (or a given config) with `overrides` applied.
 
     Raises:
         ConfigError: for an unknown scenario, an unknown field, or an invalid value.

@@ -1,4 +1,4 @@
-"""The batched multi-UAV dynamic coverage task as a TorchRL ``EnvBase``."""
+"""The batched multi-UAV dynamic coverage task as a TorchRL `EnvBase`."""
 
 from __future__ import annotations
 
@@ -41,34 +41,34 @@ AGENTS = "agents"
 class CoverageEnv(EnvBase):
     """N double-integrator UAVs cover M points of interest (Ma et al., Sections III-IV).
 
-    Each step every UAV applies an acceleration ``u_i``; positions and velocities follow
-    eq. (4) with ``||v_i|| <= v_max``; every PoI accumulates the sensing quality eq. (5)
-    of all UAVs (eq. 6); the episode terminates when every PoI has reached ``C*``
-    (e = 0, eq. 7) and truncates after ``max_steps``. Rewards are eq. (24)-(25).
+    Each step every UAV applies an acceleration `u_i`; positions and velocities follow
+    eq. (4) with `||v_i|| <= v_max`; every PoI accumulates the sensing quality eq. (5)
+    of all UAVs (eq. 6); the episode terminates when every PoI has reached `C*`
+    (e = 0, eq. 7) and truncates after `max_steps`. Rewards are eq. (24)-(25).
 
     The env knows nothing about safety filters: it reports the true state and the
-    safety flags, and a shield (:class:`~safe_coverage.shield.CBFShield`) can be put in
+    safety flags, and a shield (`CBFShield`) can be put in
     front of it as a transform.
 
     Args:
-        config: a :class:`CoverageConfig`; default: scenario ``"a"``.
+        config: a `CoverageConfig`; default: scenario `"a"`.
 
     Keyword Args:
-        scenario: a preset name (``"a"``, ``"b"``, ``"c"``, ``"d"``, ``"lab"``) used when
-            ``config`` is ``None``.
-        num_envs: batch size ``B`` of independent episodes.
+        scenario: a preset name (`"a"`, `"b"`, `"c"`, `"d"`, `"lab"`) used when
+            `config` is `None`.
+        num_envs: batch size `B` of independent episodes.
         device: torch device of every tensor.
-        dtype: floating dtype of the state (default ``torch.float32``).
+        dtype: floating dtype of the state (default `torch.float32`).
         seed: optional seed of the env's generator.
         **overrides: config fields to override (unknown names fail).
 
-    Keys (``B = num_envs``, ``N`` UAVs, ``M`` PoIs, ``K`` obstacles):
-        ``("agents", "observation") [B, N, obs_dim]``, ``("agents", "action") [B, N, 2]``
-        (discrete variant: ``[B, N]`` indices), ``("agents", "reward") [B, N, 1]``,
-        ``("agents", "position"|"velocity") [B, N, 2]``, ``obstacle_position [B, K, 2]``,
-        ``poi_position [B, M, 2]``, ``poi_coverage [B, M]``, ``lambda2``, ``connected``,
-        ``collision``, ``coverage_error``, ``step_count`` (all ``[B, 1]``) and
-        ``done``/``terminated``/``truncated [B, 1]``.
+    Keys (`B = num_envs`, `N` UAVs, `M` PoIs, `K` obstacles):
+        `("agents", "observation") [B, N, obs_dim]`, `("agents", "action") [B, N, 2]`
+        (discrete variant: `[B, N]` indices), `("agents", "reward") [B, N, 1]`,
+        `("agents", "position"|"velocity") [B, N, 2]`, `obstacle_position [B, K, 2]`,
+        `poi_position [B, M, 2]`, `poi_coverage [B, M]`, `lambda2`, `connected`,
+        `collision`, `coverage_error`, `step_count` (all `[B, 1]`) and
+        `done`/`terminated`/`truncated [B, 1]`.
 
     Examples:
         >>> env = CoverageEnv(scenario="a", num_envs=8, seed=0)
@@ -301,18 +301,18 @@ class CoverageEnv(EnvBase):
         return self.config.n_agents
 
     STATE_FIELDS = ("position", "velocity", "obstacles", "poi", "coverage", "step")
-    """The fields of the true state: UAV ``position``/``velocity [B, N, 2]``,
-    ``obstacles [B, K, 2]``, ``poi [B, M, 2]``, ``coverage [B, M]``, ``step [B]``."""
+    """The fields of the true state: UAV `position`/`velocity [B, N, 2]`,
+    `obstacles [B, K, 2]`, `poi [B, M, 2]`, `coverage [B, M]`, `step [B]`."""
 
     _TD_KEYS = {"position": (AGENTS, "position"), "velocity": (AGENTS, "velocity"),
                 "obstacles": "obstacle_position", "poi": "poi_position",
                 "coverage": "poi_coverage", "step": "step_count"}
 
     def get_state(self) -> TensorDictBase:
-        """A copy of the true state as a ``[B]`` TensorDict with the `STATE_FIELDS`.
+        """A copy of the true state as a `[B]` TensorDict with the `STATE_FIELDS`.
 
         With `set_state` this copies an env's state into another batched env, e.g. into
-        ``R`` copies per env for a planner that simulates ``R`` futures::
+        `R` copies per env for a planner that simulates `R` futures::
 
             state = env.get_state()                       # [B]
             sim = CoverageEnv(env.config, num_envs=B * R)
@@ -325,7 +325,7 @@ class CoverageEnv(EnvBase):
 
     @classmethod
     def state_from_tensordict(cls, tensordict: TensorDictBase) -> TensorDictBase:
-        """The true state held in an env output (a reset or ``"next"`` tensordict), in the
+        """The true state held in an env output (a reset or `"next"` tensordict), in the
         `get_state` layout; what a policy that sees only the tensordict passes to
         `set_state` of a simulation env."""
         missing = [k for k in cls._TD_KEYS.values()

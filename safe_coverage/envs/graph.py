@@ -1,6 +1,6 @@
 """Batched communication-graph utilities: distances, adjacency, Laplacian, lambda_2.
 
-Everything works on leading batch dimensions ``[..., N, 2]`` and never loops over the
+Everything works on leading batch dimensions `[..., N, 2]` and never loops over the
 batch in Python.
 """
 
@@ -24,10 +24,10 @@ __all__ = [
 
 
 def squared_distance(x: Tensor, y: Tensor | None = None) -> Tensor:
-    """Squared distances ``[..., N, M]`` between ``x [..., N, 2]`` and ``y [..., M, 2]``.
+    """Squared distances `[..., N, M]` between `x [..., N, 2]` and `y [..., M, 2]`.
 
     Computed per coordinate from differences (not the Gram trick), so it is exact to
-    rounding at 0, and ~3x faster than reducing a ``[..., N, M, 2]`` difference tensor.
+    rounding at 0, and ~3x faster than reducing a `[..., N, M, 2]` difference tensor.
     """
     y = x if y is None else y
     dx = x[..., 0].unsqueeze(-1) - y[..., 0].unsqueeze(-2)
@@ -36,21 +36,21 @@ def squared_distance(x: Tensor, y: Tensor | None = None) -> Tensor:
 
 
 def pairwise_distance(x: Tensor, y: Tensor | None = None) -> Tensor:
-    """Euclidean distances ``[..., N, M]`` between ``x [..., N, 2]`` and ``y [..., M, 2]``."""
+    """Euclidean distances `[..., N, M]` between `x [..., N, 2]` and `y [..., M, 2]`."""
     return squared_distance(x, y).sqrt()
 
 
 def adjacency(
     positions: Tensor, radius: float, weights: str = "binary", sqdist: Tensor | None = None
 ) -> Tensor:
-    """Adjacency ``[..., N, N]`` of the disc graph ``||x_i - x_j|| <= radius`` (zero diagonal).
+    """Adjacency `[..., N, N]` of the disc graph `||x_i - x_j|| <= radius` (zero diagonal).
 
     Args:
-        positions: ``[..., N, 2]`` agent positions [m].
+        positions: `[..., N, 2]` agent positions [m].
         radius: communication radius R_c [m].
-        weights: ``"binary"`` (a_ij = 1 on an edge) or ``"linear"`` (a_ij = 1 - d_ij / R_c,
+        weights: `"binary"` (a_ij = 1 on an edge) or `"linear"` (a_ij = 1 - d_ij / R_c,
             which decays to 0 at the range edge).
-        sqdist: optional precomputed :func:`squared_distance` of ``positions``.
+        sqdist: optional precomputed `squared_distance` of `positions`.
     """
     d2 = squared_distance(positions) if sqdist is None else sqdist
     n = positions.shape[-2]
@@ -64,12 +64,12 @@ def adjacency(
 
 
 def laplacian(adj: Tensor) -> Tensor:
-    """Graph Laplacian ``L = D - A`` of a (weighted) adjacency ``[..., N, N]``."""
+    """Graph Laplacian `L = D - A` of a (weighted) adjacency `[..., N, N]`."""
     return torch.diag_embed(adj.sum(-1)) - adj
 
 
 def algebraic_connectivity(adj: Tensor) -> Tensor:
-    """lambda_2, the second smallest Laplacian eigenvalue (Fiedler value), ``[...]``.
+    """lambda_2, the second smallest Laplacian eigenvalue (Fiedler value), `[...]`.
 
     lambda_2 > 0 if and only if the graph is connected. Clamped at 0 against rounding.
     """
@@ -78,9 +78,9 @@ def algebraic_connectivity(adj: Tensor) -> Tensor:
 
 
 def reachability(adj: Tensor) -> Tensor:
-    """Bool ``[..., N, N]``: ``True`` where j is in i's connected component (i included).
+    """Bool `[..., N, N]`: `True` where j is in i's connected component (i included).
 
-    Computed by repeated squaring of ``(A > 0) | I`` — exact, no eigenvalues.
+    Computed by repeated squaring of `(A > 0) | I` — exact, no eigenvalues.
     """
     n = adj.shape[-1]
     eye = torch.eye(n, dtype=torch.bool, device=adj.device)
@@ -94,12 +94,12 @@ def reachability(adj: Tensor) -> Tensor:
 
 
 def is_connected(adj: Tensor) -> Tensor:
-    """Bool ``[...]``: the graph is connected (every node reaches node 0)."""
+    """Bool `[...]`: the graph is connected (every node reaches node 0)."""
     return reachability(adj)[..., 0, :].all(-1)
 
 
 def min_connected_lambda2(n: int) -> float:
-    """Smallest lambda_2 of any connected *binary* graph on ``n`` nodes (the path graph).
+    """Smallest lambda_2 of any connected *binary* graph on `n` nodes (the path graph).
 
     lambda_2(path_n) = 2 (1 - cos(pi / n)); used to skip eigenvalue computations when a
     threshold below it reduces "lambda_2 < threshold" to "disconnected".

@@ -1,12 +1,12 @@
 """Batched sampling of episode layouts: UAV start states, obstacles and PoIs.
 
 The initial state always satisfies constraints (9)-(11): UAVs start at rest in a square
-of side ``spawn_size`` (``spawn_size * sqrt(2) < R_c`` makes every pair a neighbour, so
-the graph is complete and connected), at least ``2 R_m + spawn_margin`` apart, and every
-obstacle lies at least ``R_o + spawn_margin`` outside that square. Rejection sampling
-is vectorised over the batch; envs that still fail after ``max_tries`` rounds fall back
+of side `spawn_size` (`spawn_size * sqrt(2) < R_c` makes every pair a neighbour, so
+the graph is complete and connected), at least `2 R_m + spawn_margin` apart, and every
+obstacle lies at least `R_o + spawn_margin` outside that square. Rejection sampling
+is vectorised over the batch; envs that still fail after `max_tries` rounds fall back
 to a deterministic grid, which satisfies the spacing by construction (its capacity is
-checked by :class:`~safe_coverage.envs.CoverageConfig`).
+checked by `CoverageConfig`).
 With `spawn_region="random"` the start square's centre is drawn per episode, uniformly
 among the centres that keep every UAV's disc (radius R_m) inside the area; with fixed
 `obstacle_positions` a centre is redrawn until the square clears every obstacle by

@@ -2,7 +2,7 @@
 
 Dynamics eq. (4), sensing eq. (5), effective coverage eq. (6), error eq. (7), the
 velocity-compensated position eq. (13), rewards eq. (24)-(25) and the safety flags of
-constraints (9)-(11). :class:`~safe_coverage.envs.CoverageEnv` composes them; tests and
+constraints (9)-(11). `CoverageEnv` composes them; tests and
 the gradient baseline call them directly.
 """
 
@@ -35,7 +35,7 @@ __all__ = [
 
 
 def clip_norm(x: Tensor, max_norm: float) -> Tensor:
-    """Scale every ``[..., 2]`` vector down to ``||x|| <= max_norm`` (unchanged if inside)."""
+    """Scale every `[..., 2]` vector down to `||x|| <= max_norm` (unchanged if inside)."""
     n = x.norm(dim=-1, keepdim=True)
     return x * (max_norm / n.clamp_min(max_norm))
 
@@ -45,8 +45,8 @@ def velocity_tracking_acceleration(
 ) -> Tensor:
     """The acceleration that tracks a velocity command in one step.
 
-    ``u = clip(clip(v_cmd, v_max) - v) / dt, u_max)`` (norm clips): with ``u_max >= v_max/dt``
-    and a reachable command, ``v + dt u = v_cmd`` exactly. Used by the gradient baseline
+    `u = clip(clip(v_cmd, v_max) - v) / dt, u_max)` (norm clips): with `u_max >= v_max/dt`
+    and a reachable command, `v + dt u = v_cmd` exactly. Used by the gradient baseline
     and by actors that output a desired velocity (the paper's Section V-C).
     """
     return clip_norm((clip_norm(v_cmd, v_max) - v) / dt, u_max)
@@ -55,32 +55,32 @@ def velocity_tracking_acceleration(
 def double_integrator_step(
     x: Tensor, v: Tensor, u: Tensor, dt: float, v_max: float
 ) -> tuple[Tensor, Tensor]:
-    """Eq. (4): ``x' = x + dt v``, ``v' = v + dt u``, with ``||v'|| <= v_max`` enforced.
+    """Eq. (4): `x' = x + dt v`, `v' = v + dt u`, with `||v'|| <= v_max` enforced.
 
-    The speed bound is applied by radial scaling of ``v'`` (documented in docs/coverage.md).
+    The speed bound is applied by radial scaling of `v'` (documented in docs/coverage.md).
     """
     return x + dt * v, clip_norm(v + dt * u, v_max)
 
 
 def compensated_position(x: Tensor, v: Tensor, dt: float) -> Tensor:
-    """Eq. (13): ``xi = x + dt v``."""
+    """Eq. (13): `xi = x + dt v`."""
     return x + dt * v
 
 
 def sensing_quality(
     uav: Tensor, poi: Tensor, peak: float, radius: float, sqdist: Tensor | None = None
 ) -> Tensor:
-    """Eq. (5): ``P(x_i, p_j) = S_c exp(-d^2 / R_s^2)`` for ``d <= R_s``, else 0.
+    """Eq. (5): `P(x_i, p_j) = S_c exp(-d^2 / R_s^2)` for `d <= R_s`, else 0.
 
     Args:
-        uav: ``[..., N, 2]`` UAV positions.
-        poi: ``[..., M, 2]`` PoI positions.
+        uav: `[..., N, 2]` UAV positions.
+        poi: `[..., M, 2]` PoI positions.
         peak: S_c.
         radius: R_s [m].
-        sqdist: optional precomputed ``squared_distance(uav, poi)``.
+        sqdist: optional precomputed `squared_distance(uav, poi)`.
 
     Returns:
-        ``[..., N, M]`` sensing quality of every UAV at every PoI.
+        `[..., N, M]` sensing quality of every UAV at every PoI.
     """
     d2 = squared_distance(uav, poi) if sqdist is None else sqdist
     # the exponent is >= -1 wherever the value is kept (d <= R_s); clamping it there
@@ -91,21 +91,21 @@ def sensing_quality(
 
 
 def coverage_error(coverage: Tensor, target: float) -> Tensor:
-    """Eq. (7): ``e = sum_j max(0, C* - Gamma_N(p_j))``, ``[...]`` from ``[..., M]``."""
+    """Eq. (7): `e = sum_j max(0, C* - Gamma_N(p_j))`, `[...]` from `[..., M]`."""
     return (target - coverage).clamp_min(0.0).sum(-1)
 
 
 def coverage_reward(
     cfg: CoverageConfig, uav_poi_sqdist: Tensor, covered: Tensor, newly_covered: Tensor
 ) -> Tensor:
-    """Eq. (25), the team's coverage reward R^cov (the same for every UAV), ``[B]``.
+    """Eq. (25), the team's coverage reward R^cov (the same for every UAV), `[B]`.
 
-    ``R^a [all covered] + R^s (|M(t_k)| - |M(t_{k-1})|) - R^d sum_{j uncovered} min_i ||x_i - p_j||``
+    `R^a [all covered] + R^s (|M(t_k)| - |M(t_{k-1})|) - R^d sum_{j uncovered} min_i ||x_i - p_j||`
 
     Args:
-        uav_poi_sqdist: ``[B, N, M]`` squared UAV-PoI distances at t_k.
-        covered: ``[B, M]`` bool, Gamma_N(p_j, t_k) >= C*.
-        newly_covered: ``[B]`` number of PoIs covered during this step.
+        uav_poi_sqdist: `[B, N, M]` squared UAV-PoI distances at t_k.
+        covered: `[B, M]` bool, Gamma_N(p_j, t_k) >= C*.
+        newly_covered: `[B]` number of PoIs covered during this step.
     """
     nearest = uav_poi_sqdist.amin(-2).sqrt()  # [B, M]
     dist_pen = torch.where(covered, torch.zeros_like(nearest), nearest).sum(-1)
@@ -120,11 +120,11 @@ def coverage_reward(
 def connectivity_penalty(
     cfg: CoverageConfig, xi: Tensor, sqdist: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
-    """R^con on the velocity-compensated graph: ``-R^c`` if ``lambda_2(xi) < eps + eta``.
+    """R^con on the velocity-compensated graph: `-R^c` if `lambda_2(xi) < eps + eta`.
 
-    Returns ``(penalty [B], low [B] bool)``. For binary weights and a threshold at or
+    Returns `(penalty [B], low [B] bool)`. For binary weights and a threshold at or
     below the smallest lambda_2 of any connected graph on N nodes (the path graph's
-    ``2(1 - cos(pi/N))``), "lambda_2 < threshold" is exactly "disconnected", so the
+    `2(1 - cos(pi/N))`), "lambda_2 < threshold" is exactly "disconnected", so the
     eigenvalues are skipped and connectivity is tested exactly by reachability.
     """
     adj = adjacency(xi, cfg.comm_radius, cfg.laplacian_weights, sqdist=sqdist)
@@ -142,15 +142,15 @@ def _off_diagonal(d2: Tensor) -> Tensor:
 
 
 def collision_penalty(cfg: CoverageConfig, xi_sqdist: Tensor, xi_obstacle_sqdist: Tensor) -> Tensor:
-    """R^col = R^uav + R^obs per UAV, ``[B, N]``, on velocity-compensated positions.
+    """R^col = R^uav + R^obs per UAV, `[B, N]`, on velocity-compensated positions.
 
-    Every neighbour with ``||xi_ij|| < 2 R_m + psi`` and every obstacle with
-    ``||xi_i - p_l|| < R_o + psi`` costs ``R^o`` (a violation below the hard distance
+    Every neighbour with `||xi_ij|| < 2 R_m + psi` and every obstacle with
+    `||xi_i - p_l|| < R_o + psi` costs `R^o` (a violation below the hard distance
     costs the same; the shield keeps the trained system out of it).
 
     Args:
-        xi_sqdist: ``[B, N, N]`` squared distances between compensated positions.
-        xi_obstacle_sqdist: ``[B, N, K]`` squared distances to the obstacles.
+        xi_sqdist: `[B, N, N]` squared distances between compensated positions.
+        xi_obstacle_sqdist: `[B, N, K]` squared distances to the obstacles.
     """
     near = (xi_sqdist < (2 * cfg.uav_radius + cfg.collision_buffer) ** 2) & _off_diagonal(xi_sqdist)
     count = near.sum(-1)
@@ -161,11 +161,11 @@ def collision_penalty(cfg: CoverageConfig, xi_sqdist: Tensor, xi_obstacle_sqdist
 
 
 def collision_flags(cfg: CoverageConfig, sqdist: Tensor, obstacle_sqdist: Tensor) -> Tensor:
-    """Constraints (10)-(11) violated on true positions: bool ``[B]``.
+    """Constraints (10)-(11) violated on true positions: bool `[B]`.
 
     Args:
-        sqdist: ``[B, N, N]`` squared UAV-UAV distances.
-        obstacle_sqdist: ``[B, N, K]`` squared UAV-obstacle distances.
+        sqdist: `[B, N, N]` squared UAV-UAV distances.
+        obstacle_sqdist: `[B, N, K]` squared UAV-obstacle distances.
     """
     hit = ((sqdist < (2 * cfg.uav_radius) ** 2) & _off_diagonal(sqdist)).flatten(-2).any(-1)
     if obstacle_sqdist.shape[-1]:

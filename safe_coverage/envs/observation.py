@@ -1,34 +1,34 @@
 """The per-agent observation s_i (Section IV-A): layout, builder and splitter.
 
-Layout of ``("agents", "observation")[..., i, :]`` (K obstacles, M PoIs, N UAVs):
+Layout of `("agents", "observation")[..., i, :]` (K obstacles, M PoIs, N UAVs):
 
 ==========================  =========  ===============================================
 part                        dims       content
 ==========================  =========  ===============================================
-``own_position``            2          x_i
-``own_velocity``            2          v_i
-``obstacle_position``       2K         p_l^ob if ``||x_i - p_l|| <= R_s`` else 0
-``other_position``          2(N-1)     x_j, j != i in index order, if j is in i's
+`own_position`            2          x_i
+`own_velocity`            2          v_i
+`obstacle_position`       2K         p_l^ob if `||x_i - p_l|| <= R_s` else 0
+`other_position`          2(N-1)     x_j, j != i in index order, if j is in i's
                                        connected component, else 0
-``other_velocity``          2(N-1)     v_j, same rule
-``poi``                     3M         (p_m, C* - Gamma_N(p_m)) clipped at 0, per PoI
-``other_known``             N-1        1 where x_j, v_j are known (same component)
-``obstacle_visible``        K          1 where obstacle l is within sensing range
-``agent_id``                N or 0     one-hot i, only with ``observe_agent_id``
+`other_velocity`          2(N-1)     v_j, same rule
+`poi`                     3M         (p_m, C* - Gamma_N(p_m)) clipped at 0, per PoI
+`other_known`             N-1        1 where x_j, v_j are known (same component)
+`obstacle_visible`        K          1 where obstacle l is within sensing range
+`agent_id`                N or 0     one-hot i, only with `observe_agent_id`
 ==========================  =========  ===============================================
 
-With ``observation_frame="relative"`` obstacle, other-UAV and PoI positions are offsets
-from the observing UAV (``p - x_i``); its own position stays absolute. With
-``poi_order="nearest"`` every UAV sees the PoIs sorted for itself: uncovered ones first,
+With `observation_frame="relative"` obstacle, other-UAV and PoI positions are offsets
+from the observing UAV (`p - x_i`); its own position stays absolute. With
+`poi_order="nearest"` every UAV sees the PoIs sorted for itself: uncovered ones first,
 nearest first within each group (a permutation-invariant encoding an MLP can use; the
 slot no longer names a fixed PoI).
 
-The first ``4N + 3M + 2K`` dims are the paper's input layer (Section V-C); the next
-``N - 1 + K`` are masks that tell a zero from an unknown. ``observe_agent_id`` (not in
+The first `4N + 3M + 2K` dims are the paper's input layer (Section V-C); the next
+`N - 1 + K` are masks that tell a zero from an unknown. `observe_agent_id` (not in
 the paper) appends the observer's one-hot index, so that actors with shared parameters
 can take different roles. With
-``normalize_observations`` positions are divided by ``area_size``, velocities by
-``v_max`` and remaining coverage by ``C*``.
+`normalize_observations` positions are divided by `area_size`, velocities by
+`v_max` and remaining coverage by `C*`.
 """
 
 from __future__ import annotations
@@ -112,13 +112,13 @@ class ObservationLayout:
         return 4 * self.n_agents + 3 * self.n_pois + 2 * self.n_obstacles
 
     def split(self, obs: Tensor) -> dict[str, Tensor]:
-        """Split ``obs [..., dim]`` into named, shaped parts (views, no copy).
+        """Split `obs [..., dim]` into named, shaped parts (views, no copy).
 
-        Returns ``own_position [...,2]``, ``own_velocity [...,2]``,
-        ``obstacle_position [...,K,2]``, ``other_position [...,N-1,2]``,
-        ``other_velocity [...,N-1,2]``, ``poi_position [...,M,2]``,
-        ``poi_remaining [...,M]``, ``other_known [...,N-1]``, ``obstacle_visible [...,K]``,
-        ``agent_id [...,N or 0]``.
+        Returns `own_position [...,2]`, `own_velocity [...,2]`,
+        `obstacle_position [...,K,2]`, `other_position [...,N-1,2]`,
+        `other_velocity [...,N-1,2]`, `poi_position [...,M,2]`,
+        `poi_remaining [...,M]`, `other_known [...,N-1]`, `obstacle_visible [...,K]`,
+        `agent_id [...,N or 0]`.
 
         Examples:
             >>> layout = ObservationLayout(n_agents=4, n_pois=20, n_obstacles=0)
@@ -146,7 +146,7 @@ class ObservationLayout:
 
 
 def others_index(n: int, device: torch.device | str = "cpu") -> Tensor:
-    """``[n, n-1]`` index of the other agents j != i, in index order."""
+    """`[n, n-1]` index of the other agents j != i, in index order."""
     idx = torch.arange(n, device=device).expand(n, n)
     keep = ~torch.eye(n, dtype=torch.bool, device=device)
     return idx[keep].view(n, n - 1)
@@ -163,12 +163,12 @@ def build_observation(
     reach: Tensor,
     obstacle_sqdist: Tensor,
 ) -> Tensor:
-    """Observation ``[B, N, dim]`` from the true state (see the module docstring).
+    """Observation `[B, N, dim]` from the true state (see the module docstring).
 
     Args:
-        others: ``[N, N-1]`` from :func:`others_index`.
-        reach: ``[B, N, N]`` bool, j in i's connected component (communication graph).
-        obstacle_sqdist: ``[B, N, K]`` squared UAV-obstacle distances.
+        others: `[N, N-1]` from `others_index`.
+        reach: `[B, N, N]` bool, j in i's connected component (communication graph).
+        obstacle_sqdist: `[B, N, K]` squared UAV-obstacle distances.
     """
     B, N, _ = position.shape
     M, K = poi_position.shape[1], obstacles.shape[1]

@@ -3,15 +3,15 @@
 The paper's Table I does not define its connectivity and collision columns precisely,
 so both readings are reported:
 
-* ``*_step_rate`` — fraction of the episode's steps (states after each action) that
+* `*_step_rate` — fraction of the episode's steps (states after each action) that
   are connected / in collision;
-* ``connectivity_episode`` — 1 if the team stayed connected at *every* step of the
-  episode; ``collision_episode`` — 1 if any collision happened in the episode.
+* `connectivity_episode` — 1 if the team stayed connected at *every* step of the
+  episode; `collision_episode` — 1 if any collision happened in the episode.
 
 Table I's gradient row (connectivity 0.0 in every scenario) is only consistent with the
 per-episode reading: the initial state is always connected, so a per-step rate of 0 is
-impossible. ``docs/coverage.md`` records this; Table I is reproduced with
-``connectivity_episode`` and ``collision_episode``.
+impossible. `docs/coverage.md` records this; Table I is reproduced with
+`connectivity_episode` and `collision_episode`.
 """
 
 from __future__ import annotations
@@ -40,9 +40,9 @@ METRIC_NAMES = (
 
 
 def _get(td: TensorDictBase, key):
-    """``td["next", key]`` if present, else ``td[key]``, else ``None``.
+    """`td["next", key]` if present, else `td[key]`, else `None`.
 
-    A step's own outputs live in ``"next"`` (the shield's keys at the root lag one step).
+    A step's own outputs live in `"next"` (the shield's keys at the root lag one step).
     """
     key = (key,) if isinstance(key, str) else tuple(key)
     keys = td.keys(include_nested=True)
@@ -54,7 +54,7 @@ def _get(td: TensorDictBase, key):
 
 
 def first_episode_end(rollout: TensorDictBase) -> torch.Tensor:
-    """Index ``[B]`` of the step that ends each env's first episode (last step if none)."""
+    """Index `[B]` of the step that ends each env's first episode (last step if none)."""
     done = rollout.get(("next", "done")).reshape(rollout.shape[0], rollout.shape[1])
     T = done.shape[1]
     idx = torch.arange(T, device=done.device).expand_as(done)
@@ -62,20 +62,20 @@ def first_episode_end(rollout: TensorDictBase) -> torch.Tensor:
 
 
 def episode_metrics(rollout: TensorDictBase, coverage_target: float) -> dict[str, torch.Tensor]:
-    """Per-episode metrics ``[B]`` of the *first* episode of every env in a rollout.
+    """Per-episode metrics `[B]` of the *first* episode of every env in a rollout.
 
     Args:
-        rollout: ``[B, T]`` tensordict from ``env.rollout(..., break_when_any_done=False)``
-            of a :class:`~safe_coverage.envs.CoverageEnv` (optionally shielded).
+        rollout: `[B, T]` tensordict from `env.rollout(..., break_when_any_done=False)`
+            of a `CoverageEnv` (optionally shielded).
         coverage_target: C* of the env's config.
 
     Returns:
-        ``coverage_rate``, ``completed``, ``steps``, ``connectivity_episode``,
-        ``connectivity_step_rate``, ``collision_episode``, ``collision_step_rate``,
-        ``episode_reward`` (team mean of the agents' summed rewards) and, where the
-        shield's keys are present, ``shield_intervention_rate`` (fraction of agent-steps
-        the shield changed the action), ``shield_correction`` (mean correction norm) and
-        ``shield_fallback_rate``.
+        `coverage_rate`, `completed`, `steps`, `connectivity_episode`,
+        `connectivity_step_rate`, `collision_episode`, `collision_step_rate`,
+        `episode_reward` (team mean of the agents' summed rewards) and, where the
+        shield's keys are present, `shield_intervention_rate` (fraction of agent-steps
+        the shield changed the action), `shield_correction` (mean correction norm) and
+        `shield_fallback_rate`.
     """
     if rollout.batch_dims != 2:
         raise ValueError(f"rollout must have batch dims [B, T], got {tuple(rollout.shape)}")
@@ -119,9 +119,9 @@ def episode_metrics(rollout: TensorDictBase, coverage_target: float) -> dict[str
 def aggregate(metrics: dict[str, torch.Tensor]) -> dict[str, dict[str, float]]:
     """Mean, standard deviation and the 95% confidence half-width of every metric.
 
-    The half-width is ``1.96 * std / sqrt(n)`` (normal approximation; exact enough for
-    the paper's 100 episodes). With a single episode the spread is unknown: ``std`` and
-    ``ci95`` are ``None``.
+    The half-width is `1.96 * std / sqrt(n)` (normal approximation; exact enough for
+    the paper's 100 episodes). With a single episode the spread is unknown: `std` and
+    `ci95` are `None`.
     """
     out = {}
     for name, v in metrics.items():
@@ -138,7 +138,7 @@ def aggregate(metrics: dict[str, torch.Tensor]) -> dict[str, dict[str, float]]:
 
 
 def format_mean_ci(agg: dict[str, float | None], digits: int = 3) -> str:
-    """``"mean ± ci95"`` of one `aggregate` entry; the mean alone (and ``n=1``) when the
+    """`"mean ± ci95"` of one `aggregate` entry; the mean alone (and `n=1`) when the
     spread is unknown."""
     if agg.get("ci95") is None:
         return f"{agg['mean']:.{digits}f} (n={agg.get('n', 1)})"
@@ -153,17 +153,17 @@ def run_episodes(
     coverage_target: float | None = None,
     deterministic: bool = True,
 ) -> tuple[dict[str, torch.Tensor], TensorDictBase]:
-    """Roll out one episode per batch entry of ``env`` and compute :func:`episode_metrics`.
+    """Roll out one episode per batch entry of `env` and compute `episode_metrics`.
 
     Args:
-        env: a (possibly transformed) coverage env with ``config``.
-        policy: a TensorDict policy (``None``: random actions).
-        max_steps: rollout length (default: the env's ``max_steps``).
+        env: a (possibly transformed) coverage env with `config`.
+        policy: a TensorDict policy (`None`: random actions).
+        max_steps: rollout length (default: the env's `max_steps`).
         coverage_target: C* (default: from the env's config).
-        deterministic: evaluate with ``ExplorationType.DETERMINISTIC``.
+        deterministic: evaluate with `ExplorationType.DETERMINISTIC`.
 
     Returns:
-        ``(metrics, rollout)``.
+        `(metrics, rollout)`.
     """
     cfg = getattr(env, "config", None)
     if cfg is None and hasattr(env, "base_env"):

@@ -1,7 +1,7 @@
 """The policies shipped in the package, and `ship`: a run's checkpoint made shippable.
 
 A shipped policy is a slim checkpoint (config + policy weights, see
-`safe_coverage.training.checkpoint.slim_checkpoint`) named ``ALGO_SCENARIO.pt``, with a
+`safe_coverage.training.checkpoint.slim_checkpoint`) named `ALGO_SCENARIO.pt`, with a
 JSON file beside it that records how it was made: the command, seed, commit, frames,
 wall time and an evaluation. Paths in that record are relative to the run folder, so
 a shipped file says nothing about the machine that trained it.
@@ -21,7 +21,7 @@ __all__ = ["shipped_checkpoint", "ship_run"]
 
 
 def shipped_checkpoint(algo: str, scenario: str) -> Path | None:
-    """The checkpoint shipped in the package for ``algo`` on ``scenario``, if any."""
+    """The checkpoint shipped in the package for `algo` on `scenario`, if any."""
     f = resources.files("safe_coverage") / "checkpoints" / f"{algo}_{scenario}.pt"
     return Path(str(f)) if f.is_file() else None
 
@@ -36,18 +36,18 @@ def ship_run(
     seed: int = 0,
     note: str = "",
 ) -> dict[str, Any]:
-    """Slim ``run/checkpoints/<checkpoint>`` into ``out/NAME.pt`` and write ``out/NAME.json``.
+    """Slim `run/checkpoints/<checkpoint>` into `out/NAME.pt` and write `out/NAME.json`.
 
-    The JSON holds the run's command (from its ``summary.json``), seed, scenario,
+    The JSON holds the run's command (from its `summary.json`), seed, scenario,
     algorithm, training commit, frames, updates, wall time, the source checkpoint
-    relative to the run folder (``RUN_NAME/checkpoints/final.pt``), ``note``, the full
-    training config and the Table I columns of an ``episodes``-episode evaluation.
+    relative to the run folder (`RUN_NAME/checkpoints/final.pt`), `note`, the full
+    training config and the Table I columns of an `episodes`-episode evaluation.
 
     Args:
-        run: the run folder (``--logdir`` of ``safe-coverage train``).
+        run: the run folder (`--logdir` of `safe-coverage train`).
         out: the folder to write to (created).
-        checkpoint: ``final.pt`` or ``last.pt``.
-        name: file stem (default ``ALGO_SCENARIO``).
+        checkpoint: `final.pt` or `last.pt`.
+        name: file stem (default `ALGO_SCENARIO`).
         episodes: evaluation episodes recorded in the JSON.
         seed: seed of the evaluation.
         note: free text stored with the provenance.

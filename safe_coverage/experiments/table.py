@@ -2,7 +2,7 @@
 algorithm, with 95% confidence intervals, next to the paper's values.
 
 Every row names the exact checkpoint file it evaluated. A learned algorithm's
-checkpoint is the one given, or ``DIR/ALGO_SCENARIO.pt`` of a checkpoint folder, or
+checkpoint is the one given, or `DIR/ALGO_SCENARIO.pt` of a checkpoint folder, or
 (with neither) the one shipped in the package; a given file or folder that does not
 exist is an error, never a silent fallback to the shipped policies.
 """
@@ -57,13 +57,13 @@ def learned_algos() -> list[str]:
 
 
 SHIELD_SUFFIX = "+shield"
-"""``NAME+shield`` evaluates the controller ``NAME`` behind `CONTROLLER_SHIELD`."""
+"""`NAME+shield` evaluates the controller `NAME` behind `CONTROLLER_SHIELD`."""
 
 
 def controller_shield() -> dict[str, Any]:
-    """The shield of the ``NAME+shield`` controller rows: the shipped learners' training
-    shield (joint QP, spanning-tree connectivity edges), on the ``native`` backend where
-    a C compiler is available, else ``torch`` (every backend gives the same certified
+    """The shield of the `NAME+shield` controller rows: the shipped learners' training
+    shield (joint QP, spanning-tree connectivity edges), on the `native` backend where
+    a C compiler is available, else `torch` (every backend gives the same certified
     actions to the solver's tolerance)."""
     from ..shield.backends import available_backends
 
@@ -72,7 +72,7 @@ def controller_shield() -> dict[str, Any]:
 
 
 def _controller(algo: str, cfg: Any):
-    """The non-learned controller named ``algo`` (``NAME`` or ``NAME+shield``) for an env
+    """The non-learned controller named `algo` (`NAME` or `NAME+shield`) for an env
     config, with the shield options its simulation uses (the lookahead planner's)."""
     from ..policies import make_controller
 
@@ -83,7 +83,7 @@ def _controller(algo: str, cfg: Any):
 
 def controller_names() -> list[str]:
     """The non-learned controllers that Table I evaluates without a checkpoint: every
-    registered controller, unshielded (``NAME``) and behind the shield (``NAME+shield``)."""
+    registered controller, unshielded (`NAME`) and behind the shield (`NAME+shield`)."""
     from ..policies import controller_names as registered
 
     return [n + suffix for n in registered() for suffix in ("", SHIELD_SUFFIX)]
@@ -107,13 +107,13 @@ def check_names(algos: list[str], scenarios: list[str]) -> None:
 
 def find_checkpoints(algos: list[str], scenarios: list[str],
                      checkpoint_dir: str | Path | None = None) -> dict[tuple[str, str], Path | None]:
-    """The checkpoint of every learned ``(algo, scenario)`` cell.
+    """The checkpoint of every learned `(algo, scenario)` cell.
 
-    With ``checkpoint_dir``, the file ``checkpoint_dir/ALGO_SCENARIO.pt`` of every cell;
-    without it, the shipped checkpoint (``None`` where none is shipped).
+    With `checkpoint_dir`, the file `checkpoint_dir/ALGO_SCENARIO.pt` of every cell;
+    without it, the shipped checkpoint (`None` where none is shipped).
 
     Raises:
-        CheckpointError: ``checkpoint_dir`` is not a folder, or lacks a cell's file (the
+        CheckpointError: `checkpoint_dir` is not a folder, or lacks a cell's file (the
             message lists every missing file and the ones the folder holds).
     """
     learned = [a for a in algos if a in learned_algos()]
@@ -139,20 +139,20 @@ class Cell:
     algo: str
     scenario: str
     metrics: dict[str, dict[str, float]] | None
-    """`aggregate` of the per-episode metrics; ``None`` when the cell was not evaluated."""
+    """`aggregate` of the per-episode metrics; `None` when the cell was not evaluated."""
     note: str = ""
     """Why the cell is empty, or the checkpoint's file name."""
     checkpoint: str | None = None
-    """The exact checkpoint file evaluated (``None`` for a controller or an empty cell)."""
+    """The exact checkpoint file evaluated (`None` for a controller or an empty cell)."""
     rollout: TensorDictBase | None = None
-    """The ``[episodes, T]`` rollout (only with ``evaluate_cell(..., keep_rollout=True)``)."""
+    """The `[episodes, T]` rollout (only with `evaluate_cell(..., keep_rollout=True)`)."""
     config: Any = None
     """The env's CoverageConfig (with the rollout)."""
 
 
 def _wall_per_episode(t0: float, episodes: int) -> torch.Tensor:
     """The rollout's wall-clock time per episode (all episodes ran as one batch), as a
-    per-episode metric ``[episodes]``."""
+    per-episode metric `[episodes]`."""
     return torch.full((episodes,), (time.perf_counter() - t0) / episodes, dtype=torch.float64)
 
 
@@ -169,20 +169,20 @@ def rollout_cell(
 ) -> tuple[dict[str, torch.Tensor], TensorDictBase, Any]:
     """Run one algorithm on one scenario, all episodes as one batched env.
 
-    A controller (`controller_names`: ``NAME`` unshielded, ``NAME+shield`` behind
+    A controller (`controller_names`: `NAME` unshielded, `NAME+shield` behind
     `controller_shield`) runs with the scenario's horizon T, except the paper's
-    unshielded gradient row, which runs ``gradient_max_steps`` (the paper ran it until
-    complete); a learned policy runs from ``checkpoint`` with its training env
+    unshielded gradient row, which runs `gradient_max_steps` (the paper ran it until
+    complete); a learned policy runs from `checkpoint` with its training env
     (shielded for MARLSP) and horizon T. Every cell also reports
-    ``wall_s_per_episode``, the rollout's wall-clock time divided by ``episodes``. Seeds are fixed, so the same
-    ``seed`` gives the same PoI layouts for every algorithm. ``env_overrides`` (e.g.
-    ``{"poi_layout": "scattered"}``) change the env for out-of-distribution tests; a
+    `wall_s_per_episode`, the rollout's wall-clock time divided by `episodes`. Seeds are fixed, so the same
+    `seed` gives the same PoI layouts for every algorithm. `env_overrides` (e.g.
+    `{"poi_layout": "scattered"}`) change the env for out-of-distribution tests; a
     learned policy with an MLP actor needs the observation size it was trained with
     (same N, M, K), a deepsets actor (``actor_encoder="deepsets"``) runs on any M and K
     (`fit_policy_to_env`).
 
     Returns:
-        ``(per-episode metrics, rollout, env config)``.
+        `(per-episode metrics, rollout, env config)`.
 
     Raises:
         ValueError: ``algo`` or ``scenario`` is unknown.
@@ -237,12 +237,12 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
                   keep_rollout: bool = False, **kwargs: Any) -> Cell:
     """`rollout_cell` aggregated to a Table I cell (means and 95% CIs).
 
-    A learned algorithm without ``checkpoint`` uses the shipped one; where none is
-    shipped the cell is empty and its note says so. With ``keep_rollout`` the cell also
+    A learned algorithm without `checkpoint` uses the shipped one; where none is
+    shipped the cell is empty and its note says so. With `keep_rollout` the cell also
     holds the rollout and env config (for pictures).
 
     Raises:
-        CheckpointError: ``checkpoint`` is given but missing, unreadable, or made for
+        CheckpointError: `checkpoint` is given but missing, unreadable, or made for
             another algorithm or scenario.
     """
     check_names([algo], [scenario])
@@ -263,9 +263,9 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
 
 def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | None = None,
                 paper: bool = True) -> str:
-    """Write ``table1.md``, ``table1.csv`` and ``table1.json`` to ``out``; return the Markdown.
+    """Write `table1.md`, `table1.csv` and `table1.json` to `out`; return the Markdown.
 
-    ``paper=False`` leaves the paper's values out (for environments the paper did not
+    `paper=False` leaves the paper's values out (for environments the paper did not
     report, e.g. other PoI layouts).
     """
     out = Path(out)

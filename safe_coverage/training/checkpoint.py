@@ -1,4 +1,4 @@
-"""Atomic, ``weights_only``-loadable checkpoints with clear errors."""
+"""Atomic, `weights_only`-loadable checkpoints with clear errors."""
 
 from __future__ import annotations
 
@@ -32,11 +32,11 @@ def _git(cwd: Path, *args: str) -> str | None:
 
 
 def project_commit(package_dir: str | Path) -> str | None:
-    """The commit of safe-coverage's own checkout holding ``package_dir``, else ``None``.
+    """The commit of safe-coverage's own checkout holding `package_dir`, else `None`.
 
-    ``package_dir`` belongs to a checkout of the project when its parent holds the
-    project's ``pyproject.toml`` and that folder is the top of a git work tree
-    (``git rev-parse --show-toplevel``). A package installed into some other repository
+    `package_dir` belongs to a checkout of the project when its parent holds the
+    project's `pyproject.toml` and that folder is the top of a git work tree
+    (`git rev-parse --show-toplevel`). A package installed into some other repository
     (a virtual environment inside a user's project) is not: that repository's commit
     says nothing about this code.
     """
@@ -52,7 +52,7 @@ def project_commit(package_dir: str | Path) -> str | None:
 
 def git_commit() -> str:
     """The commit of the code that runs: safe-coverage's checkout, or for an installed
-    package ``"unknown (safe-coverage VERSION)"``."""
+    package `"unknown (safe-coverage VERSION)"`."""
     commit = project_commit(Path(__file__).resolve().parents[1])
     if commit:
         return commit
@@ -81,7 +81,7 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` atomically (temporary file in the same folder, then rename)."""
+    """Write `payload` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "version": VERSION, **payload}
@@ -98,15 +98,15 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
 
 
 def load_checkpoint(path: str | Path, *, expect: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Load a checkpoint with ``torch.load(weights_only=True)``.
+    """Load a checkpoint with `torch.load(weights_only=True)`.
 
     Args:
         path: the checkpoint file.
-        expect: keys of the stored ``config`` that must match (e.g. ``algo``, ``scenario``).
+        expect: keys of the stored `config` that must match (e.g. `algo`, `scenario`).
 
     Raises:
         CheckpointError: missing, unreadable/corrupt, not a safe-coverage checkpoint, or
-            a mismatch with ``expect`` (the message names the field and both values).
+            a mismatch with `expect` (the message names the field and both values).
     """
     path = Path(path)
     if not path.is_file():
@@ -132,9 +132,9 @@ def slim_checkpoint(src: str | Path, dst: str | Path, **provenance: Any) -> Path
     """Copy the deployable part of a training checkpoint (config + policy weights).
 
     Drops the critic, target networks, optimisers and RNG states, so a shipped policy
-    is small; ``provenance`` (command, seed, commit, metrics, ...) is stored with it.
-    The result loads with :func:`load_checkpoint` and
-    :func:`~safe_coverage.training.load_trained`.
+    is small; `provenance` (command, seed, commit, metrics, ...) is stored with it.
+    The result loads with `load_checkpoint` and
+    `load_trained`.
     """
     data = load_checkpoint(src)
     slim = {k: data[k] for k in ("config", "env_config", "algo", "policy", "counters", "git_commit")

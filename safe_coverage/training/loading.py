@@ -27,7 +27,7 @@ class TrainedPolicy:
     path: Path
 
     def make_env(self, num_envs: int = 1, seed: int = 0, **train_overrides: Any) -> EnvBase:
-        """The env the policy was trained on (shielded for MARLSP), batched ``num_envs``."""
+        """The env the policy was trained on (shielded for MARLSP), batched `num_envs`."""
         cfg = self.config
         if train_overrides:
             d = cfg.to_dict()
@@ -40,10 +40,10 @@ def load_trained(path: str | Path, *, device: str = "cpu", **train_overrides: An
     """Rebuild the algorithm from the checkpoint's config and load the policy weights.
 
     Args:
-        path: a checkpoint written by :class:`~safe_coverage.training.Trainer`.
+        path: a checkpoint written by `Trainer`.
         device: where the policy lives.
         **train_overrides: TrainConfig fields to change for evaluation (e.g.
-            ``shield_backend``, ``env_overrides``); network sizes must stay.
+            `shield_backend`, `env_overrides`); network sizes must stay.
     """
     data = load_checkpoint(path)
     d = dict(data["config"])

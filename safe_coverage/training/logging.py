@@ -11,13 +11,13 @@ __all__ = ["RunLogger", "EpisodeTracker", "CSV_HEADER"]
 
 
 CSV_HEADER = "frames,value"
-"""First line of every scalar's CSV file (``csv/scalars/NAME.csv``): columns frames, value."""
+"""First line of every scalar's CSV file (`csv/scalars/NAME.csv`): columns frames, value."""
 
 
 class RunLogger:
     """Writes every scalar to TensorBoard and CSV through TorchRL's loggers.
 
-    TorchRL's CSVLogger appends ``step,value`` lines to ``csv/scalars/NAME.csv``; this
+    TorchRL's CSVLogger appends `step,value` lines to `csv/scalars/NAME.csv`; this
     logger starts every new file with the header `CSV_HEADER`.
     """
 

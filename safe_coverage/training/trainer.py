@@ -3,8 +3,8 @@ logging, periodic evaluation, atomic checkpoints and exact resume of counters.
 
 The loop is the same for every algorithm: it asks the run's
 [`Algorithm`][safe_coverage.algorithms.Algorithm] to turn each collected batch into
-training samples (``process_batch``), to store them (a replay buffer, or only the current
-batch for an on-policy algorithm) and to update (``ready``, ``update``)."""
+training samples (`process_batch`), to store them (a replay buffer, or only the current
+batch for an on-policy algorithm) and to update (`ready`, `update`)."""
 
 from __future__ import annotations
 
@@ -43,8 +43,8 @@ _POLICY_FIELDS = ("algo", "hidden", "depth", "share_params", "actor_output")
 
 
 def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
-    """The training (or evaluation) env of ``cfg``: the coverage env, behind the CBF shield
-    when the algorithm acts through it (``Algorithm.shielded(cfg)``)."""
+    """The training (or evaluation) env of `cfg`: the coverage env, behind the CBF shield
+    when the algorithm acts through it (`Algorithm.shielded(cfg)`)."""
     algo = get_algorithm(cfg.algo)
     overrides = dict(cfg.env_overrides)
     if algo.supports_discrete_actions() and not algo.supports_continuous_actions():
@@ -63,15 +63,15 @@ def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None 
 
 
 def load_policy_weights(policy: torch.nn.Module, path: str | Path) -> None:
-    """Load only the policy weights of the checkpoint at ``path`` (``init_policy_from``).
+    """Load only the policy weights of the checkpoint at `path` (`init_policy_from`).
 
     The checkpoint may be a full training checkpoint or a slim (shipped, imitation) one;
     critics, optimisers and counters are not touched.
 
     Raises:
         TrainConfigError: the file is not a usable checkpoint, holds no policy, or its
-            policy's architecture differs from ``policy``'s (the message names
-            ``TrainConfig.init_policy_from`` and the checkpoint's network fields).
+            policy's architecture differs from `policy`'s (the message names
+            `TrainConfig.init_policy_from` and the checkpoint's network fields).
     """
     where = f"TrainConfig.init_policy_from={str(path)!r}"
     try:
@@ -98,7 +98,7 @@ def _seed_everything(seed: int) -> None:
 
 
 class Trainer:
-    """Train one algorithm on one scenario as configured by a :class:`TrainConfig`.
+    """Train one algorithm on one scenario as configured by a `TrainConfig`.
 
     Examples:
         >>> cfg = load_config("fast", {"total_frames": 2048, "logdir": "runs/tiny"})  # doctest: +SKIP
@@ -148,7 +148,7 @@ class Trainer:
     def _rollout_state(self) -> dict[str, Any] | None:
         """Where the sync collector stands between two batches: the env's true state
         (episodes in flight) and the collector's carried tensordict (the next step's
-        input). ``None`` before the first collector or with ``collector="async"``."""
+        input). `None` before the first collector or with `collector="async"`."""
         carrier = getattr(self, "_carrier", None)
         if carrier is None:
             return None
@@ -156,13 +156,13 @@ class Trainer:
                 "carrier": {k: v.clone() for k, v in carrier.flatten_keys("/").items()}}
 
     def _hold_carrier(self, batch: TensorDictBase) -> None:
-        """The sync collector's ``post_collect_hook``: keep its carried tensordict (the
+        """The sync collector's `post_collect_hook`: keep its carried tensordict (the
         next step's input), which outlives the collector's shutdown here."""
         self._carrier = self._collector._carrier
 
     def _restore_streams(self, collector: Collector | None = None) -> None:
         """Put back the loaded checkpoint's RNG states, env generator and (with the sync
-        ``collector`` that will continue the run) the env's state and the carried
+        `collector` that will continue the run) the env's state and the carried
         tensordict; a collector's construction resets the env, so it is called again
         once the collector exists."""
         data = self._resumed
@@ -207,7 +207,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ data
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """Collected ``[B, T]`` batch -> training samples (the algorithm's ``process_batch``)."""
+        """Collected `[B, T]` batch -> training samples (the algorithm's `process_batch`)."""
         return self.algorithm.process_batch(batch)
 
     def update(self) -> dict[str, float]:
@@ -226,14 +226,14 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def make_collector(self, total_frames: int):
-        """The training collector (``TrainConfig.collector``) for ``total_frames`` more frames.
+        """The training collector (`TrainConfig.collector`) for `total_frames` more frames.
 
-        ``"sync"`` steps ``self.env`` in this process. ``"async"`` builds the same env in a
+        `"sync"` steps `self.env` in this process. `"async"` builds the same env in a
         worker process with one torch thread, its env and RNGs seeded with
-        ``seed + iterations`` (a resumed run draws new layouts), and runs
-        ``exploration_policy`` there. The policy's parameters and buffers (the annealed
+        `seed + iterations` (a resumed run draws new layouts), and runs
+        `exploration_policy` there. The policy's parameters and buffers (the annealed
         noise scale included) are shared with the worker through shared memory, so it
-        acts with the current weights; ``update_policy_weights_()`` is still called after
+        acts with the current weights; `update_policy_weights_()` is still called after
         every round of updates, as TorchRL's loop does.
         """
         cfg = self.cfg

@@ -24,11 +24,11 @@ CURVES = {
 
 
 def read_scalar(logdir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(steps, values)`` of one scalar written by TorchRL's CSVLogger in ``logdir``.
+    """`(steps, values)` of one scalar written by TorchRL's CSVLogger in `logdir`.
 
-    ``logdir`` is a run folder (``logdir/csv/scalars/NAME.csv``) or a copy of its
-    ``csv`` folder's content (``logdir/scalars/NAME.csv``, as in ``docs/results_data``).
-    A first line ``frames,value`` (the header the training logger writes) is skipped.
+    `logdir` is a run folder (`logdir/csv/scalars/NAME.csv`) or a copy of its
+    `csv` folder's content (`logdir/scalars/NAME.csv`, as in `docs/results_data`).
+    A first line `frames,value` (the header the training logger writes) is skipped.
     """
     f = Path(logdir) / "csv" / "scalars" / f"{name}.csv"
     if not f.is_file():
@@ -75,6 +75,47 @@ def plot_training_curves(
         ax.axis("off")
     if names:
         axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def wall_clock(logdir: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(frames, seconds)``: the training time at the end of every logged iteration.
+
+    Rebuilt from the ``time/fps`` scalar the trainer logs each iteration (frames of the
+    iteration divided by its collection + update time), so it counts training only, not
+    the periodic evaluations.
+    """
+    frames, fps = read_scalar(logdir, "time/fps")
+    if not len(frames):
+        return frames, frames
+    batch = np.diff(np.concatenate([[0.0], frames]))
+    return frames, np.cumsum(batch / np.maximum(fps, 1e-9))
+
+
+def plot_coverage_vs_time(
+    runs: dict[str, str | Path], path: str | Path, *,
+    baselines: dict[str, float] | None = None, metric: str = "eval/coverage_rate",
+) -> Path:
+    """Evaluation coverage against training wall-clock minutes, one line per run
+    (label -> logdir), with optional horizontal lines for non-learned controllers
+    (label -> coverage)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for label, logdir in runs.items():
+        x, y = read_scalar(logdir, metric)
+        f, t = wall_clock(logdir)
+        if len(x) and len(f):
+            ax.plot(np.interp(x, f, t) / 60.0, y, marker=".", label=label)
+    for i, (label, value) in enumerate((baselines or {}).items()):
+        ax.axhline(value, ls="--", lw=1, color=f"C{(i + len(runs)) % 10}", label=label)
+    ax.set_xlabel("training wall-clock [min]")
+    ax.set_ylabel(metric.split("/")[-1].replace("_", " "))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -24,10 +24,10 @@ _COLORS = plt.get_cmap("tab10").colors
 
 
 def episode_arrays(rollout: TensorDictBase, env_index: int = 0) -> dict[str, np.ndarray]:
-    """The first episode of one env of a ``[B, T]`` rollout as numpy arrays.
+    """The first episode of one env of a `[B, T]` rollout as numpy arrays.
 
-    Returns ``positions [T+1, N, 2]`` (initial state first), ``coverage [T+1, M]``,
-    ``poi [M, 2]``, ``obstacles [K, 2]``.
+    Returns `positions [T+1, N, 2]` (initial state first), `coverage [T+1, M]`,
+    `poi [M, 2]`, `obstacles [K, 2]`.
     """
     end = int(first_episode_end(rollout)[env_index])
     ep = rollout[env_index, : end + 1]
@@ -96,8 +96,8 @@ def plot_comparison(
     """Side-by-side trajectories of several controllers on the same episode (Fig. 9).
 
     Args:
-        panels: ``(title, rollout, config)`` per controller; the rollouts must come from
-            envs seeded alike so that ``env_index`` is the same PoI layout in each.
+        panels: `(title, rollout, config)` per controller; the rollouts must come from
+            envs seeded alike so that `env_index` is the same PoI layout in each.
         path: the PNG to write.
     """
     if not panels:

@@ -1,0 +1,367 @@
+"""The command line as a user meets it: errors, run folders, checkpoints, overrides, output.
+
+User errors print one line ``safe-coverage: error: ...`` and exit with status 2; every
+test here asserts the message and the status.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from safe_coverage.cli import _run_folder, build_parser, main
+from safe_coverage.experiments import shipped_checkpoint
+from safe_coverage.training import TrainConfigError, load_config, parse_override_items
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN_TINY = ["num_envs=4", "frames_per_batch=64", "total_frames=64", "init_random_frames=64",
+              "batch_size=32", "updates_per_batch=1", "hidden=16", "buffer_size=512",
+              "eval_every_frames=64", "eval_episodes=2", "checkpoint_every_frames=64",
+              "collector=sync", "env.max_steps=16"]
+
+
+def _error(capsys, argv: list[str]) -> str:
+    """Run ``argv``; assert exit status 2 and one error line; return that line."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("safe-coverage: error: "), err
+    return err[0]
+
+
+# --- 1. evaluate: the checkpoints it evaluates ---------------------------------------------------
+def test_evaluate_missing_checkpoint_dir_is_an_error(capsys, tmp_path):
+    out = tmp_path / "out"
+    line = _error(capsys, ["evaluate", "--scenarios", "a", "--algos", "marlsp",
+                           "--checkpoint-dir", str(tmp_path / "nonexistent"), "--out", str(out)])
+    assert "nonexistent is not a folder" in line
+    assert not out.exists()
+
+
+def test_evaluate_dir_lacking_a_file_is_an_error_not_the_shipped_one(capsys, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    shutil.copy(shipped_checkpoint("marlsp", "a"), mine / "marlsp_a.pt")
+    line = _error(capsys, ["evaluate", "--scenarios", "a", "--algos", "marlsp,maddpg",
+                           "--checkpoint-dir", str(mine), "--out", str(tmp_path / "out")])
+    assert "lacks maddpg_a.pt" in line and "holds marlsp_a.pt" in line
+
+
+def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    shutil.copy(shipped_checkpoint("marlsp", "a"), mine / "marlsp_a.pt")
+    out = tmp_path / "out"
+    assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp,gradient", "--episodes", "2",
+                 "--gradient-max-steps", "10", "--checkpoint-dir", str(mine), "--out", str(out),
+                 "--quiet"]) == 0
+    data = json.loads((out / "table1.json").read_text())
+    rows = {r["algo"]: r for r in data["rows"]}
+    assert rows["marlsp"]["checkpoint"] == str(mine / "marlsp_a.pt")
+    assert rows["gradient"]["checkpoint"] is None
+    assert [c["checkpoint"] for c in data["cells"]] == [str(mine / "marlsp_a.pt"), None]
+    assert data["meta"]["checkpoint_dir"] == str(mine)
+    assert str(mine / "marlsp_a.pt") in (out / "table1.md").read_text()
+    # without a folder: the shipped file, named as such
+    assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp", "--episodes", "2",
+                 "--out", str(out), "--quiet"]) == 0
+    row = json.loads((out / "table1.json").read_text())["rows"][0]
+    assert row["checkpoint"] == str(shipped_checkpoint("marlsp", "a"))
+    assert row["note"] == "shipped marlsp_a.pt"
+
+
+@pytest.mark.parametrize("flag,value,accepted", [("--algos", "marlsb", "marlsp"),
+                                                 ("--scenarios", "z", "lab")])
+def test_evaluate_unknown_names_list_the_accepted_ones(capsys, tmp_path, flag, value, accepted):
+    line = _error(capsys, ["evaluate", flag, value, "--out", str(tmp_path)])
+    assert repr(value) in line and "accepted:" in line and accepted in line
+
+
+# --- 2. train: run folders ------------------------------------------------------------------------
+def _train_args(**kw):
+    import argparse
+
+    ns = dict(algo="maddpg", scenario="d", seed=3, logdir=None, resume=False, overwrite=False)
+    ns.update(kw)
+    return argparse.Namespace(**ns)
+
+
+def test_default_run_folder_is_new_and_named_by_the_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = _run_folder(_train_args())
+    assert re.fullmatch(r"maddpg_d_s3_\d{8}-\d{6}", first.name) and first.parent == Path("runs")
+    first.mkdir(parents=True)
+    second = _run_folder(_train_args())
+    assert second != first and not second.exists()
+
+
+def test_a_used_run_folder_is_refused(capsys, tmp_path):
+    run = tmp_path / "r1"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "checkpoints" / "last.pt").write_bytes(b"first run")
+    line = _error(capsys, ["train", "--algo", "iql", "--logdir", str(run), "--set", *TRAIN_TINY])
+    assert "already used" in line and "--resume" in line and "--overwrite" in line
+    assert (run / "checkpoints" / "last.pt").read_bytes() == b"first run"
+    # --overwrite deletes only what is a run folder
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "thesis.tex").write_text("keep me")
+    line = _error(capsys, ["train", "--logdir", str(other), "--overwrite"])
+    assert "not a run folder" in line and (other / "thesis.tex").is_file()
+    _error(capsys, ["train", "--logdir", str(run), "--overwrite", "--resume"])
+
+
+def test_resume_on_a_missing_folder_creates_nothing(capsys, tmp_path):
+    line = _error(capsys, ["train", "--resume", "--logdir", str(tmp_path / "nothere")])
+    assert "nothere does not exist" in line
+    assert not (tmp_path / "nothere").exists()
+    line = _error(capsys, ["train", "--resume"])
+    assert "--resume needs --logdir" in line
+
+
+def test_overwrite_replaces_the_old_run(tmp_path):
+    run = tmp_path / "r"
+    (run / "csv").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "csv" / "stale.csv").write_text("old")
+    assert main(["train", "--algo", "maddpg", "--scenario", "d", "--logdir", str(run),
+                 "--overwrite", "--quiet", "--set", *TRAIN_TINY]) == 0
+    assert not (run / "csv" / "stale.csv").exists()
+    assert (run / "checkpoints" / "final.pt").is_file()
+    # CSV logs start with a header
+    lines = (run / "csv" / "scalars" / "eval" / "coverage_rate.csv").read_text().splitlines()
+    assert lines[0] == "frames,value" and lines[1].startswith("64,")
+
+
+# --- 3. one typed override grammar ----------------------------------------------------------------
+def test_overrides_are_coerced_to_the_field_types():
+    over = parse_override_items(["lr_actor=1e-3", "exploration_frames=2e6", "gamma=0.97",
+                                 "time_budget_s=none", "env.spawn_center=[5,5]",
+                                 "env.obstacle_positions=[[3,4]]", "env.n_obstacles=1",
+                                 "shield.eta=0.8", "progress_bar=false"])
+    assert over["lr_actor"] == 1e-3 and isinstance(over["lr_actor"], float)
+    assert over["exploration_frames"] == 2_000_000 and isinstance(over["exploration_frames"], int)
+    assert over["time_budget_s"] is None and over["progress_bar"] is False
+    assert over["env_overrides"]["spawn_center"] == (5.0, 5.0)
+    assert over["env_overrides"]["obstacle_positions"] == ((3.0, 4.0),)
+    cfg = load_config("fast", over)
+    assert cfg.lr_actor == 1e-3 and cfg.exploration_frames == 2_000_000
+    # a YAML preset reads 1e-3 as a string: coerced by the field's type too
+    assert load_config("fast", {"lr_critic": "1e-3"}).lr_critic == 1e-3
+    assert parse_override_items(["n_pois=10", "env.dt=0.25"], scope="env") == {"n_pois": 10,
+                                                                             "dt": 0.25}
+
+
+@pytest.mark.parametrize("item,match", [
+    ("gamma=high", r"TrainConfig.gamma='high': expected a number"),
+    ("exploration_frames=2.5", r"exploration_frames=2.5: expected an integer"),
+    ("algo=ppo", r"TrainConfig.algo='ppo'"),
+    ("env.spawn_center=[5]", r"spawn_center=\[5\]: expected a list of 2 values"),
+    ("env.poi_layout=grid", r"poi_layout='grid': expected one of 'uniform'"),
+    ("gamma", r"must look like KEY=VALUE"),
+    ("batchsize=3", r"unknown TrainConfig field\(s\) \['batchsize'\].*batch_size"),
+    ("shield.edge_rule=mst", r"unknown shield option 'edge_rule'.*connectivity_edges"),
+])
+def test_bad_overrides_name_the_field_and_the_type(item, match):
+    with pytest.raises(TrainConfigError, match=match):
+        over = parse_override_items([item])
+        load_config("fast", over)
+
+
+@pytest.mark.parametrize("command", [["rollout"], ["train"], ["evaluate"], ["demo"]])
+def test_every_subcommand_reads_set_the_same_way(capsys, tmp_path, command):
+    line = _error(capsys, [*command, "--set", "env.spawn_center=[5]", "--out", str(tmp_path)]
+                  if command != ["train"] else [*command, "--set", "env.spawn_center=[5]"])
+    assert "CoverageConfig.spawn_center=[5]: expected a list of 2 values" in line
+    line = _error(capsys, [*command, "--set", "n_pois"] if command != ["train"] else
+                  [*command, "--set", "gamma"])
+    assert "must look like KEY=VALUE" in line
+
+
+def test_rollout_sets_a_tuple_field(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["rollout", "--episodes", "2", "--max-steps", "20", "--set", "spawn_center=[5,5]",
+                 "dt=0.25", "u_max=4", "--out", str(out)]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["config"]["spawn_center"] == [5.0, 5.0] and res["config"]["dt"] == 0.25
+    err = capsys.readouterr().err
+    assert "20/20" in err  # the progress bar reaches the horizon
+
+
+# --- 5. errors ---------------------------------------------------------------------------------
+def test_argparse_errors_are_one_line_with_status_2(capsys):
+    line = _error(capsys, ["rollout", "--scenario", "q"])
+    assert "invalid choice: 'q'" in line and "'lab'" in line and "safe-coverage rollout --help" in line
+    _error(capsys, ["trian"])
+    _error(capsys, ["rollout", "--episodes", "many"])
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    with pytest.raises(TrainConfigError, match="gamma"):
+        main(["train", "--debug", "--set", "gamma=high"])
+
+
+def test_unknown_backend_is_a_user_error(capsys, tmp_path):
+    line = _error(capsys, ["rollout", "--shield", "joint", "--backend", "gurobi", "--out",
+                           str(tmp_path)])
+    assert "unknown QP backend 'gurobi'" in line and "torch" in line
+
+
+# --- 6. demo says what it runs --------------------------------------------------------------------
+def test_demo_names_the_checkpoints_algorithm_and_scenario(capsys, tmp_path):
+    short = ["--set", "max_steps=8"]  # a short GIF
+    assert main(["demo", "--checkpoint", str(shipped_checkpoint("iql", "a")), "--episodes", "2",
+                 *short, "--out", str(tmp_path / "iql")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("IQL (iql_a.pt) on scenario (a)")
+    assert main(["demo", "--checkpoint", str(shipped_checkpoint("marlsp", "b")), "--episodes", "1",
+                 *short, "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("MARLSP (marlsp_b.pt) on scenario (b), 1 episodes")
+    assert "± 0.00" not in out and "(n=1)" in out  # one episode: no spread to show
+    res = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert res["scenario"] == "b" and res["metrics"]["coverage_rate"]["ci95"] is None
+    assert res["env_overrides"] == {"max_steps": 8}
+    line = _error(capsys, ["demo", "--checkpoint", str(shipped_checkpoint("marlsp", "b")),
+                           "--scenario", "a", "--out", str(tmp_path / "x")])
+    assert "trained on scenario (b), not (a)" in line
+
+
+# --- 7. provenance --------------------------------------------------------------------------------
+def _git(cwd, *args):
+    subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True,
+                   env={"GIT_AUTHOR_NAME": "u", "GIT_AUTHOR_EMAIL": "u@x", "GIT_COMMITTER_NAME": "u",
+                        "GIT_COMMITTER_EMAIL": "u@x", "PATH": "/usr/bin:/bin"})
+
+
+def test_git_commit_is_only_the_projects_own(tmp_path):
+    from safe_coverage.training.checkpoint import git_commit, project_commit
+
+    user = tmp_path / "user_repo"  # a user's repository with the package installed inside it
+    pkg = user / "venv" / "site-packages" / "safe_coverage"
+    pkg.mkdir(parents=True)
+    _git(user, "init", "-q")
+    (user / "README").write_text("mine")
+    _git(user, "add", "README")
+    _git(user, "commit", "-q", "-m", "user's work")
+    assert project_commit(pkg) is None
+    # a checkout of the project: pyproject.toml of safe-coverage at the work tree's top
+    proj = tmp_path / "checkout"
+    (proj / "safe_coverage").mkdir(parents=True)
+    (proj / "pyproject.toml").write_text('[project]\nname = "safe-coverage"\n')
+    _git(proj, "init", "-q")
+    _git(proj, "add", "pyproject.toml")
+    _git(proj, "commit", "-q", "-m", "c")
+    assert re.fullmatch(r"[0-9a-f]{40}", project_commit(proj / "safe_coverage"))
+    # the same checkout nested in another repository's work tree is not its top: unknown
+    assert git_commit()  # this checkout (or "unknown (safe-coverage X)" when installed)
+
+
+def test_shipped_files_hold_no_machine_paths():
+    for f in sorted((ROOT / "safe_coverage" / "checkpoints").glob("*.json")):
+        text = f.read_text()
+        assert not re.search(r'"/|\s/(work|home|tmp|root|Users)/', text), f.name
+        assert "session" not in text.lower(), f.name
+        data = torch.load(f.with_suffix(".pt"), map_location="cpu", weights_only=True)
+        blob = json.dumps({"config": data["config"], "provenance": data["provenance"]}, default=str)
+        assert not re.search(r'"/|\s/(work|home|tmp|root|Users)/', blob), f.with_suffix(".pt").name
+
+
+def test_ship_writes_into_the_run_folder_without_machine_paths(tmp_path, capsys):
+    run = tmp_path / "my_run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(shipped_checkpoint("maddpg", "d"), run / "checkpoints" / "final.pt")
+    (run / "summary.json").write_text(json.dumps(
+        {"command": f"safe-coverage train --algo maddpg --scenario d --logdir {run}",
+         "wall_time_s": 1.0}))
+    assert main(["ship", str(run), "--episodes", "2", "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+    prov = json.loads((run / "shipped" / "maddpg_d.json").read_text())
+    assert prov["source"] == "my_run/checkpoints/final.pt"
+    assert prov["command"] == "safe-coverage train --algo maddpg --scenario d --logdir my_run"
+    assert str(tmp_path) not in json.dumps(prov)
+    from safe_coverage.training import load_checkpoint
+
+    assert str(tmp_path) not in json.dumps(load_checkpoint(run / "shipped" / "maddpg_d.pt")["config"])
+
+
+# --- 8. packaging -------------------------------------------------------------------------------
+def test_version_and_python_m(capsys):
+    from safe_coverage import __version__
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"safe-coverage {__version__}"
+    proc = subprocess.run([sys.executable, "-m", "safe_coverage", "--version"], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0 and proc.stdout.strip() == f"safe-coverage {__version__}"
+
+
+def test_license_and_spdx_string():
+    import tomllib
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert meta["project"]["license"] == "MIT"
+    assert any(r.startswith("setuptools>=77") for r in meta["build-system"]["requires"])
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+
+
+def test_help_shows_defaults_and_no_markup(capsys):
+    parser = build_parser()
+    subs = parser._subparsers._group_actions[0].choices
+    assert set(subs) == {"rollout", "train", "evaluate", "ship", "demo"}
+    for name, sub in [("", parser), *subs.items()]:
+        text = sub.format_help()
+        assert "``" not in text and ":class:" not in text and ":func:" not in text, name
+    assert "(default: 100)" in subs["rollout"].format_help()
+    assert "(default: final.pt)" in subs["ship"].format_help()
+
+
+# --- 10. small things -----------------------------------------------------------------------------
+def test_quiet_is_quiet(capsys, tmp_path):
+    assert main(["rollout", "--episodes", "2", "--max-steps", "5", "--out", str(tmp_path / "r"),
+                 "--quiet"]) == 0
+    assert main(["evaluate", "--scenarios", "d", "--algos", "gradient", "--episodes", "2",
+                 "--gradient-max-steps", "5", "--out", str(tmp_path / "e"), "--quiet"]) == 0
+    assert main(["demo", "--episodes", "1", "--set", "max_steps=5", "--out", str(tmp_path / "d"),
+                 "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == ""
+
+
+def test_torchrl_info_lines_stay_out_of_the_output(tmp_path, capsys, caplog):
+    with caplog.at_level(logging.INFO):
+        assert main(["rollout", "--episodes", "2", "--max-steps", "5", "--out", str(tmp_path)]) == 0
+    assert not [r for r in caplog.records if r.name.startswith("torchrl") and r.levelno < 30]
+
+
+def test_one_episode_shows_no_spread(capsys, tmp_path):
+    assert main(["rollout", "--episodes", "1", "--max-steps", "5", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "± 0.000" not in out and "(n=1)" in out
+
+
+def test_config_warnings_point_at_the_caller():
+    from safe_coverage.envs import make_config
+
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        make_config("a", v_max=1.3, u_max=3.0)  # breaks Lemma 2's bound: a warning
+    assert w and Path(w[0].filename) == Path(__file__), w[0].filename
+
+
+@pytest.mark.parametrize("bad", [((float("nan"), 1.0),), ((25.0, 1.0),), ((1.0, -0.5),)])
+def test_obstacle_positions_must_be_finite_and_inside(bad):
+    from safe_coverage.envs import ConfigError, make_config
+
+    with pytest.raises(ConfigError, match="obstacle_positions.*inside the area"):
+        make_config("c", n_obstacles=1, obstacle_positions=bad)
