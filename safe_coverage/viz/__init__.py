@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .curves import CURVES, plot_training_curves, read_scalar
+from .curves import CURVES, plot_coverage_vs_time, plot_training_curves, read_scalar, wall_clock
 from .trajectory import animate_trajectory, episode_arrays, plot_comparison, plot_trajectory
 
 __all__ = [
@@ -10,7 +10,9 @@ __all__ = [
     "animate_trajectory",
     "episode_arrays",
     "plot_comparison",
+    "plot_coverage_vs_time",
     "plot_training_curves",
     "plot_trajectory",
     "read_scalar",
+    "wall_clock",
 ]

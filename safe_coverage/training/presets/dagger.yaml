@@ -18,7 +18,7 @@ frames_per_batch: 1024
 init_random_frames: 0
 buffer_size: 1000000
 batch_size: 256
-updates_per_batch: 32
+updates_per_batch: 256
 lr_actor: 0.001
 total_frames: 12000000
 time_budget_s: 3600
