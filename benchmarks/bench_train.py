@@ -144,7 +144,9 @@ def main(argv=None) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     rows = []
     for cell in args.cells:
+        load = os.getloadavg()[0]
         rows.append(run_cell(cell, args.seconds, args.scenario, args.seed))
+        rows[-1]["load_average_before"] = load  # other jobs on the machine share its cores
         print(table(rows[-1:]).splitlines()[-1], flush=True)
     md = table(rows)
     print(md)
@@ -153,7 +155,8 @@ def main(argv=None) -> list[dict[str, Any]]:
     meta = {"command": "python benchmarks/bench_train.py " + " ".join(argv or []),
             "seconds": args.seconds, "scenario": args.scenario, "torch": torch.__version__,
             "threads": torch.get_num_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-            "cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count()}
+            "cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "load_average_1_5_15_min_at_end": os.getloadavg()}
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     print(f"wrote {out}")
     return rows

@@ -236,3 +236,28 @@ def test_init_policy_from_loads_the_policy_weights(tmp_path):
         Trainer(ppo_tiny("mappo", tmp_path, hidden=48, init_policy_from=str(ck)))
     with pytest.raises(TrainConfigError, match="TrainConfig.init_policy_from=.*does not exist"):
         Trainer(ppo_tiny("mappo", tmp_path, init_policy_from=str(tmp_path / "missing.pt")))
+
+
+def test_cli_trains_and_ships_mappo_and_the_uav_controller_runs_it(tmp_path):
+    import json
+
+    from safe_coverage.cli import main
+    from safe_coverage.deploy import UAVController
+
+    logdir = tmp_path / "cli"
+    items = [f"{k}={v}" for k, v in PPO_TINY.items() if k not in ("env_overrides", "total_frames")]
+    assert main(["train", "--algo", "mappo", "--preset", "ppo", "--scenario", "a", "--logdir",
+                 str(logdir), "--quiet", "--set", *items, "total_frames=128",
+                 "env.max_steps=16"]) == 0
+    ship = tmp_path / "ship"
+    assert main(["ship", str(logdir), "--out", str(ship), "--episodes", "2", "--quiet"]) == 0
+    prov = json.loads((ship / "mappo_a.json").read_text())
+    assert prov["algo"] == "mappo" and prov["frames"] == 128
+    assert prov["eval_2_episodes_seed0"]["collision"]["mean"] == 0.0
+    ctrl = UAVController(ship / "mappo_a.pt", agent=1)
+    env = load_trained(ship / "mappo_a.pt").make_env(num_envs=1, seed=0)
+    td = env.reset()
+    out = ctrl.step(td["agents", "position"][0, 1], td["agents", "velocity"][0, 1],
+                    td["agents", "position"][0, [0, 2, 3]], td["agents", "velocity"][0, [0, 2, 3]],
+                    None, td["poi_position"][0], 4.0 - td["poi_coverage"][0])
+    assert out.acceleration.shape == (2,) and torch.isfinite(out.acceleration).all()

@@ -30,7 +30,7 @@ take it unchanged, and a MADDPG or imitation checkpoint's policy weights load in
 observation (``critic_input="observations"``, ``MultiAgentMLP(centralized=True)``) or the
 env's true state (``critic_input="state"``, as MADDPG's state critic, without the
 action); IPPO's sees only its own observation. Advantages are GAE($\gamma$, $\lambda$)
-per agent on the agent's own reward, normalised per minibatch.
+per agent on the agent's own reward, normalised per minibatch and agent.
 """
 
 from __future__ import annotations
@@ -159,6 +159,7 @@ class _PPO(Algorithm):
             clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coef > 0,
             entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef,
             loss_critic_type="l2", normalize_advantage=True,
+            normalize_advantage_exclude_dims=(-2,),  # per agent: [B, N, 1] over B
         )
         loss.set_keys(
             reward=(GROUP, "reward"), action=(GROUP, "action"), done=(GROUP, "done"),
