@@ -48,9 +48,9 @@ def test_layout_from_dim_inverts_dim_and_rejects_misfits():
 
 
 def test_masked_pool_mean_max_flag_and_empty_sets():
-    h = torch.tensor([[[1.0, -2.0], [3.0, 4.0], [100.0, 100.0]]])
+    h = torch.tensor([[[1.0, 0.0], [3.0, 4.0], [100.0, 100.0]]])
     out = masked_pool(h, torch.tensor([[True, True, False]]))
-    assert torch.equal(out, torch.tensor([[2.0, 1.0, 3.0, 4.0, 1.0]]))
+    assert torch.equal(out, torch.tensor([[2.0, 2.0, 3.0, 4.0, 1.0]]))
     assert torch.equal(masked_pool(h, torch.zeros(1, 3, dtype=torch.bool)), torch.zeros(1, 5))
     assert masked_pool(torch.zeros(2, 0, 3), torch.zeros(2, 0, dtype=torch.bool)).shape == (2, 7)
 

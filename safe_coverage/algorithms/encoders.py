@@ -62,10 +62,14 @@ _POI_FEATURES, _UAV_FEATURES, _OBSTACLE_FEATURES = 4, 5, 3
 
 
 def masked_pool(h: Tensor, valid: Tensor) -> Tensor:
-    """Masked mean, masked max and a non-empty flag over the item dim.
+    """Masked mean, masked max and a non-empty flag over the item dim of encodings `h >= 0`.
+
+    Invalid items are zeroed; since every encoding is non-negative (each $\\phi$ ends with
+    a ReLU), the max over the zeroed items is the max over the valid ones, and 0 for a set
+    without valid items.
 
     Args:
-        h: `[..., n_items, E]` item encodings.
+        h: `[..., n_items, E]` non-negative item encodings.
         valid: `[..., n_items]` bool.
 
     Returns:
@@ -75,13 +79,10 @@ def masked_pool(h: Tensor, valid: Tensor) -> Tensor:
     lead, e = h.shape[:-2], h.shape[-1]
     if h.shape[-2] == 0:
         return h.new_zeros(*lead, 2 * e + 1)
-    m = valid.unsqueeze(-1)
-    count = m.sum(-2)  # [..., 1]
-    mean = (h * m).sum(-2) / count.clamp_min(1)
-    any_valid = count > 0
-    top = h.masked_fill(~m, float("-inf")).amax(-2)
-    top = torch.where(any_valid, top, torch.zeros_like(top))
-    return torch.cat([mean, top, any_valid.to(h.dtype)], -1)
+    w = valid.to(h.dtype).unsqueeze(-1)
+    count = w.sum(-2)  # [..., 1]
+    hw = h * w
+    return torch.cat([hw.sum(-2) / count.clamp_min(1), hw.amax(-2), (count > 0).to(h.dtype)], -1)
 
 
 def _with_distance(offset: Tensor, *extra: Tensor) -> Tensor:
@@ -100,7 +101,7 @@ class DeepSetsActor(nn.Module):
         out_features: outputs per agent (2: a velocity command or an acceleration).
         num_cells: width of $\\rho$'s hidden layers.
         depth: hidden layers of $\\rho$.
-        item_cells: width of every $\\phi$ (one hidden layer and an output of this width).
+        item_cells: width of every $\\phi$ (one hidden layer and a ReLU output of this width).
         activation_class: the activation of every layer.
         device: where the parameters live.
 
@@ -115,15 +116,17 @@ class DeepSetsActor(nn.Module):
 
     def __init__(self, n_agents: int, n_obstacles: int, agent_id: bool = False, *,
                  out_features: int = 2, num_cells: int = 256, depth: int = 2,
-                 item_cells: int = 64, activation_class: type[nn.Module] = nn.ReLU,
+                 item_cells: int = 32, activation_class: type[nn.Module] = nn.ReLU,
                  device: torch.device | str | None = None) -> None:
         super().__init__()
         self.n_agents, self.agent_id = int(n_agents), bool(agent_id)
         self.set_obstacles(n_obstacles)
 
-        def phi(n_in: int) -> MLP:
-            return MLP(in_features=n_in, out_features=item_cells, depth=1, num_cells=item_cells,
-                       activation_class=activation_class, activate_last_layer=True, device=device)
+        def phi(n_in: int) -> nn.Sequential:
+            return nn.Sequential(
+                MLP(in_features=n_in, out_features=item_cells, depth=1, num_cells=item_cells,
+                    activation_class=activation_class, device=device),
+                nn.ReLU())  # encodings >= 0, as masked_pool needs
 
         self.phi_poi = phi(_POI_FEATURES)
         self.phi_uav = phi(_UAV_FEATURES)
@@ -171,11 +174,11 @@ class DeepSetsActor(nn.Module):
 
 def make_deepsets_actor_net(env, cfg, activation_class: type[nn.Module] = nn.ReLU) -> DeepSetsActor:
     """The `DeepSetsActor` for `env`'s config and `cfg`'s sizes (`hidden`, `depth`;
-    every $\\phi$ is `hidden // 4` wide, at least 32)."""
+    every $\\phi$ is `hidden // 8` wide, at least 32)."""
     e = env.config
     act_dim = env.full_action_spec_unbatched["agents", "action"].shape[-1]
     return DeepSetsActor(e.n_agents, e.n_obstacles, e.observe_agent_id, out_features=act_dim,
-                         num_cells=cfg.hidden, depth=cfg.depth, item_cells=max(32, cfg.hidden // 4),
+                         num_cells=cfg.hidden, depth=cfg.depth, item_cells=max(32, cfg.hidden // 8),
                          activation_class=activation_class, device=torch.device(cfg.device))
 
 

@@ -159,7 +159,7 @@ def make_actor(env: EnvBase, cfg, actor_net: MultiAgentMLP, out_key=(GROUP, "act
 def make_actor_net(env: EnvBase, cfg, activation_class=nn.ReLU) -> nn.Module:
     """The decentralised actor network ``o_i -> R^2`` (``share_params``, ``depth``, ``hidden``):
     a ``MultiAgentMLP``, or for ``cfg.actor_encoder == "deepsets"`` the permutation-invariant
-    [`DeepSetsActor`][safe_coverage.algorithms.encoders.DeepSetsActor]."""
+    `safe_coverage.algorithms.encoders.DeepSetsActor`."""
     if cfg.actor_encoder == "deepsets":
         from .encoders import make_deepsets_actor_net
 
