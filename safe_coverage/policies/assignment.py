@@ -1,7 +1,7 @@
 r"""Assignment controllers: every UAV flies at full speed to the uncovered PoI it is assigned.
 
-Both controllers re-plan every step from the true state. UAV ``i`` is charged, for PoI
-``j``, the cost
+Both controllers re-plan every step from the true state. UAV `i` is charged, for PoI
+`j`, the cost
 
 $$
 c_{ij} = \|x_i - p_j\| + w_{coh}\, \|p_j - \bar x\|, \qquad \bar x = \frac{1}{N}\sum_i x_i ,
@@ -10,7 +10,7 @@ $$
 the distance to fly plus a cohesion term that prefers PoIs near the team's centroid
 (a team that spreads out is held back by the connectivity barrier of a shield, so
 PoIs the team can reach together are worth more). Only uncovered PoIs
-(``Gamma_N(p_j) < C*``) take part.
+(`Gamma_N(p_j) < C*`) take part.
 
 * `GreedyAssignmentPolicy` assigns the cheapest (UAV, PoI) pair, removes both, and
   repeats until every UAV has a PoI (sequential greedy matching, batched over envs).
@@ -20,8 +20,8 @@ PoIs the team can reach together are worth more). Only uncovered PoIs
 
 A UAV left without a PoI (fewer uncovered PoIs than UAVs) heads for its nearest
 uncovered PoI; when every PoI is covered it stops. The velocity command points at the
-target with speed ``min(v_max, d / dt)`` (it arrives and hovers), and is tracked by
-the acceleration ``u = clip((v_cmd - v) / dt, u_max)``. Neither controller looks at
+target with speed `min(v_max, d / dt)` (it arrives and hovers), and is tracked by
+the acceleration `u = clip((v_cmd - v) / dt, u_max)`. Neither controller looks at
 connectivity or collisions: put a shield (`CBFShield`) behind them for safety.
 """
 
@@ -43,15 +43,15 @@ _INF = float("inf")
 class AssignmentPolicy(TensorDictModuleBase):
     """Base of the assignment controllers: costs, targets and the velocity command.
 
-    Subclasses implement `assign`, which maps the cost ``[B, N, M]`` (``inf`` for covered
-    PoIs) to the PoI index ``[B, N]`` of every UAV (``-1``: none assigned).
+    Subclasses implement `assign`, which maps the cost `[B, N, M]` (`inf` for covered
+    PoIs) to the PoI index `[B, N]` of every UAV (`-1`: none assigned).
 
     Args:
         config: the env's `CoverageConfig`.
 
     Keyword Args:
         cohesion: the weight $w_{coh}$ of the PoI's distance to the team centroid
-            (``>= 0``; ``0`` is plain nearest-PoI assignment).
+            (`>= 0`; `0` is plain nearest-PoI assignment).
         action_key: where the acceleration is written.
     """
 
@@ -81,7 +81,7 @@ class AssignmentPolicy(TensorDictModuleBase):
         self.out_keys = [action_key]
 
     def cost(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
-        """``c_ij`` as ``[B, N, M]``, ``inf`` where PoI ``j`` is already covered."""
+        """`c_ij` as `[B, N, M]`, `inf` where PoI `j` is already covered."""
         dist = torch.cdist(x, poi)  # [B,N,M]
         centroid = x.mean(-2, keepdim=True)  # [B,1,2]
         cohesion = torch.cdist(centroid, poi)  # [B,1,M]
@@ -90,11 +90,11 @@ class AssignmentPolicy(TensorDictModuleBase):
         return torch.where(uncovered, c, torch.full_like(c, _INF))
 
     def assign(self, cost: Tensor) -> Tensor:
-        """PoI index ``[B, N]`` per UAV (``-1``: no PoI left for it)."""
+        """PoI index `[B, N]` per UAV (`-1`: no PoI left for it)."""
         raise NotImplementedError
 
     def targets(self, x: Tensor, poi: Tensor, coverage: Tensor) -> tuple[Tensor, Tensor]:
-        """Target point ``[B, N, 2]`` of every UAV and whether it has one ``[B, N]``."""
+        """Target point `[B, N, 2]` of every UAV and whether it has one `[B, N]`."""
         cost = self.cost(x, poi, coverage)
         idx = self.assign(cost)
         # unassigned UAVs: nearest uncovered PoI (claimed or not)
@@ -106,7 +106,7 @@ class AssignmentPolicy(TensorDictModuleBase):
         return target, has_any
 
     def velocity_command(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
-        """``[B, N, 2]``: towards the target at ``min(v_max, d / dt)``; zero with none."""
+        """`[B, N, 2]`: towards the target at `min(v_max, d / dt)`; zero with none."""
         cfg = self.config
         target, has = self.targets(x, poi, coverage)
         delta = target - x
@@ -116,8 +116,8 @@ class AssignmentPolicy(TensorDictModuleBase):
         return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
 
     def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """The velocity command and the acceleration that tracks it, both ``[B, N, 2]``,
-        from the true-state keys of ``tensordict`` (what an imitation learner copies)."""
+        """The velocity command and the acceleration that tracks it, both `[B, N, 2]`,
+        from the true-state keys of `tensordict` (what an imitation learner copies)."""
         cfg = self.config
         x = tensordict.get(("agents", "position"))
         v_cmd = self.velocity_command(x, tensordict.get("poi_position"),
@@ -134,7 +134,7 @@ class AssignmentPolicy(TensorDictModuleBase):
 class GreedyAssignmentPolicy(AssignmentPolicy):
     """Sequential greedy matching: the cheapest (UAV, PoI) pair first, batched over envs.
 
-    ``N`` rounds of one ``argmin`` over ``[B, N * M]``; no Python loop over envs.
+    `N` rounds of one `argmin` over `[B, N * M]`; no Python loop over envs.
 
     Examples:
         >>> from safe_coverage.envs import CoverageEnv
@@ -162,7 +162,7 @@ class GreedyAssignmentPolicy(AssignmentPolicy):
 class HungarianAssignmentPolicy(AssignmentPolicy):
     """The optimal assignment of UAVs to uncovered PoIs (Kuhn-Munkres), per env.
 
-    Uses `scipy.optimize.linear_sum_assignment` on each env's ``N x M_uncovered`` cost
+    Uses `scipy.optimize.linear_sum_assignment` on each env's `N x M_uncovered` cost
     (a Python loop over envs on the CPU: ~20 us per env and step for N = 4, M = 20).
 
     Examples:
@@ -181,13 +181,15 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
         self._lsa = linear_sum_assignment
 
     def assign(self, cost: Tensor) -> Tensor:
+        import numpy as np
+
         B, N, _ = cost.shape
         c = cost.detach().to("cpu", torch.float64).numpy()
-        out = torch.full((B, N), -1, dtype=torch.long)
+        free = np.isfinite(c[:, 0, :])  # covered PoIs are inf for every UAV
+        out = np.full((B, N), -1, dtype=np.int64)
         for b in range(B):
-            cols = (~torch.isinf(torch.from_numpy(c[b, 0]))).nonzero().flatten().numpy()
-            if cols.size == 0:
-                continue
-            r, k = self._lsa(c[b][:, cols])
-            out[b, torch.from_numpy(r)] = torch.from_numpy(cols[k])
-        return out.to(cost.device)
+            cols = np.flatnonzero(free[b])
+            if cols.size:
+                r, k = self._lsa(c[b][:, cols])
+                out[b, r] = cols[k]
+        return torch.from_numpy(out).to(cost.device)
