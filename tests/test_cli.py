@@ -7,7 +7,7 @@ test here asserts the message and the status.
 from __future__ import annotations
 
 import json
-import logging
+import os
 import re
 import shutil
 import subprocess
@@ -338,10 +338,18 @@ def test_quiet_is_quiet(capsys, tmp_path):
     assert cap.out == "" and cap.err == ""
 
 
-def test_torchrl_info_lines_stay_out_of_the_output(tmp_path, capsys, caplog):
-    with caplog.at_level(logging.INFO):
-        assert main(["rollout", "--episodes", "2", "--max-steps", "5", "--out", str(tmp_path)]) == 0
-    assert not [r for r in caplog.records if r.name.startswith("torchrl") and r.levelno < 30]
+def test_torchrl_info_lines_stay_out_of_the_progress_bar(tmp_path):
+    """As a user runs it: TorchRL's INFO line ("Initialized LazyTensorStorage ...") used to
+    land inside the training bar."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "safe_coverage", "train", "--algo", "maddpg", "--scenario", "d",
+         "--logdir", str(tmp_path / "run"), "--set", *TRAIN_TINY],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+        env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    both = proc.stdout + proc.stderr
+    assert "[torchrl][INFO]" not in both and "LazyTensorStorage" not in both
+    assert "64/64" in proc.stderr  # the bar reaches total_frames
 
 
 def test_one_episode_shows_no_spread(capsys, tmp_path):

@@ -195,3 +195,18 @@ def test_docs_render_offline_and_speak_markdown():
              if not str(p.relative_to(ROOT)).startswith(pending)
              for i, line in enumerate(p.read_text().splitlines(), 1) if role.search(line)]
     assert not found, f"RST markup left (write Markdown: `X`, $$...$$): {found[:20]}"
+
+
+def test_the_docs_describe_the_library_not_how_it_was_built():
+    """Pages, presets, shipped files and code name runs by preset, options, budget and commit;
+    the measured history is in CHANGELOG.md and benchmarks/results/."""
+    story = re.compile(r"\bsessions?\b|\bissue ?#\d+|\(issue\b|\bGoals \(issue", re.I)
+    files = [*PAGES, *sorted((ROOT / "safe_coverage").rglob("*.py")),
+             *sorted((ROOT / "safe_coverage" / "training" / "presets").glob("*.yaml")),
+             *sorted((ROOT / "safe_coverage" / "checkpoints").glob("*.json")),
+             *sorted((ROOT / "examples").glob("*.py")), *sorted((ROOT / "benchmarks").glob("*.py"))]
+    found = [f"{f.relative_to(ROOT)}:{i}: {line.strip()[:80]}" for f in files
+             for i, line in enumerate(f.read_text().splitlines(), 1) if story.search(line)]
+    assert not found, "\n".join(found)
+    names = [p.name for p in (ROOT / "docs" / "results_data").rglob("*") if p.is_dir()]
+    assert not [n for n in names if "session" in n or re.fullmatch(r"s\d_.*", n)], names

@@ -178,15 +178,15 @@ def rollout_cell(
     `seed` gives the same PoI layouts for every algorithm. `env_overrides` (e.g.
     `{"poi_layout": "scattered"}`) change the env for out-of-distribution tests; a
     learned policy with an MLP actor needs the observation size it was trained with
-    (same N, M, K), a deepsets actor (``actor_encoder="deepsets"``) runs on any M and K
+    (same N, M, K), a deepsets actor (`actor_encoder="deepsets"`) runs on any M and K
     (`fit_policy_to_env`).
 
     Returns:
         `(per-episode metrics, rollout, env config)`.
 
     Raises:
-        ValueError: ``algo`` or ``scenario`` is unknown.
-        CheckpointError: a learned algorithm without a readable ``checkpoint``, a
+        ValueError: `algo` or `scenario` is unknown.
+        CheckpointError: a learned algorithm without a readable `checkpoint`, a
             checkpoint of another algorithm or scenario, or a policy that cannot read
             the overridden env's observations.
     """

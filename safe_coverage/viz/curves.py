@@ -84,9 +84,9 @@ def plot_training_curves(
 
 
 def wall_clock(logdir: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(frames, seconds)``: the training time at the end of every logged iteration.
+    """`(frames, seconds)`: the training time at the end of every logged iteration.
 
-    Rebuilt from the ``time/fps`` scalar the trainer logs each iteration (frames of the
+    Rebuilt from the `time/fps` scalar the trainer logs each iteration (frames of the
     iteration divided by its collection + update time), so it counts training only, not
     the periodic evaluations.
     """

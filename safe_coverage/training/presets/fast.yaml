@@ -1,17 +1,13 @@
-# Tuned to learn scenario (a) within an hour on a 2-core CPU (see docs/training.md,
-# "Tuning record"): gamma 0.97 with 5-step targets, 16 updates per 1024 frames and a
-# 2e6-frame exploration decay gave 0.85 in 45 min on one core, where the earlier
-# version of this preset (gamma 0.95, 64 updates, 6e5 frames, 1-step) plateaued at
-# 0.6-0.7. Checkpoints trained before this change record their commit: check it out to
-# re-run their command with the preset they used. `--set collector=async` (fourth
-# session) collects in a second process while this one updates: ~2980 frames/s against
-# ~2100 (sync, one thread) on the 2-core machine; it is opt-in because a Python script
-# that starts it needs the `if __name__ == "__main__":` guard (spawned worker).
-# Fifth session: the shield keeps the minimum spanning tree's edges instead of the
-# paper's critical edges (which lock a team that spreads out, see docs/shield.md "Which
-# edges are kept") and every UAV sees its one-hot index: 0.90-0.94 in the hour where the
-# paper's edges plateau at 0.80-0.85. `--set shield.connectivity_edges=critical` restores
-# the paper's rule.
+# Learns scenario (a) within an hour on a 2-core CPU (docs/training.md, "Presets"): three
+# layers of 256 shared by the UAVs, gamma 0.97 with 5-step targets, 16 updates per 1024
+# frames, exploration decayed over 2e6 frames, a one-hour time budget. The shield keeps the
+# minimum spanning tree's connectivity edges (the paper's critical edges lock a team that
+# spreads out, see docs/shield.md "Which edges are kept") and every UAV sees its one-hot
+# index; `--set shield.connectivity_edges=critical` restores the paper's rule.
+# `--set collector=async` collects in a second process while this one updates; a Python
+# script that starts it needs the `if __name__ == "__main__":` guard (spawned worker).
+# Checkpoints trained with earlier versions of this preset record their commit; the
+# tuning runs behind these settings are in CHANGELOG.md.
 algo: marlsp
 hidden: 256
 depth: 2
