@@ -33,13 +33,14 @@ def min_pair_distance(pos) -> np.ndarray:
 
 
 def min_obstacle_distance(pos, obstacles) -> np.ndarray:
-    """``[...]`` smallest UAV-obstacle-centre distance (``inf`` without obstacles)."""
+    """``[...]`` smallest UAV-obstacle-centre distance (``inf`` without obstacles; a
+    non-finite obstacle row is absent)."""
     p, o = as_np(pos), as_np(obstacles)
     best = np.full(p.shape[:-2], np.inf)
     for i in range(p.shape[-2]):
         for k in range(o.shape[-2]):
             d = p[..., i, :] - o[..., k, :]
-            best = np.minimum(best, np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2))
+            best = np.fmin(best, np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2))
     return best
 
 
@@ -67,3 +68,20 @@ def norms(vec) -> np.ndarray:
     """``[..., N]`` Euclidean norms of ``[..., N, 2]`` vectors."""
     v = as_np(vec)
     return np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
+
+
+def min_pair_distance_between_steps(before, after) -> np.ndarray:
+    """``[...]`` closest approach of two UAVs while both move on straight segments from
+    ``before`` to ``after`` (``[..., N, 2]``), the motion of eq. (4) within one step."""
+    p0, p1 = as_np(before), as_np(after)
+    n = p0.shape[-2]
+    best = np.full(p0.shape[:-2], np.inf)
+    for i in range(n):
+        for j in range(i + 1, n):
+            r0 = p0[..., i, :] - p0[..., j, :]
+            dr = (p1[..., i, :] - p1[..., j, :]) - r0
+            dd = (dr**2).sum(-1)
+            s = np.clip(-(r0 * dr).sum(-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+            r = r0 + s[..., None] * dr
+            best = np.minimum(best, np.sqrt((r**2).sum(-1)))
+    return best

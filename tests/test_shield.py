@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import _geometry as ref
 import numpy as np
 import pytest
 import torch
@@ -479,6 +480,16 @@ def test_property_exactly_safe(seed, n, k, vscale, kind, mode, boundary):
     assert viol.max().item() <= 1e-9, (kind, mode, viol.max().item())
     if mode == "joint":
         assert predicted_graph_connected(x, v, out.action).all()
+    # judged independently of the builders: plain geometry of xi_{k+1} = x + 2 dt v + dt^2 u
+    u = out.action
+    xi1 = x + 2 * DT * v + DT * DT * u
+    assert (ref.min_pair_distance(xi1) >= 2 * RM - 1e-9).all(), (kind, mode)
+    assert (ref.min_obstacle_distance(xi1, obs) >= RO - 1e-9).all(), (kind, mode)
+    assert (ref.norms(v + DT * u) <= VMAX + 1e-9).all() and (ref.norms(u) <= UMAX + 1e-9).all()
+    if boundary:
+        assert ((xi1 >= -1e-9) & (xi1 <= 20.0 + 1e-9)).all()
+    if mode == "joint":
+        assert ref.connected(xi1, RC).all(), (kind, mode)
     # the same through the diagnostics API
     worst, broken = sh.violations(out.action, x, v, obs)
     assert worst.max().item() <= 1e-9

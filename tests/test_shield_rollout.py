@@ -38,9 +38,22 @@ def test_random_actions_1e5_env_steps_safe(mode, one_thread):
     assert td.numel() * 1 >= 1e5 and td.shape == (B, T)
     assert not td.get(("next", "collision")).any()
     assert td.get(("next", "connected")).all()
-    speed = td.get(("next", "agents", "velocity")).norm(dim=-1)
+    # the speed the executed action commands (the env's state is clipped: it cannot tell)
+    u = td.get(("next", "agents", "action_safe"))
+    speed = (td.get(("agents", "velocity")) + base.config.dt * u).norm(dim=-1)
     assert speed.max().item() <= base.config.v_max * (1 + 1e-6)
+    assert u.norm(dim=-1).max().item() <= base.config.u_max * (1 + 1e-6)
     # the random policy is heavily corrected (so the test exercises the shield)
     assert td.get(("next", "agents", "shield_intervened")).float().mean() > 0.3
     nominal = td.get(("agents", "action"))
     assert (nominal.norm(dim=-1) > base.config.u_max).any()  # raw random actions exceed the bounds
+
+
+def test_random_actions_unshielded_collide_and_disconnect(one_thread):
+    """The counterpart of the test above: the same random actions without the shield
+    collide and split the team (judged by the flags, themselves tested in test_env.py)."""
+    base = CoverageEnv(config=make_config("c"), num_envs=256, seed=11)
+    with torch.no_grad():
+        td = base.rollout(100, break_when_any_done=False)
+    assert td.get(("next", "collision")).any(-2).float().mean() > 0.2
+    assert (~td.get(("next", "connected"))).any(-2).float().mean() > 0.2

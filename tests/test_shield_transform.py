@@ -411,7 +411,9 @@ def test_coverage_env_short_shielded_rollout(mode):
         td = env.rollout(30, break_when_any_done=False)
     assert not td.get(("next", "collision")).any()
     assert td.get(("next", "connected")).all()
-    assert (
-        td.get(("next", "agents", "velocity")).norm(dim=-1) <= base.config.v_max * (1 + 1e-6)
-    ).all()
+    # the speed the executed action commands (the env's own state is clipped to v_max)
+    commanded = td.get(("agents", "velocity")) + base.config.dt * td.get(
+        ("next", "agents", "action_safe")
+    )
+    assert (commanded.norm(dim=-1) <= base.config.v_max * (1 + 1e-6)).all()
     assert not math.isnan(td.get(("next", "agents", "shield_correction")).sum().item())
