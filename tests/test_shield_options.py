@@ -492,3 +492,85 @@ def test_joint_native_errors_early_and_falls_back_if_the_kernel_raises(monkeypat
     assert need > 0 and int(out.fallback.sum()) >= 1
     worst, broken_graph = shield.violations(out.action, x, v, obs)
     assert float(worst.max()) <= 1e-9 and not bool(broken_graph.any())
+
+
+# ------------------------------------------------------------- what a plugin declares
+def test_a_registered_backend_supplies_its_own_solve_strategy():
+    """A backend added with register_backend answers QPBackend.solve_strategy; the shield
+    asks it once per mode and solves every step through it (here: a strategy that counts
+    its calls and solves with every kept row at once), with the generic path's answer."""
+    from safe_coverage.shield.backends import register_backend
+    from safe_coverage.shield.backends.torch_backend import TorchBackend
+    from safe_coverage.shield.solve import ConstraintGeneration
+
+    asked = []
+
+    class Counting(ConstraintGeneration):
+        calls = 0
+
+        def solve(self, problems, warn):
+            type(self).calls += 1
+            return super().solve(problems, warn)
+
+    class CountingTorch(TorchBackend):
+        name = "counting-torch"
+
+        def solve_strategy(self, mode, *, n_agents, compile):
+            asked.append((mode, n_agents, compile))
+            return Counting(self, self.name, rounds=0, tightening=1e-9)
+
+    register_backend("counting-torch", CountingTorch, overwrite=True)
+    g = torch.Generator().manual_seed(31)
+    x, v, obs = safe_states(g, 16, 4, 2, 1.0)
+    for mode in ("joint", "decentralized"):
+        Counting.calls = 0
+        own = make_shield(mode, backend="counting-torch")
+        ref = make_shield(
+            mode, backend_settings={"method": "enumerate"} if mode != "joint" else None
+        )
+        u = adversarial(g, x, v, obs, "collide")
+        out, want = own.filter(u, x, v, obs), ref.filter(u, x, v, obs)
+        assert Counting.calls == 1 and out.info["qp_calls"] == 1 and out.info["n_qp"] > 0
+        torch.testing.assert_close(out.action, want.action, atol=1e-9, rtol=0)
+        assert torch.equal(out.fallback, want.fallback)
+    assert asked == [("joint", 4, False), ("decentralized", 4, False)]
+
+
+def test_what_the_shield_asks_of_a_builder_is_declared_on_the_base_class():
+    """reads_obstacles makes the shield read the obstacle key; check_dynamics's text is
+    warned at construction; supports_decentralized gates decentralized mode."""
+    from safe_coverage.shield.constraints import ConstraintBuilder, Rows
+
+    class NearObstacles(ConstraintBuilder):
+        name = "near_obstacles"
+        reads_obstacles = True
+        seen: list[int] = []
+
+        def linearize(self, state):
+            self.seen.append(state.n_obstacles)
+            B, N = state.batch_size, state.n_agents
+            g = state.xi.new_zeros(B, N, 1, 2)
+            h = state.xi.new_ones(B, N, 1)
+            return Rows(g, h, torch.zeros_like(h, dtype=torch.bool), "agent")
+
+        def margin(self, state, u):
+            return torch.full((state.batch_size, state.n_agents, 1), math.inf, dtype=u.dtype)
+
+        def check_dynamics(self, dynamics):
+            return "too fast for this barrier" if dynamics.v_max > 0.5 else None
+
+    with pytest.warns(UserWarning, match="CBFShield: too fast for this barrier"):
+        sh = CBFShield([NearObstacles()], dynamics=DYN, n_agents=3)
+    assert sh._needs_obstacles and NearObstacles().supports_decentralized()
+    g = torch.Generator().manual_seed(2)
+    x, v, obs = safe_states(g, 4, 3, 2, 1.0)
+    sh.filter(adversarial(g, x, v, obs, "random"), x, v, obs)
+    assert NearObstacles.seen == [2]
+    plain = CBFShield(paper_builders()[:1], dynamics=DYN, n_agents=3)
+    assert not plain._needs_obstacles  # collision only: the obstacle key is never read
+
+    class Concave(ConstraintBuilder):
+        name = "concave_pair"
+        coupling = "pair"
+
+    assert not Concave().supports_decentralized()

@@ -1,39 +1,25 @@
 """`torch`: a torch-native batched QP solver (no Python loop per QP; CPU and CUDA).
 
-Three methods, all vectorised over the batch and kept on the problem's device:
+Its methods, one module each in `backends/kernels/`, are vectorised over the batch and
+keep the problem's device; each solves the projection form of the QP
+(`kernels.projection.projection_form`: $y = L^\\top x$ with $P = L L^\\top$, skipped when
+$P = I$) on unit-norm rows:
 
-- **Active-set enumeration** (`n <= 2`, the decentralized shield QP; used by
-  `method="auto"` up to `enumerate_max_rows` rows). The QP is first turned into a
-  Euclidean projection, `y = L' x` with `P = L L'` (skipped when `P = I`), and
-  the rows are normalised. For `n <= 2` the optimum has at most two linearly
-  independent active rows, so it is one of: the unconstrained optimum, the projection
-  onto one row's hyperplane, or the vertex of two rows. Among the candidates whose
-  multipliers are non-negative (dual feasible) the optimum is the one with the
-  largest objective (weak duality), which needs no row checks; the winner is then
-  checked for primal feasibility, and only problems that fail (infeasible ones,
-  round-off) go through the full check of every candidate against every row.
-  Candidates are processed in chunks so memory stays bounded (`chunk_elements`).
-- **Dual active set** (general `n`, the joint shield QP; `method="auto"` above
-  two variables): Goldfarb-Idnani on the projection form, see `dual_active_set`.
-  It starts at the unconstrained optimum, adds the most violated row at each step and
-  drops rows whose multipliers would turn negative; each step is a rank-one update of
-  the inverse Gram matrix of at most `n` active rows (no factorisation), and the
-  answer is exact up to round-off. The shield's projections need a handful of steps
-  (the active set at the optimum is small), far fewer than an interior point.
-- **Primal-dual interior point** (general `n`, `method="ipm"`): Mehrotra
-  predictor-corrector on `G x + s = h, s, z >= 0` with the normal equations
-  `(P + G' diag(z/s) G) dx = r` solved by a batched Cholesky factorisation, a fixed
-  iteration cap, per-problem convergence and infeasibility detection (a problem that
-  has converged is frozen while the rest continue), then an active-set *polish*: the
-  equality-constrained QP on the IPM's active set is solved exactly and kept where it
-  passes the KKT check, which brings the answer to round-off. The IPM
-  works in float64 by default (float32 problems are upcast and cast back).
+- `kernels.enumeration` -- active-set enumeration, exact for `n <= 2` (the
+  decentralized shield QP; `method="auto"` up to `enumerate_max_rows` rows);
+- `kernels.planar` -- the planar working-set method in fixed-shape steps, `n <= 2`
+  (`method="planar"`; the decentralized shield runs it through
+  `torch_strategies.PlanarStrategy`);
+- `kernels.active_set` -- the dual active set of Goldfarb and Idnani, any `n` (the joint
+  shield QP; `method="auto"` above two variables, `"active-set"`);
+- `kernels.interior_point` -- a primal-dual interior point with an active-set polish
+  (`method="ipm"`).
 
 Inactive rows arrive neutralised (`0 u <= 1`, see `QPBackend`).
 
-`compile=True` wraps the hot kernels (one enumeration chunk, one IPM iteration) in
-`torch.compile` lazily on first use, cached per process; if compilation fails
-the backend warns once and stays eager.
+`compile=True` wraps the hot kernels (one enumeration chunk, one planar or active-set
+step, one IPM iteration) in `torch.compile` lazily on first use, cached per process; if
+compilation fails the backend warns once and stays eager.
 """
 
 from __future__ import annotations

@@ -1,6 +1,12 @@
-"""A primal-dual interior point (Mehrotra predictor-corrector) for batched QPs, any `n`.
+"""A primal-dual interior point for batched QPs, any `n` (the torch backend's `method="ipm"`).
 
-The torch backend's `method="ipm"`.
+Mehrotra predictor-corrector on `G x + s = h, s, z >= 0` with the normal equations
+`(P + G' diag(z/s) G) dx = r` solved by a batched Cholesky factorisation, a fixed
+iteration cap, per-problem convergence and infeasibility detection (a problem that
+has converged is frozen while the rest continue), then an active-set *polish*: the
+equality-constrained QP on the IPM's active set is solved exactly and kept where it
+passes the KKT check, which brings the answer to round-off. The IPM
+works in float64 by default (float32 problems are upcast and cast back).
 """
 
 from __future__ import annotations
