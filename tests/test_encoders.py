@@ -55,7 +55,8 @@ def test_masked_pool_mean_max_flag_and_empty_sets():
     assert masked_pool(torch.zeros(2, 0, 3), torch.zeros(2, 0, dtype=torch.bool)).shape == (2, 7)
 
 
-@pytest.mark.parametrize("over", [{}, {"n_obstacles": 3, "observe_agent_id": True}])
+@pytest.mark.parametrize("over", [{}, {"n_obstacles": 3, "observe_agent_id": True},
+                                  {"normalize_observations": False, "poi_order": "nearest"}])
 def test_output_is_invariant_to_the_order_of_pois_and_uavs(over):
     obs, env = _obs(**over)
     net, lay = _net(env), env.layout

@@ -29,8 +29,8 @@ $$
 with $e_i$ the one-hot agent id when the env observes it (`observe_agent_id`). Covered
 PoIs are masked out: the task's reward and termination depend on uncovered PoIs only,
 and masking makes the pooled features independent of how many PoIs are already done.
-An invalid item cannot change the output (it enters neither the mean nor the max), so
-the network is invariant to the order of the items and to their number.
+An invalid item cannot change the output (it enters neither the mean nor the max), and
+the output does not depend on the order of the items within a set.
 
 No weight depends on M, K or (without the agent id) N: the network holds the obstacle
 count K and the id flag of the env it serves, reads N from the agent dimension and M
