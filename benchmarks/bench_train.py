@@ -7,16 +7,20 @@ Run (one torch thread; each cell trains for ``--seconds`` of wall-clock time):
 
 A cell is ``ALGO:PRESET[:KEY=VALUE,KEY=VALUE]`` (``TrainConfig`` overrides; the
 ``--set`` grammar of the CLI). Each cell runs the real `Trainer` loop on scenario (a)
-with ``time_budget_s = --seconds``, no evaluation and no checkpoints until the budget ends,
-and splits every iteration's wall-clock time into
+with ``time_budget_s = --seconds``, no evaluation and no checkpoints until the budget ends
+and no random warm-up (``init_random_frames = 0``: every iteration updates, as after the
+warm-up of a real run), and splits every iteration's wall-clock time into
 
 - ``collect``: waiting for the collector's batch (env + shield steps and the policy's
   forward passes; with ``collector=async`` only the part not hidden behind the updates),
 - ``process``: ``process_batch`` (n-step transitions, GAE, ...) and storing the samples,
 - ``update``: the gradient steps.
 
-The first iteration (env reset, kernel compilation, warm-up frames) is left out of the
-rates. Prints a Markdown table and writes JSON (``--out``).
+The first iteration (env reset, kernel compilation) is left out of the
+rates. Besides wall-clock rates it reports this process's CPU time (``time.process_time``:
+frames per CPU second, CPU ms per update, and the CPU share = CPU time / wall time), which
+other jobs on a shared machine do not inflate; with ``collector=async`` the worker's CPU
+time is not included. Prints a Markdown table and writes JSON (``--out``).
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ def run_cell(cell: str, seconds: float, scenario: str, seed: int) -> dict[str, A
         **overrides, "algo": algo, "scenario": scenario, "seed": seed, "logdir": logdir,
         "time_budget_s": seconds, "total_frames": 10**9, "eval_every_frames": 10**9,
         "checkpoint_every_frames": 10**9, "eval_episodes": 2, "progress_bar": False,
-        "num_threads": 1,
+        "num_threads": 1, "init_random_frames": 0,
     })
     trainer = Trainer(cfg)
     marks: list[dict[str, float]] = []
@@ -61,23 +65,25 @@ def run_cell(cell: str, seconds: float, scenario: str, seed: int) -> dict[str, A
 
     def timed_process(batch):
         t = time.perf_counter()
-        marks.append({"arrive": t, "frames": batch.numel(), "updates": 0.0, "update_s": 0.0})
+        marks.append({"arrive": t, "arrive_cpu": time.process_time(), "frames": batch.numel(),
+                      "updates": 0.0, "update_s": 0.0, "update_cpu_s": 0.0})
         out = process(batch)
         marks[-1]["process_s"] = time.perf_counter() - t  # storing is added below
         return out
 
     def timed_update():
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         before = trainer.counters["updates"]
         out = update()
         marks[-1]["update_s"] = time.perf_counter() - t
+        marks[-1]["update_cpu_s"] = time.process_time() - c
         marks[-1]["updates"] = trainer.counters["updates"] - before
         return out
 
     def step_end() -> None:
         now = time.perf_counter()
         m = marks[-1]
-        m["iteration_end"] = now
+        m["iteration_end"], m["iteration_end_cpu"] = now, time.process_time()
         m["process_s"] = now - m["arrive"] - m["update_s"]  # process + store + bookkeeping
 
     make_collector = trainer.make_collector
@@ -108,6 +114,11 @@ def run_cell(cell: str, seconds: float, scenario: str, seed: int) -> dict[str, A
     upd = sum(m["update_s"] for m in steady)
     frames = sum(m["frames"] for m in steady)
     updates = sum(m["updates"] for m in steady)
+    # CPU time of this process: robust to other jobs on the machine (with collector=async
+    # the worker's collection is not in it)
+    cpu = steady[-1]["iteration_end_cpu"] - marks[0]["iteration_end_cpu"]
+    collect_cpu = sum(m["arrive_cpu"] - p["iteration_end_cpu"] for p, m in zip(marks, steady))
+    upd_cpu = sum(m["update_cpu_s"] for m in steady)
     return {
         "cell": cell, "algo": algo, "preset": preset, "overrides": overrides,
         "num_envs": cfg.num_envs, "frames_per_batch": cfg.frames_per_batch,
@@ -118,17 +129,22 @@ def run_cell(cell: str, seconds: float, scenario: str, seed: int) -> dict[str, A
         "collect_frac": collect / span, "process_frac": proc / span, "update_frac": upd / span,
         "frames_per_s": frames / span, "updates_per_s": updates / span,
         "ms_per_update": 1e3 * upd / max(updates, 1),
+        "cpu_s": cpu, "collect_cpu_s": collect_cpu, "update_cpu_s": upd_cpu,
+        "frames_per_cpu_s": frames / cpu, "cpu_ms_per_update": 1e3 * upd_cpu / max(updates, 1),
+        "cpu_share": cpu / span,
     }
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| cell | envs | frames/batch | frames/s | updates/s | ms/update | collect | process | update |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| cell | envs | frames/batch | frames/s | updates/s | ms/update | collect | process | update "
+             "| frames/CPU-s | CPU ms/update | CPU share |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| `{r['cell']}` | {r['num_envs']} | {r['frames_per_batch']} | {r['frames_per_s']:.0f} | "
             f"{r['updates_per_s']:.1f} | {r['ms_per_update']:.1f} | {100 * r['collect_frac']:.0f} % | "
-            f"{100 * r['process_frac']:.0f} % | {100 * r['update_frac']:.0f} % |")
+            f"{100 * r['process_frac']:.0f} % | {100 * r['update_frac']:.0f} % | "
+            f"{r['frames_per_cpu_s']:.0f} | {r['cpu_ms_per_update']:.1f} | {r['cpu_share']:.2f} |")
     return "\n".join(lines)
 
 
