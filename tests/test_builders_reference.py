@@ -33,7 +33,7 @@ from safe_coverage.shield import (
 D = torch.float64
 DT, VMAX, UMAX, ETA = 0.4, 1.5, 4.0, 0.3
 RM, RO, RS, RC, REPS = 0.3, 0.7, 2.5, 6.0, 3.0
-LOW, HIGH, WALL = (1.0, 2.0), (15.0, 9.0), 0.5
+LOW, HIGH, WALL = (1.1, 2.3), (15.7, 9.1), 0.45  # not exact in float32 either
 DYN = DoubleIntegrator(DT, VMAX, UMAX)
 
 
@@ -228,3 +228,49 @@ def test_qp_rows_are_inside_the_exact_condition(kind):
     if kind == "boundary":  # linear: the rows are the condition, row by row
         sure = m.abs() > 1e-9
         assert torch.equal(holds[sure], (m >= 0)[sure])
+
+
+class Wall(ConstraintBuilder):
+    """A user builder given only by its exact QP rows (``linearize``): keep coordinate
+    ``axis`` of xi below ``limit``; ``h(xi) = limit - xi_axis`` is linear, so the rows are
+    the condition ``dt^2 u_axis <= eta h(xi) - dt v_axis``."""
+
+    coupling = "agent"
+    convex = True
+
+    def __init__(self, axis: int, limit: float, eta=ETA):
+        super().__init__(eta=eta)
+        self.axis, self.limit, self.name = axis, limit, f"wall{axis}"
+
+    def barrier(self, state):
+        return self.limit - state.xi[..., self.axis]
+
+    def margin(self, state, u):
+        h1 = self.limit - state.predict(u)[..., self.axis]
+        return (h1 - (1 - self.eta) * self.barrier(state)).unsqueeze(-1)
+
+    def linearize(self, state):
+        from safe_coverage.shield import Rows
+
+        g = torch.zeros(*state.xi.shape[:-1], 1, 2, dtype=state.dtype)
+        g[..., 0, self.axis] = state.dt2
+        h = self.eta * self.barrier(state) - state.dt * state.velocity[..., self.axis]
+        return Rows(g=g, h=h.unsqueeze(-1), mask=torch.ones_like(h, dtype=torch.bool).unsqueeze(-1),
+                    coupling="agent")
+
+
+@pytest.mark.parametrize("mode", ["joint", "decentralized"])
+def test_two_row_only_user_builders_give_the_exact_projection(mode):
+    """Two walls known only by their rows: the shield's answer is the projection of the
+    nominal onto both half-planes, coordinate by coordinate (each builder's rows are its
+    own, none is taken for another's)."""
+    x, v, _, _ = _case(7, B=32)
+    x = x.clamp(max=torch.tensor([HIGH[0] - 2.0, HIGH[1] - 2.0], dtype=D))
+    walls = [Wall(0, HIGH[0]), Wall(1, HIGH[1])]
+    u = torch.full_like(x, 40.0)  # far beyond both walls
+    out = CBFShield(walls, dynamics=DYN, n_agents=x.shape[1], mode=mode).filter(u, x, v)
+    xi = x + DT * v
+    limit = torch.tensor(HIGH, dtype=D)
+    want = torch.minimum(u, (ETA * (limit - xi) - DT * v) / DT**2)
+    torch.testing.assert_close(out.action, want, rtol=0, atol=1e-6)
+    assert not out.fallback.any()

@@ -1,0 +1,174 @@
+"""Mutation testing of the safety-critical modules, with a kill rate per module.
+
+Runs mutmut (configured in ``pyproject.toml``, ``[tool.mutmut]``) on a copy of the working
+tree, so the checkout is never touched, on a uniform random sample of each module's
+mutants (``--sample``; ``0`` runs them all), one worker, one torch thread, a per-mutant
+timeout from mutmut's ``timeout_multiplier`` / ``timeout_constant``, and a wall-clock
+limit for the whole run. Prints and writes (``--out``) the kill rate per module; a
+timed-out mutant counts as killed, a mutant that no selected test reaches as survived.
+
+Examples:
+    OMP_NUM_THREADS=1 python tools/mutation.py --sample 40 --minutes 40 \
+        --out benchmarks/results/mutation.json
+    python tools/mutation.py --report-only --workdir /tmp/mutation   # re-read a run
+    python tools/mutation.py --retest-survivors --workdir /tmp/mutation  # after new tests
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+KILLED = {"killed", "timeout", "segfault"}
+LINE = re.compile(r"^\s*(?P<name>\S+__mutmut_\d+): (?P<status>.+?)\s*$")
+
+
+def copy_tree(dst: Path) -> None:
+    """Tracked and untracked (not ignored) files of the checkout, into ``dst``."""
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
+        capture_output=True,
+    ).stdout.decode().split("\0")
+    for rel in filter(None, files):
+        src = ROOT / rel
+        if src.is_file():
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst / rel)
+
+
+def run_mutmut(work: Path, env: dict, names: list[str], limit_s: float) -> None:
+    """``mutmut run`` on ``names`` in its own process group, all of it stopped at the limit
+    (mutmut's workers outlive a killed parent)."""
+    with open(work / "mutmut.log", "a") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "mutmut", "run", "--max-children", "1",
+                                 *names], cwd=work, env=env, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            proc.wait(timeout=limit_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGTERM)
+            time.sleep(5)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            print("wall-clock limit reached; unfinished mutants count as not checked")
+
+
+def module_of(mutant: str) -> str:
+    """``safe_coverage.envs.graph.x_adjacency__mutmut_3`` -> ``safe_coverage.envs.graph``."""
+    head = mutant.split("__mutmut_")[0]
+    parts = head.split(".")
+    return ".".join(parts[:-1])
+
+
+def results(workdir: Path, env: dict) -> dict[str, str]:
+    out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"],
+                         cwd=workdir, env=env, capture_output=True, text=True).stdout
+    return {m["name"]: m["status"] for m in map(LINE.match, out.splitlines()) if m}
+
+
+def report(status: dict[str, str], picked: list[str] | None) -> dict:
+    names = picked if picked is not None else list(status)
+    per: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    for name in names:
+        per[module_of(name)][status.get(name, "not checked")] += 1
+    table = {}
+    for mod in sorted(per):
+        counts = dict(per[mod])
+        done = sum(v for k, v in counts.items() if k not in ("not checked", "skipped"))
+        killed = sum(counts.get(k, 0) for k in KILLED)
+        table[mod] = {"counts": counts, "tested": done, "killed": killed,
+                      "rate": killed / done if done else None}
+    tested = sum(r["tested"] for r in table.values())
+    killed = sum(r["killed"] for r in table.values())
+    return {"modules": table, "tested": tested, "killed": killed,
+            "rate": killed / tested if tested else None}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/safe-coverage-mutation"))
+    ap.add_argument("--sample", type=int, default=40, help="mutants per module (0: all)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--minutes", type=float, default=40.0, help="wall-clock limit of the run")
+    ap.add_argument("--only", default=None, help="regex on module names to restrict the run")
+    ap.add_argument("--out", type=Path, default=None, help="write the report as JSON")
+    ap.add_argument("--report-only", action="store_true", help="read the results of a run")
+    ap.add_argument("--retest-survivors", action="store_true",
+                    help="copy the current tests into an existing workdir and rerun its survivors")
+    args = ap.parse_args(argv)
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    work = args.workdir
+    picked = None
+    pick_file = work / "picked.json"
+    if not (args.report_only or args.retest_survivors):
+        if work.exists():
+            shutil.rmtree(work)
+        work.mkdir(parents=True)
+        copy_tree(work)
+        # generate every mutant (a filter that matches none stops mutmut right after)
+        subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", "1",
+                        "no-such-mutant"], cwd=work, env=env, capture_output=True)
+        names = sorted(results(work, env))
+        if not names:
+            print("mutmut generated no mutants (see its output in the workdir)")
+            return 2
+        by_mod: dict[str, list[str]] = defaultdict(list)
+        for n in names:
+            if args.only is None or re.search(args.only, module_of(n)):
+                by_mod[module_of(n)].append(n)
+        rng = random.Random(args.seed)
+        picked = []
+        for mod in sorted(by_mod):
+            pool = by_mod[mod]
+            picked += pool if args.sample <= 0 else rng.sample(pool, min(args.sample, len(pool)))
+        pick_file.write_text(json.dumps(picked))
+        print(f"{len(names)} mutants, running {len(picked)} "
+              f"({args.sample or 'all'} per module) for at most {args.minutes:g} min")
+        t0 = time.time()
+        run_mutmut(work, env, picked, args.minutes * 60)
+        print(f"ran {time.time() - t0:.0f} s")
+    else:
+        picked = json.loads(pick_file.read_text()) if pick_file.is_file() else None
+        if args.retest_survivors:
+            status = results(work, env)
+            again = [n for n in (picked or status) if status.get(n) in ("survived", "no tests")]
+            for rel in ("tests", "pyproject.toml"):
+                src, dst = ROOT / rel, work / rel
+                if src.is_dir():
+                    shutil.copytree(src, dst, dirs_exist_ok=True)
+                else:
+                    shutil.copy2(src, dst)
+            print(f"rerunning {len(again)} survivors with the current tests")
+            run_mutmut(work, env, again, args.minutes * 60)
+    rep = report(results(work, env), picked)
+    rep["command"] = "python tools/mutation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    for mod, r in rep["modules"].items():
+        rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.0f} %"
+        print(f"{mod:45s} {r['killed']:4d}/{r['tested']:<4d} killed  {rate:>6s}  {r['counts']}")
+    if rep["rate"] is not None:
+        print(f"{'all':45s} {rep['killed']:4d}/{rep['tested']:<4d} killed  {100 * rep['rate']:.1f} %")
+    status = results(work, env)
+    survivors = sorted(n for n in (picked or status) if status.get(n) in ("survived", "no tests"))
+    rep["survived"] = survivors
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(rep, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
