@@ -373,3 +373,17 @@ def test_obstacle_positions_must_be_finite_and_inside(bad):
 
     with pytest.raises(ConfigError, match="obstacle_positions.*inside the area"):
         make_config("c", n_obstacles=1, obstacle_positions=bad)
+
+
+def test_no_import_runs_back_down_the_floors():
+    """evaluation (metrics) < training < experiments (Table I, shipped policies): importing
+    training loads no experiments module, and evaluation never imports training."""
+    code = ("import sys, safe_coverage.training, safe_coverage.evaluation; "
+            "bad = [m for m in sys.modules if m.startswith('safe_coverage.experiments')]; "
+            "assert not bad, bad")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for f in (ROOT / "safe_coverage" / "evaluation").glob("*.py"):
+        text = f.read_text()
+        assert not re.search(r"from \.\.(training|experiments)|import safe_coverage\.(training|experiments)",
+                             text), f.name

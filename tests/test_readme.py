@@ -1,19 +1,9 @@
-"""The README's code example runs as written."""
+"""The README names the CI test command (its code blocks run in tests/test_docs.py)."""
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
-
-import torch
-
-
-def test_readme_shield_example_runs():
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert blocks, "README has no python example"
-    torch.set_num_threads(1)
-    exec(compile(blocks[0], "README.md", "exec"), {})
 
 
 def test_readme_names_the_ci_test_command():

@@ -360,7 +360,9 @@ def test_cli_train_and_resume(tmp_path):
     ship = tmp_path / "ship"
     assert main(["ship", str(logdir), "--out", str(ship), "--episodes", "2", "--note", "tiny"]) == 0
     prov = json.loads((ship / "maddpg_d.json").read_text())
-    assert prov["command"] == summary["command"] and prov["frames"] == 192
+    # the command as it ran, with this machine's path of the run folder replaced by its name
+    assert prov["command"] == summary["command"].replace(str(logdir), logdir.name)
+    assert prov["frames"] == 192
     assert prov["config"]["scenario"] == "d" and prov["note"] == "tiny"
     assert set(prov["eval_2_episodes_seed0"]) == {"coverage", "steps", "connectivity", "collision"}
     assert load_checkpoint(ship / "maddpg_d.pt")["provenance"]["seed"] == 0
