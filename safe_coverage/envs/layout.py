@@ -7,6 +7,7 @@ obstacle lies at least `R_o + spawn_margin` outside that square. Rejection sampl
 is vectorised over the batch; envs that still fail after `max_tries` rounds fall back
 to a deterministic grid, which satisfies the spacing by construction (its capacity is
 checked by `CoverageConfig`).
+
 With `spawn_region="random"` the start square's centre is drawn per episode, uniformly
 among the centres that keep every UAV's disc (radius R_m) inside the area; with fixed
 `obstacle_positions` a centre is redrawn until the square clears every obstacle by
