@@ -274,3 +274,32 @@ def test_two_row_only_user_builders_give_the_exact_projection(mode):
     want = torch.minimum(u, (ETA * (limit - xi) - DT * v) / DT**2)
     torch.testing.assert_close(out.action, want, rtol=0, atol=1e-6)
     assert not out.fallback.any()
+
+
+def test_builder_errors_name_the_field():
+    with pytest.raises(ValueError, match=r"BoundaryBuilder\.low/high must be pairs"):
+        BoundaryBuilder((0.0,), (1.0, 1.0))
+    with pytest.raises(ValueError, match=r"BoundaryBuilder\.margin"):
+        BoundaryBuilder((0.0, 0.0), (5.0, 5.0), margin=-1.0)
+    with pytest.raises(ValueError, match=r"than 2 \* margin = 1\.2 in both"):
+        BoundaryBuilder((0.0, 0.0), (5.0, 1.0), margin=0.6)
+
+    class NoRows(ConstraintBuilder):
+        name, coupling, convex = "no_rows", "agent", True
+
+    x, v, obs, _ = _case(9, B=2)
+    with pytest.raises(NotImplementedError, match="NoRows must implement linearize"):
+        NoRows().linearize(ShieldState(x, v, obs, DYN))
+
+
+def test_collision_local_shares_imply_the_pair_condition():
+    """Decentralized mode: where every UAV keeps its own share of every pair row
+    (`local_margin >= 0`), the joint pair condition holds."""
+    x, v, obs, u = _case(8, B=512)
+    builder = CollisionBuilder(RM, eta=ETA)
+    state = ShieldState(x, v, obs, DYN)
+    u = state.u_stop + 0.1 * (u - state.u_stop)
+    local = builder.local_margin(state, u)
+    ok = (local >= 0).flatten(1).all(-1)
+    assert ok.any() and (~ok).any()
+    assert (builder.margin(state, u)[ok] >= -1e-9).all()

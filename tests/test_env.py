@@ -440,6 +440,16 @@ def test_collision_flag_on_built_states():
     assert connected.all()
 
 
+def test_pairwise_distance_matches_numpy():
+    from safe_coverage.envs.graph import pairwise_distance
+
+    g = torch.Generator().manual_seed(2)
+    x, y = torch.rand(5, 3, 2, generator=g, dtype=DT), torch.rand(5, 4, 2, generator=g, dtype=DT)
+    want = ((x.numpy()[:, :, None] - y.numpy()[:, None]) ** 2).sum(-1) ** 0.5
+    assert torch.allclose(pairwise_distance(x, y), torch.from_numpy(want))
+    assert torch.allclose(pairwise_distance(x), torch.cdist(x, x))
+
+
 def test_flags_match_the_referee_on_random_states():
     """On random states (a third of them disconnected, some colliding) both flags equal
     the independent numpy check, and ``lambda2 > 0`` exactly where connected."""
