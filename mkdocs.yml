@@ -32,6 +32,7 @@ nav:
   - Results: results.md
   - Deployment: deployment.md
   - Complexity: complexity.md
+  - Testing: testing.md
   - Tutorials:
       - tutorials/index.md
       - Quickstart: tutorials/quickstart.md
