@@ -100,16 +100,19 @@ def wall_clock(logdir: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def plot_coverage_vs_time(
     runs: dict[str, str | Path], path: str | Path, *,
     baselines: dict[str, float] | None = None, metric: str = "eval/coverage_rate",
+    start_min: dict[str, float] | None = None,
 ) -> Path:
     """Evaluation coverage against training wall-clock minutes, one line per run
     (label -> logdir), with optional horizontal lines for non-learned controllers
-    (label -> coverage)."""
+    (label -> coverage). ``start_min`` shifts a run (label -> minutes), e.g. a fine-tuning
+    run by the time of the run it started from."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for label, logdir in runs.items():
         x, y = read_scalar(logdir, metric)
         f, t = wall_clock(logdir)
         if len(x) and len(f):
-            ax.plot(np.interp(x, f, t) / 60.0, y, marker=".", label=label)
+            t0 = (start_min or {}).get(label, 0.0)
+            ax.plot(t0 + np.interp(x, f, t) / 60.0, y, marker=".", label=label)
     for i, (label, value) in enumerate((baselines or {}).items()):
         ax.axhline(value, ls="--", lw=1, color=f"C{(i + len(runs)) % 10}", label=label)
     ax.set_xlabel("training wall-clock [min]")
