@@ -15,7 +15,39 @@ from typing import Any, Literal
 
 from .._warnings import warn_at_caller
 
-__all__ = ["CoverageConfig", "SCENARIOS", "make_config", "scenario_names", "ConfigError"]
+__all__ = ["CoverageConfig", "SCENARIOS", "make_config", "scenario_names", "ConfigError",
+           "MIN_SPAWN_MARGIN", "FLOAT32_MAX_AREA", "check_precision"]
+
+MIN_SPAWN_MARGIN = 0.01
+"""The smallest accepted `spawn_margin` [m]: ten times the shield's default
+`safety_margin` (1e-3 m), so the start state clears every barrier of `CBFShield.for_env`
+after the env's float rounding (a start state inside the shield's margins is unsafe for
+the shield, which then executes the stop action forever)."""
+
+FLOAT32_MAX_AREA = 128.0
+r"""The largest `area_size` [m] a float32 `CoverageEnv` accepts: below 128 m the float32
+spacing of a coordinate is at most $2^{-17} \approx 7.6 \cdot 10^{-6}$ m, under 1 % of
+the shield's default `safety_margin` (1e-3 m). Further out the env's rounding of the
+next state eats the margin the shield certified in float64 (at 1e3 m the spacing is
+6.1e-5 m, at 1e5 m 7.8e-3 m) and the guarantee is lost; a float64 env has no such
+limit in practice (spacing 1.5e-11 m at 1e5 m)."""
+
+
+def check_precision(cfg: CoverageConfig, dtype: Any) -> None:
+    """Refuse a state dtype whose rounding the shield's margins cannot absorb.
+
+    Raises:
+        ConfigError: a float32 state with `area_size > FLOAT32_MAX_AREA` (names the field).
+    """
+    import torch
+
+    if dtype == torch.float32 and cfg.area_size > FLOAT32_MAX_AREA:
+        spacing = 2.0 ** (math.floor(math.log2(cfg.area_size)) - 23)  # float32 spacing at area_size
+        raise ConfigError(
+            f"CoverageConfig.area_size={cfg.area_size!r} with dtype=torch.float32: float32 "
+            f"coordinates there are {spacing:.2g} m apart, too coarse for the shield's 1e-3 m "
+            f"safety margin; use dtype=torch.float64 or area_size <= {FLOAT32_MAX_AREA:g}"
+        )
 
 
 class ConfigError(ValueError):
@@ -91,7 +123,8 @@ class CoverageConfig:
     spawn_size: float = 3.0
     """Side of the start square [m]; spawn_size * sqrt(2) < R_c keeps the team connected."""
     spawn_margin: float = 0.2
-    """Extra clearance of the initial state beyond 2 R_m (UAVs) and R_o (obstacles) [m]."""
+    """Extra clearance of the initial state beyond 2 R_m (UAVs) and R_o (obstacles), and
+    below R_c (the start square's diagonal) [m]; at least `MIN_SPAWN_MARGIN`."""
     spawn_region: Literal["fixed", "random"] = "fixed"
     """Where the start square lies: `fixed` at `spawn_center`, or `random`: its centre
     drawn per episode and env, uniformly where every UAV stays inside the area (and, with
@@ -193,11 +226,17 @@ class CoverageConfig:
             fail("discrete_action_magnitude", f"must be in (0, u_max = {self.u_max}] or None")
         if 2 * self.poi_margin >= self.area_size:
             fail("poi_margin", "must be smaller than area_size / 2")
-        if self.spawn_size * math.sqrt(2) >= self.comm_radius:
+        if self.spawn_margin < MIN_SPAWN_MARGIN:
+            fail(
+                "spawn_margin",
+                f"must be >= {MIN_SPAWN_MARGIN} m so the start state clears the shield's "
+                "safety margin (1e-3 m by default) after float rounding",
+            )
+        if self.spawn_size * math.sqrt(2) + self.spawn_margin >= self.comm_radius:
             fail(
                 "spawn_size",
-                f"spawn_size * sqrt(2) must be < comm_radius = {self.comm_radius} so the "
-                "initial team is connected",
+                f"spawn_size * sqrt(2) + spawn_margin must be < comm_radius = {self.comm_radius} "
+                "so the initial team is connected with the margin",
             )
         if self.spawn_size > self.area_size:
             fail("spawn_size", f"must be <= area_size = {self.area_size}")

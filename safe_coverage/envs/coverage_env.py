@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .config import CoverageConfig, make_config
+from .config import CoverageConfig, check_precision, make_config
 from .graph import adjacency, algebraic_connectivity, reachability, squared_distance
 from .layout import (
     obstacle_clearance,
@@ -104,6 +104,7 @@ class CoverageEnv(EnvBase):
             raise ValueError(f"num_envs={num_envs!r}: must be a positive integer")
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype={dtype}: accepted values: torch.float32, torch.float64")
+        check_precision(config, dtype)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config
         self.dtype = dtype

@@ -43,6 +43,7 @@ from safe_coverage.shield.qp import QPProblem
 
 __all__ = [
     "INACTIVE",
+    "NOMINAL_SCALE",
     "Screen",
     "Problems",
     "Built",
@@ -54,6 +55,9 @@ __all__ = [
 
 #: Slack of an inactive row: never violated, never kept (the computing dtype is float64).
 INACTIVE = 1e300
+
+#: A nominal is scaled into the disc of this many input-bound radii (`BuildStage.scale_nominal`).
+NOMINAL_SCALE = 16.0
 
 
 @dataclass
@@ -227,7 +231,7 @@ class BuildStage:
         u_in = u_raw.to(self.dtype)
         nom_ok = torch.isfinite(u_in[..., 0]) & torch.isfinite(u_in[..., 1])  # [B, N]
         u_stop = state.u_stop
-        u_nom = torch.where(nom_ok.unsqueeze(-1), u_in, u_stop)
+        u_nom = self.scale_nominal(state, torch.where(nom_ok.unsqueeze(-1), u_in, u_stop))
         state.nominal = u_nom
         d_nom = u_nom - u_stop
         a, b, c = cert.stack_quadratics(builders, state, d_nom, local=local)
@@ -274,6 +278,25 @@ class BuildStage:
             Problems(q_nom, q_stop, g, s, keep, viol, q_need, ia, ib, sb),
         )
 
+    def scale_nominal(self, state: ShieldState, u: Tensor) -> Tensor:
+        r"""The nominal `u [B, N, 2]` (finite) scaled, per agent, into the disc of radius
+        `NOMINAL_SCALE` times the input bound's radius, direction kept:
+
+        $$
+        \tilde u \leftarrow \tilde u\, \min\Big(1,
+            \frac{K \max(u_{max}, \|u_{stop}\|)}{\|\tilde u\|}\Big) .
+        $$
+
+        A nominal inside the disc is unchanged (every pass-through and every QP answer
+        of such a nominal is exact); one outside is infeasible anyway (the input bound is
+        one of the QP's rows) and keeps its direction, so a huge finite nominal
+        ($10^{9}$ .. $10^{300}$) no longer swamps the solvers' tolerances. The norm is
+        `hypot` (no overflow)."""
+        r = torch.hypot(state.u_stop[..., 0], state.u_stop[..., 1]).clamp_min(self.dynamics.u_max)
+        norm = torch.hypot(u[..., 0], u[..., 1])
+        factor = (NOMINAL_SCALE * r / norm.clamp_min(1e-300)).clamp_max(1.0)
+        return u * factor.unsqueeze(-1)
+
     def tighten(self, slack: Tensor, mask: Tensor) -> Tensor:
         """Slack of unit rows clamped at 0 (rounding-level negative slack: the stop action
         stays feasible), tightened by `qp_tightening` (at most half), inactive rows at
@@ -285,6 +308,7 @@ class BuildStage:
     def qp(self, state: ShieldState, u: Tensor) -> QPProblem:
         """The full projection QP of the nominal `u [B, N, 2]` (finite), before pruning."""
         B, N = state.batch_size, state.n_agents
+        u = self.scale_nominal(state, u)
         state.nominal = u
         g, slack, valid, ia, ib, sb = self.rows(state)
         if self.local:

@@ -26,10 +26,20 @@ from torch import Tensor
 from safe_coverage.shield import certificate as cert
 from safe_coverage.shield.build import Screen
 from safe_coverage.shield.constraints.base import ConstraintBuilder
-from safe_coverage.shield.constraints.rows import sqnorm
 from safe_coverage.shield.constraints.state import ShieldState
 
-__all__ = ["Outcome", "CertifyStage"]
+__all__ = ["Outcome", "CertifyStage", "delivered_dtype"]
+
+
+def delivered_dtype(dtype: torch.dtype) -> torch.dtype:
+    r"""The dtype the executed action is delivered in: the nominal's, at least `float32`.
+
+    A float16 / bfloat16 nominal gets a float32 action: rounding the certified action to
+    8-11 significant bits moves it by up to $2^{-9} \|u\|$, which breaks the speed and
+    acceleration bounds and the barriers (the stop action $-v / \Delta t$ itself is not
+    representable), whereas float32 rounding stays within the shield's `unsafe_tol`.
+    """
+    return torch.promote_types(dtype, torch.float32)
 
 
 @dataclass
@@ -37,7 +47,7 @@ class Outcome:
     """The certify stage's output over the flat batch (`B` environments, `N` agents).
 
     Attributes:
-        action: `[B, N, 2]` the executed action, in the nominal's dtype.
+        action: `[B, N, 2]` the executed action, in `delivered_dtype` of the nominal's.
         correction: `[B, N, 1]` `||action - nominal||` (non-finite nominals count as 0).
         intervened: `[B, N, 1]` bool.
         fallback: `[B]` bool, the certificate acted (or the nominal was not finite).
@@ -125,14 +135,15 @@ class CertifyStage:
             safe = torch.where(unsafe.unsqueeze(-1), state.u_stop, safe)
             pass_agent = screen.passed
             fallback = fallback_agent.any(-1)
-        action = torch.where(pass_agent.unsqueeze(-1), u_raw, safe.to(u_raw.dtype))
+        out = delivered_dtype(u_raw.dtype)
+        action = torch.where(pass_agent.unsqueeze(-1), u_raw.to(out), safe.to(out))
         u_in = u_raw.to(self.dtype)
         ref = torch.where(nom_ok.unsqueeze(-1), u_in, torch.zeros_like(u_in))
-        corr = sqnorm(action.to(self.dtype) - ref).sqrt().unsqueeze(-1)
+        corr = torch.hypot(*(action.to(self.dtype) - ref).unbind(-1)).unsqueeze(-1)
         intervened = (corr > self.intervention_tol) | ~nom_ok.unsqueeze(-1)
         return Outcome(
             action=action,
-            correction=corr.to(u_raw.dtype),
+            correction=corr.clamp_max(torch.finfo(out).max).to(out),
             intervened=intervened,
             fallback=fallback | ~nom_ok.all(-1),
             alpha=alpha,
