@@ -55,7 +55,7 @@ from safe_coverage.shield import certificate as cert
 from safe_coverage.shield._checks import check_int, check_positive
 from safe_coverage.shield._compile import CompileCache
 from safe_coverage.shield.build import BuildStage, Screen, unsafe_tolerance
-from safe_coverage.shield.certify import CertifyStage, Outcome
+from safe_coverage.shield.certify import CertifyStage, Outcome, delivered_dtype
 from safe_coverage.shield.constraints import ConstraintBuilder, PairIndex, ShieldState
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.presets import shield_for_env
@@ -72,7 +72,8 @@ class ShieldOutput:
     """What `CBFShield.filter` returns (leading dims as the input's).
 
     Attributes:
-        action: `[..., N, 2]` the executed (safe) action, in the nominal's dtype.
+        action: `[..., N, 2]` the executed (safe) action, in the nominal's dtype (at
+            least float32: `certify.delivered_dtype`).
         correction: `[..., N, 1]` `||action - nominal||` (non-finite nominal
             entries count as 0).
         intervened: `[..., N, 1]` bool, `correction > intervention_tol` or a
@@ -158,7 +159,8 @@ class CBFShield(Transform):
             planar method only ever looks at the most violated row.)
         dtype: the internal computing dtype; only `torch.float64` is accepted (see
             `docs/shield.md`: in float32 many random-action steps fall back). Inputs of
-            any float dtype are converted; the action keeps its dtype.
+            any float dtype are converted; the action keeps its dtype, float16 and
+            bfloat16 nominals get a float32 action (`certify.delivered_dtype`).
         compile: run the pure build stage (and, in decentralized mode, the certify
             stage) through `torch.compile`, lazily on the first call and cached per
             shield, and the backend's own kernels too (its `compile_setting`, unless
@@ -726,7 +728,7 @@ class CBFShield(Transform):
             raise ValueError(
                 f"CBFShield: action {self.action_key!r} must be continuous, got dtype {leaf.dtype}"
             )
-        self._action_dtype = leaf.dtype
+        self._action_dtype = delivered_dtype(leaf.dtype)
         return action_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -755,7 +757,7 @@ class CBFShield(Transform):
                 )
             except KeyError:
                 dtype = None
-            dtype = dtype or pos.dtype
+            dtype = delivered_dtype(dtype or pos.dtype)
             self._action_dtype = dtype
         dev = pos.device
         agents = tuple(pos.shape[:-1])
