@@ -153,31 +153,27 @@ def _has_key(env: Any, key: Any, cfg: Any) -> bool:
         return getattr(cfg, "n_obstacles", 0) > 0
 
 
-def shield_for_env(cls: type, env: Any, mode: str, backend: Any, **options: Any):
-    """`CBFShield.for_env`: the paper's shield of class `cls` for `env` (see there)."""
+def shield_for_env(
+    cls: type, env: Any, mode: str, backend: Any, builders: Mapping[str, Any], **options: Any
+):
+    """`CBFShield.for_env`: the paper's shield of class `cls` for `env`.
+
+    Args:
+        cls: the shield class.
+        env: an env with a `config` (see `env_config`).
+        mode: `"joint"` or `"decentralized"`.
+        backend: a backend name or object.
+        builders: keyword arguments of `coverage_builders`.
+        **options: any other keyword of the shield's constructor.
+    """
     cfg = env_config(env)
-    builder_options = {
-        k: options.pop(k)
-        for k in (
-            "eta",
-            "boundary",
-            "boundary_margin",
-            "sides",
-            "connectivity_edges",
-            "triangle_rule",
-            "connectivity_linearization",
-            "connectivity_chords",
-            "safety_margin",
-        )
-        if k in options
-    }
     obstacle_key = options.pop("obstacle_key", "obstacle_position")
     obstacles = obstacle_key is not None and _has_key(env, obstacle_key, cfg)
-    builders = coverage_builders(cfg, obstacles=obstacles, **builder_options)
+    barriers = coverage_builders(cfg, obstacles=obstacles, **builders)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the config already warned about Lemma 2
         shield = cls(
-            builders,
+            barriers,
             dynamics=DoubleIntegrator(cfg.dt, cfg.v_max, cfg.u_max),
             n_agents=cfg.n_agents,
             mode=mode,

@@ -405,11 +405,7 @@ class CBFShield(Transform):
             >>> shield = CBFShield.for_env(env, mode="decentralized")  # doctest: +SKIP
             >>> env = TransformedEnv(env, shield)  # doctest: +SKIP
         """
-        return shield_for_env(
-            cls,
-            env,
-            mode,
-            backend,
+        builders = dict(
             eta=eta,
             boundary=boundary,
             boundary_margin=boundary_margin,
@@ -419,8 +415,8 @@ class CBFShield(Transform):
             connectivity_linearization=connectivity_linearization,
             connectivity_chords=connectivity_chords,
             safety_margin=safety_margin,
-            **kwargs,
         )
+        return shield_for_env(cls, env, mode, backend, builders, **kwargs)
 
     # ------------------------------------------------------------------------------------
     # the tensor-level API
