@@ -1,17 +1,17 @@
 r"""DAgger (Ross, Gordon and Bagnell, 2011): a reactive actor imitates a shielded controller.
 
-The learner is MARLSP's actor (decentralised, ``observation -> velocity command ->
-acceleration``; same modules, so its weights load into MARLSP for RL fine-tuning with
-``init_policy_from``). The expert is a registered controller
-(`safe_coverage.policies.make_controller`, ``TrainConfig.expert``; the lookahead
+The learner is MARLSP's actor (decentralised, `observation -> velocity command ->
+acceleration`; same modules, so its weights load into MARLSP for RL fine-tuning with
+`init_policy_from`). The expert is a registered controller
+(`safe_coverage.policies.make_controller`, `TrainConfig.expert`; the lookahead
 planner by default, which simulates behind the run's own shield). The training env is
 shielded, as for MARLSP.
 
 Collection runs the mixture policy of DAgger: at every step of every env the expert's
-action is executed with probability $\beta$ (``expert_mix_init`` annealed linearly to
-``expert_mix_end`` over ``exploration_frames``), the learner's otherwise, and the
+action is executed with probability $\beta$ (`expert_mix_init` annealed linearly to
+`expert_mix_end` over `exploration_frames`), the learner's otherwise, and the
 expert's label is recorded on every visited state either way. The aggregated data set
-(the replay buffer, ``buffer_size`` samples) trains the learner by regression on the
+(the replay buffer, `buffer_size` samples) trains the learner by regression on the
 expert's velocity command,
 
 $$
@@ -19,8 +19,8 @@ $$
 \Big\| \frac{v^{cmd}_{\theta}(o_i) - v^{cmd, *}_i}{v_{max}} \Big\|^2 ,
 $$
 
-``updates_per_batch`` minibatches of ``batch_size`` per collected batch
-(``TrainConfig.actor_output`` must be ``"velocity"``).
+`updates_per_batch` minibatches of `batch_size` per collected batch
+(`TrainConfig.actor_output` must be `"velocity"`).
 """
 
 from __future__ import annotations
@@ -46,15 +46,15 @@ EXPERT_VCMD = (GROUP, "expert_velocity_command")
 class ExpertMixture(TensorDictModuleBase):
     """DAgger's collection policy: expert or learner per env and step, expert labels always.
 
-    Writes ``("agents", "action")`` (the executed nominal action) and
-    ``("agents", "expert_velocity_command")`` (the label). ``beta`` anneals linearly
-    from ``beta_init`` to ``beta_end`` over ``annealing_num_steps`` frames (`step`). Under
-    ``ExplorationType.DETERMINISTIC`` the learner alone acts.
+    Writes `("agents", "action")` (the executed nominal action) and
+    `("agents", "expert_velocity_command")` (the label). `beta` anneals linearly
+    from `beta_init` to `beta_end` over `annealing_num_steps` frames (`step`). Under
+    `ExplorationType.DETERMINISTIC` the learner alone acts.
 
     Args:
-        learner: the deterministic actor (writes ``("agents", "action")`` and
-            ``("agents", "velocity_command")``).
-        expert: a controller with ``command(td) -> (v_cmd, u)``.
+        learner: the deterministic actor (writes `("agents", "action")` and
+            `("agents", "velocity_command")`).
+        expert: a controller with `command(td) -> (v_cmd, u)`.
         beta_init, beta_end: the expert's probability at the start / the end.
         annealing_num_steps: frames of the linear anneal.
     """
@@ -92,7 +92,7 @@ class ExpertMixture(TensorDictModuleBase):
 
 class ImitationLoss(nn.Module):
     """The mean squared error of the learner's velocity command against the expert's,
-    in units of ``v_max`` (``loss_imitation``)."""
+    in units of `v_max` (`loss_imitation`)."""
 
     def __init__(self, learner: nn.Module, v_max: float) -> None:
         super().__init__()
@@ -164,7 +164,7 @@ class DAgger(Algorithm):
         )
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """The visited states with the expert's labels, flat ``[num_envs * T]``."""
+        """The visited states with the expert's labels, flat `[num_envs * T]`."""
         return batch.select((GROUP, "observation"), (GROUP, "velocity"), EXPERT_VCMD).reshape(-1)
 
     def ready(self, frames: int, buffer: TensorDictReplayBuffer) -> bool:

@@ -104,7 +104,7 @@ def plot_coverage_vs_time(
 ) -> Path:
     """Evaluation coverage against training wall-clock minutes, one line per run
     (label -> logdir), with optional horizontal lines for non-learned controllers
-    (label -> coverage). ``start_min`` shifts a run (label -> minutes), e.g. a fine-tuning
+    (label -> coverage). `start_min` shifts a run (label -> minutes), e.g. a fine-tuning
     run by the time of the run it started from."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for label, logdir in runs.items():
