@@ -5,6 +5,7 @@ geometry and by the shield's exact joint check)."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -167,3 +168,24 @@ def test_float64_env_far_from_the_origin_keeps_the_guarantee(area, mode, edges, 
     assert connected(x, cfg.comm_radius).all()
     speed = np.linalg.norm(as_np(td["next", "agents", "velocity"]), axis=-1)
     assert speed.max() <= cfg.v_max * (1 + 1e-9)
+
+
+# --- no backend stalls the step ---------------------------------------------------------------
+@pytest.mark.parametrize("name", ["proxqp", "proxqp-batch"])
+def test_proxqp_gives_up_on_a_degenerate_qp_within_its_iteration_budget(name):
+    pytest.importorskip("proxsuite")
+    from safe_coverage.shield.backends import get_backend
+    from safe_coverage.shield.qp import QPProblem, QPStatus
+
+    # two pairs of nearly parallel rows pinning x_0 = 1: ProxQP never meets eps_abs = 1e-9
+    # and runs to max_iter (10 000 iterations took ~1 s per QP on a loaded core)
+    B = 16
+    G = torch.tensor([[1.0, 0], [-1.0, 0], [1.0, 1e-9], [-1.0, -1e-9]], dtype=torch.float64)
+    h = torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64)
+    u = torch.tensor([50.0, -30.0], dtype=torch.float64)
+    prob = QPProblem.projection(u.expand(B, 2), G.expand(B, 4, 2), h.expand(B, 4))
+    backend = get_backend(name, num_threads=1) if name == "proxqp-batch" else get_backend(name)
+    t = time.perf_counter()
+    sol = backend.solve(prob)
+    assert time.perf_counter() - t < 5.0
+    assert bool((sol.status != int(QPStatus.SOLVED)).all())  # reported: the certificate acts

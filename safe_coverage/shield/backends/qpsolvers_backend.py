@@ -277,7 +277,7 @@ PROXQP_SETTINGS: dict[str, Any] = {
     "check_duality_gap": True,
     "eps_duality_gap_abs": 1e-9,
     "eps_duality_gap_rel": 0.0,
-    "max_iter": 10_000,
+    "max_iter": 1_000,
     "initial_guess": "NO_INITIAL_GUESS",
 }
 
