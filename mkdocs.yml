@@ -9,6 +9,9 @@ site_dir: site
 strict: true
 exclude_docs: |
   gen_cli_reference.py
+# raw result tables (linked from the results page, not pages of their own)
+not_in_nav: |
+  results_data/**/*.md
 
 theme:
   name: material

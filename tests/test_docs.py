@@ -189,10 +189,8 @@ def test_docs_render_offline_and_speak_markdown():
     mk = (ROOT / "mkdocs.yml").read_text()
     assert "http" not in mk.split("extra_javascript:", 1)[1].split("\n\n", 1)[0]
     assert (ROOT / "docs" / "javascripts" / "mathjax" / "tex-svg.js").stat().st_size > 1_000_000
-    role = re.compile(r":(class|func|meth|mod|attr|data|obj|exc):`|\.\. math::|``")
-    pending = ("safe_coverage/shield/", "safe_coverage/algorithms/")  # converted by their owners
+    role = re.compile(r":(class|func|meth|mod|attr|data|obj|exc):`|\.\. math::|(?<!`)``(?!`)")
     found = [f"{p.relative_to(ROOT)}:{i}" for p in sorted((ROOT / "safe_coverage").rglob("*.py"))
-             if not str(p.relative_to(ROOT)).startswith(pending)
              for i, line in enumerate(p.read_text().splitlines(), 1) if role.search(line)]
     assert not found, f"RST markup left (write Markdown: `X`, $$...$$): {found[:20]}"
 

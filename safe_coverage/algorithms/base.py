@@ -1,13 +1,13 @@
-"""The algorithm base class and its registry (the shape of BenchMARL's ``algorithms/common.py``).
+"""The algorithm base class and its registry (the shape of BenchMARL's `algorithms/common.py`).
 
 An algorithm is one class in one module of this package, registered under its name with
 [`register_algorithm`][safe_coverage.algorithms.register_algorithm]. It declares what it
-can do with capability flags (``supports_continuous_actions``,
-``supports_discrete_actions``, ``has_centralized_critic``, ``uses_shield``,
-``on_policy``), builds its TorchRL modules from the env's specs
-(``build(env, cfg) -> AlgorithmParts``) and owns what the trainer's loop does with data:
-``make_buffer``, ``process_batch`` (collected ``[num_envs, T]`` batch -> training
-samples), ``store``, ``ready`` and ``update``. The trainer only asks these; it never
+can do with capability flags (`supports_continuous_actions`,
+`supports_discrete_actions`, `has_centralized_critic`, `uses_shield`,
+`on_policy`), builds its TorchRL modules from the env's specs
+(`build(env, cfg) -> AlgorithmParts`) and owns what the trainer's loop does with data:
+`make_buffer`, `process_batch` (collected `[num_envs, T]` batch -> training
+samples), `store`, `ready` and `update`. The trainer only asks these; it never
 branches on an algorithm's name.
 
 Examples:
@@ -51,25 +51,25 @@ class AlgorithmParts:
     """The TorchRL modules an algorithm is made of (what checkpoints store)."""
 
     policy: TensorDictModule
-    """Deterministic policy (evaluation / deployment): writes ``("agents", "action")``."""
+    """Deterministic policy (evaluation / deployment): writes `("agents", "action")`."""
     exploration_policy: TensorDictModule
     """The policy that collects: with exploration noise, or a stochastic policy."""
     exploration_module: nn.Module
-    """The module that holds the exploration state and anneals it (``.step(frames)``)."""
+    """The module that holds the exploration state and anneals it (`.step(frames)`)."""
     loss: nn.Module
     optimizers: dict[str, torch.optim.Optimizer]
     target_updater: Any | None
-    """TorchRL's ``SoftUpdate`` of the target networks (``None``: no target networks)."""
+    """TorchRL's `SoftUpdate` of the target networks (`None`: no target networks)."""
     loss_keys: dict[str, str] = field(default_factory=dict)
-    """Loss-output key per optimizer, e.g. ``{"actor": "loss_actor", "critic": "loss_value"}``."""
+    """Loss-output key per optimizer, e.g. `{"actor": "loss_actor", "critic": "loss_value"}`."""
 
 
 def expand_done_to_agents(next_td: TensorDictBase) -> None:
-    """Copy the root ``done`` / ``terminated`` ``[..., 1]`` to the agents' reward shape.
+    """Copy the root `done` / `terminated` `[..., 1]` to the agents' reward shape.
 
-    Writes ``("agents", "done")`` and ``("agents", "terminated")`` ``[..., N, 1]`` into
-    ``next_td`` (the ``"next"`` sub-TensorDict), which TorchRL's value estimators read
-    beside ``("agents", "reward")``. The one place this expansion happens.
+    Writes `("agents", "done")` and `("agents", "terminated")` `[..., N, 1]` into
+    `next_td` (the `"next"` sub-TensorDict), which TorchRL's value estimators read
+    beside `("agents", "reward")`. The one place this expansion happens.
     """
     shape = next_td.get((GROUP, "reward")).shape
     for key in ("done", "terminated"):
@@ -79,22 +79,22 @@ def expand_done_to_agents(next_td: TensorDictBase) -> None:
 class Algorithm(ABC):
     """One learning algorithm: capability flags, module factory and the data path.
 
-    A subclass sets ``name`` (its registry key), implements the flags and ``build``,
-    and the data path (``make_buffer``, ``process_batch``, ``update``; ``store`` and
-    ``ready`` have defaults). The trainer makes one instance per run.
+    A subclass sets `name` (its registry key), implements the flags and `build`,
+    and the data path (`make_buffer`, `process_batch`, `update`; `store` and
+    `ready` have defaults). The trainer makes one instance per run.
 
     Args:
         env: the training env (shielded when the algorithm acts through the shield).
-        cfg: the run's ``TrainConfig``.
+        cfg: the run's `TrainConfig`.
 
     Attributes:
-        parts: the modules ``build(env, cfg)`` made.
+        parts: the modules `build(env, cfg)` made.
     """
 
     name: ClassVar[str] = ""
-    """Registry key (``TrainConfig.algo``)."""
+    """Registry key (`TrainConfig.algo`)."""
     uses_shield: ClassVar[bool] = False
-    """The training and evaluation env act through the CBF shield (see ``shielded``)."""
+    """The training and evaluation env act through the CBF shield (see `shielded`)."""
 
     def __init__(self, env: EnvBase, cfg: Any) -> None:
         self.env, self.cfg = env, cfg
@@ -114,7 +114,7 @@ class Algorithm(ABC):
     @classmethod
     @abstractmethod
     def has_centralized_critic(cls) -> bool:
-        """Its critic (at the default ``critic_input``) sees every agent."""
+        """Its critic (at the default `critic_input`) sees every agent."""
 
     @classmethod
     def on_policy(cls) -> bool:
@@ -123,44 +123,44 @@ class Algorithm(ABC):
 
     @classmethod
     def shielded(cls, cfg: Any) -> bool:
-        """Whether a run of ``cfg`` acts through the shield (default: ``uses_shield``)."""
+        """Whether a run of `cfg` acts through the shield (default: `uses_shield`)."""
         return cls.uses_shield
 
     @classmethod  # noqa: B027 (an optional hook: nothing to check by default)
     def validate_config(cls, cfg: Any, fail) -> None:
-        """Algorithm-specific checks of ``cfg``; call ``fail(field, message)`` on an error."""
+        """Algorithm-specific checks of `cfg`; call `fail(field, message)` on an error."""
 
     # ---------------------------------------------------------------- modules
     @classmethod
     @abstractmethod
     def build(cls, env: EnvBase, cfg: Any) -> AlgorithmParts:
-        """The policy, loss, optimisers and exploration for ``env``'s specs."""
+        """The policy, loss, optimisers and exploration for `env`'s specs."""
 
     # ---------------------------------------------------------------- data path
     @abstractmethod
     def make_buffer(self) -> TensorDictReplayBuffer:
-        """The buffer ``process_batch``'s samples go to and ``update`` samples from."""
+        """The buffer `process_batch`'s samples go to and `update` samples from."""
 
     @abstractmethod
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """A collected ``[num_envs, T]`` batch -> flat training samples."""
+        """A collected `[num_envs, T]` batch -> flat training samples."""
 
     def store(self, buffer: TensorDictReplayBuffer, data: TensorDictBase) -> None:
-        """Add ``process_batch``'s output to ``buffer``."""
+        """Add `process_batch`'s output to `buffer`."""
         buffer.extend(data)
 
     def ready(self, frames: int, buffer: TensorDictReplayBuffer) -> bool:
-        """Whether to update after ``frames`` collected frames in total."""
+        """Whether to update after `frames` collected frames in total."""
         return True
 
     @abstractmethod
     def update(self, buffer: TensorDictReplayBuffer, counters: dict[str, int]) -> dict[str, float]:
-        """One round of gradient steps; counts them in ``counters["updates"]``; returns
+        """One round of gradient steps; counts them in `counters["updates"]`; returns
         the mean of each logged loss."""
 
     # ---------------------------------------------------------------- helpers
     def _step(self, opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-        """``zero_grad``, ``backward``, clip the gradient norm to ``max_grad_norm``, ``step``."""
+        """`zero_grad`, `backward`, clip the gradient norm to `max_grad_norm`, `step`."""
         opt.zero_grad(set_to_none=True)
         loss.backward()
         params = [q for g in opt.param_groups for q in g["params"]]
@@ -173,10 +173,10 @@ ALGORITHMS: dict[str, type[Algorithm]] = {}
 
 
 def register_algorithm(cls: type[Algorithm]) -> type[Algorithm]:
-    """Class decorator: register ``cls`` under ``cls.name`` (``TrainConfig.algo``).
+    """Class decorator: register `cls` under `cls.name` (`TrainConfig.algo`).
 
     Raises:
-        ValueError: ``cls`` is not an ``Algorithm`` with a name, or the name is taken by
+        ValueError: `cls` is not an `Algorithm` with a name, or the name is taken by
             another class.
     """
     if not (isinstance(cls, type) and issubclass(cls, Algorithm)) or not cls.name:
@@ -194,7 +194,7 @@ def algorithm_names() -> list[str]:
 
 
 def get_algorithm(name: str) -> type[Algorithm]:
-    """The algorithm class registered as ``name``.
+    """The algorithm class registered as `name`.
 
     Raises:
         ValueError: an unknown name; the message lists the registered ones.

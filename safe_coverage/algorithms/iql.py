@@ -1,9 +1,9 @@
 """Independent Q-learning (Tan, 1993) with deep Q-networks, from TorchRL's parts.
 
-Every UAV learns its own ``Q_i(o_i, .)`` over the discrete-action variant of the env
-(``MultiAgentMLP``, ``centralized=False``; ``QValueModule``; ``DQNLoss``), treating the
+Every UAV learns its own `Q_i(o_i, .)` over the discrete-action variant of the env
+(`MultiAgentMLP`, `centralized=False`; `QValueModule`; `DQNLoss`), treating the
 others as part of the environment. Safety is reward-only, as in the paper.
-Exploration: TorchRL's ``EGreedyModule`` with linearly annealed epsilon.
+Exploration: TorchRL's `EGreedyModule` with linearly annealed epsilon.
 """
 
 from __future__ import annotations

@@ -1,17 +1,17 @@
 """MADDPG (Lowe et al., 2017) from TorchRL's multi-agent parts.
 
-Decentralised actors ``pi_i(o_i)`` (``MultiAgentMLP``, ``centralized=False``) and
-centralised critics ``Q_i(o_1..o_N, a_1..a_N)`` (``centralized=True``), trained with
-``DDPGLoss`` (eq. 26-27) and target networks updated by ``SoftUpdate``
-(``theta' <- tau theta' + (1 - tau) theta`` every ``target_update_interval`` steps).
-Exploration is TorchRL's ``AdditiveGaussianModule`` with a linearly annealed sigma.
+Decentralised actors `pi_i(o_i)` (`MultiAgentMLP`, `centralized=False`) and
+centralised critics `Q_i(o_1..o_N, a_1..a_N)` (`centralized=True`), trained with
+`DDPGLoss` (eq. 26-27) and target networks updated by `SoftUpdate`
+(`theta' <- tau theta' + (1 - tau) theta` every `target_update_interval` steps).
+Exploration is TorchRL's `AdditiveGaussianModule` with a linearly annealed sigma.
 
-``TrainConfig.actor_output`` picks the actor's output layer: ``"velocity"`` (the paper,
+`TrainConfig.actor_output` picks the actor's output layer: `"velocity"` (the paper,
 Section V-C: "the output layer is the desired velocity of the UAV") is a tanh-bounded
 desired velocity turned into the acceleration that tracks it in one step,
-``u = clip((v_des - v) / dt, u_max)`` - a differentiable, deterministic part of the
+`u = clip((v_des - v) / dt, u_max)` - a differentiable, deterministic part of the
 policy, so the env's action, the shield and the critic all see accelerations;
-``"acceleration"`` outputs the acceleration directly.
+`"acceleration"` outputs the acceleration directly.
 """
 
 from __future__ import annotations
@@ -43,16 +43,16 @@ class VelocityHead(nn.Module):
 
 STATE_KEYS = [(GROUP, "position"), (GROUP, "velocity"), "poi_position", "poi_coverage",
               "obstacle_position"]
-"""Root keys of the coverage env's true state, read by the ``critic_input="state"`` critic
+"""Root keys of the coverage env's true state, read by the `critic_input="state"` critic
 (the replay buffer keeps them for t and t+1)."""
 
 
 class StateActionFeatures(nn.Module):
     """The global state (and the joint action) as one flat, normalised vector.
 
-    ``[x_1..x_N / W, v_1..v_N / v_max, p_1..p_M / W, remaining_m / C*, obstacles / W,
-    u_1..u_N / u_max]`` - every PoI once, in index order, whatever the agents observe;
-    called without ``act`` (a state-value critic) the action block is left out.
+    `[x_1..x_N / W, v_1..v_N / v_max, p_1..p_M / W, remaining_m / C*, obstacles / W,
+    u_1..u_N / u_max]` - every PoI once, in index order, whatever the agents observe;
+    called without `act` (a state-value critic) the action block is left out.
     """
 
     def __init__(self, area_size: float, v_max: float, u_max: float, target: float) -> None:
@@ -71,12 +71,12 @@ class StateActionFeatures(nn.Module):
 
 def state_dim(env_config, n_agents: int) -> int:
     """Length of [`StateActionFeatures`][safe_coverage.algorithms.maddpg.StateActionFeatures]'
-    state block: ``4 N + 3 M + 2 K``."""
+    state block: `4 N + 3 M + 2 K`."""
     return n_agents * 4 + env_config.n_pois * 3 + env_config.n_obstacles * 2
 
 
 class _PerAgentValue(nn.Module):
-    """MLP on the flat state-action -> one value per agent ``[..., N, 1]``."""
+    """MLP on the flat state-action -> one value per agent `[..., N, 1]`."""
 
     def __init__(self, in_dim: int, n_agents: int, cfg, device) -> None:
         super().__init__()
@@ -88,13 +88,13 @@ class _PerAgentValue(nn.Module):
 
 
 def make_critic(env: EnvBase, cfg, obs_dim: int, act_dim: int, n_agents: int, device):
-    """The critic ``Q_i`` writing ``(agents, state_action_value) [..., N, 1]``.
+    """The critic `Q_i` writing `(agents, state_action_value) [..., N, 1]`.
 
-    ``cfg.critic_input`` picks its input: ``"observations"`` (MADDPG as published: every
-    agent's observation and action, ``MultiAgentMLP(centralized=True)``), ``"state"``
-    (MADDPG with the environment state as ``x``, which Lowe et al. allow: the true
+    `cfg.critic_input` picks its input: `"observations"` (MADDPG as published: every
+    agent's observation and action, `MultiAgentMLP(centralized=True)`), `"state"`
+    (MADDPG with the environment state as `x`, which Lowe et al. allow: the true
     positions, velocities and PoI states once, in index order, plus the joint action) or
-    ``"local"`` (each agent's own observation and action, ``centralized=False``: an
+    `"local"` (each agent's own observation and action, `centralized=False`: an
     independent critic, IDDPG).
     """
     if cfg.critic_input == "state":
@@ -126,14 +126,14 @@ def make_critic(env: EnvBase, cfg, obs_dim: int, act_dim: int, n_agents: int, de
 
 def make_actor(env: EnvBase, cfg, actor_net: MultiAgentMLP, out_key=(GROUP, "action"),
                tanh: TanhModule | None = None) -> TensorDictSequential:
-    """The deterministic actor ``observation -> out_key`` around ``actor_net``.
+    """The deterministic actor `observation -> out_key` around `actor_net`.
 
-    ``cfg.actor_output == "velocity"`` (the paper, Section V-C): ``MultiAgentMLP ->
-    TanhModule`` (a desired velocity in ``[-v_max, v_max]`` at ``("agents",
-    "velocity_command")``) ``-> VelocityHead`` (``u = clip((v_des - v) / dt, u_max)`` at
-    ``out_key``); ``"acceleration"``: ``MultiAgentMLP -> TanhModule`` onto the action
-    spec's bounds at ``out_key``. Called twice with the same ``actor_net`` (and, for the
-    velocity output, the same ``tanh``) the two chains share their weights; this shape is
+    `cfg.actor_output == "velocity"` (the paper, Section V-C): `MultiAgentMLP ->
+    TanhModule` (a desired velocity in `[-v_max, v_max]` at `("agents",
+    "velocity_command")`) `-> VelocityHead` (`u = clip((v_des - v) / dt, u_max)` at
+    `out_key`); `"acceleration"`: `MultiAgentMLP -> TanhModule` onto the action
+    spec's bounds at `out_key`. Called twice with the same `actor_net` (and, for the
+    velocity output, the same `tanh`) the two chains share their weights; this shape is
     what [`AgentActor.from_policy`][safe_coverage.deploy.AgentActor.from_policy] exports.
     """
     act_spec = env.full_action_spec_unbatched[GROUP, "action"]
@@ -157,8 +157,8 @@ def make_actor(env: EnvBase, cfg, actor_net: MultiAgentMLP, out_key=(GROUP, "act
 
 
 def make_actor_net(env: EnvBase, cfg, activation_class=nn.ReLU) -> nn.Module:
-    """The decentralised actor network ``o_i -> R^2`` (``share_params``, ``depth``, ``hidden``):
-    a ``MultiAgentMLP``, or for ``cfg.actor_encoder == "deepsets"`` the permutation-invariant
+    """The decentralised actor network `o_i -> R^2` (`share_params`, `depth`, `hidden`):
+    a `MultiAgentMLP`, or for `cfg.actor_encoder == "deepsets"` the permutation-invariant
     `safe_coverage.algorithms.encoders.DeepSetsActor`."""
     if cfg.actor_encoder == "deepsets":
         from .encoders import make_deepsets_actor_net
@@ -176,7 +176,7 @@ def make_actor_net(env: EnvBase, cfg, activation_class=nn.ReLU) -> nn.Module:
 
 @register_algorithm
 class MADDPG(OffPolicyAlgorithm):
-    """MADDPG for a multi-agent continuous-action env (group ``"agents"``)."""
+    """MADDPG for a multi-agent continuous-action env (group `"agents"`)."""
 
     name = "maddpg"
     uses_shield = False
@@ -198,7 +198,7 @@ class MADDPG(OffPolicyAlgorithm):
 
     @classmethod
     def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
-        """Actor, critic, DDPG loss, optimisers and target updater for ``env``'s specs."""
+        """Actor, critic, DDPG loss, optimisers and target updater for `env`'s specs."""
         obs_spec = env.full_observation_spec_unbatched[GROUP, "observation"]
         act_spec = env.full_action_spec_unbatched[GROUP, "action"]
         n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]

@@ -3,9 +3,9 @@
 The networks, loss and exploration are MADDPG's; the difference is in the data. The
 training env is wrapped in [`CBFShield`][safe_coverage.shield.CBFShield] (joint mode), so
 every executed action - including the warm-up's random actions - is safe, and each
-transition carries both the policy's nominal action ``("agents", "action")`` and the
-executed safe action ``("next", "agents", "action_safe")``. ``TrainConfig.critic_actions``
-chooses which tuple(s) the critic learns from (``both`` is Algorithm 1).
+transition carries both the policy's nominal action `("agents", "action")` and the
+executed safe action `("next", "agents", "action_safe")`. `TrainConfig.critic_actions`
+chooses which tuple(s) the critic learns from (`both` is Algorithm 1).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from .maddpg import MADDPG
 __all__ = ["MARLSP", "SAFE_KEY"]
 
 SAFE_KEY = ("next", GROUP, "action_safe")
-"""The action the shield executed at t (written by the shield into the step's ``next``)."""
+"""The action the shield executed at t (written by the shield into the step's `next`)."""
 
 
 @register_algorithm
@@ -28,7 +28,7 @@ class MARLSP(MADDPG):
     uses_shield = True
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """MADDPG's transitions with the critic's action(s) of ``critic_actions``: the
+        """MADDPG's transitions with the critic's action(s) of `critic_actions`: the
         nominal, the safe, or both tuples (the batch then holds each transition twice)."""
         safe = batch.get(SAFE_KEY) if SAFE_KEY in batch.keys(include_nested=True) else None
         out = super().process_batch(batch)  # safe is read above, before any n-step shift

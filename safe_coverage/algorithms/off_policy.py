@@ -1,10 +1,10 @@
 """The replay-buffer family (MADDPG, MARLSP, IQL): transitions, n-step targets, updates.
 
-Each collected batch becomes flat transitions ``(o_t, a_t, r_{t+1}, o_{t+1}, done)``
-(TorchRL's ``MultiStep`` turns them into n-step transitions when ``n_steps > 1``) in a
-``TensorDictReplayBuffer`` of ``buffer_size``; every round of updates draws
-``updates_per_batch`` minibatches of ``batch_size`` from it, uniformly, and steps each
-optimiser on its loss, with a target-network update every ``target_update_interval``
+Each collected batch becomes flat transitions `(o_t, a_t, r_{t+1}, o_{t+1}, done)`
+(TorchRL's `MultiStep` turns them into n-step transitions when `n_steps > 1`) in a
+`TensorDictReplayBuffer` of `buffer_size`; every round of updates draws
+`updates_per_batch` minibatches of `batch_size` from it, uniformly, and steps each
+optimiser on its loss, with a target-network update every `target_update_interval`
 gradient steps.
 """
 
@@ -20,7 +20,7 @@ from .base import GROUP, Algorithm, expand_done_to_agents
 __all__ = ["OffPolicyAlgorithm", "STEPS_KEY"]
 
 STEPS_KEY = "steps_to_next_obs"
-"""Written by ``MultiStep``: the bootstrap exponent ``k`` of an n-step transition."""
+"""Written by `MultiStep`: the bootstrap exponent `k` of an n-step transition."""
 
 _TRANSITION_KEYS = [
     (GROUP, "observation"), (GROUP, "velocity"), (GROUP, "action"),
@@ -57,10 +57,10 @@ class OffPolicyAlgorithm(Algorithm):
         )
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """Collected ``[B, T]`` batch -> flat transitions ``[B * T]`` for the replay buffer.
+        """Collected `[B, T]` batch -> flat transitions `[B * T]` for the replay buffer.
 
-        Forms n-step transitions (``n_steps > 1``), expands ``done`` / ``terminated`` to
-        the agents' reward shape and scales the reward by ``reward_scale``.
+        Forms n-step transitions (`n_steps > 1`), expands `done` / `terminated` to
+        the agents' reward shape and scales the reward by `reward_scale`.
         """
         keep = list(_TRANSITION_KEYS)
         keep += [k for key in self.critic_state_keys()
@@ -77,11 +77,11 @@ class OffPolicyAlgorithm(Algorithm):
         return batch.select(*keep).reshape(-1)
 
     def ready(self, frames: int, buffer: TensorDictReplayBuffer) -> bool:
-        """After the ``init_random_frames`` warm-up, once a minibatch fits in the buffer."""
+        """After the `init_random_frames` warm-up, once a minibatch fits in the buffer."""
         return frames >= self.cfg.init_random_frames and len(buffer) >= self.cfg.batch_size
 
     def update(self, buffer: TensorDictReplayBuffer, counters: dict[str, int]) -> dict[str, float]:
-        """``updates_per_batch`` gradient steps; returns the mean of each loss."""
+        """`updates_per_batch` gradient steps; returns the mean of each loss."""
         p, cfg = self.parts, self.cfg
         sums: dict[str, float] = {}
         for _ in range(cfg.updates_per_batch):

@@ -1,34 +1,34 @@
 r"""Shielded MAPPO and IPPO (Yu et al., 2022; de Witt et al., 2020) from TorchRL's parts.
 
-On-policy: every round collects ``frames_per_batch`` frames with the current stochastic
+On-policy: every round collects `frames_per_batch` frames with the current stochastic
 policy (many envs at once; the CBF shield is part of the environment), computes
-TorchRL's ``GAE`` per agent, and takes ``ppo_epochs`` passes of minibatches of
-``minibatch_size`` over that batch with ``ClipPPOLoss``; the batch is then dropped (no
+TorchRL's `GAE` per agent, and takes `ppo_epochs` passes of minibatches of
+`minibatch_size` over that batch with `ClipPPOLoss`; the batch is then dropped (no
 replay across batches).
 
 **Policy.** A Gaussian over each UAV's acceleration,
 $\pi_\theta(u_i \mid o_i) = \mathcal N(\mu_\theta(o_i), \operatorname{diag}\sigma^2)$,
-with a state-independent, learned $\sigma$ (initially ``sigma_init * u_max``) and the
-mean $\mu_\theta$ computed exactly as MADDPG's deterministic actor (``actor_output``:
-``"velocity"``, a tanh-bounded desired velocity tracked in one step,
-$\mu = \operatorname{clip}((v_{des} - v_i)/dt, u_{max})$, or ``"acceleration"``, a
+with a state-independent, learned $\sigma$ (initially `sigma_init * u_max`) and the
+mean $\mu_\theta$ computed exactly as MADDPG's deterministic actor (`actor_output`:
+`"velocity"`, a tanh-bounded desired velocity tracked in one step,
+$\mu = \operatorname{clip}((v_{des} - v_i)/dt, u_{max})$, or `"acceleration"`, a
 tanh-bounded acceleration). A sample outside the bounds is clipped by the env
-(``||u|| <= u_max``) or projected by the shield; PPO's ratio uses the density of the
-*sampled* nominal action stored at ``("agents", "action")``, never the executed safe
-action ``("next", "agents", "action_safe")``:
+(`||u|| <= u_max`) or projected by the shield; PPO's ratio uses the density of the
+*sampled* nominal action stored at `("agents", "action")`, never the executed safe
+action `("next", "agents", "action_safe")`:
 
 $$ r_t(\theta) = \exp\big(\log\pi_\theta(u^{nom}_t \mid o_t) - \log\pi_{\theta_{old}}(u^{nom}_t \mid o_t)\big),
 \qquad L^{clip} = -\mathbb E\big[\min(r_t A_t,\ \operatorname{clip}(r_t, 1-\epsilon, 1+\epsilon) A_t)\big]. $$
 
 The shield belongs to the environment's transition: the agent chose $u^{nom}$, the world
 executed $u^{safe}(u^{nom}, x)$. Deterministic evaluation and deployment use the mean
-$\mu_\theta$ (``AlgorithmParts.policy``, the same module chain as MADDPG's policy, so
-[`AgentActor`][safe_coverage.deploy.AgentActor], ``export_actor`` and the UAV controller
+$\mu_\theta$ (`AlgorithmParts.policy`, the same module chain as MADDPG's policy, so
+[`AgentActor`][safe_coverage.deploy.AgentActor], `export_actor` and the UAV controller
 take it unchanged, and a MADDPG or imitation checkpoint's policy weights load into it).
 
-**Critic.** $V_i$ per agent at ``("agents", "state_value")``: MAPPO's sees every agent's
-observation (``critic_input="observations"``, ``MultiAgentMLP(centralized=True)``) or the
-env's true state (``critic_input="state"``, as MADDPG's state critic, without the
+**Critic.** $V_i$ per agent at `("agents", "state_value")`: MAPPO's sees every agent's
+observation (`critic_input="observations"`, `MultiAgentMLP(centralized=True)`) or the
+env's true state (`critic_input="state"`, as MADDPG's state critic, without the
 action); IPPO's sees only its own observation. Advantages are GAE($\gamma$, $\lambda$)
 per agent on the agent's own reward, normalised per minibatch and agent.
 """
@@ -61,17 +61,17 @@ from .maddpg import (
 __all__ = ["IPPO", "MAPPO", "PolicyScale", "LOG_PROB_KEY"]
 
 LOG_PROB_KEY = (GROUP, "action_log_prob")
-"""Where the collecting policy writes ``log pi_old(u_nominal | o)``."""
+"""Where the collecting policy writes `log pi_old(u_nominal | o)`."""
 
 _LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction",
            "kl_approx")
 
 
 class PolicyScale(AddStateIndependentNormalScale):
-    """The Gaussian policy's learned, state-independent std ``sigma = exp(log_sigma)``.
+    """The Gaussian policy's learned, state-independent std `sigma = exp(log_sigma)`.
 
-    ``loc -> (loc, scale)``; it is the exploration module of MAPPO / IPPO: their
-    exploration is learned, nothing anneals, so ``step`` does nothing.
+    `loc -> (loc, scale)`; it is the exploration module of MAPPO / IPPO: their
+    exploration is learned, nothing anneals, so `step` does nothing.
     """
 
     def step(self, frames: int = 1) -> None:
@@ -97,12 +97,12 @@ class _PPO(Algorithm):
 
     @classmethod
     def shielded(cls, cfg) -> bool:
-        """``TrainConfig.ppo_shield`` (default ``True``)."""
+        """`TrainConfig.ppo_shield` (default `True`)."""
         return bool(cfg.ppo_shield)
 
     @classmethod
     def critic_input(cls, cfg) -> str:
-        """``"observations"``, ``"state"`` or ``"local"``."""
+        """`"observations"`, `"state"` or `"local"`."""
         raise NotImplementedError
 
     @classmethod
@@ -113,7 +113,7 @@ class _PPO(Algorithm):
     # ---------------------------------------------------------------- modules
     @classmethod
     def make_critic(cls, env: EnvBase, cfg) -> TensorDictModule:
-        """``V_i`` at ``("agents", "state_value") [..., N, 1]`` (see the module docstring)."""
+        """`V_i` at `("agents", "state_value") [..., N, 1]` (see the module docstring)."""
         obs_spec = env.full_observation_spec_unbatched[GROUP, "observation"]
         n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]
         device = torch.device(cfg.device)
@@ -136,7 +136,7 @@ class _PPO(Algorithm):
 
     @classmethod
     def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
-        """Gaussian actor, critic, ``ClipPPOLoss`` with ``GAE`` and one Adam optimiser."""
+        """Gaussian actor, critic, `ClipPPOLoss` with `GAE` and one Adam optimiser."""
         act_spec = env.full_action_spec_unbatched[GROUP, "action"]
         n_agents, act_dim = act_spec.shape[-2], act_spec.shape[-1]
         u_max = float(act_spec.space.high.max())
@@ -190,12 +190,12 @@ class _PPO(Algorithm):
         )
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
-        """Collected ``[B, T]`` batch -> ``[B * T]`` samples with GAE advantages.
+        """Collected `[B, T]` batch -> `[B * T]` samples with GAE advantages.
 
-        Expands ``done`` / ``terminated`` to the agents' reward shape, scales the reward
-        by ``reward_scale`` and writes ``("agents", "advantage")`` and
-        ``("agents", "value_target")`` with the current critic (truncated episodes and the
-        batch's last step bootstrap from ``V(o_{t+1})``).
+        Expands `done` / `terminated` to the agents' reward shape, scales the reward
+        by `reward_scale` and writes `("agents", "advantage")` and
+        `("agents", "value_target")` with the current critic (truncated episodes and the
+        batch's last step bootstrap from `V(o_{t+1})`).
         """
         nxt = batch.get("next")
         expand_done_to_agents(nxt)
@@ -216,7 +216,7 @@ class _PPO(Algorithm):
         buffer.extend(data)
 
     def update(self, buffer: TensorDictReplayBuffer, counters: dict[str, int]) -> dict[str, float]:
-        """``ppo_epochs`` passes of ``len(buffer) // minibatch_size`` minibatches."""
+        """`ppo_epochs` passes of `len(buffer) // minibatch_size` minibatches."""
         p, cfg = self.parts, self.cfg
         opt = p.optimizers["ppo"]
         sums: dict[str, float] = {}

@@ -1,9 +1,9 @@
 """Non-learned controllers, and one registry of them by name.
 
 Every controller is a TensorDict module that reads the env's true-state keys and writes
-``("agents", "action")``. `make_controller` builds one by name with its weights as
-keyword arguments; the names are what ``safe-coverage rollout --policy`` and
-``safe-coverage evaluate --algos`` accept (``NAME+shield`` runs it behind the shield).
+`("agents", "action")`. `make_controller` builds one by name with its weights as
+keyword arguments; the names are what `safe-coverage rollout --policy` and
+`safe-coverage evaluate --algos` accept (`NAME+shield` runs it behind the shield).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ CONTROLLERS: dict[str, type[TensorDictModuleBase]] = {
     "hungarian": HungarianAssignmentPolicy,
     "lookahead": LookaheadPlanner,
 }
-"""Registered controllers by name (add one with ``CONTROLLERS[name] = cls``)."""
+"""Registered controllers by name (add one with `CONTROLLERS[name] = cls`)."""
 
 
 def controller_names() -> list[str]:
@@ -45,9 +45,9 @@ def controller_names() -> list[str]:
 
 
 def make_controller(name: str, config: CoverageConfig, **options: Any) -> TensorDictModuleBase:
-    """The controller registered as ``name`` for ``config``, with keyword ``options``.
+    """The controller registered as `name` for `config`, with keyword `options`.
 
-    Options a controller does not take are dropped only if they are ``shield_options``
+    Options a controller does not take are dropped only if they are `shield_options`
     (which only the lookahead planner uses, for its simulation env); any other unknown
     option is an error naming the accepted ones.
 

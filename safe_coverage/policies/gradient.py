@@ -1,19 +1,19 @@
 """The gradient-based coverage controller of eq. (28), the paper's model-based baseline.
 
-.. math::
+$$
+v^{cmd}_i = -k^{cov} \\frac{\\partial e}{\\partial x_i} - k^{col} \\sum_{j \\ne i}
+\\frac{\\partial P_{ij}}{\\partial x_i},
+\\qquad
+P_{ij} = \\Big(\\min\\Big\\{0, \\frac{\\|x_i - x_j\\|^2 - R_s^2}
+{\\|x_i - x_j\\|^2 - (2R_m)^2}\\Big\\}\\Big)^2 .
+$$
 
-    v^{cmd}_i = -k^{cov} \\frac{\\partial e}{\\partial x_i} - k^{col} \\sum_{j \\ne i}
-    \\frac{\\partial P_{ij}}{\\partial x_i},
-    \\qquad
-    P_{ij} = \\Big(\\min\\Big\\{0, \\frac{\\|x_i - x_j\\|^2 - R_s^2}
-    {\\|x_i - x_j\\|^2 - (2R_m)^2}\\Big\\}\\Big)^2 .
-
-With the sensing model (5), ``-de/dx_i = sum_{j uncovered, d_ij <= R_s}
-P(x_i, p_j) * 2 (p_j - x_i) / R_s^2``: it pulls a UAV towards the uncovered PoIs it
+With the sensing model (5), `-de/dx_i = sum_{j uncovered, d_ij <= R_s}
+P(x_i, p_j) * 2 (p_j - x_i) / R_s^2`: it pulls a UAV towards the uncovered PoIs it
 senses. Eq. (28) is a single-integrator velocity law ([8] of the paper); on the double
-integrator the command is saturated to ``v_max`` and tracked in one step,
-``u = (v_cmd - v) / dt``, saturated to ``u_max``. Where no uncovered PoI is within
-sensing range the gradient vanishes, and the UAV flies at ``v_max`` towards its nearest
+integrator the command is saturated to `v_max` and tracked in one step,
+`u = (v_cmd - v) / dt`, saturated to `u_max`. Where no uncovered PoI is within
+sensing range the gradient vanishes, and the UAV flies at `v_max` towards its nearest
 uncovered PoI (the usual escape of [8]); when every PoI is covered it stops. The
 controller uses global information and ignores connectivity, as in the paper.
 """
@@ -36,7 +36,7 @@ class GradientCoveragePolicy(TensorDictModuleBase):
     """Eq. (28) as a TensorDict policy on the env's true-state keys.
 
     Args:
-        config: the env's :class:`~safe_coverage.envs.CoverageConfig`.
+        config: the env's `CoverageConfig`.
 
     Keyword Args:
         k_cov: coverage gain k^cov (paper: 1).
@@ -78,7 +78,7 @@ class GradientCoveragePolicy(TensorDictModuleBase):
     def velocity_command(
         self, x: Tensor, poi: Tensor, coverage: Tensor, obstacles: Tensor | None = None
     ) -> Tensor:
-        """The saturated velocity command ``[B, N, 2]`` of eq. (28)."""
+        """The saturated velocity command `[B, N, 2]` of eq. (28)."""
         cfg = self.config
         Rs2, Rm2 = cfg.sensing_radius**2, (2 * cfg.uav_radius) ** 2
         uncovered = coverage < cfg.coverage_target  # [B,M]
@@ -102,12 +102,12 @@ class GradientCoveragePolicy(TensorDictModuleBase):
         return clip_norm(v, cfg.v_max)
 
     def _repulsion(self, x: Tensor, y: Tensor, r_min2: float, exclude_self: bool = False) -> Tensor:
-        """``-sum_j dP_ij/dx_i`` of the paper's potential (detection radius R_s), ``[B, N, 2]``.
+        """`-sum_j dP_ij/dx_i` of the paper's potential (detection radius R_s), `[B, N, 2]`.
 
-        ``P = min(0, r)^2`` with ``r = (d^2 - R_s^2) / (d^2 - r_min^2)``, so for
-        ``r_min^2 < d^2 < R_s^2``: ``dP/dx_i = 2 r (R_s^2 - r_min^2) / (d^2 - r_min^2)^2
-        * 2 (x_i - x_j)``, and zero beyond R_s. The potential is singular at
-        ``d = r_min``; the denominator is floored at ``1e-6`` so the push stays finite
+        `P = min(0, r)^2` with `r = (d^2 - R_s^2) / (d^2 - r_min^2)`, so for
+        `r_min^2 < d^2 < R_s^2`: `dP/dx_i = 2 r (R_s^2 - r_min^2) / (d^2 - r_min^2)^2
+        * 2 (x_i - x_j)`, and zero beyond R_s. The potential is singular at
+        `d = r_min`; the denominator is floored at `1e-6` so the push stays finite
         (the velocity saturation bounds it anyway).
         """
         Rs2 = self.config.sensing_radius**2

@@ -1,23 +1,23 @@
 """A centralised lookahead planner over assignment rules (model-predictive rule selection).
 
-Every ``replan_every`` steps (one clock for the whole batch) the planner copies each env's true state into ``R`` copies
+Every `replan_every` steps (one clock for the whole batch) the planner copies each env's true state into `R` copies
 of a simulation env (`CoverageEnv.get_state` / `CoverageEnv.set_state`; the planner
 sees only the tensordict, so it uses `CoverageEnv.state_from_tensordict`), runs each of
-its ``R`` candidate rules (assignment controllers with different weights) ``horizon``
-steps ahead - behind the same shield as the real env when ``shield_options`` is given
+its `R` candidate rules (assignment controllers with different weights) `horizon`
+steps ahead - behind the same shield as the real env when `shield_options` is given
 - and keeps, per env, the rule with the best score
 
 $$
 J_r = n^{cov}_r(t + H) + \\frac{H - k_r}{H}\\,[\\text{all covered at } k_r] - 10^{-3}\\, e_r(t + H),
 $$
 
-the number of covered PoIs at the horizon, a bonus for finishing early (``k_r``: the
-step at which rule ``r`` covered every PoI) and the remaining coverage error
+the number of covered PoIs at the horizon, a bonus for finishing early (`k_r`: the
+step at which rule `r` covered every PoI) and the remaining coverage error
 $e = \\sum_j \\max(0, C^* - \\Gamma_N(p_j))$ as a tie-break. Ties go to the first
 candidate. Between re-plans the chosen rule runs as a reactive controller.
 
-The planner is deterministic and uses global information; its cost is ``R`` simulated
-envs per real env for ``horizon`` steps every ``replan_every`` steps.
+The planner is deterministic and uses global information; its cost is `R` simulated
+envs per real env for `horizon` steps every `replan_every` steps.
 """
 
 from __future__ import annotations
@@ -51,11 +51,11 @@ class LookaheadPlanner(TensorDictModuleBase):
 
     Keyword Args:
         candidates: the rules to choose from (default: `default_candidates`).
-        horizon: simulated steps ahead ``H`` (``>= 1``).
-        replan_every: real steps between re-plans (``>= 1``).
+        horizon: simulated steps ahead `H` (`>= 1`).
+        replan_every: real steps between re-plans (`>= 1`).
         shield_options: keyword arguments of `CBFShield.for_env` for the simulation env
-            (``mode``, ``backend``, ``connectivity_edges``, ...); use the real env's shield
-            so that the plans are the ones the shield will let through. ``None``: the
+            (`mode`, `backend`, `connectivity_edges`, ...); use the real env's shield
+            so that the plans are the ones the shield will let through. `None`: the
             simulation is unshielded.
         action_key: where the acceleration is written.
 
@@ -105,7 +105,7 @@ class LookaheadPlanner(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ simulation
     def _sim_env(self, n: int, device: torch.device, dtype: torch.dtype):
-        """The simulation env of ``n`` envs (cached per size)."""
+        """The simulation env of `n` envs (cached per size)."""
         key = (n, str(device), dtype)
         if key not in self._sims:
             from ..envs import CoverageEnv
@@ -125,7 +125,7 @@ class LookaheadPlanner(TensorDictModuleBase):
         return self._sims[key]
 
     def scores(self, tensordict: TensorDictBase) -> Tensor:
-        """The score ``J_r`` ``[B, R]`` of every candidate from the state in ``tensordict``."""
+        """The score `J_r` `[B, R]` of every candidate from the state in `tensordict`."""
         from ..envs import CoverageEnv
 
         state = CoverageEnv.state_from_tensordict(tensordict)
@@ -151,9 +151,9 @@ class LookaheadPlanner(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ policy
     def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """The chosen rule's velocity command and acceleration, both ``[B, N, 2]``.
+        """The chosen rule's velocity command and acceleration, both `[B, N, 2]`.
 
-        Re-plans every env every ``replan_every`` calls (one clock for the batch, which
+        Re-plans every env every `replan_every` calls (one clock for the batch, which
         restarts when every env is at step 0, i.e. after a full reset). An env whose
         episode restarts between re-plans (a partial reset, as in a collector) runs the
         rule chosen most often at the last re-plan until the next one, so the simulation
