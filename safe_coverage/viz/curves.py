@@ -46,6 +46,16 @@ def read_scalar(logdir: str | Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0], arr[:, 1]
 
 
+def _save(fig, path: str | Path) -> Path:
+    """Lay out, write (creating the folder) and close a figure; return its path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def _smooth(y: np.ndarray, window: int) -> np.ndarray:
     if len(y) < 2 or window <= 1:
         return y
@@ -75,12 +85,7 @@ def plot_training_curves(
         ax.axis("off")
     if names:
         axes.flat[0].legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def wall_clock(logdir: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -119,9 +124,4 @@ def plot_coverage_vs_time(
     ax.set_ylabel(metric.split("/")[-1].replace("_", " "))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
