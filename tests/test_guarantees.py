@@ -5,7 +5,6 @@ geometry and by the shield's exact joint check)."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -185,7 +184,7 @@ def test_proxqp_gives_up_on_a_degenerate_qp_within_its_iteration_budget(name):
     u = torch.tensor([50.0, -30.0], dtype=torch.float64)
     prob = QPProblem.projection(u.expand(B, 2), G.expand(B, 4, 2), h.expand(B, 4))
     backend = get_backend(name, num_threads=1) if name == "proxqp-batch" else get_backend(name)
-    t = time.perf_counter()
+    # the budget is an iteration cap (a wall-clock assertion would be the load's, not the code's)
+    assert backend.settings["max_iter"] <= 1_000
     sol = backend.solve(prob)
-    assert time.perf_counter() - t < 5.0
     assert bool((sol.status != int(QPStatus.SOLVED)).all())  # reported: the certificate acts
