@@ -44,10 +44,9 @@ TRAP_POI = [[6.1, 10.0], [8.05, 10.0]]
 def test_greedy_takes_the_cheapest_pair_first_and_hungarian_the_optimum():
     _, td = _td(TRAP_X, TRAP_POI)
     for cls, want in ((GreedyAssignmentPolicy, [1, 0]), (HungarianAssignmentPolicy, [0, 1])):
-        pol = cls(td_cfg := CFG.replace(n_agents=2, n_pois=2), cohesion=0.0)
+        pol = cls(CFG.replace(n_agents=2, n_pois=2), cohesion=0.0)
         x, poi, cov = td["agents", "position"], td["poi_position"], td["poi_coverage"]
         assert pol.assign(pol.cost(x, poi, cov)).tolist() == [want], cls.__name__
-        assert td_cfg.n_agents == 2
 
 
 def test_hungarian_matches_brute_force_on_random_instances():
@@ -101,9 +100,6 @@ def test_velocity_command_arrives_and_stops_when_everything_is_covered():
     assert torch.equal(v, torch.zeros_like(v))
     # a stop command is tracked by the stop action u = -v / dt
     vel = torch.tensor([[[0.3, 0.0], [0.0, -0.4]]])
-    td = {"agents": {"position": x, "velocity": vel}}
-    from tensordict import TensorDict
-
     td = TensorDict({("agents", "position"): x, ("agents", "velocity"): vel,
                      "poi_position": near, "poi_coverage": torch.full((1, 1), 99.0)},
                     batch_size=[1])

@@ -202,9 +202,7 @@ def rollout_cell(
 
             from ..shield import CBFShield
 
-            opts = controller_shield()
-            env = TransformedEnv(env, CBFShield.for_env(
-                env, mode=opts.pop("mode"), backend=opts.pop("backend"), **opts))
+            env = TransformedEnv(env, CBFShield.for_env(env, **controller_shield()))
         t0 = time.perf_counter()
         metrics, rollout = run_episodes(env, _controller(algo, cfg))
         metrics["wall_s_per_episode"] = _wall_per_episode(t0, episodes)

@@ -57,11 +57,7 @@ def make_controller(name: str, config: CoverageConfig, **options: Any) -> Tensor
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; available: {controller_names()}")
     cls = CONTROLLERS[name]
-    accepted = [p for p in inspect.signature(cls.__init__).parameters
-                if p not in ("self", "config", "kwargs")]
-    if "kwargs" in inspect.signature(cls.__init__).parameters:
-        accepted += [p for p in inspect.signature(AssignmentPolicy.__init__).parameters
-                     if p not in ("self", "config")]
+    accepted = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "config")]
     opts = dict(options)
     if "shield_options" not in accepted:
         opts.pop("shield_options", None)

@@ -27,7 +27,9 @@ connectivity or collisions: put a shield (`CBFShield`) behind them for safety.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from scipy.optimize import linear_sum_assignment
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
@@ -80,9 +82,10 @@ class AssignmentPolicy(TensorDictModuleBase):
                         "poi_coverage"]
         self.out_keys = [action_key]
 
-    def cost(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
-        """`c_ij` as `[B, N, M]`, `inf` where PoI `j` is already covered."""
-        dist = torch.cdist(x, poi)  # [B,N,M]
+    def cost(self, x: Tensor, poi: Tensor, coverage: Tensor, dist: Tensor | None = None) -> Tensor:
+        """`c_ij` as `[B, N, M]`, `inf` where PoI `j` is already covered (`dist`: an
+        optional precomputed `torch.cdist(x, poi)`)."""
+        dist = torch.cdist(x, poi) if dist is None else dist  # [B,N,M]
         centroid = x.mean(-2, keepdim=True)  # [B,1,2]
         cohesion = torch.cdist(centroid, poi)  # [B,1,M]
         c = dist + self.cohesion * cohesion
@@ -95,10 +98,11 @@ class AssignmentPolicy(TensorDictModuleBase):
 
     def targets(self, x: Tensor, poi: Tensor, coverage: Tensor) -> tuple[Tensor, Tensor]:
         """Target point `[B, N, 2]` of every UAV and whether it has one `[B, N]`."""
-        cost = self.cost(x, poi, coverage)
+        dist = torch.cdist(x, poi)
+        cost = self.cost(x, poi, coverage, dist)
         idx = self.assign(cost)
         # unassigned UAVs: nearest uncovered PoI (claimed or not)
-        d = torch.where(torch.isinf(cost), torch.full_like(cost, _INF), torch.cdist(x, poi))
+        d = torch.where(torch.isinf(cost), torch.full_like(cost, _INF), dist)
         nearest = d.argmin(-1)
         has_any = torch.isfinite(d).any(-1)
         idx = torch.where(idx >= 0, idx, nearest)
@@ -163,7 +167,7 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
     """The optimal assignment of UAVs to uncovered PoIs (Kuhn-Munkres), per env.
 
     Uses `scipy.optimize.linear_sum_assignment` on each env's `N x M_uncovered` cost
-    (a Python loop over envs on the CPU: ~20 us per env and step for N = 4, M = 20).
+    (a Python loop over envs, on the CPU).
 
     Examples:
         >>> from safe_coverage.envs import CoverageEnv
@@ -172,17 +176,7 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
         torch.Size([4, 4, 2])
     """
 
-    def __init__(self, config: CoverageConfig, **kwargs) -> None:
-        super().__init__(config, **kwargs)
-        try:
-            from scipy.optimize import linear_sum_assignment
-        except ImportError as exc:  # pragma: no cover - scipy is a dependency
-            raise ImportError(f"HungarianAssignmentPolicy needs scipy: {exc}") from exc
-        self._lsa = linear_sum_assignment
-
     def assign(self, cost: Tensor) -> Tensor:
-        import numpy as np
-
         B, N, _ = cost.shape
         c = cost.detach().to("cpu", torch.float64).numpy()
         free = np.isfinite(c[:, 0, :])  # covered PoIs are inf for every UAV
@@ -190,6 +184,6 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
         for b in range(B):
             cols = np.flatnonzero(free[b])
             if cols.size:
-                r, k = self._lsa(c[b][:, cols])
+                r, k = linear_sum_assignment(c[b][:, cols])
                 out[b, r] = cols[k]
         return torch.from_numpy(out).to(cost.device)

@@ -117,10 +117,7 @@ class LookaheadPlanner(TensorDictModuleBase):
 
                 from ..shield import CBFShield
 
-                opts = dict(self.shield_options)
-                env = TransformedEnv(env, CBFShield.for_env(
-                    env, mode=opts.pop("mode", "joint"), backend=opts.pop("backend", "torch"),
-                    **opts))
+                env = TransformedEnv(env, CBFShield.for_env(env, **self.shield_options))
             self._sims[key] = env
         return self._sims[key]
 
