@@ -102,6 +102,9 @@ class LookaheadPlanner(TensorDictModuleBase):
         self._choice: Tensor | None = None
         self._clock = 0
         self._usual = torch.zeros((), dtype=torch.long)
+        self.last_scores: Tensor | None = None
+        """The scores `[B, R]` of the re-plan made by the last `command` call, `None`
+        when that call held the rules chosen before (what a learner distils)."""
 
     # ------------------------------------------------------------------ simulation
     def _sim_env(self, n: int, device: torch.device, dtype: torch.dtype):
@@ -162,9 +165,11 @@ class LookaheadPlanner(TensorDictModuleBase):
         if self._choice is None or self._choice.shape[0] != B or bool(fresh.all()):
             self._choice = torch.zeros(B, dtype=torch.long, device=x.device)
             self._clock = 0
+        self.last_scores = None
         if self._clock % self.replan_every == 0:
             with torch.no_grad():
-                self._choice = self.scores(tensordict).argmax(-1)
+                self.last_scores = self.scores(tensordict)
+            self._choice = self.last_scores.argmax(-1)
             self._usual = torch.bincount(self._choice, minlength=len(self.candidates)).argmax()
         elif bool(fresh.any()):
             self._choice = torch.where(fresh, self._usual, self._choice)

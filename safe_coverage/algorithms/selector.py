@@ -1,0 +1,261 @@
+r"""A learned rule selector distilled from the lookahead planner (DAgger over options).
+
+The lookahead planner (`safe_coverage.policies.LookaheadPlanner`) covers best of the
+hand-made controllers because it picks, per env, which of its `R` assignment rules to
+follow by simulating each one `H` steps ahead behind the shield; that simulation costs
+`R` envs per env for `H` steps. The rule selector learns the planner's judgement
+instead: a network $Q_\theta(o) \in \mathbb{R}^R$ of the team's joint observation
+$o = (o_1, \dots, o_N)$ scores the rules and the team follows
+$r^\star = \arg\max_r Q_\theta(o)_r$ for this step. Per step it costs one network
+call and the chosen rule's assignment: a reactive controller, centralised like the
+planner (it reads the true positions, the PoIs and their coverage to run the rule).
+
+Training is DAgger with the planner as the expert (`TrainConfig.expert` must be
+`"lookahead"`, its options in `expert_options`). At every step of every env the
+planner's action is executed with probability $\beta$ (`expert_mix_init` annealed
+linearly to `expert_mix_end` over `exploration_frames`), the selector's otherwise.
+Every `replan_every` steps the planner scores every rule from the visited state,
+$J_r(s)$ (see `LookaheadPlanner`); these states and scores are the data set (the
+replay buffer), and the selector regresses the scores centred over the rules,
+
+$$
+\mathcal{L}(\theta) = \frac{1}{R\,|\mathcal{B}|}\sum_{(o, J)\in\mathcal{B}}\sum_{r=1}^{R}
+\Big( Q_\theta(o)_r - \big(J_r - \tfrac{1}{R}\textstyle\sum_{r'} J_{r'}\big)\Big)^2 ,
+$$
+
+`updates_per_batch` minibatches of `batch_size` per collected batch; centring
+removes what no rule choice changes (how many PoIs are left), so the network spends
+its capacity on the differences between rules. `loss_agreement` logs how often the
+selector's choice is one of the planner's best rules on the sampled states.
+
+The rules are the planner's (`default_candidates`), so a checkpoint needs only the
+network's weights. The training and evaluation envs are shielded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules import MLP
+
+from ..envs.config import CoverageConfig
+from .base import GROUP, Algorithm, AlgorithmParts, register_algorithm
+
+__all__ = ["RuleSelector", "RuleSelectorLoss", "RuleSelectorMixture", "SelectorDAgger"]
+
+OBS = (GROUP, "observation")
+VCMD = (GROUP, "velocity_command")
+CHOICE = "rule_choice"
+EXPERT_SCORES = "expert_rule_scores"
+LABELLED = "expert_labelled"
+
+
+class RuleSelector(TensorDictModuleBase):
+    """Score the assignment rules from the team's joint observation and follow the best.
+
+    Reads `("agents", "observation")` `[B, N, D]` and the true-state keys the rules
+    read; writes `("agents", "action")` (the chosen rule's acceleration),
+    `("agents", "velocity_command")` and `rule_choice` `[B]`.
+
+    Args:
+        config: the env's `CoverageConfig`.
+        candidates: the assignment rules (`safe_coverage.policies.AssignmentPolicy`).
+        n_agents, obs_dim: the observation's `N` and `D`.
+
+    Keyword Args:
+        hidden, depth: the scoring MLP's width and number of hidden layers.
+        device: where the network lives.
+    """
+
+    def __init__(self, config: CoverageConfig, candidates: Sequence[nn.Module], n_agents: int,
+                 obs_dim: int, *, hidden: int = 256, depth: int = 2,
+                 device: torch.device | str = "cpu") -> None:
+        super().__init__()
+        if not candidates:
+            raise ValueError("candidates: give at least one assignment rule")
+        self.config = config
+        self.candidates = list(candidates)
+        self.n_agents, self.obs_dim = int(n_agents), int(obs_dim)
+        self.net = MLP(in_features=self.n_agents * self.obs_dim, out_features=len(self.candidates),
+                       depth=depth, num_cells=hidden, activation_class=nn.ReLU, device=device)
+        rule_keys = [k for c in self.candidates for k in c.in_keys]
+        self.in_keys = list(dict.fromkeys([OBS, *rule_keys]))
+        self.out_keys = [(GROUP, "action"), VCMD, CHOICE]
+
+    def rule_scores(self, observation: Tensor) -> Tensor:
+        """`Q_theta(o)` `[..., R]` from the observation `[..., N, D]`."""
+        return self.net(observation.flatten(-2))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(OBS)
+        if obs.dim() != 3:
+            raise ValueError(f"RuleSelector needs one batch dimension, got observation {tuple(obs.shape)}")
+        choice = self.rule_scores(obs).argmax(-1)
+        x = tensordict.get((GROUP, "position"))
+        v_cmd, u = torch.zeros_like(x), torch.zeros_like(x)
+        state = tensordict.select(*self.candidates[0].in_keys)
+        for r, rule in enumerate(self.candidates):  # the chosen rule only, per env
+            rows = (choice == r).nonzero().squeeze(-1)
+            if rows.numel():
+                v_r, u_r = rule.command(state[rows])
+                v_cmd[rows], u[rows] = v_r.to(x.dtype), u_r.to(x.dtype)
+        tensordict.set((GROUP, "action"), u)
+        tensordict.set(VCMD, v_cmd)
+        tensordict.set(CHOICE, choice)
+        return tensordict
+
+
+class RuleSelectorMixture(TensorDictModuleBase):
+    """The collection policy: planner or selector per env and step, planner scores as labels.
+
+    Writes `("agents", "action")`, `expert_rule_scores` `[B, R]` and
+    `expert_labelled` `[B]` (true at the planner's re-plan steps). `beta` anneals
+    linearly from `beta_init` to `beta_end` over `annealing_num_steps` frames
+    (`step`). Under `ExplorationType.DETERMINISTIC` the selector alone acts.
+    """
+
+    def __init__(self, learner: RuleSelector, expert: nn.Module, beta_init: float,
+                 beta_end: float, annealing_num_steps: int) -> None:
+        super().__init__()
+        self.learner, self.expert = learner, expert
+        self.in_keys = list(dict.fromkeys([*learner.in_keys, *expert.in_keys]))
+        self.out_keys = [(GROUP, "action"), EXPERT_SCORES, LABELLED]
+        self.beta_init, self.beta_end = float(beta_init), float(beta_end)
+        self.annealing_num_steps = max(int(annealing_num_steps), 1)
+        self.register_buffer("frames", torch.zeros((), dtype=torch.int64))
+
+    @property
+    def beta(self) -> float:
+        f = min(int(self.frames) / self.annealing_num_steps, 1.0)
+        return self.beta_init + f * (self.beta_end - self.beta_init)
+
+    def step(self, frames: int = 1) -> None:
+        self.frames += frames
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.learner(tensordict)
+        if exploration_type() == ExplorationType.DETERMINISTIC:
+            return tensordict
+        _, u = self.expert.command(tensordict)
+        learner_u = tensordict.get((GROUP, "action"))
+        B, R = learner_u.shape[0], len(self.learner.candidates)
+        scores = self.expert.last_scores
+        labelled = torch.full((B,), scores is not None, dtype=torch.bool, device=learner_u.device)
+        if scores is None:
+            scores = torch.zeros(B, R, dtype=learner_u.dtype, device=learner_u.device)
+        tensordict.set(EXPERT_SCORES, scores.to(learner_u.dtype))
+        tensordict.set(LABELLED, labelled)
+        use_expert = torch.rand(B, 1, 1, device=learner_u.device) < self.beta
+        tensordict.set((GROUP, "action"), torch.where(use_expert, u.to(learner_u.dtype), learner_u))
+        return tensordict
+
+
+class RuleSelectorLoss(nn.Module):
+    """The squared error of the selector's scores against the planner's, both centred over
+    the rules (`loss_selector`), and the agreement of the choices (`loss_agreement`,
+    not differentiated)."""
+
+    def __init__(self, learner: RuleSelector) -> None:
+        super().__init__()
+        self.learner = learner
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = self.learner.rule_scores(tensordict.get(OBS))
+        j = tensordict.get(EXPERT_SCORES).to(q.dtype)
+        j = j - j.mean(-1, keepdim=True)
+        loss = (q - j).square().mean()
+        pick = q.detach().argmax(-1, keepdim=True)
+        agree = (j.gather(-1, pick) >= j.max(-1, keepdim=True).values - 1e-6).float().mean()
+        return TensorDict({"loss_selector": loss, "loss_agreement": agree}, batch_size=[])
+
+
+@register_algorithm
+class SelectorDAgger(Algorithm):
+    """DAgger of the lookahead planner's rule choice into a `RuleSelector` (module docstring)."""
+
+    name = "selector"
+    uses_shield = True
+
+    @classmethod
+    def supports_continuous_actions(cls) -> bool:
+        return True
+
+    @classmethod
+    def supports_discrete_actions(cls) -> bool:
+        return False
+
+    @classmethod
+    def has_centralized_critic(cls) -> bool:
+        return False
+
+    @classmethod
+    def validate_config(cls, cfg, fail) -> None:
+        if cfg.expert != "lookahead":
+            fail("expert", "the rule selector distils the lookahead planner's scores: use 'lookahead'")
+        if not isinstance(cfg.expert_options, dict):
+            fail("expert_options", "must be a mapping of the lookahead planner's options")
+        elif "candidates" in cfg.expert_options:
+            fail("expert_options", "'candidates' is not configurable: the selector uses the planner's default rules")
+        for name in ("expert_mix_init", "expert_mix_end"):
+            v = getattr(cfg, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                fail(name, "must be a probability in [0, 1]")
+
+    @classmethod
+    def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
+        from ..policies import make_controller
+        from ..policies.lookahead import default_candidates
+
+        base = env.base_env if hasattr(env, "base_env") else env
+        obs_spec = env.full_observation_spec_unbatched[OBS]
+        learner = RuleSelector(base.config, default_candidates(base.config),
+                               n_agents=obs_spec.shape[-2], obs_dim=obs_spec.shape[-1],
+                               hidden=cfg.hidden, depth=cfg.depth, device=cfg.device)
+        shield = {"mode": cfg.shield_mode, "backend": cfg.shield_backend, **cfg.shield_options}
+        expert = make_controller("lookahead", base.config, shield_options=shield,
+                                 **cfg.expert_options)
+        mixture = RuleSelectorMixture(learner, expert, cfg.expert_mix_init, cfg.expert_mix_end,
+                                      cfg.exploration_frames)
+        opt = torch.optim.Adam(learner.parameters(), lr=cfg.lr_actor)
+        return AlgorithmParts(
+            policy=learner, exploration_policy=mixture, exploration_module=mixture,
+            loss=RuleSelectorLoss(learner), optimizers={"actor": opt}, target_updater=None,
+            loss_keys={"actor": "loss_selector"},
+        )
+
+    def make_buffer(self) -> TensorDictReplayBuffer:
+        return TensorDictReplayBuffer(
+            storage=LazyTensorStorage(self.cfg.buffer_size, device=self.cfg.device),
+            sampler=RandomSampler(), batch_size=self.cfg.batch_size,
+        )
+
+    def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """The labelled states (the planner's re-plan steps) with their scores, flat."""
+        flat = batch.select(OBS, EXPERT_SCORES, LABELLED).reshape(-1)
+        return flat[flat.get(LABELLED)].exclude(LABELLED)
+
+    def store(self, buffer: TensorDictReplayBuffer, data: TensorDictBase) -> None:
+        if data.numel():
+            buffer.extend(data)
+
+    def ready(self, frames: int, buffer: TensorDictReplayBuffer) -> bool:
+        return len(buffer) >= self.cfg.batch_size
+
+    def update(self, buffer: TensorDictReplayBuffer, counters: dict[str, int]) -> dict[str, float]:
+        total, agree = 0.0, 0.0
+        for _ in range(self.cfg.updates_per_batch):
+            out = self.parts.loss(buffer.sample())
+            self._step(self.parts.optimizers["actor"], out.get("loss_selector"))
+            total += float(out.get("loss_selector").detach())
+            agree += float(out.get("loss_agreement"))
+            counters["updates"] += 1
+        n = self.cfg.updates_per_batch
+        return {"loss_selector": total / n, "loss_agreement": agree / n}
