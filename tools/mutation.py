@@ -1,17 +1,21 @@
 """Mutation testing of the safety-critical modules, with a kill rate per module.
 
-Runs mutmut (configured in ``pyproject.toml``, ``[tool.mutmut]``) on a copy of the working
-tree, so the checkout is never touched, on a uniform random sample of each module's
-mutants (``--sample``; ``0`` runs them all), one worker, one torch thread, a per-mutant
-timeout from mutmut's ``timeout_multiplier`` / ``timeout_constant``, and a wall-clock
-limit for the whole run. Prints and writes (``--out``) the kill rate per module; a
-timed-out mutant counts as killed, a mutant that no selected test reaches as survived.
+Runs mutmut (configured in ``pyproject.toml``, ``[tool.mutmut]``) on a copy of the
+checkout (``--tree worktree``: tracked and untracked files as they are; ``--tree head``:
+the last commit), so the checkout is never touched. ``--group`` picks one part of the
+code with the test files that judge it (``GROUPS``); every mutant of that part runs
+(``--sample 0``) or a uniform random sample per module, with one worker, one torch
+thread, mutmut's per-mutant CPU-time limit (``timeout_multiplier``,
+``timeout_constant``) and a wall-clock limit for the whole run. For each mutant mutmut
+runs, fastest first, only the selected tests that reach the mutated function. Prints
+and writes (``--out``) the kill rate per module: a timed-out mutant counts as killed, a
+mutant that no selected test reaches as survived.
 
 Examples:
-    OMP_NUM_THREADS=1 python tools/mutation.py --sample 40 --minutes 40 \
-        --out benchmarks/results/mutation.json
-    python tools/mutation.py --report-only --workdir /tmp/mutation   # re-read a run
-    python tools/mutation.py --retest-survivors --workdir /tmp/mutation  # after new tests
+    OMP_NUM_THREADS=1 python tools/mutation.py --group training --sample 0 --tree head \
+        --out benchmarks/results/mutation_training.json
+    python tools/mutation.py --group training --report-only    # re-read a run
+    python tools/mutation.py --group training --retest-survivors  # after new tests
 """
 
 from __future__ import annotations
@@ -34,9 +38,35 @@ ROOT = Path(__file__).resolve().parents[1]
 KILLED = {"killed", "timeout", "segfault"}
 LINE = re.compile(r"^\s*(?P<name>\S+__mutmut_\d+): (?P<status>.+?)\s*$")
 
+TRAINER_SAVE_LOAD = "state|_rollout_state|_hold_carrier|_restore_streams|save|load"
+SHIELD_TESTS = ["tests/test_shield.py", "tests/test_shield_options.py",
+                "tests/test_safety_independent.py", "tests/test_builders_reference.py"]
+# part of the code -> (regex on mutant names, the test files / ids that judge it)
+GROUPS: dict[str, tuple[str, list[str]]] = {
+    "training": (
+        rf"^safe_coverage\.training\.(checkpoint\.|trainer\.xǁTrainerǁ({TRAINER_SAVE_LOAD})__)",
+        ["tests/test_checkpoint.py",
+         "tests/test_training.py::test_resume_mid_episode_continues_bit_for_bit",
+         "tests/test_training.py::test_fresh_trainer_loads_every_part_of_a_checkpoint",
+         "tests/test_training.py::test_corrupt_and_mismatched_checkpoints_fail_clearly"]),
+    "certificate": (r"^safe_coverage\.shield\.(certificate|certify)\.", SHIELD_TESTS),
+    "constraints": (r"^safe_coverage\.shield\.constraints\.", SHIELD_TESTS),
+    "env": (r"^safe_coverage\.envs\.(model|graph|coverage_env)\.",
+            ["tests/test_env.py", "tests/test_builders_reference.py",
+             "tests/test_safety_independent.py"]),
+}
+SKIP = ["-k", "not parallel and not compile and not planar_path and not native_solves"]
 
-def copy_tree(dst: Path) -> None:
-    """Tracked and untracked (not ignored) files of the checkout, into ``dst``."""
+
+def copy_tree(dst: Path, tree: str = "worktree") -> None:
+    """The checkout's files into ``dst``: ``"worktree"``, tracked and untracked (not
+    ignored) files as they are; ``"head"``, the last commit (other edits in progress
+    left out)."""
+    if tree == "head":
+        archive = subprocess.run(["git", "archive", "HEAD"], cwd=ROOT, check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(dst)], input=archive, check=True)
+        return
     files = subprocess.run(
         ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
         capture_output=True,
@@ -64,6 +94,17 @@ def run_mutmut(work: Path, env: dict, names: list[str], limit_s: float) -> None:
                 os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             print("wall-clock limit reached; unfinished mutants count as not checked")
+
+
+def select_tests(work: Path, tests: list[str]) -> None:
+    """Point the copy's ``[tool.mutmut]`` test selection at ``tests``."""
+    path = work / "pyproject.toml"
+    text = path.read_text()
+    sel = re.compile(r"^pytest_add_cli_args_test_selection = \[.*?^\]\n", re.S | re.M)
+    if not sel.search(text):
+        raise SystemExit("pyproject.toml has no pytest_add_cli_args_test_selection to replace")
+    line = "pytest_add_cli_args_test_selection = " + json.dumps([*tests, *SKIP]) + "\n"
+    path.write_text(sel.sub(lambda _: line, text, count=1))
 
 
 def module_of(mutant: str) -> str:
@@ -99,11 +140,17 @@ def report(status: dict[str, str], picked: list[str] | None) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--workdir", type=Path, default=Path("/tmp/safe-coverage-mutation"))
+    ap.add_argument("--group", choices=sorted(GROUPS), default=None,
+                    help="one part of the code with its own tests (default: every module, "
+                         "the pyproject's test selection)")
+    ap.add_argument("--tree", choices=["worktree", "head"], default="worktree",
+                    help="copy the working tree as it is, or the last commit")
+    ap.add_argument("--workdir", type=Path, default=None,
+                    help="default: /tmp/safe-coverage-mutation/GROUP")
     ap.add_argument("--sample", type=int, default=40, help="mutants per module (0: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--minutes", type=float, default=40.0, help="wall-clock limit of the run")
-    ap.add_argument("--only", default=None, help="regex on module names to restrict the run")
+    ap.add_argument("--only", default=None, help="regex on mutant names to restrict the run")
     ap.add_argument("--out", type=Path, default=None, help="write the report as JSON")
     ap.add_argument("--report-only", action="store_true", help="read the results of a run")
     ap.add_argument("--retest-survivors", action="store_true",
@@ -111,14 +158,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    work = args.workdir
+    work = args.workdir or Path("/tmp/safe-coverage-mutation") / (args.group or "all")
+    pattern = args.only
+    if args.group is not None:
+        pattern = GROUPS[args.group][0] if args.only is None else args.only
     picked = None
     pick_file = work / "picked.json"
     if not (args.report_only or args.retest_survivors):
         if work.exists():
             shutil.rmtree(work)
         work.mkdir(parents=True)
-        copy_tree(work)
+        copy_tree(work, args.tree)
+        if args.group is not None:
+            select_tests(work, GROUPS[args.group][1])
         # generate every mutant (a filter that matches none stops mutmut right after)
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", "1",
                         "no-such-mutant"], cwd=work, env=env, capture_output=True)
@@ -128,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         by_mod: dict[str, list[str]] = defaultdict(list)
         for n in names:
-            if args.only is None or re.search(args.only, module_of(n)):
+            if pattern is None or re.search(pattern, n):
                 by_mod[module_of(n)].append(n)
         rng = random.Random(args.seed)
         picked = []
@@ -152,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                     shutil.copytree(src, dst, dirs_exist_ok=True)
                 else:
                     shutil.copy2(src, dst)
+            if args.group is not None:
+                select_tests(work, GROUPS[args.group][1])
             print(f"rerunning {len(again)} survivors with the current tests")
             run_mutmut(work, env, again, args.minutes * 60)
     rep = report(results(work, env), picked)
