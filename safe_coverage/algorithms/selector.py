@@ -28,8 +28,10 @@ removes what no rule choice changes (how many PoIs are left), so the network spe
 its capacity on the differences between rules. `loss_agreement` logs how often the
 selector's choice is one of the planner's best rules on the sampled states.
 
-The rules are the planner's (`default_candidates`), so a checkpoint needs only the
-network's weights. The training and evaluation envs are shielded.
+The scores come from the joint observation alone (`selector_features: observation`)
+or from it and a description of what every rule would do now, scored by one head
+shared by the rules (`selector_features: rules`; see `RuleSelector`). The rules are
+the planner's (`default_candidates`), so a checkpoint needs only the network's weights. The training and evaluation envs are shielded.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP
 
 from ..envs.config import CoverageConfig
+from ..envs.model import velocity_tracking_acceleration
 from .base import GROUP, Algorithm, AlgorithmParts, register_algorithm
 
 __all__ = ["RuleSelector", "RuleSelectorLoss", "RuleSelectorMixture", "SelectorDAgger"]
@@ -55,15 +58,31 @@ OBS = (GROUP, "observation")
 VCMD = (GROUP, "velocity_command")
 CHOICE = "rule_choice"
 EXPERT_SCORES = "expert_rule_scores"
+RULE_FEATURES = "rule_features"
 LABELLED = "expert_labelled"
 
 
+SELECTOR_FEATURES = ("observation", "rules")
+"""`TrainConfig.selector_features`: what the scores are computed from."""
+
+
 class RuleSelector(TensorDictModuleBase):
-    """Score the assignment rules from the team's joint observation and follow the best.
+    r"""Score the assignment rules from the team's state and follow the best.
+
+    `features="observation"`: $Q_\theta(o) = \mathrm{MLP}(o_1, \dots, o_N) \in
+    \mathbb{R}^R$. `features="rules"`: every rule is scored by one shared head from a
+    context vector of the joint observation and what the rule would do now,
+    $Q_\theta(o)_r = g_\theta(c_\theta(o), \phi_r, e_r)$, where $e_r$ is the rule's
+    one-hot code and $\phi_r$ describes its current assignment: every UAV's offset
+    $(T_{r,i} - x_i)/R_c$ and distance to its target, the pairwise distances between
+    the targets $\|T_{r,i} - T_{r,k}\|/R_c$ (how far the assignment pulls the team
+    apart), the shift of the team's centroid $\|\bar T_r - \bar x\|/R_c$, and which
+    UAVs have a target.
 
     Reads `("agents", "observation")` `[B, N, D]` and the true-state keys the rules
     read; writes `("agents", "action")` (the chosen rule's acceleration),
-    `("agents", "velocity_command")` and `rule_choice` `[B]`.
+    `("agents", "velocity_command")`, `rule_choice` `[B]` and, for `"rules"`,
+    `rule_features` `[B, R, F]`.
 
     Args:
         config: the env's `CoverageConfig`.
@@ -71,44 +90,86 @@ class RuleSelector(TensorDictModuleBase):
         n_agents, obs_dim: the observation's `N` and `D`.
 
     Keyword Args:
-        hidden, depth: the scoring MLP's width and number of hidden layers.
-        device: where the network lives.
+        features: `"observation"` or `"rules"` (see above).
+        hidden, depth: the networks' width and number of hidden layers.
+        device: where the networks live.
     """
 
     def __init__(self, config: CoverageConfig, candidates: Sequence[nn.Module], n_agents: int,
-                 obs_dim: int, *, hidden: int = 256, depth: int = 2,
-                 device: torch.device | str = "cpu") -> None:
+                 obs_dim: int, *, features: str = "observation", hidden: int = 256,
+                 depth: int = 2, device: torch.device | str = "cpu") -> None:
         super().__init__()
         if not candidates:
             raise ValueError("candidates: give at least one assignment rule")
+        if features not in SELECTOR_FEATURES:
+            raise ValueError(f"features={features!r}: accepted values: {list(SELECTOR_FEATURES)}")
         self.config = config
         self.candidates = list(candidates)
+        self.features = features
         self.n_agents, self.obs_dim = int(n_agents), int(obs_dim)
-        self.net = MLP(in_features=self.n_agents * self.obs_dim, out_features=len(self.candidates),
-                       depth=depth, num_cells=hidden, activation_class=nn.ReLU, device=device)
+        R, N = len(self.candidates), self.n_agents
+        if features == "observation":
+            self.net = MLP(in_features=N * self.obs_dim, out_features=R, depth=depth,
+                           num_cells=hidden, activation_class=nn.ReLU, device=device)
+        else:
+            self.n_rule_features = 4 * N + N * (N - 1) // 2 + 1
+            self.context = MLP(in_features=N * self.obs_dim, out_features=hidden, depth=1,
+                               num_cells=hidden, activation_class=nn.ReLU,
+                               activate_last_layer=True, device=device)
+            self.head = MLP(in_features=hidden + self.n_rule_features + R, out_features=1,
+                            depth=depth, num_cells=hidden, activation_class=nn.ReLU,
+                            device=device)
+            self.register_buffer("codes", torch.eye(R, device=device))
         rule_keys = [k for c in self.candidates for k in c.in_keys]
         self.in_keys = list(dict.fromkeys([OBS, *rule_keys]))
-        self.out_keys = [(GROUP, "action"), VCMD, CHOICE]
+        self.out_keys = [(GROUP, "action"), VCMD, CHOICE] + ([RULE_FEATURES] if features == "rules" else [])
 
-    def rule_scores(self, observation: Tensor) -> Tensor:
-        """`Q_theta(o)` `[..., R]` from the observation `[..., N, D]`."""
-        return self.net(observation.flatten(-2))
+    def rule_features(self, x: Tensor, targets: Tensor, has: Tensor) -> Tensor:
+        """`phi_r` `[B, R, F]` from the positions `[B, N, 2]` and every rule's targets
+        `[B, R, N, 2]` and target flags `[B, R, N]`."""
+        L = self.config.comm_radius
+        rel = (targets - x.unsqueeze(1)) / L
+        iu = torch.triu_indices(self.n_agents, self.n_agents, 1, device=x.device)
+        pair = (targets[:, :, iu[0]] - targets[:, :, iu[1]]).norm(dim=-1) / L
+        shift = (targets.mean(-2) - x.mean(-2).unsqueeze(1)).norm(dim=-1, keepdim=True) / L
+        return torch.cat([rel.flatten(-2), rel.norm(dim=-1), pair, shift, has.to(x.dtype)], -1)
+
+    def rule_scores(self, tensordict: TensorDictBase) -> Tensor:
+        """`Q_theta` `[..., R]` from `("agents", "observation")` `[..., N, D]` (and
+        `rule_features` `[..., R, F]` for `"rules"`)."""
+        obs = tensordict.get(OBS).flatten(-2)
+        if self.features == "observation":
+            return self.net(obs)
+        phi = tensordict.get(RULE_FEATURES).to(obs.dtype)
+        ctx = self.context(obs).unsqueeze(-2).expand(*phi.shape[:-1], -1)
+        codes = self.codes.to(obs.dtype).expand(*phi.shape[:-1], -1)
+        return self.head(torch.cat([ctx, phi, codes], -1)).squeeze(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(OBS)
         if obs.dim() != 3:
             raise ValueError(f"RuleSelector needs one batch dimension, got observation {tuple(obs.shape)}")
-        choice = self.rule_scores(obs).argmax(-1)
         x = tensordict.get((GROUP, "position"))
-        v_cmd, u = torch.zeros_like(x), torch.zeros_like(x)
-        state = tensordict.select(*self.candidates[0].in_keys)
-        for r, rule in enumerate(self.candidates):  # the chosen rule only, per env
-            rows = (choice == r).nonzero().squeeze(-1)
-            if rows.numel():
-                v_r, u_r = rule.command(state[rows])
-                v_cmd[rows], u[rows] = v_r.to(x.dtype), u_r.to(x.dtype)
+        poi, cov = tensordict.get("poi_position"), tensordict.get("poi_coverage")
+        if self.features == "rules":
+            targets, has = zip(*(c.targets(x, poi, cov) for c in self.candidates))
+            targets, has = torch.stack(targets, 1), torch.stack(has, 1)
+            tensordict.set(RULE_FEATURES, self.rule_features(x, targets, has))
+        choice = self.rule_scores(tensordict).argmax(-1)
+        if self.features == "rules":
+            rows = torch.arange(x.shape[0], device=x.device)
+            v_cmd = self.candidates[0].velocity_towards(x, targets[rows, choice], has[rows, choice])
+        else:
+            v_cmd = torch.zeros_like(x)
+            for r, rule in enumerate(self.candidates):  # the chosen rule only, per env
+                idx = (choice == r).nonzero().squeeze(-1)
+                if idx.numel():
+                    v_cmd[idx] = rule.velocity_command(x[idx], poi[idx], cov[idx]).to(x.dtype)
+        cfg = self.config
+        u = velocity_tracking_acceleration(v_cmd, tensordict.get((GROUP, "velocity")), cfg.dt,
+                                           cfg.v_max, cfg.u_max).to(x.dtype)
         tensordict.set((GROUP, "action"), u)
-        tensordict.set(VCMD, v_cmd)
+        tensordict.set(VCMD, v_cmd.to(x.dtype))
         tensordict.set(CHOICE, choice)
         return tensordict
 
@@ -159,7 +220,7 @@ class RuleSelectorMixture(TensorDictModuleBase):
 
 
 class RuleSelectorLoss(nn.Module):
-    """The squared error of the selector's scores against the planner's, both centred over
+    """The squared error of the selector's scores against the planner's scores centred over
     the rules (`loss_selector`), and the agreement of the choices (`loss_agreement`,
     not differentiated)."""
 
@@ -168,7 +229,7 @@ class RuleSelectorLoss(nn.Module):
         self.learner = learner
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        q = self.learner.rule_scores(tensordict.get(OBS))
+        q = self.learner.rule_scores(tensordict)
         j = tensordict.get(EXPERT_SCORES).to(q.dtype)
         j = j - j.mean(-1, keepdim=True)
         loss = (q - j).square().mean()
@@ -218,7 +279,7 @@ class SelectorDAgger(Algorithm):
         obs_spec = env.full_observation_spec_unbatched[OBS]
         learner = RuleSelector(base.config, default_candidates(base.config),
                                n_agents=obs_spec.shape[-2], obs_dim=obs_spec.shape[-1],
-                               hidden=cfg.hidden, depth=cfg.depth, device=cfg.device)
+                               features=cfg.selector_features, hidden=cfg.hidden, depth=cfg.depth, device=cfg.device)
         shield = {"mode": cfg.shield_mode, "backend": cfg.shield_backend, **cfg.shield_options}
         expert = make_controller("lookahead", base.config, shield_options=shield,
                                  **cfg.expert_options)
@@ -239,7 +300,8 @@ class SelectorDAgger(Algorithm):
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """The labelled states (the planner's re-plan steps) with their scores, flat."""
-        flat = batch.select(OBS, EXPERT_SCORES, LABELLED).reshape(-1)
+        keys = [OBS, EXPERT_SCORES, LABELLED] + ([RULE_FEATURES] if RULE_FEATURES in batch.keys() else [])
+        flat = batch.select(*keys).reshape(-1)
         return flat[flat.get(LABELLED)].exclude(LABELLED)
 
     def store(self, buffer: TensorDictReplayBuffer, data: TensorDictBase) -> None:

@@ -111,8 +111,11 @@ class AssignmentPolicy(TensorDictModuleBase):
 
     def velocity_command(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
         """`[B, N, 2]`: towards the target at `min(v_max, d / dt)`; zero with none."""
+        return self.velocity_towards(x, *self.targets(x, poi, coverage))
+
+    def velocity_towards(self, x: Tensor, target: Tensor, has: Tensor) -> Tensor:
+        """`[B, N, 2]`: the velocity command towards `target` (`targets`' output)."""
         cfg = self.config
-        target, has = self.targets(x, poi, coverage)
         delta = target - x
         d = delta.norm(dim=-1, keepdim=True)
         speed = torch.clamp(d / cfg.dt, max=cfg.v_max)

@@ -149,6 +149,10 @@ class TrainConfig:
     """Keyword arguments of the expert controller (`horizon`, `replan_every`,
     `cohesion`, ...; `--set expert.KEY=VALUE`). The lookahead planner simulates behind
     the run's own shield."""
+    selector_features: Literal["observation", "rules"] = "observation"
+    """The rule selector's input (`algo: selector`): the joint observation alone, or
+    with a description of every rule's current assignment scored by one shared head
+    (`safe_coverage.algorithms.selector.RuleSelector`)."""
     expert_mix_init: float = 1.0
     """DAgger's beta at the start: the probability that the expert's action is executed
     at a step of an env (else the learner's); 1 = the first data is the expert's."""
