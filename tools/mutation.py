@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,21 +40,41 @@ KILLED = {"killed", "timeout", "segfault"}
 LINE = re.compile(r"^\s*(?P<name>\S+__mutmut_\d+): (?P<status>.+?)\s*$")
 
 TRAINER_SAVE_LOAD = "state|_rollout_state|_hold_carrier|_restore_streams|save|load"
-SHIELD_TESTS = ["tests/test_shield.py", "tests/test_shield_options.py",
-                "tests/test_safety_independent.py", "tests/test_builders_reference.py"]
-# part of the code -> (regex on mutant names, the test files / ids that judge it)
-GROUPS: dict[str, tuple[str, list[str]]] = {
-    "training": (
+SHIELD_TESTS = ["tests/test_certificate.py", "tests/test_shield.py",
+                "tests/test_shield_options.py", "tests/test_safety_independent.py",
+                "tests/test_builders_reference.py"]
+
+
+@dataclass(frozen=True)
+class Group:
+    """One part of the code: the files mutmut mutates, which of their mutants count
+    (a regex on mutant names) and the tests that judge them."""
+
+    files: tuple[str, ...]
+    mutants: str
+    tests: tuple[str, ...]
+
+
+GROUPS = {
+    "training": Group(
+        ("safe_coverage/training/checkpoint.py", "safe_coverage/training/trainer.py"),
         rf"^safe_coverage\.training\.(checkpoint\.|trainer\.xǁTrainerǁ({TRAINER_SAVE_LOAD})__)",
-        ["tests/test_checkpoint.py",
+        ("tests/test_checkpoint.py",
          "tests/test_training.py::test_resume_mid_episode_continues_bit_for_bit",
          "tests/test_training.py::test_fresh_trainer_loads_every_part_of_a_checkpoint",
-         "tests/test_training.py::test_corrupt_and_mismatched_checkpoints_fail_clearly"]),
-    "certificate": (r"^safe_coverage\.shield\.(certificate|certify)\.", SHIELD_TESTS),
-    "constraints": (r"^safe_coverage\.shield\.constraints\.", SHIELD_TESTS),
-    "env": (r"^safe_coverage\.envs\.(model|graph|coverage_env)\.",
-            ["tests/test_env.py", "tests/test_builders_reference.py",
-             "tests/test_safety_independent.py"]),
+         "tests/test_training.py::test_corrupt_and_mismatched_checkpoints_fail_clearly")),
+    "certificate": Group(
+        ("safe_coverage/shield/certificate.py", "safe_coverage/shield/certify.py"),
+        r"^safe_coverage\.shield\.(certificate|certify)\.", tuple(SHIELD_TESTS)),
+    "constraints": Group(
+        ("safe_coverage/shield/constraints/*",), r"^safe_coverage\.shield\.constraints\.",
+        tuple(SHIELD_TESTS)),
+    "env": Group(
+        ("safe_coverage/envs/model.py", "safe_coverage/envs/graph.py",
+         "safe_coverage/envs/coverage_env.py"),
+        r"^safe_coverage\.envs\.(model|graph|coverage_env)\.",
+        ("tests/test_env.py", "tests/test_builders_reference.py",
+         "tests/test_safety_independent.py")),
 }
 SKIP = ["-k", "not parallel and not compile and not planar_path and not native_solves"]
 
@@ -96,15 +117,18 @@ def run_mutmut(work: Path, env: dict, names: list[str], limit_s: float) -> None:
             print("wall-clock limit reached; unfinished mutants count as not checked")
 
 
-def select_tests(work: Path, tests: list[str]) -> None:
-    """Point the copy's ``[tool.mutmut]`` test selection at ``tests``."""
-    path = work / "pyproject.toml"
-    text = path.read_text()
-    sel = re.compile(r"^pytest_add_cli_args_test_selection = \[.*?^\]\n", re.S | re.M)
+def _set_list(text: str, key: str, values: list[str]) -> str:
+    sel = re.compile(rf"^{key} = \[.*?^\]\n", re.S | re.M)
     if not sel.search(text):
-        raise SystemExit("pyproject.toml has no pytest_add_cli_args_test_selection to replace")
-    line = "pytest_add_cli_args_test_selection = " + json.dumps([*tests, *SKIP]) + "\n"
-    path.write_text(sel.sub(lambda _: line, text, count=1))
+        raise SystemExit(f"pyproject.toml's [tool.mutmut] has no {key} to replace")
+    return sel.sub(lambda _: f"{key} = {json.dumps(values)}\n", text, count=1)
+
+
+def select_group(work: Path, group: Group) -> None:
+    """Point the copy's ``[tool.mutmut]`` at one group: its files and its tests."""
+    path = work / "pyproject.toml"
+    text = _set_list(path.read_text(), "only_mutate", list(group.files))
+    path.write_text(_set_list(text, "pytest_add_cli_args_test_selection", [*group.tests, *SKIP]))
 
 
 def module_of(mutant: str) -> str:
@@ -161,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     work = args.workdir or Path("/tmp/safe-coverage-mutation") / (args.group or "all")
     pattern = args.only
     if args.group is not None:
-        pattern = GROUPS[args.group][0] if args.only is None else args.only
+        pattern = GROUPS[args.group].mutants if args.only is None else args.only
     picked = None
     pick_file = work / "picked.json"
     if not (args.report_only or args.retest_survivors):
@@ -170,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         work.mkdir(parents=True)
         copy_tree(work, args.tree)
         if args.group is not None:
-            select_tests(work, GROUPS[args.group][1])
+            select_group(work, GROUPS[args.group])
         # generate every mutant (a filter that matches none stops mutmut right after)
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", "1",
                         "no-such-mutant"], cwd=work, env=env, capture_output=True)
@@ -205,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     shutil.copy2(src, dst)
             if args.group is not None:
-                select_tests(work, GROUPS[args.group][1])
+                select_group(work, GROUPS[args.group])
             print(f"rerunning {len(again)} survivors with the current tests")
             run_mutmut(work, env, again, args.minutes * 60)
     rep = report(results(work, env), picked)
