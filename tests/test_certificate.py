@@ -15,8 +15,9 @@ import math
 import pytest
 import torch
 
-from safe_coverage.shield import DoubleIntegrator
+from safe_coverage.shield import DoubleIntegrator, certify
 from safe_coverage.shield import certificate as cert
+from safe_coverage.shield.build import Screen
 from safe_coverage.shield.constraints import ConstraintBuilder, ShieldState
 
 D = torch.float64
@@ -297,3 +298,125 @@ def test_joint_violation_is_the_worst_margin_and_the_broken_requirement():
     assert broken.tolist() == [False, True, False]
     worst, broken = cert.joint_violation([], s, s.u_stop)
     assert worst.tolist() == [0.0, 0.0, 0.0] and worst.dtype == D and not broken.any()
+
+
+# ---------------------------------------------------------------- the certify stage's outputs
+def test_delivered_dtype_is_at_least_float32():
+    assert certify.delivered_dtype(torch.float16) == torch.float32
+    assert certify.delivered_dtype(torch.bfloat16) == torch.float32
+    assert certify.delivered_dtype(torch.float32) == torch.float32
+    assert certify.delivered_dtype(torch.float64) == torch.float64
+
+
+def screen(passed, unsafe, need, nominal, nominal_ok):
+    return Screen(nominal=nominal, nominal_ok=torch.tensor(nominal_ok), unsafe=torch.tensor(unsafe),
+                  passed=torch.tensor(passed), need=torch.tensor(need))
+
+
+def test_certify_stage_joint_outputs():
+    """Env 0 passes (its float32 nominal is executed bit for bit), env 1's QP answer is
+    pulled back to alpha = 0.5, env 2's state is unsafe (the stop action), env 3's
+    answer passes but agent 1's nominal is not finite."""
+    s = state(B=4)
+    g = torch.Generator().manual_seed(5)
+    u_raw = (torch.randn(4, 2, 2, generator=g, dtype=D) * 3).float()
+    u_raw[3, 1] = float("nan")
+    nominal = u_raw.to(D).clone()
+    nominal[3, 1] = s.u_stop[3, 1]
+    cand = torch.randn(4, 2, 2, generator=g, dtype=D)
+    rows = Quad(t([0.0], [0.0], [0.0], [0.0]), t([-0.5], [-2.0], [-0.5], [1.0]),
+                t([1.0], [1.0], [1.0], [1.0]))
+    sc = screen([True, False, False, False], [False, False, True, False],
+                [False, True, False, True], nominal,
+                [[True, True], [True, True], [True, True], [True, False]])
+    stage = certify.CertifyStage([rows], local=False, intervention_tol=1e-3, dtype=D)
+    solved = torch.tensor([True, True, True, False])
+    out = stage(s, u_raw, sc, cand, solved)
+    assert out.action.dtype == torch.float32 and out.correction.dtype == torch.float32
+    assert torch.equal(out.action[0], u_raw[0])
+    half = 0.5 * SHRINK
+    assert torch.equal(out.action[1], (s.u_stop[1] + half * (cand[1] - s.u_stop[1])).float())
+    assert torch.equal(out.action[2], s.u_stop[2].float())
+    assert torch.equal(out.action[3], cand[3].float())
+    assert out.alpha.tolist() == [1.0, half, 1.0, 1.0]
+    # the fallback: unsafe state, a pulled-back or untrusted answer, a non-finite nominal
+    assert out.fallback.tolist() == [False, True, True, True]
+    ref = u_raw.to(D).nan_to_num(0.0)
+    ref[3, 1] = 0.0
+    want = (out.action.to(D) - ref).norm(dim=-1, keepdim=True)
+    assert torch.allclose(out.correction.to(D), want, rtol=1e-6, atol=0)
+    assert out.correction[0].eq(0).all()
+    assert out.intervened.shape == (4, 2, 1)
+    assert out.intervened[:, :, 0].tolist() == [
+        [False, False], [True, True], [True, True], [True, True]]
+    assert out.fallback_agent is None and out.pending is None
+    # the same with a trusted env 3: only its non-finite nominal makes it a fallback
+    sc3 = screen([False] * 4, [False] * 4, [False, False, False, True], nominal,
+                 [[True, True]] * 3 + [[True, True]])
+    out3 = stage(s, u_raw.nan_to_num(0.0), sc3, cand, torch.ones(4, dtype=torch.bool))
+    assert out3.fallback.tolist() == [False, False, False, False]
+    assert out3.alpha.tolist() == [1.0, 1.0, 1.0, 1.0]
+    assert torch.equal(out3.action[0], nominal[0].float()), "not needed: the nominal"
+
+
+def test_certify_stage_intervention_tolerance_and_huge_corrections():
+    s = state(B=1)
+    big = torch.full((1, 2, 2), 3e38, dtype=torch.float32)
+    nominal = big.to(D)
+    rows = Quad(t([0.0]), t([1.0]), t([1.0]))
+    sc = screen([False], [True], [False], nominal, [[True, True]])
+    out = certify.CertifyStage([rows], local=False, intervention_tol=1e-3, dtype=D)(
+        s, big, sc, s.u_stop, torch.ones(1, dtype=torch.bool))
+    assert torch.isfinite(out.correction).all(), "clamped to the delivered dtype's range"
+    assert out.correction.eq(torch.finfo(torch.float32).max).all()
+    # a correction at the tolerance is not an intervention; one above it is
+    u = s.u_stop.float()
+    for shift, flag in ((0.0, False), (0.25, True)):
+        u_raw = (s.u_stop + torch.tensor([shift, 0.0], dtype=D)).float()
+        sc = screen([False], [True], [False], u_raw.to(D), [[True, True]])
+        out = certify.CertifyStage([rows], local=False, intervention_tol=0.25 - 1e-6 if flag
+                                   else 0.0, dtype=D)(s, u_raw, sc, s.u_stop,
+                                                      torch.ones(1, dtype=torch.bool))
+        assert torch.equal(out.action, u)
+        assert out.intervened.tolist() == [[[flag], [flag]]]
+
+
+def test_certify_stage_decentralized_outputs():
+    """Agent-level screen: env 0 agent 0 passes, agent 1 is pulled back (its own
+    condition crosses at 0.25), agent 2 is unsafe; env 1's agents all need the QP and
+    all pass their checks."""
+    s = state(B=2, N=3)
+    g = torch.Generator().manual_seed(6)
+    u_raw = torch.randn(2, 3, 2, generator=g, dtype=D)
+    cand = torch.randn(2, 3, 2, generator=g, dtype=D)
+    la = torch.zeros(2, 3, 1, dtype=D)
+    lb = t([[1.0], [-4.0], [-4.0]], [[1.0], [1.0], [0.0]])
+    lc = t([[1.0], [1.0], [1.0]], [[1.0], [1.0], [1.0]])
+    q = Quad(t([0.0]), t([0.0]), t([0.0]), local=[la, lb, lc])
+    sc = screen([[True, False, False], [False, False, False]],
+                [[False, False, True], [False, False, False]],
+                [[False, True, False], [True, True, True]], u_raw.clone(), [[True] * 3] * 2)
+    stage = certify.CertifyStage([q], local=True, intervention_tol=1e-9, dtype=D)
+    solved = torch.tensor([True, True, True, True, False, True])
+    out = stage(s, u_raw, sc, cand.reshape(6, 1, 2), solved)
+    quarter = 0.25 * SHRINK
+    assert out.alpha.tolist() == [[1.0, quarter, 1.0], [1.0, 1.0, 1.0]]
+    assert torch.equal(out.action[0, 0], u_raw[0, 0])
+    assert torch.equal(out.action[0, 1], s.u_stop[0, 1] + quarter * (cand[0, 1] - s.u_stop[0, 1]))
+    assert torch.equal(out.action[0, 2], s.u_stop[0, 2])
+    assert torch.equal(out.action[1], cand[1])
+    assert out.fallback_agent.tolist() == [[False, True, True], [False, True, False]]
+    assert out.fallback.tolist() == [True, True]
+    assert out.pending is None
+    fast = stage(s, u_raw, sc, cand.reshape(6, 1, 2), solved, pull_back=False)
+    assert fast.alpha.tolist() == [[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]]
+    assert torch.equal(fast.action[0, 1], s.u_stop[0, 1])
+    assert fast.pending is not None and bool(fast.pending)
+    calm = screen([[True, False, False], [False] * 3], [[False, False, True], [False] * 3],
+                  [[False, False, False], [True] * 3], u_raw.clone(), [[True] * 3] * 2)
+    quiet = stage(s, u_raw, calm, cand.reshape(6, 1, 2), torch.ones(6, dtype=torch.bool),
+                  pull_back=False)
+    assert not bool(quiet.pending), "the failing agent did not need the QP"
+    assert quiet.fallback_agent.tolist() == [[False, False, True], [False, False, False]]
+    assert quiet.fallback.tolist() == [True, False]
+    assert torch.equal(quiet.action[0, 1], u_raw[0, 1]), "not needed, not passed: the nominal"
