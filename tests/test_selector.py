@@ -202,3 +202,52 @@ def test_a_run_per_feature_mode_loads_with_its_own_mode(tmp_path):
     assert load_trained(path).policy.features == "rules"
     with pytest.raises(CheckpointError, match="policy weights do not fit"):
         load_trained(path, selector_features="observation")
+
+
+def test_prior_is_the_running_mean_of_centred_labels():
+    _, _, algo = _parts()
+    sel = algo.parts.policy
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.rand(5, 9, generator=g) * 10, torch.rand(7, 9, generator=g) * 10
+    sel.update_prior(a)
+    sel.update_prior(b)
+    both = torch.cat([a, b]).double()
+    assert torch.allclose(sel.rule_prior, (both - both.mean(-1, keepdim=True)).mean(0))
+    assert sel.prior_count.item() == 12
+    assert sel.default_rule() == int(sel.rule_prior.argmax())
+
+
+def test_switch_margin_keeps_the_default_rule_unless_the_gain_is_larger():
+    _, _, algo = _parts(selector_margin=1.0)
+    sel = algo.parts.policy
+    q = torch.zeros(3, 9)
+    q[0, 2] = 0.5  # gain 0.5 over the default rule 4: stay
+    q[1, 2] = 1.5  # gain 1.5: switch
+    q[2, 4], q[2, 2] = 3.0, 3.9  # best beats the default by 0.9: stay
+    assert sel.choose(q).tolist() == [2, 2, 2]  # no labels seen yet: plain argmax
+    prior = torch.zeros(1, 9)
+    prior[0, 4] = 1.0
+    sel.update_prior(prior)
+    assert sel.default_rule() == 4
+    assert sel.choose(q).tolist() == [4, 2, 4]
+    sel.switch_margin = 0.0
+    assert sel.choose(q).tolist() == [2, 2, 2]
+
+
+def test_store_feeds_the_prior_and_the_checkpoint_keeps_it(tmp_path):
+    from safe_coverage.training import Trainer, load_trained
+
+    tr = Trainer(TrainConfig(**{**load_config("selector").to_dict(), **TINY,
+                                "logdir": str(tmp_path / "run")}))
+    algo = tr.algorithm
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        batch = tr.env.rollout(4, algo.parts.exploration_policy, break_when_any_done=False)
+    data = algo.process_batch(batch)
+    algo.store(algo.make_buffer(), data)
+    j = data["expert_rule_scores"].double()
+    assert torch.allclose(algo.parts.policy.rule_prior, (j - j.mean(-1, keepdim=True)).mean(0))
+    loaded = load_trained(tr.save("last.pt")).policy
+    assert torch.equal(loaded.rule_prior, algo.parts.policy.rule_prior)
+    assert loaded.switch_margin == algo.parts.policy.switch_margin == 1.0
+    with pytest.raises(TrainConfigError, match="selector_margin"):
+        load_config("selector", {"selector_margin": -1})

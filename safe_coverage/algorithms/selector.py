@@ -79,6 +79,11 @@ class RuleSelector(TensorDictModuleBase):
     apart), the shift of the team's centroid $\|\bar T_r - \bar x\|/R_c$, and which
     UAVs have a target.
 
+    The team follows $r^\star = \arg\max_r Q_\theta(o)_r$, or with a switch margin
+    $\delta > 0$ the default rule $r_0$ (the best mean centred label seen in training,
+    `rule_prior`) unless $Q_r^\star - Q_{r_0} > \delta$: a selector that leaves the best
+    single rule only where it expects to gain more than $\delta$ PoIs.
+
     Reads `("agents", "observation")` `[B, N, D]` and the true-state keys the rules
     read; writes `("agents", "action")` (the chosen rule's acceleration),
     `("agents", "velocity_command")`, `rule_choice` `[B]` and, for `"rules"`,
@@ -92,13 +97,18 @@ class RuleSelector(TensorDictModuleBase):
     Keyword Args:
         features: `"observation"` or `"rules"` (see above).
         hidden, depth: the networks' width and number of hidden layers.
+        switch_margin: $\delta$ in PoIs (`>= 0`; 0: always the best-scored rule).
         device: where the networks live.
     """
 
     def __init__(self, config: CoverageConfig, candidates: Sequence[nn.Module], n_agents: int,
                  obs_dim: int, *, features: str = "observation", hidden: int = 256,
-                 depth: int = 2, device: torch.device | str = "cpu") -> None:
+                 depth: int = 2, switch_margin: float = 0.0,
+                 device: torch.device | str = "cpu") -> None:
         super().__init__()
+        switch_margin = float(switch_margin)
+        if not (0.0 <= switch_margin < float("inf")):
+            raise ValueError(f"switch_margin={switch_margin!r}: must be a finite number >= 0")
         if not candidates:
             raise ValueError("candidates: give at least one assignment rule")
         if features not in SELECTOR_FEATURES:
@@ -106,6 +116,7 @@ class RuleSelector(TensorDictModuleBase):
         self.config = config
         self.candidates = list(candidates)
         self.features = features
+        self.switch_margin = switch_margin
         self.n_agents, self.obs_dim = int(n_agents), int(obs_dim)
         R, N = len(self.candidates), self.n_agents
         if features == "observation":
@@ -120,6 +131,8 @@ class RuleSelector(TensorDictModuleBase):
                             depth=depth, num_cells=hidden, activation_class=nn.ReLU,
                             device=device)
             self.register_buffer("codes", torch.eye(R, device=device))
+        self.register_buffer("rule_prior", torch.zeros(R, dtype=torch.float64, device=device))
+        self.register_buffer("prior_count", torch.zeros((), dtype=torch.float64, device=device))
         rule_keys = [k for c in self.candidates for k in c.in_keys]
         self.in_keys = list(dict.fromkeys([OBS, *rule_keys]))
         self.out_keys = [(GROUP, "action"), VCMD, CHOICE] + ([RULE_FEATURES] if features == "rules" else [])
@@ -145,6 +158,32 @@ class RuleSelector(TensorDictModuleBase):
         codes = self.codes.to(obs.dtype).expand(*phi.shape[:-1], -1)
         return self.head(torch.cat([ctx, phi, codes], -1)).squeeze(-1)
 
+    def default_rule(self) -> int:
+        """The rule with the best mean centred label so far (`rule_prior`)."""
+        return int(self.rule_prior.argmax())
+
+    def update_prior(self, scores: Tensor) -> None:
+        """Fold labels `[n, R]` (centred over the rules here) into the running mean
+        `rule_prior`."""
+        if scores.numel() == 0:
+            return
+        jc = scores.to(torch.float64)
+        jc = (jc - jc.mean(-1, keepdim=True)).reshape(-1, jc.shape[-1])
+        n = self.prior_count + jc.shape[0]
+        self.rule_prior.mul_(self.prior_count / n).add_(jc.sum(0) / n)
+        self.prior_count.copy_(n)
+
+    def choose(self, q: Tensor) -> Tensor:
+        """The rule per env `[B]` from the scores `[B, R]`: the best-scored one, or with
+        `switch_margin > 0` the default rule unless the best beats it by more than the
+        margin (labelled data seen: `prior_count > 0`)."""
+        best = q.argmax(-1)
+        if self.switch_margin == 0.0 or float(self.prior_count) == 0.0:
+            return best
+        d = self.default_rule()
+        gain = q.gather(-1, best.unsqueeze(-1)).squeeze(-1) - q[..., d]
+        return torch.where(gain > self.switch_margin, best, torch.full_like(best, d))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(OBS)
         if obs.dim() != 3:
@@ -155,7 +194,7 @@ class RuleSelector(TensorDictModuleBase):
             targets, has = zip(*(c.targets(x, poi, cov) for c in self.candidates))
             targets, has = torch.stack(targets, 1), torch.stack(has, 1)
             tensordict.set(RULE_FEATURES, self.rule_features(x, targets, has))
-        choice = self.rule_scores(tensordict).argmax(-1)
+        choice = self.choose(self.rule_scores(tensordict))
         if self.features == "rules":
             rows = torch.arange(x.shape[0], device=x.device)
             v_cmd = self.candidates[0].velocity_towards(x, targets[rows, choice], has[rows, choice])
@@ -269,6 +308,9 @@ class SelectorDAgger(Algorithm):
             v = getattr(cfg, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
                 fail(name, "must be a probability in [0, 1]")
+        m = cfg.selector_margin
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0 <= m < float("inf"):
+            fail("selector_margin", "must be a finite number of PoIs >= 0")
 
     @classmethod
     def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
@@ -279,7 +321,8 @@ class SelectorDAgger(Algorithm):
         obs_spec = env.full_observation_spec_unbatched[OBS]
         learner = RuleSelector(base.config, default_candidates(base.config),
                                n_agents=obs_spec.shape[-2], obs_dim=obs_spec.shape[-1],
-                               features=cfg.selector_features, hidden=cfg.hidden, depth=cfg.depth, device=cfg.device)
+                               features=cfg.selector_features, hidden=cfg.hidden,
+                               switch_margin=cfg.selector_margin, depth=cfg.depth, device=cfg.device)
         shield = {"mode": cfg.shield_mode, "backend": cfg.shield_backend, **cfg.shield_options}
         expert = make_controller("lookahead", base.config, shield_options=shield,
                                  **cfg.expert_options)
@@ -305,8 +348,11 @@ class SelectorDAgger(Algorithm):
         return flat[flat.get(LABELLED)].exclude(LABELLED)
 
     def store(self, buffer: TensorDictReplayBuffer, data: TensorDictBase) -> None:
+        """Add the labelled states to `buffer` and their scores to the selector's
+        `rule_prior`."""
         if data.numel():
             buffer.extend(data)
+            self.parts.policy.update_prior(data.get(EXPERT_SCORES))
 
     def ready(self, frames: int, buffer: TensorDictReplayBuffer) -> bool:
         return len(buffer) >= self.cfg.batch_size

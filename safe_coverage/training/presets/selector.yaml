@@ -2,7 +2,8 @@
 # lookahead planner's nine assignment rules to follow, by DAgger on the planner's
 # scores (horizon 40, a re-plan and a label every 4 steps) behind the joint
 # spanning-tree shield; the planner acts with probability beta, annealed from 1 to 0
-# over the first 100k frames.
+# over the first 100k frames. The network scores each rule from what it would do now, and
+# the team leaves the rule with the best mean label only for a predicted gain > 1 PoI.
 #   safe-coverage train --algo selector --preset selector --scenario a --seed 0 --logdir runs/selector_a
 algo: selector
 expert: lookahead
@@ -20,6 +21,8 @@ init_random_frames: 0
 buffer_size: 1000000
 batch_size: 256
 updates_per_batch: 64
+selector_features: rules
+selector_margin: 1.0
 lr_actor: 0.001
 total_frames: 12000000
 time_budget_s: 3600
