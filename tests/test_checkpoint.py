@@ -13,9 +13,11 @@ from __future__ import annotations
 import io
 import os
 import random
+import re
 import shutil
 import stat
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,6 +107,24 @@ def test_save_checkpoint_is_atomic_shared_and_tagged(tmp_path):
         ck.save_checkpoint(path, {"bad": lambda: 0})
     assert os.listdir(path.parent) == ["c.pt"]
     assert torch.equal(load_checkpoint(path)["x"], torch.arange(3))
+
+
+def test_save_checkpoint_writes_a_named_temporary_beside_the_target(tmp_path, monkeypatch):
+    """The temporary is in the target's folder (the rename is atomic only within one
+    file system) and named `<name>.<random>.tmp`, so a crash leaves a recognisable file."""
+    written = []
+    real = torch.save
+
+    def spy(obj, f, *args, **kwargs):
+        written.append(Path(f))
+        return real(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", spy)
+    path = ck.save_checkpoint(tmp_path / "ck" / "last.pt", {"x": 1})
+    (tmp,) = written
+    assert tmp.parent == path.parent
+    assert re.fullmatch(r"last\.pt\..+\.tmp", tmp.name), tmp.name
+    assert not tmp.exists() and load_checkpoint(path)["x"] == 1
 
 
 def test_load_checkpoint_errors_name_the_problem(tmp_path):
