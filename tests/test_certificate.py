@@ -125,9 +125,13 @@ def test_largest_alpha_takes_the_earliest_row_per_element():
     b = t([-2.0, -4.0, 0.0], [1.0, -1.0, 0.0])
     c = t([1.0, 1.0, 1.0], [1.0, 0.5, 2.0])
     assert cert.largest_alpha(a, b, c).tolist() == [0.25 * SHRINK, 1.0]
-    e = torch.zeros(2, 3, 0, dtype=torch.float32)
-    out = cert.largest_alpha(e, e, e)
-    assert out.shape == (2, 3) and out.dtype == torch.float32 and (out == 1).all()
+    # per agent ([B, N, C], decentralized): the earliest row of each agent
+    la, lb, lc = a.view(1, 2, 3), b.view(1, 2, 3), c.view(1, 2, 3)
+    assert cert.largest_alpha(la, lb, lc).tolist() == [[0.25 * SHRINK, 1.0]]
+    for dtype in (D, torch.float32):
+        e = torch.zeros(2, 3, 0, dtype=dtype)
+        out = cert.largest_alpha(e, e, e)
+        assert out.shape == (2, 3) and out.dtype == dtype and (out == 1).all()
 
 
 def test_largest_alpha_falls_back_when_the_root_is_off(monkeypatch):
