@@ -68,13 +68,13 @@ GROUPS = {
         r"^safe_coverage\.shield\.(certificate|certify)\.", tuple(SHIELD_TESTS)),
     "constraints": Group(
         ("safe_coverage/shield/constraints/*",), r"^safe_coverage\.shield\.constraints\.",
-        tuple(SHIELD_TESTS)),
+        ("tests/test_constraints_unit.py", *SHIELD_TESTS)),
     "env": Group(
         ("safe_coverage/envs/model.py", "safe_coverage/envs/graph.py",
          "safe_coverage/envs/coverage_env.py"),
         r"^safe_coverage\.envs\.(model|graph|coverage_env)\.",
-        ("tests/test_env.py", "tests/test_builders_reference.py",
-         "tests/test_safety_independent.py")),
+        ("tests/test_model_unit.py", "tests/test_env_unit.py", "tests/test_env.py",
+         "tests/test_builders_reference.py", "tests/test_safety_independent.py")),
 }
 SKIP = ["-k", "not parallel and not compile and not planar_path and not native_solves"]
 
@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the report as JSON")
     ap.add_argument("--report-only", action="store_true", help="read the results of a run")
     ap.add_argument("--retest-survivors", action="store_true",
-                    help="copy the current tests into an existing workdir and rerun its survivors")
+                    help="copy the current tests into an existing workdir and rerun its "
+                         "survivors (and every mutant a changed test file reaches)")
     args = ap.parse_args(argv)
 
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -221,7 +222,10 @@ def main(argv: list[str] | None = None) -> int:
         picked = json.loads(pick_file.read_text()) if pick_file.is_file() else None
         if args.retest_survivors:
             status = results(work, env)
-            again = [n for n in (picked or status) if status.get(n) in ("survived", "no tests")]
+            # mutmut forgets the verdicts of every mutant a changed test file reaches:
+            # those are "not checked" now and run again with the survivors
+            again = [n for n in (picked or status)
+                     if status.get(n, "not checked") in ("survived", "no tests", "not checked")]
             for rel in ("tests", "pyproject.toml"):
                 src, dst = ROOT / rel, work / rel
                 if src.is_dir():
