@@ -6,7 +6,9 @@ follow by simulating each one `H` steps ahead behind the shield; that simulation
 `R` envs per env for `H` steps. The rule selector learns the planner's judgement
 instead: a network $Q_\theta(o) \in \mathbb{R}^R$ of the team's joint observation
 $o = (o_1, \dots, o_N)$ scores the rules and the team follows
-$r^\star = \arg\max_r Q_\theta(o)_r$ for this step. Per step it costs one network
+$r^\star = \arg\max_r Q_\theta(o)_r$ for this step (with `selector_margin` $\delta > 0$: the
+rule with the best mean label in training unless $r^\star$ is predicted to gain more than
+$\delta$ PoIs over it). Per step it costs one network
 call and the chosen rule's assignment: a reactive controller, centralised like the
 planner (it reads the true positions, the PoIs and their coverage to run the rule).
 
@@ -81,7 +83,7 @@ class RuleSelector(TensorDictModuleBase):
 
     The team follows $r^\star = \arg\max_r Q_\theta(o)_r$, or with a switch margin
     $\delta > 0$ the default rule $r_0$ (the best mean centred label seen in training,
-    `rule_prior`) unless $Q_r^\star - Q_{r_0} > \delta$: a selector that leaves the best
+    `rule_prior`) unless $Q_{r^\star} - Q_{r_0} > \delta$: a selector that leaves the best
     single rule only where it expects to gain more than $\delta$ PoIs.
 
     Reads `("agents", "observation")` `[B, N, D]` and the true-state keys the rules
