@@ -244,7 +244,7 @@ class CoverageEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg, s = self.config, self._state
         u = self._action_to_acceleration(tensordict.get((AGENTS, "action")))
-        pos, vel = double_integrator_step(s["position"], s["velocity"], u, cfg.dt, cfg.v_max)
+        pos, vel = self._integrate(s["position"], s["velocity"], u)
         poi, obst = s["poi"], s["obstacles"]
         d2_poi = squared_distance(pos, poi)  # [B,N,M]
         covered_before = s["coverage"] >= cfg.coverage_target
@@ -268,6 +268,13 @@ class CoverageEnv(EnvBase):
         out[AGENTS].set("reward", reward.unsqueeze(-1))
         out.update(done=terminated | truncated, terminated=terminated, truncated=truncated)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _integrate(
+        self, pos: torch.Tensor, vel: torch.Tensor, u: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step of the UAVs' motion, eq. (4) (`double_integrator_step`); a subclass
+        with another motion model overrides it (`PerturbedCoverageEnv`)."""
+        return double_integrator_step(pos, vel, u, self.config.dt, self.config.v_max)
 
     def _observe(self, pos: torch.Tensor, vel: torch.Tensor) -> dict:
         cfg, s = self.config, self._state

@@ -4,7 +4,8 @@
 - its stages, in order: `build` (nominal check and QP rows), `solve` (the backend's
   strategy, else constraint generation), `certify` (exact check, outputs);
   `presets` -- the paper's barriers from an env's config (`CBFShield.for_env`).
-- `DoubleIntegrator` -- the prediction model (eq. 4, 13).
+- `DoubleIntegrator` -- the prediction model (eq. 4, 13); `Disturbance` -- a bounded
+  model error the shield can be made robust to.
 - `constraints` -- the constraint builders.
 - `certificate` -- the exact check and the line search.
 - `qp` -- the batched QP types every backend shares; `backends` -- the QP backends.
@@ -23,6 +24,7 @@ from safe_coverage.shield.constraints import (
     ShieldState,
     VelocityLimit,
 )
+from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.qp import NoSolutionFound, QPProblem, QPSolution, QPStatus
 from safe_coverage.shield.transform import MODES, CBFShield, ShieldOutput
@@ -32,6 +34,7 @@ __all__ = [
     "ShieldOutput",
     "MODES",
     "DoubleIntegrator",
+    "Disturbance",
     "ConstraintBuilder",
     "Rows",
     "ShieldState",

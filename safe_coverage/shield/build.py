@@ -166,6 +166,9 @@ class BuildStage:
         qp_tightening: rows are tightened by this much (in units of `u`, at most half
             their slack).
         dtype: the computing dtype.
+        robust: the builders carry robust margins (`CBFShield(disturbance=...)`): a row's
+            slack may be negative (the stop action does not meet the robust condition in
+            the band next to a barrier) and is kept so, and such a problem keeps every row.
     """
 
     def __init__(
@@ -176,12 +179,14 @@ class BuildStage:
         local: bool,
         qp_tightening: float,
         dtype: torch.dtype,
+        robust: bool = False,
     ) -> None:
         self.builders = builders
         self.dynamics = dynamics
         self.local = local
         self.qp_tightening = qp_tightening
         self.dtype = dtype
+        self.robust = robust
         self._layouts: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
 
     # --- the state -----------------------------------------------------------------------
@@ -240,7 +245,10 @@ class BuildStage:
             finite = finite.unsqueeze(-1)
         if c.shape[-1]:
             unsafe = (c.amin(-1) < -unsafe_tol) | ~finite
-            ok = (a + b + c.clamp_min(0.0)).amin(-1) >= 0
+            c_pass, _ = cert.robust_constants(
+                c, cert.stack_tightenings(builders, state, local=local) if self.robust else None
+            )
+            ok = (a + b + c_pass).amin(-1) >= 0
         else:
             unsafe, ok = ~finite, torch.ones_like(finite)
         if local:
@@ -273,6 +281,8 @@ class BuildStage:
         # nominal violates are kept: viol is a subset of keep)
         radius = (1.0 - a_hat) * sqnorm(d).sum(-1).sqrt()
         keep = gd + radius.unsqueeze(-1) > s
+        if self.robust:  # stop action infeasible: the ball argument fails, keep every row
+            keep = keep | ((s < 0).any(-1, keepdim=True) & (s < INACTIVE))
         return Built(
             Screen(u_nom, nom_ok, unsafe, passed, need),
             Problems(q_nom, q_stop, g, s, keep, viol, q_need, ia, ib, sb),
@@ -300,7 +310,11 @@ class BuildStage:
     def tighten(self, slack: Tensor, mask: Tensor) -> Tensor:
         """Slack of unit rows clamped at 0 (rounding-level negative slack: the stop action
         stays feasible), tightened by `qp_tightening` (at most half), inactive rows at
-        `INACTIVE`."""
+        `INACTIVE`. With robust margins a negative slack is kept (the QP must move away
+        from the barrier) and tightened by `qp_tightening`."""
+        if self.robust:
+            s = slack - (0.5 * slack.abs()).clamp_max(self.qp_tightening)
+            return torch.where(mask, s, INACTIVE)
         s = slack.clamp_min(0.0)
         s = s - (0.5 * s).clamp_max(self.qp_tightening)
         return torch.where(mask, s, INACTIVE)

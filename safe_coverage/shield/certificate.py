@@ -34,6 +34,8 @@ from safe_coverage.shield.constraints.base import ConstraintBuilder, ShieldState
 __all__ = [
     "Certified",
     "stack_quadratics",
+    "stack_tightenings",
+    "robust_constants",
     "largest_alpha",
     "joint_requirement",
     "requirement_holds",
@@ -94,6 +96,40 @@ def stack_quadratics(
         )
         return z, z, z
     return torch.cat(parts_a, -1), torch.cat(parts_b, -1), torch.cat(parts_c, -1)
+
+
+def stack_tightenings(
+    builders: Sequence[ConstraintBuilder], state: ShieldState, *, local: bool = False
+) -> Tensor | None:
+    """Every builder's `tightening` (`local_tightening` with `local=True`) in the layout
+    of `stack_quadratics`, or `None` when no builder is tightened (the exact model)."""
+    ts = [b.local_tightening(state) if local else b.tightening(state) for b in builders]
+    if all(t is None for t in ts):
+        return None
+    shape = (state.batch_size, state.n_agents, -1) if local else (state.batch_size, -1)
+    parts = []
+    for builder, t in zip(builders, ts):
+        if t is None:  # an untightened builder: zeros in its layout
+            quad = builder.local_quadratic if local else builder.quadratic
+            t = torch.zeros_like(quad(state, torch.zeros_like(state.u_stop))[2])
+        parts.append(t.reshape(shape))
+    return torch.cat(parts, -1)
+
+
+def robust_constants(c: Tensor, t: Tensor | None) -> tuple[Tensor, Tensor]:
+    r"""`(c_robust, c_line)` from the exact conditions' constants `c` and their tightening `t`.
+
+    `c_robust = max(c, 0) - t` is the robust condition at the stop action (rounding-level
+    negative `c` clamped, as without a disturbance). Where it is `>= 0` the line search
+    keeps the robust condition; where the stop action itself does not meet it (a state in
+    the band next to a barrier, docs/shield.md "Robust margins") the line search keeps the
+    exact one, `max(c, 0)`, which the stop action always meets.
+    """
+    c0 = c.clamp_min(0.0)
+    if t is None:
+        return c0, c0
+    c_rob = c0 - t
+    return c_rob, torch.where(c_rob >= 0, c_rob, c0)
 
 
 def _holds(a: Tensor, b: Tensor, c: Tensor, alpha: Tensor) -> Tensor:
@@ -176,9 +212,15 @@ def certify_joint(
     """
     direction = candidate - state.u_stop
     a, b, c = stack_quadratics(builders, state, direction)
-    c = c.clamp_min(0.0)  # a barrier below 0 by rounding (unsafe_tol) must only not decrease
+    # a barrier below 0 by rounding (unsafe_tol) must only not decrease; robust margins:
+    # robust where the stop action meets them, exact elsewhere (robust_constants)
+    tight = stack_tightenings(builders, state)
+    c, c_line = robust_constants(c, tight)
     ones = torch.ones(state.batch_size, dtype=state.dtype, device=state.device)
     ok_rows = _holds(a, b, c, ones)
+    if tight is not None:  # the robust graph requirement, at the candidate itself
+        ok_rows = ok_rows & requirement_holds(builders, state, direction, ones)
+        c = c_line
     alpha_rows = _pull_back(a, b, c, ok_rows, ones)  # verified: rows hold on [0, alpha_rows]
     alpha = joint_requirement(builders, state, direction, alpha_rows)
     # Verify where the requirement pulled back: it must hold at the final alpha, and so
@@ -217,9 +259,10 @@ def certify_local(
     """
     direction = candidate - state.u_stop
     a, b, c = stack_quadratics(builders, state, direction, local=True)
-    c = c.clamp_min(0.0)
+    c, c_line = robust_constants(c, stack_tightenings(builders, state, local=True))
     ones = torch.ones(state.batch_size, state.n_agents, dtype=state.dtype, device=state.device)
     ok_rows = _holds(a, b, c, ones)
+    c = c_line
     if pull_back:
         alpha = _pull_back(a, b, c, ok_rows, ones)
     else:
@@ -234,13 +277,18 @@ def certify_local(
 def joint_margins(
     builders: Sequence[ConstraintBuilder], state: ShieldState, u: Tensor
 ) -> dict[str, Tensor]:
-    """Every builder's exact margins at `u` (direct evaluation), `{name: [B, C]}`."""
+    """Every builder's exact margins at `u` (direct evaluation; robust: minus the
+    builder's `tightening`), `{name: [B, C]}`."""
     out: dict[str, Tensor] = {}
     for builder in builders:
         key = builder.name
         while key in out:
             key = key + "_"
-        out[key] = builder.margin(state, u).reshape(state.batch_size, -1)
+        m = builder.margin(state, u)
+        t = builder.tightening(state)
+        if t is not None:
+            m = m - t
+        out[key] = m.reshape(state.batch_size, -1)
     return out
 
 

@@ -16,6 +16,7 @@ paper's barriers:
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Mapping
 from typing import Any
@@ -31,9 +32,17 @@ from safe_coverage.shield.constraints import (
     ObstacleBuilder,
     VelocityLimit,
 )
+from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
 
-__all__ = ["CONFIG_FIELDS", "BARRIER_NAMES", "env_config", "coverage_builders", "shield_for_env"]
+__all__ = [
+    "CONFIG_FIELDS",
+    "BARRIER_NAMES",
+    "env_config",
+    "coverage_builders",
+    "check_start",
+    "shield_for_env",
+]
 
 #: What the preset reads from `env.config`.
 CONFIG_FIELDS = (
@@ -99,22 +108,39 @@ def coverage_builders(
     connectivity_linearization: str = "conservative",
     connectivity_chords: int = 1,
     safety_margin: float = 1e-3,
+    disturbance: Disturbance | None = None,
 ) -> list[ConstraintBuilder]:
     """The paper's builders for a config (the arguments are `CBFShield.for_env`'s).
 
     `safety_margin` [m] keeps the barriers that far inside the config's limits
     (collision at $2 R_m$ + margin, obstacles at $R_o$ + margin, connectivity at
-    $R_c$ - margin with neighbours still counted up to $R_c$).
+    $R_c$ - margin with neighbours still counted up to $R_c$). With a `disturbance`
+    the barriers on $\\xi_k$ also keep the position error $\\delta_p$ of the true
+    position $x_{k+1} = \\xi_k + w^x_k$ (pairs $2\\delta_p$, obstacles and walls
+    $\\delta_p$); the shield itself adds the robust margins of the prediction.
+
+    Raises:
+        ValueError: naming `Disturbance.position`, where the env's start state would not
+            clear the tightened barriers (`check_start`).
     """
     etas = _rates(eta)
+    if disturbance is not None and not isinstance(disturbance, Disturbance):
+        raise TypeError(
+            f"CBFShield.for_env(disturbance=...) must be a Disturbance or None, got "
+            f"{type(disturbance).__name__}"
+        )
+    dp = 0.0 if disturbance is None else disturbance.position
+    margin = safety_margin + 2.0 * dp  # pair distances: 2 R_m + margin, R_c - margin
+    if dp:
+        check_start(cfg, safety_margin, dp)
     builders: list[ConstraintBuilder] = [
         CollisionBuilder(
-            cfg.uav_radius + safety_margin / 2,
+            cfg.uav_radius + margin / 2,
             neighbour_radius=cfg.comm_radius,
             eta=etas["collision"],
         ),
         ConnectivityBuilder(
-            cfg.comm_radius - safety_margin,
+            cfg.comm_radius - margin,
             cfg.near_radius,
             neighbour_radius=cfg.comm_radius,
             edges=connectivity_edges,
@@ -127,7 +153,7 @@ def coverage_builders(
     if obstacles:
         builders.append(
             ObstacleBuilder(
-                cfg.obstacle_safe_distance + safety_margin,
+                cfg.obstacle_safe_distance + safety_margin + dp,
                 sensing_radius=cfg.sensing_radius,
                 eta=etas["obstacle"],
             )
@@ -138,11 +164,39 @@ def coverage_builders(
             BoundaryBuilder(
                 (0.0, 0.0),
                 (cfg.area_size, cfg.area_size),
-                margin=boundary_margin,
+                margin=boundary_margin + dp,
                 eta=etas["boundary"],
             )
         )
     return builders
+
+
+def check_start(cfg: Any, safety_margin: float, dp: float) -> None:
+    """Refuse a position error the env's start state cannot clear.
+
+    The start grid keeps UAVs `2 R_m + spawn_margin` apart, obstacles `R_o + spawn_margin`
+    away and the start square's diagonal `spawn_margin` below `R_c` (`CoverageConfig`);
+    the tightened barriers need `safety_margin + 2 dp` between UAVs and below `R_c`.
+    Read only where the config has `spawn_margin` and `spawn_size`.
+
+    Raises:
+        ValueError: naming `Disturbance.position` and the limit.
+    """
+    spawn_margin = getattr(cfg, "spawn_margin", None)
+    spawn_size = getattr(cfg, "spawn_size", None)
+    if spawn_margin is None or spawn_size is None:
+        return
+    need = safety_margin + 2.0 * dp
+    diagonal = spawn_size * math.sqrt(2.0)
+    if spawn_margin < need or diagonal + need >= cfg.comm_radius:
+        limit = min(spawn_margin - safety_margin, cfg.comm_radius - diagonal - safety_margin) / 2
+        raise ValueError(
+            f"Disturbance.position={dp!r}: the start state would not clear the tightened "
+            f"barriers (UAVs start 2 R_m + spawn_margin = {2 * cfg.uav_radius + spawn_margin:g} m "
+            f"apart and the start square's diagonal is {diagonal:g} m, but the barriers need "
+            f"safety_margin + 2 * position = {need:g} m of both); accepted: position <= "
+            f"{max(limit, 0.0):g} m for this config (or raise CoverageConfig.spawn_margin)"
+        )
 
 
 def _has_key(env: Any, key: Any, cfg: Any) -> bool:
@@ -169,7 +223,9 @@ def shield_for_env(
     cfg = env_config(env)
     obstacle_key = options.pop("obstacle_key", "obstacle_position")
     obstacles = obstacle_key is not None and _has_key(env, obstacle_key, cfg)
-    barriers = coverage_builders(cfg, obstacles=obstacles, **builders)
+    barriers = coverage_builders(
+        cfg, obstacles=obstacles, disturbance=options.get("disturbance"), **builders
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the config already warned about Lemma 2
         shield = cls(

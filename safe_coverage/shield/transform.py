@@ -37,6 +37,7 @@ root of the following step, so the *root* entries of step `t` describe step `t-1
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import warnings
@@ -57,6 +58,7 @@ from safe_coverage.shield._compile import CompileCache
 from safe_coverage.shield.build import BuildStage, Screen, unsafe_tolerance
 from safe_coverage.shield.certify import CertifyStage, Outcome, delivered_dtype
 from safe_coverage.shield.constraints import ConstraintBuilder, PairIndex, ShieldState
+from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.presets import shield_for_env
 from safe_coverage.shield.qp import QPProblem
@@ -173,6 +175,16 @@ class CBFShield(Transform):
             compilation fails the shield warns once and runs eager. Compiling takes
             tens of seconds on a CPU (once per batch-size regime); outputs equal the
             eager ones up to floating-point reassociation.
+        disturbance: a `Disturbance` (bounded position / velocity error per agent and
+            step, optionally a one-step actuation delay): every builder's condition is
+            tightened by the worst case of the error (robust margins, docs/shield.md
+            "Robust margins"), so the executed action keeps every barrier for every
+            disturbance within the bound wherever `shield_fallback` is not set. `None`
+            (default): the exact model. Builders without a robust form
+            (`ConstraintBuilder.disturbed` is `None`) are refused.
+        pending_key: with `Disturbance(delay=True)`, where the env reports the action it
+            applies at its next step (`[..., N, 2]`, the previous step's certified
+            action); the shield certifies its action for the state that one produces.
 
     Examples:
         >>> from safe_coverage.shield import CBFShield, DoubleIntegrator
@@ -217,6 +229,8 @@ class CBFShield(Transform):
         generation_rounds: int = 1,
         dtype: torch.dtype = torch.float64,
         compile: bool = False,
+        disturbance: Disturbance | None = None,
+        pending_key: NestedKey = ("agents", "action_pending"),
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"CBFShield(mode={mode!r}); accepted values: {list(MODES)}")
@@ -226,6 +240,14 @@ class CBFShield(Transform):
             )
         check_int("CBFShield", "n_agents", n_agents, minimum=1)
         constraints = list(constraints)
+        if disturbance is not None and not isinstance(disturbance, Disturbance):
+            raise TypeError(
+                f"CBFShield(disturbance=...) must be a Disturbance or None, got {type(disturbance).__name__}"
+            )
+        if disturbance is not None and disturbance.active:
+            constraints = self._robust_builders(constraints, disturbance, dynamics)
+        else:
+            disturbance = None
         for k, c in enumerate(constraints):
             if not isinstance(c, ConstraintBuilder):
                 raise TypeError(
@@ -289,13 +311,22 @@ class CBFShield(Transform):
         )
         self.compute_dtype = dtype
         self.compile = bool(compile)
+        self.disturbance = disturbance
+        self.delay = disturbance is not None and disturbance.delay
+        self.pending_key = unravel_key(pending_key)
+        robust = any(c.error > 0 for c in constraints)
         # --- the stages ---------------------------------------------------------------------
         local = mode == "decentralized"
         self.backend_name, self.backend = self._resolve_backend(
             backend, backend_settings, self.compile
         )
         self._build = BuildStage(
-            self.constraints, dynamics, local=local, qp_tightening=self.qp_tightening, dtype=dtype
+            self.constraints,
+            dynamics,
+            local=local,
+            qp_tightening=self.qp_tightening,
+            dtype=dtype,
+            robust=robust,
         )
         self._generic = ConstraintGeneration(
             self.backend,
@@ -322,6 +353,30 @@ class CBFShield(Transform):
             problem = c.check_dynamics(dynamics)
             if problem:
                 warnings.warn(f"CBFShield: {problem}", stacklevel=2)
+
+    @staticmethod
+    def _robust_builders(
+        constraints: list[ConstraintBuilder], disturbance: Disturbance, dynamics: DoubleIntegrator
+    ) -> list[ConstraintBuilder]:
+        """Copies of the builders with their prediction errors set from `disturbance`."""
+        disturbance.check(dynamics.dt, dynamics.v_max)
+        e_xi, e_v = disturbance.errors(dynamics.dt)
+        errors = {"pair": 2.0 * e_xi, "agent": e_xi, "velocity": e_v, "none": 0.0}
+        out = []
+        for k, c in enumerate(constraints):
+            if not isinstance(c, ConstraintBuilder):
+                raise TypeError(
+                    f"CBFShield(constraints[{k}]) must be a ConstraintBuilder, got {type(c).__name__}"
+                )
+            if c.disturbed not in errors:
+                raise ValueError(
+                    f"CBFShield(disturbance=...): constraint {c.name!r} ({type(c).__name__}) has no "
+                    f"robust form (its `disturbed` is {c.disturbed!r}; accepted: {list(errors)})"
+                )
+            c = copy.deepcopy(c)
+            c.set_error(errors[c.disturbed])
+            out.append(c)
+        return out
 
     @staticmethod
     def _resolve_backend(backend, settings, compile: bool):
@@ -399,7 +454,10 @@ class CBFShield(Transform):
             connectivity_linearization: `"conservative"` (chord fan, default) or
                 `"tangent"` (the paper's); see `ConnectivityBuilder`.
             connectivity_chords: chords per side of the conservative fan.
-            **kwargs: any other `CBFShield` keyword (keys, penalty, dtype, ...).
+            **kwargs: any other `CBFShield` keyword (keys, penalty, dtype, ...). With
+                `disturbance=Disturbance(...)` the barriers also keep the position error
+                of the true positions (`presets.coverage_builders`) and a position bound
+                the env's start state cannot clear is refused (`presets.check_start`).
 
         Examples:
             >>> shield = CBFShield.for_env(env, mode="decentralized")  # doctest: +SKIP
@@ -478,12 +536,42 @@ class CBFShield(Transform):
         velocity: Tensor,
         obstacles: Tensor | None = None,
         nominal: Tensor | None = None,
+        pending: Tensor | None = None,
     ) -> ShieldState:
-        """Flatten the leading dims and build the `ShieldState` (compute dtype)."""
-        return self._state(*self._flatten(position, velocity, obstacles), nominal)
+        """Flatten the leading dims and build the `ShieldState` (compute dtype; with an
+        actuation delay, of the state the `pending` action produces)."""
+        x, v, obs = self._flatten(position, velocity, obstacles)
+        return self._state(*self._delayed(x, v, pending), obs, nominal)
+
+    def _delayed(self, x: Tensor, v: Tensor, pending: Tensor | None) -> tuple[Tensor, Tensor]:
+        r"""With an actuation delay: the state the pending action produces, the one the
+        certified action will be applied from,
+        $\hat x = x + \Delta t\, v$, $\hat v = v + \Delta t\, u_{pending}$ (non-finite
+        pending entries count as the stop action)."""
+        if not self.delay:
+            return x, v
+        if pending is None:
+            raise ValueError(
+                f"CBFShield(disturbance=Disturbance(delay=True)) needs the pending action "
+                f"(`pending=` of filter, key {self.pending_key!r} of the tensordict)"
+            )
+        if pending.shape[-2:] != (self.n_agents, 2) or math.prod(pending.shape[:-2]) != x.shape[0]:
+            raise ValueError(
+                f"CBFShield: the pending action {self.pending_key!r} must be [..., n_agents="
+                f"{self.n_agents}, 2] like the position, got {tuple(pending.shape)}"
+            )
+        p = pending.reshape(x.shape).to(device=x.device, dtype=x.dtype)
+        dt = self.dynamics.dt
+        p = torch.where(torch.isfinite(p), p, v * (-1.0 / dt))
+        return x + dt * v, v + dt * p
 
     def filter(
-        self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
+        self,
+        action: Tensor,
+        position: Tensor,
+        velocity: Tensor,
+        obstacles: Tensor | None = None,
+        pending: Tensor | None = None,
     ) -> ShieldOutput:
         """Shield a nominal action (no TensorDict needed): build -> solve -> certify.
 
@@ -492,6 +580,9 @@ class CBFShield(Transform):
             position: `[..., N, 2]`.
             velocity: `[..., N, 2]`.
             obstacles: `[..., K, 2]` or `[K, 2]` (shared), or `None`.
+            pending: with an actuation delay (`Disturbance(delay=True)`), `[..., N, 2]` the
+                action the env applies at its next step; the returned action is certified
+                for the state that one produces (it is applied one step later).
 
         Returns:
             `ShieldOutput`.
@@ -510,6 +601,7 @@ class CBFShield(Transform):
         lead = action.shape[:-2]
         tol = unsafe_tolerance(self.unsafe_tol, position.dtype, velocity.dtype)
         x, v, obs = self._flatten(position, velocity, obstacles)
+        x, v = self._delayed(x, v, pending)
         B, N = x.shape[0], self.n_agents
         u_raw = action.reshape(B, N, 2)
         local = self.mode == "decentralized"
@@ -603,29 +695,41 @@ class CBFShield(Transform):
             )
 
     def build_qp(
-        self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
+        self,
+        action: Tensor,
+        position: Tensor,
+        velocity: Tensor,
+        obstacles: Tensor | None = None,
+        pending: Tensor | None = None,
     ) -> QPProblem:
         """The full projection QP the shield solves (before its exact row pruning).
 
         Joint mode: `B` problems over `2N` inputs; decentralized: `B * N` problems
         over 2 inputs (agent-major within an env). Non-finite nominals are replaced by
-        the stop action, as in `filter`. Rows are unit-norm and tightened.
+        the stop action, as in `filter`. Rows are unit-norm and tightened (`pending`:
+        as in `filter`).
         """
-        state = self.make_state(position, velocity, obstacles)
+        state = self.make_state(position, velocity, obstacles, pending=pending)
         B, N = state.batch_size, state.n_agents
         u = action.reshape(B, N, 2).to(self.compute_dtype)
         u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, state.u_stop)
         return self._build.qp(state, u)
 
     def violations(
-        self, action: Tensor, position: Tensor, velocity: Tensor, obstacles: Tensor | None = None
+        self,
+        action: Tensor,
+        position: Tensor,
+        velocity: Tensor,
+        obstacles: Tensor | None = None,
+        pending: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Exact joint check of an executed action: `(max violation [B], graph broken [B])`.
 
-        Evaluates every builder's exact condition jointly (whatever the mode) and the
-        joint requirement (connected predicted graph); for measuring decentralized mode.
+        Evaluates every builder's exact condition jointly (whatever the mode; robust
+        margins included) and the joint requirement (connected predicted graph); for
+        measuring decentralized mode.
         """
-        state = self.make_state(position, velocity, obstacles)
+        state = self.make_state(position, velocity, obstacles, pending=pending)
         u = action.reshape(state.batch_size, self.n_agents, 2).to(self.compute_dtype)
         state.nominal = u
         return cert.joint_violation(list(self.constraints), state, u)
@@ -649,7 +753,8 @@ class CBFShield(Transform):
         obstacles = (
             self._get(tensordict, self.obstacle_key, "obstacle") if self._needs_obstacles else None
         )
-        out = self.filter(action, position, velocity, obstacles)
+        pending = self._get(tensordict, self.pending_key, "pending action") if self.delay else None
+        out = self.filter(action, position, velocity, obstacles, pending)
         tensordict.set(self.action_key, out.action)
         tensordict.set(self.safe_action_key, out.action)
         tensordict.set(self.correction_key, out.correction)
@@ -734,6 +839,12 @@ class CBFShield(Transform):
                 raise KeyError(
                     f"CBFShield: {what} {key!r} is not in the observation spec; available: {keys}"
                 )
+        if self.delay and self.pending_key not in keys:
+            raise KeyError(
+                f"CBFShield(disturbance=Disturbance(delay=True)): pending_key {self.pending_key!r} is "
+                f"not in the observation spec (an env with an actuation delay reports the action it "
+                f"applies next); available: {keys}"
+            )
         if self._needs_obstacles and self.obstacle_key not in keys:
             raise KeyError(
                 f"CBFShield: obstacle_key {self.obstacle_key!r} is not in the observation spec (pass "

@@ -155,10 +155,22 @@ class ConstraintBuilder(nn.Module):
     uses_eta: ClassVar[bool] = True
     #: Whether the builder reads `state.obstacles` (then the shield reads its obstacle key).
     reads_obstacles: ClassVar[bool] = False
+    #: What a bounded model error perturbs in the builder's condition (`CBFShield(disturbance=...)`,
+    #: docs/shield.md "Robust margins"): `"pair"` (it reads $\xi_i - \xi_j$), `"agent"`
+    #: ($\xi_i$), `"velocity"` ($v_{k+1}$), `"none"` (the input itself); `None`: the builder
+    #: has no robust form, and a shield with a disturbance refuses it.
+    disturbed: ClassVar[str | None] = None
 
     def __init__(self, *, eta: float = 0.5) -> None:
         super().__init__()
         self.eta = check_eta(type(self).__name__, eta) if self.uses_eta else 1.0
+        #: The bound on the error of the prediction the condition reads ($\xi_i - \xi_j$,
+        #: $\xi_i$ or $v_{k+1}$, per `disturbed`); `0`: the exact model. Set by the shield.
+        self.error = 0.0
+
+    def set_error(self, error: float) -> None:
+        """Make the condition robust to a prediction error of norm `<= error` (see `tightening`)."""
+        self.error = check_positive(type(self).__name__, "error", error, allow_zero=True)
 
     # --- the two things a builder must provide ----------------------------------------------
     def linearize(self, state: ShieldState) -> Rows:
@@ -231,6 +243,25 @@ class ConstraintBuilder(nn.Module):
         checks Lemma 2's speed bound here).
         """
         return None
+
+    # --- robust margins (a bounded model error) ---------------------------------------------
+    def tightening(self, state: ShieldState) -> Tensor | None:
+        """How much the exact condition is tightened so it holds for every prediction error
+        of norm `<= error`, shaped like `quadratic`'s `c` (`>= 0`; `0` where inactive), or
+        `None` without an error (default).
+
+        The robust condition is `margin(state, u) - tightening(state) >= 0`: the shift
+        depends on the state only, so the condition stays a quadratic along any line.
+        `stop_rows` / `local_rows` already carry it.
+        """
+        return None
+
+    def local_tightening(self, state: ShieldState) -> Tensor | None:
+        """`tightening` of `local_margin`, shaped like `local_quadratic`'s `c`.
+
+        Default: agent builders' `tightening`; a pairwise builder with a robust form
+        overrides it."""
+        return self.tightening(state) if self.coupling == "agent" else None
 
     # --- optional -------------------------------------------------------------------------
     def quadratic(self, state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -39,6 +39,7 @@ class BoundaryBuilder(ConstraintBuilder):
     name = "boundary"
     coupling = "agent"
     convex = True
+    disturbed = "agent"
 
     def __init__(
         self,
@@ -78,11 +79,20 @@ class BoundaryBuilder(ConstraintBuilder):
         n, b = self.normals.to(state.xi), self.bounds.to(state.xi)
         return b - state.xi @ n.T
 
+    def tightening(self, state: ShieldState) -> Tensor | None:
+        r"""Robust form: a linear barrier with unit normals drops by at most the agent's
+        prediction error `E`, so it is tightened by `E`, `[B, N, 4]`."""
+        if not self.error:
+            return None
+        return torch.full_like(self.barrier(state), self.error)
+
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
             n = self.normals.to(state.xi)
             g = (state.dt2 * n).expand(state.batch_size, state.n_agents, 4, 2)
             h = self.eta * self.barrier(state)
+            if self.error:
+                h = h - self.error
             ones = torch.ones_like(h, dtype=torch.bool)
             return Rows(g=g, h=h, mask=ones, coupling="agent", norm=state.dt2)
 

@@ -47,6 +47,7 @@ class CollisionBuilder(ConstraintBuilder):
     name = "collision"
     coupling = "pair"
     convex = True
+    disturbed = "pair"
 
     def __init__(
         self, uav_radius: float, *, neighbour_radius: float | None = None, eta: float = 0.5
@@ -78,10 +79,32 @@ class CollisionBuilder(ConstraintBuilder):
 
         return state.memo(f"collision_active/{id(self)}", build)
 
+    def tightening(self, state: ShieldState) -> Tensor | None:
+        r"""Robust form, for a pair prediction error $\|e\| \le E$ (`error`): the worst
+        case of $\|p + e\|^2 \ge s^2$, $s^2 = 4R_m^2 + (1 - \eta) h$, is
+        $\|p\| \ge s + E$, so the condition is tightened by $2 E s + E^2$, `[B, P, 1]`."""
+        if not self.error:
+            return None
+
+        def build() -> Tensor:
+            E = self.error
+            s = ((2 * self.uav_radius) ** 2 + (1 - self.eta) * self.barrier(state)).clamp_min(0.0)
+            t = (2.0 * E) * s.sqrt() + E * E
+            return torch.where(self.active(state), t, torch.zeros_like(t)).unsqueeze(-1)
+
+        return state.memo(f"collision_tightening/{id(self)}", build)
+
+    def local_tightening(self, state: ShieldState) -> Tensor | None:
+        r"""Half of the pair's `tightening` per agent slot, `[B, N, N-1]`."""
+        t = self.tightening(state)
+        return None if t is None else 0.5 * state.to_slots(t.squeeze(-1))
+
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
             g = (-2.0 * state.dt2) * state.pair_diff
             h = self.eta * self.barrier(state)
+            if self.error:
+                h = h - self.tightening(state).squeeze(-1)
             return Rows(
                 g=g.unsqueeze(-2),
                 h=h.unsqueeze(-1),
@@ -145,6 +168,8 @@ class CollisionBuilder(ConstraintBuilder):
 
         def build() -> Rows:
             d, c, act = self._local_geometry(state)
+            if self.error:
+                c = c - self.local_tightening(state)
             B, N = state.batch_size, state.n_agents
             inv = 1.0 / clamp_tiny(state.to_slots(state.pair_dist))
             g = d * (-inv).unsqueeze(-1)

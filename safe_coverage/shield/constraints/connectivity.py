@@ -57,7 +57,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_int
-from ._polygon import chord_fan
+from ._polygon import POLYGON_SHRINK, chord_fan
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, first_crossing, sqnorm
 
 __all__ = [
@@ -258,6 +258,7 @@ class ConnectivityBuilder(ConstraintBuilder):
     name = "connectivity"
     coupling = "pair"
     convex = False
+    disturbed = "pair"
 
     def __init__(
         self,
@@ -364,6 +365,41 @@ class ConnectivityBuilder(ConstraintBuilder):
         """$h^c_{ij}(\\xi_k)$ for every pair, `[B, P]`."""
         return self.comm_radius**2 - state.pair_dist2
 
+    def _disc(self, state: ShieldState) -> Tensor:
+        r"""$t = \sqrt{\|\xi_{ij}\|^2 + \eta\, h^+}$, the radius of the exact disc, `[B, P]`."""
+        return state.memo(
+            f"connectivity_disc/{id(self)}",
+            lambda: (state.pair_dist2 + self.allowed_decrease(state)).sqrt(),
+        )
+
+    def tightening(self, state: ShieldState) -> Tensor | None:
+        r"""Robust form, for a pair prediction error $\|e\| \le E$ (`error`): the worst
+        case of $\|p + e\| \le t$ is $\|p\| \le t - E$ (the disc's radius shrinks by
+        `E`), so the condition $t^2 - \|p\|^2 \ge 0$ is tightened by $2 E t - E^2$,
+        `[B, P, 1]`."""
+        if not self.error:
+            return None
+
+        def build() -> Tensor:
+            E = self.error
+            t = self._disc(state)
+            t = (2.0 * E) * t - E * E
+            return torch.where(self.active(state), t, torch.zeros_like(t)).unsqueeze(-1)
+
+        return state.memo(f"connectivity_tightening/{id(self)}", build)
+
+    def local_tightening(self, state: ShieldState) -> Tensor | None:
+        r"""The midpoint disc's radius shrinks by `E / 2`: a quarter of the pair's
+        `tightening` per agent slot, `[B, N, N-1]`."""
+        t = self.tightening(state)
+        return None if t is None else 0.25 * state.to_slots(t.squeeze(-1))
+
+    @property
+    def graph_radius(self) -> float:
+        r"""The radius of the predicted graph the joint requirement checks: `comm_radius`
+        minus the pair prediction error."""
+        return self.comm_radius - self.error if self.error else self.comm_radius
+
     # --- the builder protocol -----------------------------------------------------------------
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
@@ -371,6 +407,8 @@ class ConnectivityBuilder(ConstraintBuilder):
             if self.linearization == "tangent":
                 g = (2.0 * state.dt2) * state.pair_diff
                 h = self.allowed_decrease(state)
+                if self.error:
+                    h = h - self.tightening(state).squeeze(-1)
                 norm = ((2.0 * state.dt2) * state.pair_dist).unsqueeze(-1)
                 return Rows(g.unsqueeze(-2), h.unsqueeze(-1), act, "pair", norm)
             # disc in z = dt^2 (delta_i - delta_j): ||xi_ij + z||^2 <= ||xi_ij||^2 + eta h
@@ -379,6 +417,9 @@ class ConnectivityBuilder(ConstraintBuilder):
             if isinstance(reach, Tensor):  # ||delta_i - delta_j|| <= reach_i + reach_j
                 reach = reach.index_select(1, state.pairs.i) + reach.index_select(1, state.pairs.j)
             radius = (d2 + self.allowed_decrease(state)).sqrt()
+            if self.error:  # the robust disc (the stop action may lie outside it; the fan's
+                # vertex on the axis, where the answer may now land, shrunk like the others)
+                radius = (radius - self.error).clamp_min(0.0) * POLYGON_SHRINK
             n, slack = chord_fan(state.pair_diff, d2.sqrt(), radius, state.dt2 * reach, self.chords)
             g = state.dt2 * n  # [B, P, 2K, 2] acting on delta_i - delta_j
             return Rows(g, slack, act.expand_as(slack), "pair", state.dt2)
@@ -405,10 +446,13 @@ class ConnectivityBuilder(ConstraintBuilder):
             reach = state.reach_bound()
             if isinstance(reach, Tensor):
                 reach = reach.unsqueeze(-1)
+            radius = (0.25 * d2 + c.clamp_min(0.0)).sqrt()
+            if self.error:
+                radius = (radius - 0.5 * self.error).clamp_min(0.0) * POLYGON_SHRINK
             n, slack = chord_fan(
                 d,
                 0.5 * d2.sqrt(),
-                (0.25 * d2 + c.clamp_min(0.0)).sqrt(),
+                radius,
                 state.dt2 * reach,
                 self.chords,
             )
@@ -472,22 +516,44 @@ class ConnectivityBuilder(ConstraintBuilder):
         $R_c$ on an interval $[0, t_{ij}]$ (a concave quadratic in alpha),
         and the graph of edges with $t_{ij} \\ge \\tau$ is connected for the
         largest such $\\tau$ -- exactly, no bisection.
+
+        With a prediction `error` $E$ the predicted graph has radius $R_c - E$
+        (`graph_radius`) where the current graph is connected at that radius (the stop
+        action keeps the robust requirement), and $R_c$ elsewhere: there the robust
+        requirement cannot be restored by pulling back, and the nominal one is kept.
         """
         if not self.check_graph or state.n_agents < 2:
             return alpha
-        present, bad, dd = self._disconnects(state, direction, alpha)
+        radius2 = self._pull_back_radius2(state)
+        present, bad, dd = self._disconnects(state, direction, alpha, radius2)
         if torch.compiler.is_compiling():  # one branch-free graph
-            return torch.where(bad, self._bottleneck(state, dd, present, alpha), alpha)
+            return torch.where(bad, self._bottleneck(state, dd, present, alpha, radius2=radius2), alpha)
         idx = bad.nonzero().squeeze(-1)
         if idx.numel() == 0:
             return alpha
         # eager: the bottleneck only for the envs whose predicted graph disconnects
-        sub = self._bottleneck(state, dd[idx], present[idx], alpha[idx], idx)
+        r2 = radius2 if not isinstance(radius2, Tensor) else radius2[idx]
+        sub = self._bottleneck(state, dd[idx], present[idx], alpha[idx], idx, radius2=r2)
         return alpha.index_copy(0, idx, sub)
 
-    def _disconnects(self, state: ShieldState, direction: Tensor, alpha: Tensor):
+    def _pull_back_radius2(self, state: ShieldState) -> Tensor | float:
+        r"""The squared radius of `joint_requirement`'s predicted graph (`[B]` with an
+        error, see there)."""
+        if not self.error:
+            return self.comm_radius**2
+
+        def build() -> Tensor:
+            r2 = self.graph_radius**2
+            ok = graph_connected(state.pairs_to_matrix(state.pair_dist2 <= r2, False))
+            return torch.where(ok, r2, self.comm_radius**2).to(state.dtype)
+
+        return state.memo(f"pull_back_radius2/{id(self)}", build)
+
+    def _disconnects(
+        self, state: ShieldState, direction: Tensor, alpha: Tensor, radius2: Tensor | float
+    ):
         """`(present [B, P], bad [B], dd [B, P, 2])`: `bad` where the graph on
-        $\\xi_k$ is connected and the predicted one at `alpha` is not."""
+        $\\xi_k$ is connected and the predicted one at `alpha` (radius `sqrt(radius2)`) is not."""
         present = state.pair_dist2 <= self.neighbour_radius**2  # [B, P]
         now = state.memo(
             f"connected_now/{id(self)}",
@@ -495,17 +561,26 @@ class ConnectivityBuilder(ConstraintBuilder):
         )
         dd = state.pairwise(direction)
         d1 = state.pair_diff + (state.dt2 * alpha).view(-1, 1, 1) * dd
-        pred = graph_connected(state.pairs_to_matrix(sqnorm(d1) <= self.comm_radius**2, False))
+        if isinstance(radius2, Tensor):
+            radius2 = radius2.unsqueeze(-1)
+        pred = graph_connected(state.pairs_to_matrix(sqnorm(d1) <= radius2, False))
         return present, now & ~pred, dd
 
     def requirement_holds(self, state: ShieldState, direction: Tensor, alpha: Tensor) -> Tensor:
-        """`[B]` bool: the predicted graph at `alpha` stays connected (no bottleneck)."""
+        """`[B]` bool: the predicted graph at `alpha` stays connected (no bottleneck), at
+        `graph_radius`."""
         if not self.check_graph or state.n_agents < 2:
             return torch.ones(state.batch_size, dtype=torch.bool, device=state.device)
-        return ~self._disconnects(state, direction, alpha)[1]
+        return ~self._disconnects(state, direction, alpha, self.graph_radius**2)[1]
 
     def _bottleneck(
-        self, state: ShieldState, dd: Tensor, present: Tensor, alpha: Tensor, idx=None
+        self,
+        state: ShieldState,
+        dd: Tensor,
+        present: Tensor,
+        alpha: Tensor,
+        idx=None,
+        radius2: Tensor | float | None = None,
     ) -> Tensor:
         """`min(alpha, tau*)`: the largest `tau` whose current edges with `t_ij >= tau`
         connect the graph (`t_ij`: when edge `ij` leaves $R_c$ along the line)."""
@@ -513,7 +588,9 @@ class ConnectivityBuilder(ConstraintBuilder):
         d2 = state.pair_dist2 if idx is None else state.pair_dist2[idx]
         a = -(state.dt2 * state.dt2) * sqnorm(dd)
         b = (-2.0 * state.dt2) * dot(xi, dd)
-        c = self.comm_radius**2 - d2
+        if radius2 is None:
+            radius2 = self.comm_radius**2
+        c = (radius2.unsqueeze(-1) if isinstance(radius2, Tensor) else radius2) - d2
         t = torch.where(present, first_crossing(a, b, c), -math.inf)  # [b, P]
         B, P = t.shape[0], t.shape[1]
         keep = present.unsqueeze(1) & (t.unsqueeze(1) >= t.unsqueeze(2))  # [b, cand, P]

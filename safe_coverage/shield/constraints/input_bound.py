@@ -41,6 +41,7 @@ class InputBound(ConstraintBuilder):
     name = "input"
     coupling = "agent"
     uses_eta = False
+    disturbed = "none"
 
     def __init__(self, u_max: float, *, sides: int = 8):
         super().__init__()

@@ -48,6 +48,7 @@ class ObstacleBuilder(ConstraintBuilder):
     coupling = "agent"
     reads_obstacles = True
     convex = True
+    disturbed = "agent"
 
     def __init__(
         self, safe_distance: float, *, sensing_radius: float | None = None, eta: float = 0.5
@@ -83,6 +84,23 @@ class ObstacleBuilder(ConstraintBuilder):
         """`[B, N, K]` bool: obstacle `l` is sensed by UAV `i`."""
         return self._geometry(state)[2]
 
+    def tightening(self, state: ShieldState) -> Tensor | None:
+        r"""Robust form, for an agent prediction error $\|e\| \le E$ (`error`): the worst
+        case of $\|p - o\|^2 \ge s^2$, $s^2 = R_o^2 + (1 - \eta) h$, is
+        $\|p - o\| \ge s + E$: tightened by $2 E s + E^2$, `[B, N, K]`."""
+        if not self.error:
+            return None
+
+        def build() -> Tensor:
+            _, e, act = self._geometry(state)
+            E = self.error
+            r2 = self.safe_distance**2
+            s = (r2 + (1 - self.eta) * (sqnorm(e) - r2)).clamp_min(0.0)
+            t = (2.0 * E) * s.sqrt() + E * E
+            return torch.where(act, t, torch.zeros_like(t))
+
+        return state.memo(f"obstacle_tightening/{id(self)}", build)
+
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
             if state.n_obstacles == 0:
@@ -93,6 +111,8 @@ class ObstacleBuilder(ConstraintBuilder):
             g = (-2.0 * state.dt2) * e
             e2 = sqnorm(e)
             h = self.eta * (e2 - self.safe_distance**2)
+            if self.error:
+                h = h - self.tightening(state)
             return Rows(g=g, h=h, mask=act, coupling="agent", norm=(2.0 * state.dt2) * e2.sqrt())
 
         return state.memo(f"stop_rows/{id(self)}", build)

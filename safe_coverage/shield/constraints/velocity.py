@@ -42,6 +42,7 @@ class VelocityLimit(ConstraintBuilder):
     name = "velocity"
     coupling = "agent"
     uses_eta = False
+    disturbed = "velocity"
 
     def __init__(self, v_max: float, *, sides: int = 8):
         super().__init__()
@@ -57,7 +58,7 @@ class VelocityLimit(ConstraintBuilder):
                 else torch.zeros_like(state.u_stop)
             )
             g = rotate_to(self.normals.to(state.xi), ref)  # [B, N, M, 2]
-            rad = self.v_max / state.dt * (POLYGON_SHRINK * math.cos(math.pi / self.sides))
+            rad = self.speed / state.dt * (POLYGON_SHRINK * math.cos(math.pi / self.sides))
             h = torch.full(g.shape[:-1], rad, dtype=g.dtype, device=g.device)
             ones = torch.ones_like(h, dtype=torch.bool)
             return Rows(g=g, h=h, mask=ones, coupling="agent", norm=1.0)
@@ -67,9 +68,30 @@ class VelocityLimit(ConstraintBuilder):
     def linearize(self, state: ShieldState) -> Rows:
         return self.u_form(state, self.stop_rows(state))
 
+    @property
+    def speed(self) -> float:
+        """The speed the QP's polygon keeps: `v_max` minus the velocity error `error`."""
+        return self.v_max - self.error if self.error else self.v_max
+
+    def set_error(self, error: float) -> None:
+        """A velocity prediction error `< v_max` (the robust speed disc is `v_max - error`)."""
+        super().set_error(error)
+        if self.error >= self.v_max:
+            raise ValueError(
+                f"VelocityLimit: the velocity error {error!r} must be < v_max = {self.v_max!r}"
+            )
+
+    def tightening(self, state: ShieldState) -> Tensor | None:
+        r"""Robust form: $\|v_{k+1} + e\| \le v_{max}$ for every $\|e\| \le E$ is
+        $\|v_{k+1}\| \le v_{max} - E$: tightened by $2 v_{max} E - E^2$, `[B, N, 1]`."""
+        if not self.error:
+            return None
+        E = self.error
+        return state.xi.new_full((state.batch_size, state.n_agents, 1), 2.0 * self.v_max * E - E * E)
+
     def reach(self, state: ShieldState) -> float:
-        """The polygon is inscribed in `||u - u_stop|| <= v_max / dt`."""
-        return self.v_max / state.dt
+        """The polygon is inscribed in `||u - u_stop|| <= speed / dt`."""
+        return self.speed / state.dt
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         v1 = state.velocity + state.dt * u
