@@ -424,3 +424,29 @@ def test_certify_stage_decentralized_outputs():
     assert quiet.fallback_agent.tolist() == [[False, False, True], [False, False, False]]
     assert quiet.fallback.tolist() == [True, False]
     assert torch.equal(quiet.action[0, 1], u_raw[0, 1]), "not needed, not passed: the nominal"
+
+
+def test_the_compiled_branches_give_the_eager_results(monkeypatch):
+    """Under `torch.compile` the pull-back runs on every row and the requirement is always
+    checked again (no data-dependent branches): the same alpha and actions as eager."""
+    s = state(B=3)
+    cand = torch.randn(3, 2, 2, generator=torch.Generator().manual_seed(7), dtype=D)
+    a, b, c = t([0.0], [0.0], [0.0]), t([-2.0], [1.0], [-4.0]), t([1.0], [1.0], [1.0])
+    ones = torch.ones(3, dtype=D)
+    ok = cert._holds(a, b, c, ones)
+    rows = Quad(a, b, c)
+    req = Requirement(lambda al: torch.where(torch.arange(3) == 1, al.clamp_max(0.3), al))
+    eager_alpha = cert._pull_back(a, b, c, ok, ones)
+    eager = cert.certify_joint([rows, req], s, cand)
+    shrinking = Requirement(lambda al: torch.where(torch.arange(3) == 2, 0.5 * al, al))
+    eager_shrunk = cert.certify_joint([rows, shrinking], s, cand)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    assert torch.equal(cert._pull_back(a, b, c, ok, ones), eager_alpha)
+    assert eager_alpha.tolist() == [0.5 * SHRINK, 1.0, 0.25 * SHRINK]
+    compiled = cert.certify_joint([rows, req], s, cand)
+    assert torch.equal(compiled.alpha, eager.alpha) and torch.equal(compiled.action, eager.action)
+    assert torch.equal(cert.certify_joint([rows, shrinking], s, cand).alpha, eager_shrunk.alpha)
+    assert eager_shrunk.alpha.tolist() == [0.5 * SHRINK, 1.0, 0.0]
+    steady = Requirement(lambda al: al)
+    cert.certify_joint([rows, steady], s, cand)
+    assert len(steady.calls) == 2, "compiled: the requirement is always checked again"
