@@ -225,6 +225,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides.update(algo=args.algo, scenario=args.scenario, seed=args.seed, logdir=str(logdir))
     if args.device:
         overrides["device"] = args.device
+    if args.collector:
+        overrides["collector"] = args.collector
     if args.quiet:
         overrides["progress_bar"] = False
     cfg = load_config(args.preset, overrides)
@@ -383,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .envs import scenario_names
     from .policies import controller_names
     from .training import preset_names
+    from .training.distributed import COLLECTORS
 
     fmt = _Formatter
     common = [_common()]
@@ -427,6 +430,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run folder (default: a new runs/ALGO_SCENARIO_sSEED_TIMESTAMP)")
     t.add_argument("--device", default=None, help="device of the networks and envs "
                                                   "(default: the preset's)")
+    t.add_argument("--collector", default=None, choices=COLLECTORS,
+                   help="where the envs run (default: the preset's): sync in this process, "
+                        "async in one worker, multi_sync / multi_async in --set num_workers=N "
+                        "local workers, ray in N Ray actors (--set ray_address=HOST:6379 for "
+                        "an existing cluster; docs/cluster.md)")
     t.add_argument("--resume", action="store_true",
                    help="continue the run in --logdir from its checkpoints/last.pt")
     t.add_argument("--overwrite", action="store_true",

@@ -14,6 +14,7 @@ from ..algorithms import algorithm_names, get_algorithm
 from ..algorithms.encoders import validate_actor_encoder
 from ..envs.config import CoverageConfig
 from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
+from .distributed import COLLECTORS
 
 __all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError"]
 
@@ -59,15 +60,29 @@ class TrainConfig:
     """Minibatch size (paper: 1024)."""
     updates_per_batch: int = 16
     """Gradient steps per collected batch."""
-    collector: Literal["sync", "async"] = "sync"
+    collector: Literal["sync", "async", "multi_sync", "multi_async", "ray"] = "sync"
     """`"sync"`: TorchRL's `Collector` in the training process (collect, then update).
     `"async"`: TorchRL's `AsyncCollector`, the env (and shield) in a worker process
     that keeps collecting while this process updates: on two cores the collection is
-    nearly free. The worker reads the trainer's current weights from shared memory (a
-    batch can span an update), and `--resume` restores models, optimisers and counters
-    but restarts the worker's env stream from `seed + iterations`. The worker is
-    spawned: a script that trains with it needs `if __name__ == "__main__":` (see
-    docs/training.md)."""
+    nearly free. `"multi_sync"` / `"multi_async"`: `MultiSyncCollector` /
+    `MultiAsyncCollector` with `num_workers` local workers (every batch from all of
+    them / from the first one ready). `"ray"`: TorchRL's `RayCollector` with
+    `num_workers` actors on a Ray cluster (`ray_address`; needs
+    `pip install "safe-coverage[ray]"`), batches as `"multi_sync"`. Workers read the
+    trainer's current weights (a batch of an async collector can span an update), and
+    `--resume` restores models, optimisers and counters but restarts the workers' env
+    streams from `seed + iterations` (the `"sync"` collector continues its env
+    exactly). Local workers are spawned: a script that trains with them needs
+    `if __name__ == "__main__":` (see docs/training.md and docs/cluster.md)."""
+    num_workers: int = 2
+    """Worker processes (`multi_sync`, `multi_async`) or Ray actors (`ray`), each
+    stepping its own `num_envs` envs; `sync` and `async` ignore it. `multi_sync` and
+    `ray` split every batch evenly: `frames_per_batch` must be a multiple of
+    `num_envs * num_workers`."""
+    ray_address: str | None = None
+    """The Ray cluster of `collector: ray`: `None` starts a local one on this machine
+    (loopback only, no dashboard); `"auto"` joins the cluster this node was added to
+    with `ray start`; `"HOST:6379"` a head node's address (docs/cluster.md)."""
 
     # --- networks and optimisation ----------------------------------------------------
     hidden: int = 512
@@ -214,8 +229,8 @@ class TrainConfig:
             fail("actor_output", "accepted values: 'velocity', 'acceleration'")
         if self.critic_input not in ("observations", "state", "local"):
             fail("critic_input", "accepted values: 'observations', 'state', 'local'")
-        if self.collector not in ("sync", "async"):
-            fail("collector", "accepted values: 'sync', 'async'")
+        if self.collector not in COLLECTORS:
+            fail("collector", f"accepted values: {', '.join(map(repr, COLLECTORS))}")
         if self.critic_actions not in ("safe", "nominal", "both"):
             fail("critic_actions", "accepted values: 'safe', 'nominal', 'both'")
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",
@@ -227,6 +242,18 @@ class TrainConfig:
                 fail(name, "must be a positive integer")
         if self.init_random_frames < 0:
             fail("init_random_frames", "must be >= 0")
+        if not isinstance(self.num_workers, int) or isinstance(self.num_workers, bool) \
+                or self.num_workers < 1:
+            fail("num_workers", "must be a positive integer (worker processes or Ray actors)")
+        if self.collector in ("multi_sync", "ray") and \
+                self.frames_per_batch % (self.num_envs * self.num_workers):
+            fail("frames_per_batch", f"must be a multiple of num_envs * num_workers = "
+                                     f"{self.num_envs * self.num_workers} with collector="
+                                     f"{self.collector!r} (every worker collects an equal share)")
+        if self.ray_address is not None and not (isinstance(self.ray_address, str)
+                                                 and self.ray_address.strip()):
+            fail("ray_address", "must be None (a local cluster), 'auto' or a head node's "
+                                "'HOST:PORT'")
         if self.frames_per_batch % self.num_envs:
             fail("frames_per_batch", f"must be a multiple of num_envs = {self.num_envs}")
         if not 0 < self.gamma <= 1:

@@ -61,16 +61,26 @@ class EpisodeTracker:
     coverage rate, episode reward, steps, connectivity (connected at every step) and
     collision (any collision), plus the shield's intervention rate and correction norm
     when the shield's keys are present.
+
+    An episode in flight is found again in the next batch by its row and TorchRL's
+    trajectory id `("collector", "traj_ids")`, so batches from several collector
+    workers, in any order (`multi_async`), are tracked correctly; a batch without
+    trajectory ids is matched by row only (one env stream).
     """
 
-    def __init__(self, num_envs: int, coverage_target: float) -> None:
+    _FIELDS = ("reward", "steps", "disconnected", "collided", "disconnected_steps",
+               "collision_steps", "intervened", "correction")
+
+    def __init__(self, coverage_target: float) -> None:
         self.target = coverage_target
-        z = torch.zeros(num_envs, dtype=torch.float64)
-        self.reward, self.steps = z.clone(), z.clone()
-        self.disconnected = torch.zeros(num_envs, dtype=torch.bool)
-        self.collided = torch.zeros(num_envs, dtype=torch.bool)
-        self.disconnected_steps, self.collision_steps = z.clone(), z.clone()
-        self.intervened, self.correction = z.clone(), z.clone()
+        self._open: dict[tuple[int, int] | int, torch.Tensor] = {}  # key -> [fields]
+
+    @staticmethod
+    def _keys(batch: TensorDictBase, t: int) -> list[tuple[int, int] | int]:
+        ids = batch.get(("collector", "traj_ids"), None)
+        if ids is None:
+            return list(range(batch.shape[0]))
+        return [(b, i) for b, i in enumerate(ids[:, t].tolist())]
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         nxt = batch.get("next")
@@ -85,39 +95,42 @@ class EpisodeTracker:
             if ("agents", "shield_intervened") in keys else None
         corr = nxt.get(("agents", "shield_correction")).reshape(B, T, -1).double().mean(-1).cpu() \
             if ("agents", "shield_correction") in keys else None
+        zero = torch.zeros(len(self._FIELDS), dtype=torch.float64)
+        acc = torch.stack([self._open.pop(k, zero) for k in self._keys(batch, 0)])
+        (reward_sum, steps, disconnected, collided, disconnected_steps, collision_steps,
+         intervened, correction) = acc.unbind(-1)  # views: updated in place
         ended: dict[str, list[float]] = {k: [] for k in (
             "coverage_rate", "episode_reward", "steps", "connectivity_episode",
             "collision_episode", "connectivity_step_rate", "collision_step_rate")}
         if iv is not None:
             ended["shield_intervention_rate"], ended["shield_correction"] = [], []
         for t in range(T):
-            self.reward += reward[:, t]
-            self.steps += 1
-            self.disconnected |= ~conn[:, t]
-            self.collided |= coll[:, t]
-            self.disconnected_steps += (~conn[:, t]).double()
-            self.collision_steps += coll[:, t].double()
+            reward_sum += reward[:, t]
+            steps += 1
+            disconnected.copy_(torch.maximum(disconnected, (~conn[:, t]).double()))
+            collided.copy_(torch.maximum(collided, coll[:, t].double()))
+            disconnected_steps += (~conn[:, t]).double()
+            collision_steps += coll[:, t].double()
             if iv is not None:
-                self.intervened += iv[:, t]
-                self.correction += corr[:, t]
+                intervened += iv[:, t]
+                correction += corr[:, t]
             d = done[:, t]
             if d.any():
-                n = self.steps[d]
+                n = steps[d]
                 ended["coverage_rate"] += cov[d, t].tolist()
-                ended["episode_reward"] += self.reward[d].tolist()
+                ended["episode_reward"] += reward_sum[d].tolist()
                 ended["steps"] += n.tolist()
-                ended["connectivity_episode"] += (~self.disconnected[d]).double().tolist()
-                ended["collision_episode"] += self.collided[d].double().tolist()
-                ended["connectivity_step_rate"] += (1 - self.disconnected_steps[d] / n).tolist()
-                ended["collision_step_rate"] += (self.collision_steps[d] / n).tolist()
+                ended["connectivity_episode"] += (1 - disconnected[d]).tolist()
+                ended["collision_episode"] += collided[d].tolist()
+                ended["connectivity_step_rate"] += (1 - disconnected_steps[d] / n).tolist()
+                ended["collision_step_rate"] += (collision_steps[d] / n).tolist()
                 if iv is not None:
-                    ended["shield_intervention_rate"] += (self.intervened[d] / n).tolist()
-                    ended["shield_correction"] += (self.correction[d] / n).tolist()
-                for buf in (self.reward, self.steps, self.disconnected_steps, self.collision_steps,
-                            self.intervened, self.correction):
-                    buf[d] = 0
-                self.disconnected[d] = False
-                self.collided[d] = False
+                    ended["shield_intervention_rate"] += (intervened[d] / n).tolist()
+                    ended["shield_correction"] += (correction[d] / n).tolist()
+                acc[d] = 0
+        for b, k in enumerate(self._keys(batch, T - 1)):
+            if not done[b, T - 1]:  # an episode still in flight
+                self._open[k] = acc[b].clone()
         out = {k: sum(v) / len(v) for k, v in ended.items() if v}
         out["n"] = len(ended["steps"])
         return out

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import AsyncCollector, Collector
+from torchrl.collectors import AsyncCollector, Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
@@ -35,6 +35,15 @@ from .checkpoint import (
     set_rng_state,
 )
 from .config import TrainConfig, TrainConfigError
+from .distributed import (
+    check_main_guard,
+    checked_batches,
+    make_worker_env,
+    push_weights,
+    ray_missing,
+    start_ray,
+    worker_seeds,
+)
 from .logging import EpisodeTracker, RunLogger
 
 __all__ = ["SAFE_KEY", "Trainer", "load_policy_weights", "make_env"]
@@ -107,6 +116,8 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
+        if cfg.collector == "ray" and (missing := ray_missing()) is not None:
+            raise TrainConfigError(f"TrainConfig.collector='ray': {missing}")
         self.logdir = Path(cfg.logdir)
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
@@ -148,7 +159,7 @@ class Trainer:
     def _rollout_state(self) -> dict[str, Any] | None:
         """Where the sync collector stands between two batches: the env's true state
         (episodes in flight) and the collector's carried tensordict (the next step's
-        input). `None` before the first collector or with `collector="async"`."""
+        input). `None` before the first collector, or when the envs live in workers."""
         carrier = getattr(self, "_carrier", None)
         if carrier is None:
             return None
@@ -228,33 +239,69 @@ class Trainer:
     def make_collector(self, total_frames: int):
         """The training collector (`TrainConfig.collector`) for `total_frames` more frames.
 
-        `"sync"` steps `self.env` in this process. `"async"` builds the same env in a
-        worker process with one torch thread, its env and RNGs seeded with
-        `seed + iterations` (a resumed run draws new layouts), and runs
-        `exploration_policy` there. The policy's parameters and buffers (the annealed
-        noise scale included) are shared with the worker through shared memory, so it
-        acts with the current weights; `update_policy_weights_()` is still called after
-        every round of updates, as TorchRL's loop does.
+        `"sync"` steps `self.env` in this process. The others step envs in worker
+        processes (`safe_coverage.training.distributed`), each built from the run's config
+        by `make_worker_env` with one torch thread and its own seed from
+        `worker_seeds(seed, iterations, n)` (a resumed run draws new layouts):
+
+        - `"async"`: TorchRL's `AsyncCollector`, one worker that keeps collecting while
+          this process updates;
+        - `"multi_sync"`: `MultiSyncCollector`, `num_workers` workers, each batch the
+          concatenation of `frames_per_batch / num_workers` frames of every worker;
+        - `"multi_async"`: `MultiAsyncCollector`, `num_workers` workers, each batch the
+          `frames_per_batch` frames of the first worker ready;
+        - `"ray"`: `RayCollector(sync=True)`, `num_workers` Ray actors on the cluster at
+          `ray_address` (`None`: a local one), batches as `"multi_sync"`.
+
+        Local workers share the policy's parameters and buffers (the annealed noise scale
+        included) with this process through TorchRL's shared-memory weight-sync scheme,
+        so they act with the current weights (an async batch can span an update); Ray
+        actors get them through `RayWeightSyncScheme`. `update_policy_weights_()` is
+        called after every round of updates, as TorchRL's loop does.
+
+        Raises:
+            CollectorError: local workers would be spawned from an unguarded main script
+                (`check_main_guard`), or the Ray cluster has too few CPUs.
         """
         cfg = self.cfg
         kwargs = dict(
             frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device,
             init_random_frames=(0 if self.algorithm.on_policy()
                                 else max(0, cfg.init_random_frames - self.counters["frames"])),
-            exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
+            exploration_type=ExplorationType.RANDOM,
         )
+        policy = self.parts.exploration_policy
         if cfg.collector == "sync":
-            self._collector = Collector(self.env, self.parts.exploration_policy,
-                                        post_collect_hook=self._hold_carrier, **kwargs)
+            self._collector = Collector(self.env, policy, post_collect_hook=self._hold_carrier,
+                                        auto_register_policy_transforms=True, **kwargs)
             self._restore_streams(self._collector)
             return self._collector
         self._restore_streams()
         self._resumed, self._carrier = None, None
-        seed = cfg.seed + self.counters["iterations"]
-        return AsyncCollector(
-            functools.partial(make_env, cfg, seed=seed), self.parts.exploration_policy,
-            init_fn=functools.partial(_seed_everything, seed), num_sub_threads=1, **kwargs,
-        )
+        n = 1 if cfg.collector == "async" else cfg.num_workers
+        env_fns = [functools.partial(make_worker_env, cfg, seed=s)
+                   for s in worker_seeds(cfg.seed, self.counters["iterations"], n)]
+        if cfg.collector == "ray":
+            from torchrl.collectors.distributed import RayCollector
+
+            start_ray(cfg.ray_address, n)
+            collector = RayCollector(
+                env_fns, policy, collector_class=Collector, sync=True,
+                remote_configs={"num_cpus": 1},
+                collector_kwargs={"auto_register_policy_transforms": True}, **kwargs,
+            )
+            collector.update_policy_weights_()  # sets up the weight-sync group
+        else:
+            check_main_guard(f"TrainConfig.collector={cfg.collector!r}")
+            local = {"async": AsyncCollector, "multi_sync": MultiSyncCollector,
+                     "multi_async": MultiAsyncCollector}[cfg.collector]
+            if local is MultiSyncCollector:
+                kwargs["cat_results"] = 0  # [workers * B, T], one row per env
+            collector = local(env_fns[0] if local is AsyncCollector else env_fns, policy,
+                              num_sub_threads=1, auto_register_policy_transforms=True,
+                              **kwargs)
+        self._collector = collector
+        return collector
 
     def train(self, resume: bool = False) -> dict[str, Any]:
         cfg, p = self.cfg, self.parts
@@ -270,7 +317,8 @@ class Trainer:
         if remaining <= 0:
             return {"counters": self.counters, "history": self.history}
         collector = self.make_collector(remaining)
-        tracker = EpisodeTracker(cfg.num_envs, self.env_config.coverage_target)
+        what = f"TrainConfig.collector={cfg.collector!r}"
+        tracker = EpisodeTracker(self.env_config.coverage_target)
         bar = None
         if cfg.progress_bar:
             from tqdm import tqdm
@@ -282,7 +330,7 @@ class Trainer:
         t_start, last = time.perf_counter(), {}
         t_begin = t_start
         try:
-            for batch in collector:
+            for batch in checked_batches(collector, what):
                 t0 = time.perf_counter()
                 frames = batch.numel()
                 self.counters["frames"] += frames
@@ -294,7 +342,7 @@ class Trainer:
                 if self.algorithm.ready(self.counters["frames"], self.buffer):
                     losses = self.update()
                 p.exploration_module.step(frames)
-                collector.update_policy_weights_()
+                push_weights(collector, what)
                 step = self.counters["frames"]
                 out_of_time = (cfg.time_budget_s is not None
                                and time.perf_counter() - t_begin >= cfg.time_budget_s)

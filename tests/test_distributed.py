@@ -1,0 +1,261 @@
+"""Collection in worker processes: TorchRL's multi-process collectors and its Ray collector.
+
+The runs are tiny (a few hundred frames, 16-unit networks, the default shield backend);
+most of their time is the workers' start (each imports torch and the package).
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from safe_coverage.training import TrainConfigError, Trainer, load_checkpoint, load_config
+from safe_coverage.training.distributed import (
+    RAY_INSTALL,
+    WORKER_SEED_STRIDE,
+    CollectorError,
+    _guarded,
+    make_worker_env,
+    worker_seeds,
+)
+from safe_coverage.training.logging import EpisodeTracker
+
+TINY = {
+    "num_envs": 4, "frames_per_batch": 64, "total_frames": 128, "init_random_frames": 0,
+    "batch_size": 32, "updates_per_batch": 2, "hidden": 16, "buffer_size": 2048,
+    "eval_every_frames": 10_000, "eval_episodes": 2, "checkpoint_every_frames": 64,
+    "progress_bar": False, "env_overrides": {"max_steps": 12}, "num_workers": 2,
+    "sigma_init": 0.0, "sigma_end": 0.0, "lr_actor": 1e-2,
+}
+
+try:
+    import ray  # noqa: F401
+
+    HAVE_RAY = True
+except ImportError:
+    HAVE_RAY = False
+needs_ray = pytest.mark.skipif(not HAVE_RAY, reason=f"Ray is not installed ({RAY_INSTALL})")
+
+
+def tiny(tmp_path, collector, **kw):
+    return load_config("fast", {**TINY, "algo": "marlsp", "collector": collector,
+                                "logdir": str(tmp_path / collector), **kw})
+
+
+def first_layouts(cfg, iterations=0):
+    """The PoI layout each worker's env starts with (its seed decides it)."""
+    return [make_worker_env(cfg, seed=s).reset()["poi_position"]
+            for s in worker_seeds(cfg.seed, iterations, cfg.num_workers)]
+
+
+def acts_like(policy, batch):
+    """The batch's nominal actions are `policy`'s deterministic ones (zero noise)."""
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        obs = batch.select(("agents", "observation"), ("agents", "velocity")).clone()
+        act = policy(obs)["agents", "action"]
+    return torch.allclose(act, batch["agents", "action"], atol=1e-5)
+
+
+def spying(trainer, on_batch):
+    """Call `on_batch(trainer, batch)` on every collected batch before it is stored."""
+    orig = trainer.process_batch
+
+    def spy(batch):
+        on_batch(trainer, batch)
+        return orig(batch)
+
+    trainer.process_batch = spy
+
+
+# ---------------------------------------------------------------------- no workers
+def test_worker_seeds_are_distinct_across_workers_and_resumes():
+    seeds = [s for it in range(0, 50, 7) for s in worker_seeds(3, it, 4)]
+    assert len(set(seeds)) == len(seeds)
+    assert worker_seeds(3, 5, 2) == [8, 8 + WORKER_SEED_STRIDE]
+
+
+@pytest.mark.parametrize(("over", "field"), [
+    ({"collector": "threads"}, "collector"),
+    ({"collector": "multi_async", "num_workers": 0}, "num_workers"),
+    ({"collector": "multi_sync", "num_workers": 3}, "frames_per_batch"),
+    ({"collector": "ray", "num_workers": 3}, "frames_per_batch"),
+    ({"collector": "ray", "ray_address": "  "}, "ray_address"),
+])
+def test_bad_collector_settings_name_the_field(tmp_path, over, field):
+    with pytest.raises(TrainConfigError, match=f"TrainConfig.{field}=|{field}"):
+        load_config("fast", {**TINY, "logdir": str(tmp_path), **over})
+
+
+def test_missing_ray_names_the_extra(tmp_path, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "ray" else real(name, *a))
+    with pytest.raises(TrainConfigError, match=r'collector=.ray.*pip install "safe-coverage\[ray\]"'):
+        Trainer(tiny(tmp_path, "ray"))
+
+
+def test_main_guard_detection():
+    src = textwrap.dedent("""\
+        import x
+        x.train()
+        if __name__ == "__main__":
+            x.train()
+        if "__main__" == __name__:
+            x.train()
+        else:
+            x.train()
+        """)
+    tree = ast.parse(src)
+    assert [_guarded(tree, line) for line in range(1, 9)] == [
+        False, False, False, True, False, True, False, False]
+
+
+def test_episode_tracker_follows_interleaved_workers():
+    """Batches of two workers in any order give the episode statistics of each
+    worker's stream tracked alone (episodes span batches)."""
+    def batch(ids, rewards, done):
+        B, T = rewards.shape
+        flag = torch.zeros(B, T, 1, dtype=torch.bool)
+        return TensorDict({
+            ("collector", "traj_ids"): ids,
+            ("next", "agents", "reward"): rewards.reshape(B, T, 1, 1).expand(B, T, 2, 1),
+            ("next", "done"): done.reshape(B, T, 1),
+            ("next", "connected"): ~flag, ("next", "collision"): flag,
+            ("next", "poi_coverage"): torch.ones(B, T, 3),
+        }, batch_size=[B, T])
+
+    g = torch.Generator().manual_seed(0)
+    streams = []
+    for w in range(2):  # worker w: 2 envs, 3 batches of 4 steps, episodes of 6 steps
+        done = torch.zeros(2, 12, dtype=torch.bool)
+        done[:, 5::6] = True
+        ids = 100 * w + torch.arange(2).unsqueeze(1) * 10 + torch.cumsum(done, 1) - done.long()
+        r = torch.rand(2, 12, generator=g)
+        streams.append([batch(ids[:, k:k + 4], r[:, k:k + 4], done[:, k:k + 4])
+                        for k in range(0, 12, 4)])
+    alone = []
+    for s in streams:
+        tr = EpisodeTracker(1.0)
+        alone += [tr.update(b) for b in s]
+    tr = EpisodeTracker(1.0)
+    mixed = [tr.update(b) for pair in zip(*streams) for b in pair]
+    key = lambda o: sorted(o.items())  # noqa: E731
+    assert sorted(map(key, mixed)) == sorted(map(key, alone))
+    assert sum(o["n"] for o in mixed) == 8 and all(
+        o["steps"] == 6 for o in mixed if o["n"])
+
+
+def test_unguarded_script_fails_instead_of_hanging(tmp_path):
+    """An async collector started at a script's top level (no `__main__` guard) used to
+    wait forever for its worker; now the run stops at once and says why."""
+    script = tmp_path / "train_unguarded.py"
+    script.write_text(textwrap.dedent(f"""\
+        from safe_coverage.training import Trainer, load_config
+        cfg = {{**{TINY!r}, "collector": "async", "logdir": {str(tmp_path / "run")!r}}}
+        Trainer(load_config("fast", cfg)).train()
+        """))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=240, env=env, cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "CollectorError" in proc.stderr and 'if __name__ == "__main__":' in proc.stderr
+    assert "line 3" in proc.stderr
+
+
+# ---------------------------------------------------------------------- local workers
+def test_multi_sync_collects_from_both_workers_with_the_current_weights(tmp_path):
+    """Every batch holds both workers' envs (their own layouts) and was collected with
+    the weights of the round of updates before it."""
+    cfg = tiny(tmp_path, "multi_sync", total_frames=192)
+    tr = Trainer(cfg)
+    starts, seen = first_layouts(cfg), []
+
+    def check(trainer, batch):
+        seen.append(batch.shape)
+        assert acts_like(trainer.parts.policy, batch)
+        if len(seen) == 1:
+            B = cfg.num_envs
+            for w, layout in enumerate(starts):
+                assert torch.equal(batch["poi_position"][w * B:(w + 1) * B, 0], layout)
+
+    spying(tr, check)
+    counters = tr.train()["counters"]
+    assert seen == [torch.Size([8, 8])] * 3 and counters["frames"] == 192
+    assert counters["updates"] == 6
+
+
+def test_multi_async_resumes_and_a_killed_worker_stops_the_run(tmp_path):
+    cfg = tiny(tmp_path, "multi_async")
+    tr = Trainer(cfg)
+    firsts = []
+    spying(tr, lambda t, b: firsts.append(b["poi_position"][:, 0].clone()))
+    tr.train()
+    starts = first_layouts(cfg)
+    assert len(firsts) == 2 and all(  # each batch is one worker's, both workers came
+        any(torch.equal(f, s) for f in firsts) for s in starts)
+    ck = load_checkpoint(tmp_path / "multi_async" / "checkpoints" / "last.pt")
+    assert ck["counters"]["frames"] == 128
+
+    tr = Trainer(tiny(tmp_path, "multi_async", total_frames=64 * 20))
+    resumed = []
+
+    def kill_after_first(trainer, batch):
+        resumed.append(dict(trainer.counters))
+        if len(resumed) == 1:
+            os.kill(trainer._collector.procs[0].pid, signal.SIGKILL)
+
+    spying(tr, kill_after_first)
+    with pytest.raises(CollectorError, match=r"multi_async.*worker process died.*--resume"):
+        tr.train(resume=True)
+    assert resumed[0]["frames"] == 128 + 64 and resumed[0]["iterations"] == 3
+    assert len(resumed) < 20  # stopped long before the end
+    assert all(not p.is_alive() for p in tr._collector.procs)
+
+
+# ---------------------------------------------------------------------- Ray
+@needs_ray
+def test_ray_trains_resumes_and_a_killed_actor_stops_the_run(tmp_path):
+    """A local 2-actor Ray cluster: every batch holds both actors' envs and was
+    collected with the trainer's current weights; resume continues the counters; a
+    killed actor stops the run with a message."""
+    import ray
+
+    cfg = tiny(tmp_path, "ray")
+    tr = Trainer(cfg)
+    starts, seen = first_layouts(cfg), []
+
+    def check(trainer, batch):
+        seen.append(batch.shape)
+        assert acts_like(trainer.parts.policy, batch)
+        if len(seen) == 1:
+            for w, layout in enumerate(starts):
+                assert torch.equal(batch["poi_position"][w * 4:(w + 1) * 4, 0], layout)
+
+    spying(tr, check)
+    assert tr.train()["counters"]["frames"] == 128 and seen == [torch.Size([8, 8])] * 2
+
+    tr = Trainer(tiny(tmp_path, "ray", total_frames=64 * 20))
+    resumed = []
+
+    def kill_after_first(trainer, batch):
+        resumed.append(dict(trainer.counters))
+        assert acts_like(trainer.parts.policy, batch)
+        if len(resumed) == 1:
+            ray.kill(trainer._collector.remote_collectors[0])
+
+    spying(tr, kill_after_first)
+    with pytest.raises(CollectorError, match=r"ray.*actor died.*--resume"):
+        tr.train(resume=True)
+    assert resumed[0]["frames"] == 128 + 64 and resumed[0]["iterations"] == 3
+    assert len(resumed) < 20
