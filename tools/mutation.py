@@ -41,8 +41,8 @@ LINE = re.compile(r"^\s*(?P<name>\S+__mutmut_\d+): (?P<status>.+?)\s*$")
 
 TRAINER_SAVE_LOAD = "state|_rollout_state|_hold_carrier|_restore_streams|save|load"
 SHIELD_TESTS = ["tests/test_certificate.py", "tests/test_shield.py",
-                "tests/test_shield_options.py", "tests/test_safety_independent.py",
-                "tests/test_builders_reference.py"]
+                "tests/test_shield_options.py", "tests/test_robust.py",
+                "tests/test_safety_independent.py", "tests/test_builders_reference.py"]
 
 
 @dataclass(frozen=True)
@@ -69,12 +69,13 @@ GROUPS = {
     "constraints": Group(
         ("safe_coverage/shield/constraints/*",), r"^safe_coverage\.shield\.constraints\.",
         ("tests/test_constraints_unit.py", *SHIELD_TESTS)),
+    "model": Group(
+        ("safe_coverage/envs/model.py", "safe_coverage/envs/graph.py"),
+        r"^safe_coverage\.envs\.(model|graph)\.",
+        ("tests/test_model_unit.py", "tests/test_env.py")),
     "env": Group(
-        ("safe_coverage/envs/model.py", "safe_coverage/envs/graph.py",
-         "safe_coverage/envs/coverage_env.py"),
-        r"^safe_coverage\.envs\.(model|graph|coverage_env)\.",
-        ("tests/test_model_unit.py", "tests/test_env_unit.py", "tests/test_env.py",
-         "tests/test_builders_reference.py", "tests/test_safety_independent.py")),
+        ("safe_coverage/envs/coverage_env.py",), r"^safe_coverage\.envs\.coverage_env\.",
+        ("tests/test_env_unit.py", "tests/test_env.py", "tests/test_safety_independent.py")),
 }
 SKIP = ["-k", "not parallel and not compile and not planar_path and not native_solves"]
 
