@@ -54,3 +54,26 @@ def test_state_from_tensordict_names_the_missing_keys():
     del td["agents", "velocity"]
     with pytest.raises(KeyError, match=r"missing key\(s\) \[\('agents', 'velocity'\), 'poi_coverage'\]"):
         CoverageEnv.state_from_tensordict(td)
+
+
+def test_set_state_converts_checks_and_copies():
+    env = CoverageEnv(num_envs=2, seed=0)
+    env.reset()
+    with pytest.raises(KeyError, match=r"unknown state field\(s\) \['bogus'\]; valid: "
+                       r"\['coverage', 'obstacles', 'poi', 'position', 'step', 'velocity'\]"):
+        env.set_state(bogus=torch.zeros(2))
+    with pytest.raises(ValueError, match=r"state field 'position': expected shape \(2, 4, 2\), "
+                       r"got \(2, 3, 2\)"):
+        env.set_state(position=torch.zeros(2, 3, 2))
+    pos = torch.tensor([[[1.0, 1.0], [2.0, 1.0], [1.0, 2.0], [2.0, 2.0]]] * 2, dtype=torch.float64)
+    out = env.set_state(position=pos, step=[3.0, 5.0])
+    state = env.get_state()
+    assert state["position"].dtype == torch.float32 and torch.equal(state["position"], pos.float())
+    assert state["step"].dtype == torch.int64 and state["step"].tolist() == [3, 5]
+    pos.add_(1.0)
+    assert env.get_state()["position"][0, 0].tolist() == [1.0, 1.0], "stored as a copy"
+    for key in ("done", "terminated", "truncated"):
+        assert out[key].dtype == torch.bool and out[key].shape == (2, 1) and not out[key].any()
+    assert out.batch_size == torch.Size([2])
+    want = env._observe(env._state["position"], env._state["velocity"])["agents"]
+    assert torch.equal(out["agents", "observation"], want["observation"])
