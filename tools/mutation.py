@@ -195,6 +195,10 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(work)
         work.mkdir(parents=True)
         copy_tree(work, args.tree)
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                              capture_output=True, text=True).stdout.strip()
+        (work / "measured.json").write_text(json.dumps(
+            {"commit": head, "tree": args.tree, "group": args.group}))
         if args.group is not None:
             select_group(work, GROUPS[args.group])
         # generate every mutant (a filter that matches none stops mutmut right after)
@@ -239,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
             run_mutmut(work, env, again, args.minutes * 60)
     rep = report(results(work, env), picked)
     rep["command"] = "python tools/mutation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if (work / "measured.json").is_file():
+        rep["measured"] = json.loads((work / "measured.json").read_text())
+        print(f"measured on {rep['measured']['commit']} ({rep['measured']['tree']})")
     for mod, r in rep["modules"].items():
         rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.0f} %"
         print(f"{mod:45s} {r['killed']:4d}/{r['tested']:<4d} killed  {rate:>6s}  {r['counts']}")
