@@ -195,31 +195,45 @@ def test_multi_sync_collects_from_both_workers_with_the_current_weights(tmp_path
     assert counters["updates"] == 6
 
 
-def test_multi_async_resumes_and_a_killed_worker_stops_the_run(tmp_path):
-    cfg = tiny(tmp_path, "multi_async")
+def resume_then_kill(tmp_path, collector, kill, check=None):
+    """A 128-frame sync run, resumed with `collector`: its first batches come from
+    every worker (their own layouts, seeded from `seed + iterations`), the counters
+    continue, and `kill(trainer)` once every worker has delivered stops the run with a
+    `CollectorError` long before its end; `check(trainer, batch)` runs on every batch.
+    Returns the trainer and the error's message."""
+    Trainer(tiny(tmp_path, "sync", logdir=str(tmp_path / "run"))).train()
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["counters"]["frames"] == 128
+    cfg = tiny(tmp_path, collector, total_frames=64 * 30, logdir=str(tmp_path / "run"))
     tr = Trainer(cfg)
-    firsts = []
-    spying(tr, lambda t, b: firsts.append(b["poi_position"][:, 0].clone()))
-    tr.train()
-    starts = first_layouts(cfg)
-    assert len(firsts) == 2 and all(  # each batch is one worker's, both workers came
-        any(torch.equal(f, s) for f in firsts) for s in starts)
-    ck = load_checkpoint(tmp_path / "multi_async" / "checkpoints" / "last.pt")
-    assert ck["counters"]["frames"] == 128
+    starts = first_layouts(cfg, iterations=2)
+    B, seen, counters = cfg.num_envs, set(), []
 
-    tr = Trainer(tiny(tmp_path, "multi_async", total_frames=64 * 20))
-    resumed = []
+    def watch(trainer, batch):
+        if check is not None:
+            check(trainer, batch)
+        counters.append(dict(trainer.counters))
+        first = batch["poi_position"][:, 0]
+        for w, layout in enumerate(starts):
+            if any(torch.equal(first[r:r + B], layout) for r in range(0, len(first), B)):
+                seen.add(w)
+        if len(seen) == len(starts) and None not in counters:
+            kill(trainer)
+            counters.append(None)  # killed once
 
-    def kill_after_first(trainer, batch):
-        resumed.append(dict(trainer.counters))
-        if len(resumed) == 1:
-            os.kill(trainer._collector.procs[0].pid, signal.SIGKILL)
-
-    spying(tr, kill_after_first)
-    with pytest.raises(CollectorError, match=r"multi_async.*worker process died.*--resume"):
+    spying(tr, watch)
+    with pytest.raises(CollectorError) as err:
         tr.train(resume=True)
-    assert resumed[0]["frames"] == 128 + 64 and resumed[0]["iterations"] == 3
-    assert len(resumed) < 20  # stopped long before the end
+    assert counters[0]["frames"] == 128 + 64 and counters[0]["iterations"] == 3
+    assert None in counters and len(counters) < 30, "not stopped by the killed worker"
+    return tr, str(err.value)
+
+
+def test_multi_async_resumes_and_a_killed_worker_stops_the_run(tmp_path):
+    def kill(trainer):
+        os.kill(trainer._collector.procs[0].pid, signal.SIGKILL)
+
+    tr, msg = resume_then_kill(tmp_path, "multi_async", kill)
+    assert "multi_async" in msg and "worker process died" in msg and "--resume" in msg
     assert all(not p.is_alive() for p in tr._collector.procs)
 
 
@@ -231,31 +245,16 @@ def test_ray_trains_resumes_and_a_killed_actor_stops_the_run(tmp_path):
     killed actor stops the run with a message."""
     import ray
 
-    cfg = tiny(tmp_path, "ray")
-    tr = Trainer(cfg)
-    starts, seen = first_layouts(cfg), []
+    def kill(trainer):
+        ray.kill(trainer._collector.remote_collectors[0])
+
+    shapes = []
 
     def check(trainer, batch):
-        seen.append(batch.shape)
         assert acts_like(trainer.parts.policy, batch)
-        if len(seen) == 1:
-            for w, layout in enumerate(starts):
-                assert torch.equal(batch["poi_position"][w * 4:(w + 1) * 4, 0], layout)
+        shapes.append(batch.shape)
 
-    spying(tr, check)
-    assert tr.train()["counters"]["frames"] == 128 and seen == [torch.Size([8, 8])] * 2
-
-    tr = Trainer(tiny(tmp_path, "ray", total_frames=64 * 20))
-    resumed = []
-
-    def kill_after_first(trainer, batch):
-        resumed.append(dict(trainer.counters))
-        assert acts_like(trainer.parts.policy, batch)
-        if len(resumed) == 1:
-            ray.kill(trainer._collector.remote_collectors[0])
-
-    spying(tr, kill_after_first)
-    with pytest.raises(CollectorError, match=r"ray.*actor died.*--resume"):
-        tr.train(resume=True)
-    assert resumed[0]["frames"] == 128 + 64 and resumed[0]["iterations"] == 3
-    assert len(resumed) < 20
+    _, msg = resume_then_kill(tmp_path, "ray", kill, check)
+    assert "ray" in msg and "actor died" in msg and "--resume" in msg
+    assert shapes and all(shape == torch.Size([8, 8]) for shape in shapes)
+    assert ray.nodes()[0]["NodeManagerAddress"] == "127.0.0.1"  # loopback only

@@ -189,10 +189,12 @@ def ray_missing() -> str | None:
 def start_ray(address: str | None, num_workers: int) -> None:
     """Connect to the Ray cluster at `address`, or start a local one.
 
-    `address=None` starts a local cluster on the loopback interface (no dashboard)
-    with at least `num_workers` CPUs; a string is passed to `ray.init` (`"auto"`: the
-    cluster that `ray start` joined this node to; `"HOST:6379"`; `"ray://HOST:10001"`).
-    A cluster already connected in this process is reused.
+    `address=None` starts a single-node cluster with at least `num_workers` CPUs and
+    no dashboard, every Ray server bound to the loopback interface (Ray's
+    `RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0` setting, the default of its single-machine
+    platforms); a string is passed to `ray.init` (`"auto"`: the cluster that
+    `ray start` joined this node to; `"HOST:6379"`). A cluster already connected in this
+    process is reused.
 
     Raises:
         CollectorError: the cluster has fewer CPUs than `num_workers` actors need (one
@@ -202,9 +204,7 @@ def start_ray(address: str | None, num_workers: int) -> None:
 
     if not ray.is_initialized():
         if address is None:
-            ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
-                     _node_ip_address="127.0.0.1", log_to_driver=False,
-                     configure_logging=False)
+            _init_loopback_ray(num_cpus=max(num_workers, os.cpu_count() or 1))
         else:
             ray.init(address=address, include_dashboard=False, log_to_driver=False,
                      configure_logging=False)
@@ -215,6 +215,25 @@ def start_ray(address: str | None, num_workers: int) -> None:
             f"{address or 'localhost'} has {cpus:g} CPUs, and every collector actor needs "
             f"one; join more nodes (`ray start --address=HEAD:6379`) or lower num_workers"
         )
+
+
+def _init_loopback_ray(num_cpus: int) -> None:
+    """`ray.init` of a local cluster whose servers listen on 127.0.0.1 only."""
+    import ray
+    from ray._private import ray_constants
+
+    var = ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR
+    saved_env, saved_flag = os.environ.get(var), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[var], ray_constants.ENABLE_RAY_CLUSTER = "0", False  # read by Ray's processes
+    try:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+        if saved_env is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = saved_env
 
 
 # ---------------------------------------------------------------------- worker failures
