@@ -32,6 +32,7 @@ nav:
   - QP backends: backends.md
   - Hand-made controllers: controllers.md
   - Training: training.md
+  - Training on a cluster: cluster.md
   - Results: results.md
   - Deployment: deployment.md
   - Complexity: complexity.md
