@@ -148,6 +148,11 @@ def test_coverage_reward_terms():
     assert done.tolist() == [1500.0 + 75.0]
     custom = cfg.replace(reward_complete=10.0, reward_poi=3.0, reward_distance=0.5)
     assert model.coverage_reward(custom, d2, covered, torch.tensor([1])).tolist() == [3.0 - 3.0]
+    # per env of a batch: env 0 as above, env 1 complete
+    both = model.coverage_reward(cfg, d2.expand(2, 2, 3),
+                                 torch.tensor([[False, True, False], [True, True, True]]),
+                                 torch.tensor([2, 1]))
+    assert both.dtype == D and both.tolist() == [150.0 - 6.0, 1500.0 + 75.0]
 
 
 def test_connectivity_penalty_exact_and_by_eigenvalue():
@@ -168,6 +173,31 @@ def test_connectivity_penalty_exact_and_by_eigenvalue():
     assert model.connectivity_penalty(lin, near[None])[1].tolist() == [False]
     fake = torch.full((1, 3, 3), 100.0, dtype=D)
     assert model.connectivity_penalty(cfg, line[None], sqdist=fake)[1].tolist() == [True]
+    assert model.connectivity_penalty(cfg, line[None])[0].dtype == D
+
+
+def test_connectivity_penalty_skips_eigenvalues_up_to_the_path_graphs(monkeypatch):
+    """Binary weights and a threshold at or below the path graph's lambda_2: connectivity
+    by reachability alone (no eigenvalues); above it, or with linear weights, lambda_2
+    against the threshold, strictly."""
+    cfg = CoverageConfig(n_agents=3)
+    line = t([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]])[None]
+    at_path = cfg.replace(connectivity_threshold=graph.min_connected_lambda2(3),
+                          connectivity_buffer=0.0)
+
+    def no_eigenvalues(adj):
+        raise AssertionError("eigenvalues computed")
+
+    monkeypatch.setattr(model, "algebraic_connectivity", no_eigenvalues)
+    assert model.connectivity_penalty(cfg, line)[1].tolist() == [False]
+    assert model.connectivity_penalty(at_path, line)[1].tolist() == [False]
+    monkeypatch.undo()
+    # linear weights 1 - 3/6 on one edge of two UAVs: lambda_2 = 2 * 0.5 = 1.0 exactly
+    pair = t([[0.0, 0.0], [3.0, 0.0]])[None]
+    lin = CoverageConfig(n_agents=2, laplacian_weights="linear", connectivity_buffer=0.5)
+    assert graph.algebraic_connectivity(graph.adjacency(pair, 6.0, "linear")).tolist() == [1.0]
+    assert model.connectivity_penalty(lin.replace(connectivity_threshold=0.5), pair)[1].tolist() == [False]
+    assert model.connectivity_penalty(lin.replace(connectivity_threshold=0.75), pair)[1].tolist() == [True]
 
 
 def test_collision_penalty_and_flags():
@@ -195,3 +225,20 @@ def test_collision_penalty_and_flags():
     assert model.collision_flags(cfg, (d2**2)[None], none).tolist() == [True]
     custom = cfg.replace(penalty_collision=2.0, collision_buffer=0.05)   # limits 0.45, 0.55
     assert model.collision_penalty(custom, (d**2)[None], (o**2)[None]).tolist() == [[0.0] * 3]
+    assert pen.dtype == D
+
+
+def test_collision_limits_are_strict():
+    """At exactly the limit distance (dyadic values, exact squares): no penalty, no flag."""
+    cfg = CoverageConfig(n_agents=2, n_obstacles=1, uav_radius=0.25, collision_buffer=0.5,
+                         obstacle_safe_distance=0.5)
+    pair = t([[0.0, 1.0], [1.0, 0.0]])[None] ** 2          # 2 R_m + psi = 1.0 m apart
+    obst = t([[1.0], [2.0]])[None] ** 2                      # R_o + psi = 1.0 m away
+    assert model.collision_penalty(cfg, pair, obst).tolist() == [[0.0, 0.0]]
+    closer = pair * (1 - 2**-20)
+    assert model.collision_penalty(cfg, closer, obst * (1 - 2**-20)).tolist() == [[-60.0, -30.0]]
+    touch = t([[0.0, 0.5], [0.5, 0.0]])[None] ** 2          # 2 R_m = 0.5 m apart
+    edge = t([[0.5], [3.0]])[None] ** 2                      # R_o = 0.5 m away
+    assert model.collision_flags(cfg, touch, edge).tolist() == [False]
+    assert model.collision_flags(cfg, touch * (1 - 2**-20), edge).tolist() == [True]
+    assert model.collision_flags(cfg, touch, edge * (1 - 2**-20)).tolist() == [True]
