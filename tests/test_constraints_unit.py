@@ -43,7 +43,9 @@ def test_critical_matrix_by_hand():
     # strictly shortest, 0-1 (5 m < 5.15 m), is dropped
     assert torch.equal(crit[1], matrix(4, [(0, 1), (0, 2), (1, 2)]))
     assert torch.equal(kept[1], matrix(4, [(0, 2), (1, 2)]))
-    all_crit, all_kept = ConnectivityBuilder(6.0, 3.0, triangle_rule=False).critical_matrix(s)
+    # a fresh state: its memo is keyed by the builder's id, which a new builder may reuse
+    all_crit, all_kept = ConnectivityBuilder(6.0, 3.0, triangle_rule=False).critical_matrix(
+        two_teams())
     assert torch.equal(all_crit, crit) and torch.equal(all_kept, crit)
 
 
@@ -59,8 +61,8 @@ def test_critical_matrix_counts_neighbours_up_to_the_neighbour_radius():
 def test_critical_matrix_agrees_with_critical_edges():
     g = torch.Generator().manual_seed(0)
     x = torch.rand(16, 6, 2, generator=g, dtype=D) * 12
-    s = ShieldState(x, torch.zeros_like(x), x.new_zeros(16, 0, 2), DYN)
     for rule in (True, False):
+        s = ShieldState(x, torch.zeros_like(x), x.new_zeros(16, 0, 2), DYN)
         crit, kept = ConnectivityBuilder(6.0, 3.0, triangle_rule=rule).critical_matrix(s)
         ref_crit, ref_kept = critical_edges(torch.cdist(x, x).square(), 6.0, 3.0,
                                             triangle_rule=rule)
