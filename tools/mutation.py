@@ -227,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         picked = json.loads(pick_file.read_text()) if pick_file.is_file() else None
         if args.retest_survivors:
             status = results(work, env)
+            (work / "before_retest.json").write_text(json.dumps(status))
             # mutmut forgets the verdicts of every mutant a changed test file reaches:
             # those are "not checked" now and run again with the survivors
             again = [n for n in (picked or status)
@@ -241,7 +242,15 @@ def main(argv: list[str] | None = None) -> int:
                 select_group(work, GROUPS[args.group])
             print(f"rerunning {len(again)} survivors with the current tests")
             run_mutmut(work, env, again, args.minutes * 60)
-    rep = report(results(work, env), picked)
+    status = results(work, env)
+    before = work / "before_retest.json"
+    if before.is_file():
+        # mutmut forgets the verdicts of the mutants a changed test file reaches; the tests
+        # are only ever added to, so a mutant killed before and not rerun stays killed
+        old = json.loads(before.read_text())
+        status = {n: (old[n] if v == "not checked" and n in old else v)
+                  for n, v in {**old, **status}.items()}
+    rep = report(status, picked)
     rep["command"] = "python tools/mutation.py " + " ".join(argv if argv is not None else sys.argv[1:])
     if (work / "measured.json").is_file():
         rep["measured"] = json.loads((work / "measured.json").read_text())
@@ -251,7 +260,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{mod:45s} {r['killed']:4d}/{r['tested']:<4d} killed  {rate:>6s}  {r['counts']}")
     if rep["rate"] is not None:
         print(f"{'all':45s} {rep['killed']:4d}/{rep['tested']:<4d} killed  {100 * rep['rate']:.1f} %")
-    status = results(work, env)
     survivors = sorted(n for n in (picked or status) if status.get(n) in ("survived", "no tests"))
     rep["survived"] = survivors
     if args.out is not None:
