@@ -251,3 +251,22 @@ def test_store_feeds_the_prior_and_the_checkpoint_keeps_it(tmp_path):
     assert loaded.switch_margin == algo.parts.policy.switch_margin == 1.0
     with pytest.raises(TrainConfigError, match="selector_margin"):
         load_config("selector", {"selector_margin": -1})
+
+
+def test_the_shipped_selector_reproduces_its_recorded_evaluation():
+    import json
+
+    from safe_coverage.evaluation import aggregate, run_episodes
+    from safe_coverage.experiments import shipped_checkpoint
+    from safe_coverage.training import load_trained
+
+    path = shipped_checkpoint("selector", "a")
+    record = json.loads(path.with_suffix(".json").read_text())["eval_100_episodes_seed777"]
+    trained = load_trained(path)
+    env = trained.make_env(num_envs=100, seed=777)
+    env.set_seed(777)
+    metrics, _ = run_episodes(env, trained.policy, deterministic=True)
+    got = aggregate(metrics)
+    assert got["coverage_rate"]["mean"] == pytest.approx(record["coverage"]["mean"], abs=1e-9)
+    assert got["collision_step_rate"]["mean"] == 0.0
+    assert got["connectivity_step_rate"]["mean"] == 1.0
