@@ -95,6 +95,9 @@ def test_holds_counts_a_zero_margin_as_holding():
     e = torch.zeros(4, 0, dtype=D)
     empty = cert._holds(e, e, e, torch.ones(4, dtype=D))
     assert empty.dtype == torch.bool and empty.shape == (4,) and empty.all()
+    e3 = torch.zeros(4, 3, 0, dtype=D)  # per agent, no conditions
+    empty = cert._holds(e3, e3, e3, torch.ones(4, 3, dtype=D))
+    assert empty.shape == (4, 3) and empty.all()
 
 
 @pytest.mark.parametrize("a,b,c,root", [
@@ -347,8 +350,8 @@ def test_certify_stage_joint_outputs():
     assert out.fallback.tolist() == [False, True, True, True]
     ref = u_raw.to(D).nan_to_num(0.0)
     ref[3, 1] = 0.0
-    want = (out.action.to(D) - ref).norm(dim=-1, keepdim=True)
-    assert torch.allclose(out.correction.to(D), want, rtol=1e-6, atol=0)
+    want = torch.hypot(*(out.action.to(D) - ref).unbind(-1)).unsqueeze(-1)
+    assert torch.equal(out.correction, want.float()), "computed in float64, then delivered"
     assert out.correction[0].eq(0).all()
     assert out.intervened.shape == (4, 2, 1)
     assert out.intervened[:, :, 0].tolist() == [
