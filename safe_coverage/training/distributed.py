@@ -123,7 +123,7 @@ def _guarded(tree: ast.Module, line: int) -> bool:
 
 def _reimported_main_source() -> str | None:
     """The file that a spawned child re-runs as `__mp_main__` (as `multiprocessing.spawn`
-    decides), or `None` when it re-runs nothing (an interactive session, `python -c`,
+    decides), or `None` when it re-runs nothing (an interactive interpreter, `python -c`,
     a package's `__main__.py`)."""
     main = sys.modules.get("__main__")
     if main is None:
