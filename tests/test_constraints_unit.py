@@ -68,3 +68,21 @@ def test_critical_matrix_agrees_with_critical_edges():
                                             triangle_rule=rule)
         assert torch.equal(crit, ref_crit) and torch.equal(kept, ref_kept)
         assert crit.any() and (rule or torch.equal(crit, kept))
+
+
+def test_a_builder_made_after_another_is_freed_never_reads_its_cached_results():
+    # CPython hands a freed object's memory (and so its id) to the next object of that
+    # size: the builders' per-step memo must not mistake the new builder for the old one
+    s = two_teams()
+    want, _ = ConnectivityBuilder(6.0, 3.0, triangle_rule=False).critical_matrix(two_teams())
+    reused = 0
+    for _ in range(20):
+        old = ConnectivityBuilder(6.0, 3.0)
+        old.critical_matrix(s)
+        old_id = id(old)
+        del old
+        new = ConnectivityBuilder(6.0, 3.0, triangle_rule=False)
+        reused += id(new) == old_id
+        crit, _ = new.critical_matrix(s)
+        assert torch.equal(crit, want)
+    assert reused == 0  # the memo entry keeps the old builder alive, so its id stays taken

@@ -183,7 +183,7 @@ class ConstraintBuilder(nn.Module):
 
     def rows(self, state: ShieldState) -> Rows:
         """`linearize`, computed once per step (memoised on `state`)."""
-        return state.memo(f"rows/{id(self)}", lambda: self.linearize(state))
+        return state.memo(f"rows/{id(self)}", lambda: self.linearize(state), owner=self)
 
     def stop_rows(self, state: ShieldState) -> Rows:
         """The rows in stop-action form (memoised): `g . delta <= h` with `delta = u - u_stop`.
@@ -199,7 +199,7 @@ class ConstraintBuilder(nn.Module):
             h = rows.h - dot(rows.g, du.unsqueeze(-2))
             return Rows(rows.g, h, rows.mask, rows.coupling, rows.norm)
 
-        return state.memo(f"stop_rows/{id(self)}", build)
+        return state.memo(f"stop_rows/{id(self)}", build, owner=self)
 
     def joint_rows(self, state: ShieldState) -> Rows:
         """`stop_rows` normalised for the joint QP (memoised).
@@ -214,7 +214,7 @@ class ConstraintBuilder(nn.Module):
             g, h = unit_rows(rows.g, rows.h, rows.norm, scale)
             return Rows(g, h, rows.mask, rows.coupling, scale)
 
-        return state.memo(f"joint_rows/{id(self)}", build)
+        return state.memo(f"joint_rows/{id(self)}", build, owner=self)
 
     @staticmethod
     def u_form(state: ShieldState, rows: Rows) -> Rows:
@@ -401,7 +401,7 @@ class ConstraintBuilder(nn.Module):
                 g.reshape(B, N, -1, 2), h.reshape(B, N, -1), m.reshape(B, N, -1), "agent", norm_out
             )
 
-        return state.memo(f"local_split/{id(self)}/{share}/{unit}", build)
+        return state.memo(f"local_split/{id(self)}/{share}/{unit}", build, owner=self)
 
     def extra_repr(self) -> str:
         return f"eta={self.eta}" if self.uses_eta else ""

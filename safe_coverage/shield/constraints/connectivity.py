@@ -331,6 +331,7 @@ class ConnectivityBuilder(ConstraintBuilder):
                 self.near_radius,
                 triangle_rule=self.triangle_rule,
             ),
+            owner=self,
         )
 
     def critical_matrix(self, state: ShieldState) -> tuple[Tensor, Tensor]:
@@ -349,7 +350,7 @@ class ConnectivityBuilder(ConstraintBuilder):
                 return tree[:, state.pairs.i, state.pairs.j]
             return self.critical_pairs(state)[1]
 
-        return state.memo(f"connectivity_active/{id(self)}", build)
+        return state.memo(f"connectivity_active/{id(self)}", build, owner=self)
 
     def allowed_decrease(self, state: ShieldState) -> Tensor:
         """How much `h` may drop this step: `eta * max(h(xi_k), 0)`, `[B, P]`.
@@ -370,6 +371,7 @@ class ConnectivityBuilder(ConstraintBuilder):
         return state.memo(
             f"connectivity_disc/{id(self)}",
             lambda: (state.pair_dist2 + self.allowed_decrease(state)).sqrt(),
+            owner=self,
         )
 
     def tightening(self, state: ShieldState) -> Tensor | None:
@@ -386,7 +388,7 @@ class ConnectivityBuilder(ConstraintBuilder):
             t = (2.0 * E) * t - E * E
             return torch.where(self.active(state), t, torch.zeros_like(t)).unsqueeze(-1)
 
-        return state.memo(f"connectivity_tightening/{id(self)}", build)
+        return state.memo(f"connectivity_tightening/{id(self)}", build, owner=self)
 
     def local_tightening(self, state: ShieldState) -> Tensor | None:
         r"""The midpoint disc's radius shrinks by `E / 2`: a quarter of the pair's
@@ -424,7 +426,7 @@ class ConnectivityBuilder(ConstraintBuilder):
             g = state.dt2 * n  # [B, P, 2K, 2] acting on delta_i - delta_j
             return Rows(g, slack, act.expand_as(slack), "pair", state.dt2)
 
-        return state.memo(f"stop_rows/{id(self)}", build)
+        return state.memo(f"stop_rows/{id(self)}", build, owner=self)
 
     def linearize(self, state: ShieldState) -> Rows:
         return self.u_form(state, self.stop_rows(state))
@@ -461,7 +463,7 @@ class ConnectivityBuilder(ConstraintBuilder):
             h = slack.reshape(B, N, -1) * (1.0 / state.dt2)
             return Rows(n.reshape(B, N, -1, 2), h, mask, "agent", 1.0)
 
-        return state.memo(f"local_rows/{id(self)}", build)
+        return state.memo(f"local_rows/{id(self)}", build, owner=self)
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         d1 = state.pairwise(state.predict(u))
@@ -488,7 +490,7 @@ class ConnectivityBuilder(ConstraintBuilder):
             act = state.to_slots(self.active(state))
             return d, c, act
 
-        return state.memo(f"connectivity_local/{id(self)}", build)
+        return state.memo(f"connectivity_local/{id(self)}", build, owner=self)
 
     def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
         d, c, act = self._local_geometry(state)
@@ -547,7 +549,7 @@ class ConnectivityBuilder(ConstraintBuilder):
             ok = graph_connected(state.pairs_to_matrix(state.pair_dist2 <= r2, False))
             return torch.where(ok, r2, self.comm_radius**2).to(state.dtype)
 
-        return state.memo(f"pull_back_radius2/{id(self)}", build)
+        return state.memo(f"pull_back_radius2/{id(self)}", build, owner=self)
 
     def _disconnects(
         self, state: ShieldState, direction: Tensor, alpha: Tensor, radius2: Tensor | float
@@ -558,6 +560,7 @@ class ConnectivityBuilder(ConstraintBuilder):
         now = state.memo(
             f"connected_now/{id(self)}",
             lambda: graph_connected(state.pairs_to_matrix(present, False)),
+            owner=self,
         )
         dd = state.pairwise(direction)
         d1 = state.pair_diff + (state.dt2 * alpha).view(-1, 1, 1) * dd

@@ -223,13 +223,18 @@ class ShieldState:
         """`reach` as `[B, N]` tensor or `math.inf` when unbounded."""
         return math.inf if self.reach is None else self.reach
 
-    def memo(self, key: str, fn):
-        """`fn()` computed once per step and cached under `key`."""
-        value = self.cache.get(key)
-        if value is None:
-            value = fn()
-            self.cache[key] = value
-        return value
+    def memo(self, key: str, fn, owner: object | None = None):
+        """`fn()` computed once per step and cached under `key`.
+
+        A builder caching its own results passes itself as `owner` (and `id(owner)`
+        in `key`): the entry holds the owner, so while the state lives no other object
+        can take that id and read the entry.
+        """
+        entry = self.cache.get(key)
+        if entry is None or entry[0] is not owner:
+            entry = (owner, fn())
+            self.cache[key] = entry
+        return entry[1]
 
     @property
     def pair_diff(self) -> Tensor:
