@@ -43,7 +43,7 @@ def test_critical_matrix_by_hand():
     # strictly shortest, 0-1 (5 m < 5.15 m), is dropped
     assert torch.equal(crit[1], matrix(4, [(0, 1), (0, 2), (1, 2)]))
     assert torch.equal(kept[1], matrix(4, [(0, 2), (1, 2)]))
-    # a fresh state: its memo is keyed by the builder's id, which a new builder may reuse
+    # another builder on a fresh state: every triangle rule off, every far pair critical
     all_crit, all_kept = ConnectivityBuilder(6.0, 3.0, triangle_rule=False).critical_matrix(
         two_teams())
     assert torch.equal(all_crit, crit) and torch.equal(all_kept, crit)
