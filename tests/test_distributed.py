@@ -258,3 +258,25 @@ def test_ray_trains_resumes_and_a_killed_actor_stops_the_run(tmp_path):
     assert "ray" in msg and "actor died" in msg and "--resume" in msg
     assert shapes and all(shape == torch.Size([8, 8]) for shape in shapes)
     assert ray.nodes()[0]["NodeManagerAddress"] == "127.0.0.1"  # loopback only
+
+
+def test_a_failed_weight_send_to_ray_actors_stops_the_run_with_a_message():
+    """An actor killed between batches closes its end of the gloo group that carries
+    the weights: the send raises a RuntimeError, which must stop the run as a
+    CollectorError (other RuntimeErrors of in-process collectors pass unchanged)."""
+    from safe_coverage.training.distributed import push_weights
+
+    class Remote:
+        remote_collectors = [object(), object()]
+
+        def update_policy_weights_(self):
+            raise RuntimeError("Connection closed by peer [127.0.0.1]:19622")
+
+    class Local:
+        def update_policy_weights_(self):
+            raise RuntimeError("a bug")
+
+    with pytest.raises(CollectorError, match=r"collector='ray'.*actor died.*--resume"):
+        push_weights(Remote(), "collector='ray'")
+    with pytest.raises(RuntimeError, match="a bug"):
+        push_weights(Local(), "collector='sync'")

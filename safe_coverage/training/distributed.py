@@ -267,8 +267,9 @@ def push_weights(collector, what: str) -> None:
     memory and waits for every worker's acknowledgement, without a time limit. Dead
     workers are refused before the call, and a watchdog thread answers the wait for a
     worker that dies during it, so the call returns and the run stops with a
-    `CollectorError`. A Ray actor that died makes the call raise `RayActorError`,
-    which becomes a `CollectorError` too.
+    `CollectorError`. A Ray actor that died makes the call raise `RayActorError` (or,
+    when the weights go over the gloo group, a `RuntimeError`), which becomes a
+    `CollectorError` too.
     """
     procs = getattr(collector, "procs", None)
     if procs is None:  # in-process or Ray
@@ -277,6 +278,13 @@ def push_weights(collector, what: str) -> None:
         except _ray_actor_errors() as exc:
             raise CollectorError(f"{what}: a Ray collector actor died or failed ({exc}); "
                                  f"{_RESUME}") from exc
+        except RuntimeError as exc:
+            if not hasattr(collector, "remote_collectors"):
+                raise
+            # the weights travel over a torch.distributed (gloo) group: an actor that
+            # died closes its end, and the send fails with a RuntimeError
+            raise CollectorError(f"{what}: sending the weights to the Ray collector actors "
+                                 f"failed, an actor died ({exc}); {_RESUME}") from exc
         return
     _raise_if_dead(procs, what)
     done = threading.Event()
