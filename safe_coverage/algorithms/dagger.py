@@ -104,6 +104,14 @@ class ImitationLoss(nn.Module):
         return TensorDict({"loss_imitation": err.square().sum(-1).mean()}, batch_size=[])
 
 
+def validate_expert_mix(cfg, fail) -> None:
+    """`expert_mix_init` and `expert_mix_end` are probabilities."""
+    for name in ("expert_mix_init", "expert_mix_end"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+            fail(name, "must be a probability in [0, 1]")
+
+
 @register_algorithm
 class DAgger(Algorithm):
     """DAgger onto MARLSP's actor behind the shield (see the module docstring)."""
@@ -131,10 +139,7 @@ class DAgger(Algorithm):
             fail("expert", f"accepted values: {controller_names()}")
         if not isinstance(cfg.expert_options, dict):
             fail("expert_options", "must be a mapping of the expert controller's options")
-        for name in ("expert_mix_init", "expert_mix_end"):
-            v = getattr(cfg, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
-                fail(name, "must be a probability in [0, 1]")
+        validate_expert_mix(cfg, fail)
         if cfg.actor_output != "velocity":
             fail("actor_output", "DAgger imitates the expert's velocity command: use 'velocity'")
 

@@ -44,15 +44,15 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP
 
 from ..envs.config import CoverageConfig
 from ..envs.model import velocity_tracking_acceleration
-from .base import GROUP, Algorithm, AlgorithmParts, register_algorithm
+from .base import GROUP, AlgorithmParts, register_algorithm
+from .dagger import DAgger, validate_expert_mix
 
 __all__ = ["RuleSelector", "RuleSelectorLoss", "RuleSelectorMixture", "SelectorDAgger"]
 
@@ -280,23 +280,12 @@ class RuleSelectorLoss(nn.Module):
 
 
 @register_algorithm
-class SelectorDAgger(Algorithm):
-    """DAgger of the lookahead planner's rule choice into a `RuleSelector` (module docstring)."""
+class SelectorDAgger(DAgger):
+    """DAgger of the lookahead planner's rule choice into a `RuleSelector` (module docstring).
+
+    DAgger's capability flags, buffer and readiness; its own modules, samples and loss."""
 
     name = "selector"
-    uses_shield = True
-
-    @classmethod
-    def supports_continuous_actions(cls) -> bool:
-        return True
-
-    @classmethod
-    def supports_discrete_actions(cls) -> bool:
-        return False
-
-    @classmethod
-    def has_centralized_critic(cls) -> bool:
-        return False
 
     @classmethod
     def validate_config(cls, cfg, fail) -> None:
@@ -306,10 +295,7 @@ class SelectorDAgger(Algorithm):
             fail("expert_options", "must be a mapping of the lookahead planner's options")
         elif "candidates" in cfg.expert_options:
             fail("expert_options", "'candidates' is not configurable: the selector uses the planner's default rules")
-        for name in ("expert_mix_init", "expert_mix_end"):
-            v = getattr(cfg, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
-                fail(name, "must be a probability in [0, 1]")
+        validate_expert_mix(cfg, fail)
         m = cfg.selector_margin
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0 <= m < float("inf"):
             fail("selector_margin", "must be a finite number of PoIs >= 0")
@@ -337,12 +323,6 @@ class SelectorDAgger(Algorithm):
             loss_keys={"actor": "loss_selector"},
         )
 
-    def make_buffer(self) -> TensorDictReplayBuffer:
-        return TensorDictReplayBuffer(
-            storage=LazyTensorStorage(self.cfg.buffer_size, device=self.cfg.device),
-            sampler=RandomSampler(), batch_size=self.cfg.batch_size,
-        )
-
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """The labelled states (the planner's re-plan steps) with their scores, flat."""
         keys = [OBS, EXPERT_SCORES, LABELLED] + ([RULE_FEATURES] if RULE_FEATURES in batch.keys() else [])
@@ -355,9 +335,6 @@ class SelectorDAgger(Algorithm):
         if data.numel():
             buffer.extend(data)
             self.parts.policy.update_prior(data.get(EXPERT_SCORES))
-
-    def ready(self, frames: int, buffer: TensorDictReplayBuffer) -> bool:
-        return len(buffer) >= self.cfg.batch_size
 
     def update(self, buffer: TensorDictReplayBuffer, counters: dict[str, int]) -> dict[str, float]:
         total, agree = 0.0, 0.0
