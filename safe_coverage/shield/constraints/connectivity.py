@@ -334,11 +334,6 @@ class ConnectivityBuilder(ConstraintBuilder):
             owner=self,
         )
 
-    def critical_matrix(self, state: ShieldState) -> tuple[Tensor, Tensor]:
-        """`(critical, kept)` bool `[B, N, N]` on $\\xi_k$ (see `critical_edges`)."""
-        crit, kept = self.critical_pairs(state)
-        return state.pairs_to_matrix(crit, False), state.pairs_to_matrix(kept, False)
-
     def active(self, state: ShieldState) -> Tensor:
         """`[B, P]` bool: the pair's edge is maintained this step."""
 
