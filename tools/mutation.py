@@ -6,7 +6,9 @@ the last commit), so the checkout is never touched. ``--group`` picks one part o
 code with the test files that judge it (``GROUPS``); every mutant of that part runs
 (``--sample 0``) or a uniform random sample per module, with one worker, one torch
 thread, mutmut's per-mutant CPU-time limit (``timeout_multiplier``,
-``timeout_constant``) and a wall-clock limit for the whole run. For each mutant mutmut
+``timeout_constant``) and a wall-clock limit for the whole run. Modules run one at a
+time, the smallest first, so a stopped run has measured whole modules (the report marks
+the others partial). For each mutant mutmut
 runs, fastest first, only the selected tests that reach the mutated function. Prints
 and writes (``--out``) the kill rate per module: a timed-out mutant counts as killed, a
 mutant that no selected test reaches as survived.
@@ -118,6 +120,22 @@ def run_mutmut(work: Path, env: dict, names: list[str], limit_s: float) -> None:
             print("wall-clock limit reached; unfinished mutants count as not checked")
 
 
+def run_by_module(work: Path, env: dict, names: list[str], limit_s: float) -> None:
+    """``run_mutmut`` one module at a time, the module with the fewest mutants first, so a
+    run stopped at the wall-clock limit has measured whole modules (and one partly)."""
+    by_mod: dict[str, list[str]] = defaultdict(list)
+    for n in names:
+        by_mod[module_of(n)].append(n)
+    end = time.time() + limit_s
+    for mod in sorted(by_mod, key=lambda m: (len(by_mod[m]), m)):
+        left = end - time.time()
+        if left <= 0:
+            print(f"wall-clock limit reached before {mod}")
+            return
+        print(f"{mod}: {len(by_mod[mod])} mutants", flush=True)
+        run_mutmut(work, env, by_mod[mod], left)
+
+
 def _set_list(text: str, key: str, values: list[str]) -> str:
     sel = re.compile(rf"^{key} = \[.*?^\]\n", re.S | re.M)
     if not sel.search(text):
@@ -156,7 +174,8 @@ def report(status: dict[str, str], picked: list[str] | None) -> dict:
         done = sum(v for k, v in counts.items() if k not in ("not checked", "skipped"))
         killed = sum(counts.get(k, 0) for k in KILLED)
         table[mod] = {"counts": counts, "tested": done, "killed": killed,
-                      "rate": killed / done if done else None}
+                      "rate": killed / done if done else None,
+                      "complete": done == sum(counts.values())}
     tested = sum(r["tested"] for r in table.values())
     killed = sum(r["killed"] for r in table.values())
     return {"modules": table, "tested": tested, "killed": killed,
@@ -221,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(names)} mutants, running {len(picked)} "
               f"({args.sample or 'all'} per module) for at most {args.minutes:g} min")
         t0 = time.time()
-        run_mutmut(work, env, picked, args.minutes * 60)
+        run_by_module(work, env, picked, args.minutes * 60)
         print(f"ran {time.time() - t0:.0f} s")
     else:
         picked = json.loads(pick_file.read_text()) if pick_file.is_file() else None
@@ -241,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.group is not None:
                 select_group(work, GROUPS[args.group])
             print(f"rerunning {len(again)} survivors with the current tests")
-            run_mutmut(work, env, again, args.minutes * 60)
+            run_by_module(work, env, again, args.minutes * 60)
     status = results(work, env)
     before = work / "before_retest.json"
     if before.is_file():
@@ -257,7 +276,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"measured on {rep['measured']['commit']} ({rep['measured']['tree']})")
     for mod, r in rep["modules"].items():
         rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.0f} %"
-        print(f"{mod:45s} {r['killed']:4d}/{r['tested']:<4d} killed  {rate:>6s}  {r['counts']}")
+        whole = "" if r["complete"] else " (partial)"
+        print(f"{mod:45s} {r['killed']:4d}/{r['tested']:<4d} killed  {rate:>6s}{whole}  "
+              f"{r['counts']}")
     if rep["rate"] is not None:
         print(f"{'all':45s} {rep['killed']:4d}/{rep['tested']:<4d} killed  {100 * rep['rate']:.1f} %")
     survivors = sorted(n for n in (picked or status) if status.get(n) in ("survived", "no tests"))
