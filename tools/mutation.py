@@ -55,6 +55,7 @@ class Group:
     files: tuple[str, ...]
     mutants: str
     tests: tuple[str, ...]
+    deselect: tuple[str, ...] = ()
 
 
 GROUPS = {
@@ -68,9 +69,13 @@ GROUPS = {
     "certificate": Group(
         ("safe_coverage/shield/certificate.py", "safe_coverage/shield/certify.py"),
         r"^safe_coverage\.shield\.(certificate|certify)\.", tuple(SHIELD_TESTS)),
+    # the robust rollouts (350 s of the group's 430 s of tests) would run for every
+    # survivor of a function they reach; the builders' margins have their own tests
     "constraints": Group(
         ("safe_coverage/shield/constraints/*",), r"^safe_coverage\.shield\.constraints\.",
-        ("tests/test_constraints_unit.py", *SHIELD_TESTS)),
+        ("tests/test_constraints_unit.py", *SHIELD_TESTS),
+        ("tests/test_robust.py::test_robust_shield_keeps_the_true_state_safe_where_the_plain_one_does_not",
+         "tests/test_robust.py::test_zero_disturbance_is_bit_identical")),
     "model": Group(
         ("safe_coverage/envs/model.py", "safe_coverage/envs/graph.py"),
         r"^safe_coverage\.envs\.(model|graph)\.",
@@ -147,7 +152,9 @@ def select_group(work: Path, group: Group) -> None:
     """Point the copy's ``[tool.mutmut]`` at one group: its files and its tests."""
     path = work / "pyproject.toml"
     text = _set_list(path.read_text(), "only_mutate", list(group.files))
-    path.write_text(_set_list(text, "pytest_add_cli_args_test_selection", [*group.tests, *SKIP]))
+    deselect = [arg for test in group.deselect for arg in ("--deselect", test)]
+    path.write_text(_set_list(text, "pytest_add_cli_args_test_selection",
+                              [*group.tests, *deselect, *SKIP]))
 
 
 def module_of(mutant: str) -> str:
