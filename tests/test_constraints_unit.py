@@ -92,3 +92,111 @@ def test_a_builder_made_after_another_is_freed_never_reads_its_cached_results():
         crit, _ = critical_matrix(new, s)
         assert torch.equal(crit, want)
     assert reused == 0  # the memo entry keeps the old builder alive, so its id stays taken
+
+
+# --- rows.py: the arithmetic on QP rows --------------------------------------------------
+
+
+def test_dot_sqnorm_and_clamp_tiny_by_hand():
+    from safe_coverage.shield.constraints.rows import clamp_tiny, dot, sqnorm
+
+    a = torch.tensor([[1.0, 2.0], [3.0, -4.0]], dtype=D)
+    b = torch.tensor([3.0, 5.0], dtype=D)  # broadcast over the rows of a
+    assert dot(a, b).tolist() == [13.0, -11.0]  # 1*3 + 2*5, 3*3 - 4*5
+    assert sqnorm(a).tolist() == [5.0, 25.0]
+    for dtype, tiny in ((torch.float64, 2.2250738585072014e-308), (torch.float32, 2.0**-126)):
+        x = torch.tensor([0.0, -1.0, 3.0], dtype=dtype)
+        assert clamp_tiny(x).tolist() == [tiny, tiny, 3.0]
+
+
+def test_rows_refuse_bad_layouts_naming_the_field():
+    import pytest
+
+    from safe_coverage.shield.constraints import Rows
+
+    g, h = torch.zeros(1, 2, 3, 2), torch.zeros(1, 2, 3)
+    ok = torch.ones(1, 2, 3, dtype=torch.bool)
+    rows = Rows(g, h, ok, "pair")
+    gg, hh, mm = rows
+    assert gg is g and hh is h and mm is ok and rows.norm is None
+    with pytest.raises(ValueError, match=r"Rows.coupling='agents'; accepted values: 'agent', 'pair'"):
+        Rows(g, h, ok, "agents")
+    for bad in (torch.zeros(2, 3, 2), torch.zeros(1, 2, 3, 3), torch.zeros(1, 2, 4, 2)):
+        with pytest.raises(ValueError, match=r"Rows.g must be \[B, N\|P, r, 2\] matching h \(1, 2, 3\)"):
+            Rows(bad, h, ok, "agent")
+    for bad in (ok.float(), torch.ones(1, 2, 2, dtype=torch.bool)):
+        with pytest.raises(ValueError, match=r"Rows.mask must be a bool tensor of shape \(1, 2, 3\)"):
+            Rows(g, h, bad, "agent")
+
+
+def test_unit_rows_by_hand_with_every_kind_of_norm_hint():
+    from safe_coverage.shield.constraints.rows import unit_rows
+
+    g = torch.tensor([[[[3.0, 4.0], [0.0, 2.0]]]], dtype=D)  # [1, 1, 2, 2], norms 5 and 2
+    h = torch.tensor([[[10.0, 1.0]]], dtype=D)
+    want_g = [[[[0.6, 0.8], [0.0, 1.0]]]]
+    for norm in (None, torch.tensor([[[5.0, 2.0]]], dtype=D)):
+        ug, uh = unit_rows(g, h, norm)
+        assert torch.allclose(ug, torch.tensor(want_g, dtype=D), rtol=0, atol=1e-15)
+        assert torch.allclose(uh, torch.tensor([[[2.0, 0.5]]], dtype=D), rtol=0, atol=1e-15)
+        ug, uh = unit_rows(g, h, norm, scale=3.0)
+        assert torch.allclose(ug, 3 * torch.tensor(want_g, dtype=D), rtol=0, atol=1e-15)
+        assert torch.allclose(uh, torch.tensor([[[6.0, 1.5]]], dtype=D), rtol=0, atol=1e-15)
+    # a norm hint broadcast over the rows, and a zero row scaled by 1 / sqrt(tiny) (finite)
+    ug, uh = unit_rows(g, h, torch.tensor([[[2.0]]], dtype=D))
+    assert ug.tolist() == [[[[1.5, 2.0], [0.0, 1.0]]]] and uh.tolist() == [[[5.0, 0.5]]]
+    zg, zh = unit_rows(torch.zeros(1, 1, 1, 2, dtype=D), torch.ones(1, 1, 1, dtype=D), None)
+    assert zg.tolist() == [[[[0.0, 0.0]]]] and zh.item() == 2.0**511  # tiny = 2**-1022
+    # a float hint: 1 (and no scale) returns the rows themselves, else divides by it
+    same = unit_rows(g, h, 1.0)
+    assert same[0] is g and same[1] is h
+    ug, uh = unit_rows(g, h, 1.0, scale=2.0)
+    assert torch.equal(ug, 2 * g) and torch.equal(uh, 2 * h)
+    ug, uh = unit_rows(g, h, 4.0, scale=2.0)
+    assert torch.equal(ug, g / 2) and torch.equal(uh, h / 2)
+    ug, uh = unit_rows(g, h, 0.5)
+    assert torch.equal(ug, 2 * g) and torch.equal(uh, 2 * h)
+
+
+def _obstacle_state() -> ShieldState:
+    x = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]], dtype=D)
+    return ShieldState(x, torch.zeros_like(x), torch.tensor([[[1.5, 1.0]]], dtype=D), DYN)
+
+
+def test_no_builder_made_after_another_is_freed_reads_its_cached_rows():
+    # the same id-reuse check for every builder that memoises under its id: two builders of
+    # a class with different parameters; the later one must get its own rows
+    from safe_coverage.shield.constraints import (
+        BoundaryBuilder,
+        CollisionBuilder,
+        InputBound,
+        ObstacleBuilder,
+    )
+
+    makers = {
+        "input": (lambda: InputBound(2.0), lambda: InputBound(3.0)),
+        "boundary": (lambda: BoundaryBuilder((-5, -5), (5, 5)),
+                     lambda: BoundaryBuilder((-6, -6), (6, 6))),
+        "collision": (lambda: CollisionBuilder(0.5), lambda: CollisionBuilder(0.25)),
+        "obstacle": (lambda: ObstacleBuilder(1.0), lambda: ObstacleBuilder(0.5)),
+    }
+    for name, (make_old, make_new) in makers.items():
+        want = make_new().stop_rows(_obstacle_state()).h
+        assert not torch.equal(want, make_old().stop_rows(_obstacle_state()).h), name
+        s = _obstacle_state()
+        reused = 0
+        for _ in range(20):
+            old = make_old()
+            old.stop_rows(s)
+            if name in ("collision", "obstacle"):
+                old.local_rows(s)
+            old_id = id(old)
+            del old
+            new = make_new()
+            reused += id(new) == old_id
+            assert torch.equal(new.stop_rows(s).h, want), name
+            if name in ("collision", "obstacle"):
+                fresh = make_new().local_rows(_obstacle_state())
+                assert torch.equal(new.local_rows(s).h, fresh.h), name
+            del new
+        assert reused == 0, name  # the entries keep the old builders alive

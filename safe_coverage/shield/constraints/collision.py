@@ -77,7 +77,7 @@ class CollisionBuilder(ConstraintBuilder):
                 return torch.ones_like(state.pair_dist2, dtype=torch.bool)
             return state.pair_dist2 <= self.neighbour_radius**2
 
-        return state.memo(f"collision_active/{id(self)}", build)
+        return state.memo(f"collision_active/{id(self)}", build, owner=self)
 
     def tightening(self, state: ShieldState) -> Tensor | None:
         r"""Robust form, for a pair prediction error $\|e\| \le E$ (`error`): the worst
@@ -92,7 +92,7 @@ class CollisionBuilder(ConstraintBuilder):
             t = (2.0 * E) * s.sqrt() + E * E
             return torch.where(self.active(state), t, torch.zeros_like(t)).unsqueeze(-1)
 
-        return state.memo(f"collision_tightening/{id(self)}", build)
+        return state.memo(f"collision_tightening/{id(self)}", build, owner=self)
 
     def local_tightening(self, state: ShieldState) -> Tensor | None:
         r"""Half of the pair's `tightening` per agent slot, `[B, N, N-1]`."""
@@ -113,7 +113,7 @@ class CollisionBuilder(ConstraintBuilder):
                 norm=((2.0 * state.dt2) * state.pair_dist).unsqueeze(-1),
             )
 
-        return state.memo(f"stop_rows/{id(self)}", build)
+        return state.memo(f"stop_rows/{id(self)}", build, owner=self)
 
     def linearize(self, state: ShieldState) -> Rows:
         return self.u_form(state, self.stop_rows(state))
@@ -145,7 +145,7 @@ class CollisionBuilder(ConstraintBuilder):
             c = (0.5 * self.eta) * state.to_slots(self.barrier(state))
             return state.slot_diff, c, state.to_slots(self.active(state))
 
-        return state.memo(f"collision_local/{id(self)}", build)
+        return state.memo(f"collision_local/{id(self)}", build, owner=self)
 
     def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
         """Agent `i`'s half row `eta h / 2 + 2 dt^2 xi_io . delta_i >= 0`, `[B, N, N-1]`."""
@@ -178,7 +178,7 @@ class CollisionBuilder(ConstraintBuilder):
                 g.reshape(B, N, -1, 2), h.reshape(B, N, -1), act.reshape(B, N, -1), "agent", 1.0
             )
 
-        return state.memo(f"local_rows/{id(self)}", build)
+        return state.memo(f"local_rows/{id(self)}", build, owner=self)
 
     def extra_repr(self) -> str:
         return f"uav_radius={self.uav_radius}, neighbour_radius={self.neighbour_radius}, eta={self.eta}"

@@ -61,7 +61,7 @@ class InputBound(ConstraintBuilder):
             ones = torch.ones_like(h, dtype=torch.bool)
             return Rows(g=g, h=h, mask=ones, coupling="agent", norm=1.0)
 
-        return state.memo(f"stop_rows/{id(self)}", build)
+        return state.memo(f"stop_rows/{id(self)}", build, owner=self)
 
     def linearize(self, state: ShieldState) -> Rows:
         return self.u_form(state, self.stop_rows(state))

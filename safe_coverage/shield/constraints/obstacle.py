@@ -71,7 +71,7 @@ class ObstacleBuilder(ConstraintBuilder):
                 act = act & (d2 <= self.sensing_radius**2)
             return p, e, act
 
-        return state.memo(f"obstacle_geometry/{id(self)}", build)
+        return state.memo(f"obstacle_geometry/{id(self)}", build, owner=self)
 
     def barrier(self, state: ShieldState) -> Tensor:
         """$h^o_{il}(\\xi_k)$, `[B, N, K]` (absent obstacles: `+inf`)."""
@@ -99,7 +99,7 @@ class ObstacleBuilder(ConstraintBuilder):
             t = (2.0 * E) * s.sqrt() + E * E
             return torch.where(act, t, torch.zeros_like(t))
 
-        return state.memo(f"obstacle_tightening/{id(self)}", build)
+        return state.memo(f"obstacle_tightening/{id(self)}", build, owner=self)
 
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
@@ -115,7 +115,7 @@ class ObstacleBuilder(ConstraintBuilder):
                 h = h - self.tightening(state)
             return Rows(g=g, h=h, mask=act, coupling="agent", norm=(2.0 * state.dt2) * e2.sqrt())
 
-        return state.memo(f"stop_rows/{id(self)}", build)
+        return state.memo(f"stop_rows/{id(self)}", build, owner=self)
 
     def linearize(self, state: ShieldState) -> Rows:
         return self.u_form(state, self.stop_rows(state))
