@@ -181,6 +181,11 @@ def test_no_builder_made_after_another_is_freed_reads_its_cached_rows():
         "obstacle": (lambda: ObstacleBuilder(1.0), lambda: ObstacleBuilder(0.5)),
     }
     for name, (make_old, make_new) in makers.items():
+        # every entry under a builder's id holds that builder (so the id stays taken)
+        b, s = make_old(), _obstacle_state()
+        b.stop_rows(s), b.local_rows(s), b.margin(s, s.u_stop)
+        keys = [k for k in s.cache if k.endswith(f"/{id(b)}") or f"/{id(b)}/" in k]
+        assert keys and all(s.cache[k][0] is b for k in keys), (name, keys)
         want = make_new().stop_rows(_obstacle_state()).h
         assert not torch.equal(want, make_old().stop_rows(_obstacle_state()).h), name
         s = _obstacle_state()
