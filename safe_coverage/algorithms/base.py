@@ -122,6 +122,12 @@ class Algorithm(ABC):
         return False
 
     @classmethod
+    def collector_options(cls) -> dict[str, Any]:
+        """Extra keyword arguments of the training collector (e.g.
+        `{"reset_at_each_iter": True}` for whole episodes per batch); default none."""
+        return {}
+
+    @classmethod
     def shielded(cls, cfg: Any) -> bool:
         """Whether a run of `cfg` acts through the shield (default: `uses_shield`)."""
         return cls.uses_shield

@@ -37,7 +37,13 @@ from torch import Tensor
 from ..envs.config import CoverageConfig
 from ..envs.model import velocity_tracking_acceleration
 
-__all__ = ["AssignmentPolicy", "GreedyAssignmentPolicy", "HungarianAssignmentPolicy"]
+__all__ = [
+    "AssignmentPolicy",
+    "GreedyAssignmentPolicy",
+    "HungarianAssignmentPolicy",
+    "greedy_assignment",
+    "hungarian_assignment",
+]
 
 _INF = float("inf")
 
@@ -100,8 +106,12 @@ class AssignmentPolicy(TensorDictModuleBase):
         """Target point `[B, N, 2]` of every UAV and whether it has one `[B, N]`."""
         dist = torch.cdist(x, poi)
         cost = self.cost(x, poi, coverage, dist)
-        idx = self.assign(cost)
-        # unassigned UAVs: nearest uncovered PoI (claimed or not)
+        return self.targets_from(self.assign(cost), cost, dist, poi)
+
+    def targets_from(self, idx: Tensor, cost: Tensor, dist: Tensor, poi: Tensor
+                     ) -> tuple[Tensor, Tensor]:
+        """`targets` from an assignment `idx [B, N]` of the cost `[B, N, M]`: a UAV
+        without a PoI (`-1`) heads for its nearest uncovered PoI, claimed or not."""
         d = torch.where(torch.isinf(cost), torch.full_like(cost, _INF), dist)
         nearest = d.argmin(-1)
         has_any = torch.isfinite(d).any(-1)
@@ -151,19 +161,7 @@ class GreedyAssignmentPolicy(AssignmentPolicy):
     """
 
     def assign(self, cost: Tensor) -> Tensor:
-        B, N, M = cost.shape
-        c = cost.clone()
-        idx = torch.full((B, N), -1, dtype=torch.long, device=cost.device)
-        rows = torch.arange(B, device=cost.device)
-        for _ in range(N):
-            flat = c.reshape(B, N * M)
-            best = flat.argmin(-1)
-            ok = torch.isfinite(flat[rows, best])
-            i, j = best // M, best % M
-            idx[rows[ok], i[ok]] = j[ok]
-            c[rows[ok], i[ok], :] = _INF  # the UAV is taken
-            c[rows[ok], :, j[ok]] = _INF  # the PoI is claimed
-        return idx
+        return greedy_assignment(cost)
 
 
 class HungarianAssignmentPolicy(AssignmentPolicy):
@@ -180,13 +178,39 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
     """
 
     def assign(self, cost: Tensor) -> Tensor:
-        B, N, _ = cost.shape
-        c = cost.detach().to("cpu", torch.float64).numpy()
-        free = np.isfinite(c[:, 0, :])  # covered PoIs are inf for every UAV
-        out = np.full((B, N), -1, dtype=np.int64)
-        for b in range(B):
-            cols = np.flatnonzero(free[b])
-            if cols.size:
-                r, k = linear_sum_assignment(c[b][:, cols])
-                out[b, r] = cols[k]
-        return torch.from_numpy(out).to(cost.device)
+        return hungarian_assignment(cost)
+
+
+def greedy_assignment(cost: Tensor) -> Tensor:
+    """Sequential greedy matching of a cost `[B, N, M]` (`inf`: not allowed): the
+    cheapest (UAV, PoI) pair first, both removed, `N` rounds; PoI index `[B, N]`
+    (`-1`: none left)."""
+    B, N, M = cost.shape
+    c = cost.clone()
+    idx = torch.full((B, N), -1, dtype=torch.long, device=cost.device)
+    rows = torch.arange(B, device=cost.device)
+    for _ in range(N):
+        flat = c.reshape(B, N * M)
+        best = flat.argmin(-1)
+        ok = torch.isfinite(flat[rows, best])
+        i, j = best // M, best % M
+        idx[rows[ok], i[ok]] = j[ok]
+        c[rows[ok], i[ok], :] = _INF  # the UAV is taken
+        c[rows[ok], :, j[ok]] = _INF  # the PoI is claimed
+    return idx
+
+
+def hungarian_assignment(cost: Tensor) -> Tensor:
+    """The optimal assignment of a cost `[B, N, M]` over its finite columns
+    (`scipy.optimize.linear_sum_assignment` per env, on the CPU); PoI index `[B, N]`
+    (`-1`: no PoI left for that UAV)."""
+    B, N, _ = cost.shape
+    c = cost.detach().to("cpu", torch.float64).numpy()
+    free = np.isfinite(c[:, 0, :])  # covered PoIs are inf for every UAV
+    out = np.full((B, N), -1, dtype=np.int64)
+    for b in range(B):
+        cols = np.flatnonzero(free[b])
+        if cols.size:
+            r, k = linear_sum_assignment(c[b][:, cols])
+            out[b, r] = cols[k]
+    return torch.from_numpy(out).to(cost.device)

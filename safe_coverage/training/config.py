@@ -171,6 +171,25 @@ class TrainConfig:
     selector_margin: float = 0.0
     """The rule selector's switch margin in PoIs (`>= 0`): it leaves the rule with the
     best mean label in training only where its scores promise more than this gain."""
+    # --- cross-entropy search of assignment costs (algo: cem) ---------------------------------
+    cem_features: tuple[str, ...] = ("cohesion",)
+    """The cost features of the learned assignment (`safe_coverage.algorithms.cem.FEATURES`)."""
+    cem_init: dict[str, float] = field(default_factory=lambda: {"cohesion": 10.0})
+    """Initial mean weight per feature (absent: 0)."""
+    cem_matching: Literal["hungarian", "greedy"] = "hungarian"
+    """The assignment of the learned cost: exact (Hungarian) or sequential greedy."""
+    cem_population: int = 16
+    """Members per generation; each acts in `num_envs / cem_population` envs."""
+    cem_elite_frac: float = 0.25
+    """The fraction of the members that moves the search distribution."""
+    cem_smoothing: float = 0.3
+    """Weight of the old mean and std in the update (0: the elites' alone)."""
+    cem_std_init: float = 2.0
+    """Initial standard deviation of every weight."""
+    cem_std_min: float = 0.1
+    """Floor of every weight's standard deviation."""
+    cem_steps_weight: float = 0.01
+    """Fitness = coverage rate - cem_steps_weight * steps / T."""
     expert_mix_init: float = 1.0
     """DAgger's beta at the start: the probability that the expert's action is executed
     at a step of an env (else the learner's); 1 = the first data is the expert's."""

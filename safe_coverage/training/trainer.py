@@ -269,6 +269,7 @@ class Trainer:
             init_random_frames=(0 if self.algorithm.on_policy()
                                 else max(0, cfg.init_random_frames - self.counters["frames"])),
             exploration_type=ExplorationType.RANDOM,
+            **self.algorithm.collector_options(),
         )
         policy = self.parts.exploration_policy
         if cfg.collector == "sync":

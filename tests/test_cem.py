@@ -1,0 +1,203 @@
+"""Learned assignment costs (`algo: cem`): features, policy, population, search, training."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from safe_coverage.algorithms import get_algorithm
+from safe_coverage.algorithms.cem import FEATURES, CEMPopulation, CostAssignmentPolicy
+from safe_coverage.envs import CoverageEnv, make_config
+from safe_coverage.policies.assignment import (
+    GreedyAssignmentPolicy,
+    HungarianAssignmentPolicy,
+)
+from safe_coverage.training import TrainConfig, TrainConfigError, Trainer, load_config, make_env
+from safe_coverage.training.loading import load_trained
+
+TINY = {"num_envs": 8, "cem_population": 4, "cem_elite_frac": 0.5, "frames_per_batch": 8 * 80,
+        "progress_bar": False, "eval_episodes": 4, "eval_every_frames": 640,
+        "checkpoint_every_frames": 640}
+
+
+def _cfg(**fields) -> TrainConfig:
+    d = load_config("cem").to_dict()
+    d.update(TINY, **fields)
+    return TrainConfig(**d)
+
+
+def _state(env: CoverageEnv, pos, vel, poi, cov):
+    """A hand-made state of a one-env coverage env; returns its reset-like tensordict."""
+    f = torch.float32
+    td = env.reset()
+    env.set_state(position=torch.tensor([pos], dtype=f), velocity=torch.tensor([vel], dtype=f),
+                  poi=torch.tensor([poi], dtype=f), coverage=torch.tensor([cov], dtype=f))
+    td.update(env.set_state())
+    return td
+
+
+def test_every_feature_matches_its_definition_on_a_hand_made_state():
+    cfg = make_config("a", n_agents=2, n_pois=3)
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    x = [[0.0, 0.0], [4.0, 0.0]]
+    v = [[1.0, 0.0], [0.0, 0.0]]
+    p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0]]
+    cov = [0.0, 1.0, cfg.coverage_target]  # the third PoI is covered
+    td = _state(env, x, v, p, cov)
+    pi = CostAssignmentPolicy(cfg, features=tuple(FEATURES))
+    X, V = td["agents", "position"], td["agents", "velocity"]
+    P, C = td["poi_position"], td["poi_coverage"]
+    F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P))[0]  # [N, M, K]
+    k = {name: i for i, name in enumerate(FEATURES)}
+    rc, dt, cs = cfg.comm_radius, cfg.dt, cfg.coverage_target
+    # centroid (2, 0): PoI 0 at distance sqrt(13), PoI 1 at sqrt(20)
+    assert F[0, 0, k["cohesion"]] == pytest.approx(math.sqrt(13), rel=1e-5)
+    assert F[1, 1, k["cohesion_sq"]] == pytest.approx(20 / rc, rel=1e-5)
+    assert F[0, 1, k["need"]] == pytest.approx(rc * (cs - 1.0) / cs, rel=1e-5)
+    assert F[0, 2, k["need"]] == pytest.approx(0.0, abs=1e-6)
+    # PoI 0's nearest other uncovered PoI is PoI 1 at sqrt(17) (PoI 2 is covered)
+    assert F[0, 0, k["isolation"]] == pytest.approx(min(2 * rc, math.sqrt(17)), rel=1e-5)
+    # the farthest UAV from PoI 0 is UAV 1 at 5 m
+    assert F[0, 0, k["spread"]] == pytest.approx(5.0, rel=1e-5)
+    # UAV 0 flies +x: PoI 1 at (4, 4) lies 45 degrees off its motion
+    assert F[0, 1, k["heading"]] == pytest.approx(-dt * 1.0 * math.cos(math.pi / 4), rel=1e-5)
+    assert F[1, 1, k["heading"]] == pytest.approx(0.0, abs=1e-6)
+    # for UAV 0, the nearest other UAV to PoI 1 is UAV 1, 4 m away
+    assert F[0, 1, k["crowding"]] == pytest.approx(4.0, rel=1e-5)
+    assert F[1, 0, k["distance_sq"]] == pytest.approx(25 / rc, rel=1e-5)
+    assert torch.isfinite(F).all()
+
+
+@pytest.mark.parametrize("matching,ref", [("hungarian", HungarianAssignmentPolicy),
+                                          ("greedy", GreedyAssignmentPolicy)])
+def test_the_cohesion_feature_alone_is_the_hand_made_rule(matching, ref):
+    env = CoverageEnv(make_config("b"), num_envs=16, seed=3)
+    td = env.reset()
+    for w in (0.0, 10.0, 40.0):
+        pi = CostAssignmentPolicy(env.config, features=("cohesion",), matching=matching,
+                                  weights=[w])
+        want = ref(env.config, cohesion=w)(td.clone())["agents", "action"]
+        assert torch.allclose(pi(td.clone())["agents", "action"], want, atol=1e-6)
+
+
+def test_other_weights_change_the_assignment():
+    env = CoverageEnv(make_config("a"), num_envs=16, seed=3)
+    td = env.reset()
+    base = CostAssignmentPolicy(env.config, features=("cohesion", "spread"), weights=[10, 0])
+    other = CostAssignmentPolicy(env.config, features=("cohesion", "spread"), weights=[10, 5])
+    a, b = base(td.clone())["agents", "action"], other(td.clone())["agents", "action"]
+    assert (a - b).abs().amax() > 1e-3
+
+
+def test_each_block_of_envs_acts_with_its_member_and_the_mean_acts_deterministically():
+    env = CoverageEnv(make_config("a"), num_envs=8, seed=1)
+    td = env.reset()
+    pi = CostAssignmentPolicy(env.config, features=("cohesion", "spread"), weights=[10, 0])
+    pop = CEMPopulation(pi, population=4, std_init=3.0)
+    assert torch.equal(pop.members[0], pi.weights)
+    assert (pop.members[1:] - pi.weights).abs().amax() > 0
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = pop(td.clone())["agents", "action"]
+    for b in range(8):
+        want = pi.act(td[b:b + 1].clone(), pop.members[b // 2].unsqueeze(0))["agents", "action"]
+        assert torch.allclose(out[b], want[0], atol=1e-6), b
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        det = pop(td.clone())["agents", "action"]
+    assert torch.allclose(det, pi(td.clone())["agents", "action"])
+
+
+def test_the_update_moves_the_mean_to_the_elites_and_floors_the_std():
+    env = CoverageEnv(make_config("a"), num_envs=4, seed=1)
+    pi = CostAssignmentPolicy(env.config, features=("cohesion", "need"), weights=[0, 0])
+    pop = CEMPopulation(pi, population=4, std_init=1.0)
+    pop.members.copy_(torch.tensor([[0.0, 0.0], [1.0, 2.0], [3.0, 2.0], [9.0, 9.0]]))
+    logs = pop.update(torch.tensor([0.1, 0.9, 0.8, 0.2], dtype=torch.float64), elite_frac=0.5,
+                      smoothing=0.0, std_min=0.5)
+    assert pi.weights.tolist() == pytest.approx([2.0, 2.0])  # members 1 and 2
+    assert pop.std.tolist() == pytest.approx([math.sqrt(2), 0.5])  # std [1.414, 0] floored
+    assert logs["fitness_best"] == pytest.approx(0.9)
+    assert logs["fitness_of_mean"] == pytest.approx(0.1)
+    assert torch.equal(pop.members[0], pi.weights) and int(pop.generation) == 1
+
+
+def test_the_search_finds_the_optimum_of_a_known_fitness():
+    torch.manual_seed(0)
+    env = CoverageEnv(make_config("a"), num_envs=4, seed=1)
+    pi = CostAssignmentPolicy(env.config, features=("cohesion", "need", "heading"))
+    pop = CEMPopulation(pi, population=32, std_init=3.0)
+    target = torch.tensor([4.0, -2.0, 1.5], dtype=torch.float64)
+    for _ in range(40):
+        fitness = -(pop.members - target).square().sum(-1)
+        pop.update(fitness, elite_frac=0.25, smoothing=0.3, std_min=0.01)
+    assert torch.allclose(pi.weights, target, atol=0.05)
+
+
+def test_training_pairs_the_layouts_of_every_member_block():
+    cfg = _cfg()
+    env = make_env(cfg)
+    get_algorithm("cem")(env, cfg)
+    td = env.reset()
+    poi = td["poi_position"]
+    per = cfg.num_envs // cfg.cem_population
+    for m in range(cfg.cem_population):
+        assert torch.equal(poi[m * per:(m + 1) * per], poi[:per]), m
+        assert torch.equal(td["agents", "position"][m * per:(m + 1) * per],
+                           td["agents", "position"][:per]), m
+    assert not torch.equal(poi[0], poi[1])  # layouts differ inside a block
+    # an env reset alone (its episode ended) keeps its own draw
+    mask = torch.zeros(cfg.num_envs, 1, dtype=torch.bool)
+    mask[per] = True
+    env.reset(td.empty().set("_reset", mask))
+    now = env.base_env.get_state()["poi"]
+    assert not torch.equal(now[per], poi[0])
+    assert torch.equal(now[per + 1], poi[1]) and torch.equal(now[0], poi[0])
+
+
+def test_a_tiny_run_searches_logs_and_loads_its_mean(tmp_path):
+    cfg = _cfg(total_frames=3 * 640, logdir=str(tmp_path / "run"))
+    trainer = Trainer(cfg)
+    out = trainer.train()
+    assert trainer.counters["updates"] == 3  # one generation per batch
+    assert trainer.counters["frames"] == 3 * 640
+    hist = [h for h in out["history"] if "loss/fitness_best" in h]
+    assert len(hist) == 3
+    for h in hist:
+        assert h["loss/fitness_best"] >= h["loss/fitness_mean"]
+        assert h["train/collision_episode"] == 0 and h["train/connectivity_episode"] == 1
+    trained = load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
+    assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
+    assert not torch.equal(trainer.parts.policy.weights,
+                           torch.tensor([cfg.cem_init.get(f, 0.0) for f in cfg.cem_features],
+                                        dtype=torch.float64))
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("frames_per_batch", 8 * 40, "num_envs \\* max_steps = 640"),
+    ("cem_population", 3, "divides num_envs = 8"),
+    ("cem_features", ("cohesion", "wind"), "distinct names"),
+    ("cem_features", ("cohesion", "cohesion"), "distinct names"),
+    ("cem_init", {"wind": 1.0}, "names of cem_features"),
+    ("cem_init", {"cohesion": float("nan")}, "finite"),
+    ("cem_elite_frac", 0.1, "at least 2 elites"),
+    ("cem_smoothing", 1.0, "\\[0, 1\\)"),
+    ("cem_std_min", 5.0, "cem_std_init"),
+    ("collector", "multi_sync", "use 'sync'"),
+    ("cem_matching", "auction", "expected one of"),
+])
+def test_bad_settings_are_refused_naming_the_field(field, value, match):
+    with pytest.raises(TrainConfigError, match=match) as err:
+        _cfg(**{field: value})
+    assert f"TrainConfig.{field}=" in str(err.value)
+
+
+def test_the_policy_refuses_bad_arguments():
+    cfg = make_config("a")
+    with pytest.raises(ValueError, match="distinct names"):
+        CostAssignmentPolicy(cfg, features=("wind",))
+    with pytest.raises(ValueError, match="one per feature"):
+        CostAssignmentPolicy(cfg, features=("cohesion",), weights=[1.0, 2.0])
+    with pytest.raises(ValueError, match="accepted values"):
+        CostAssignmentPolicy(cfg, features=("cohesion",), matching="auction")
