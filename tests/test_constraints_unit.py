@@ -7,6 +7,8 @@ positions whose distances are written in the comments.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from safe_coverage.shield import DoubleIntegrator
@@ -205,3 +207,101 @@ def test_no_builder_made_after_another_is_freed_reads_its_cached_rows():
                 assert torch.equal(new.local_rows(s).h, fresh.h), name
             del new
         assert reused == 0, name  # the entries keep the old builders alive
+
+
+# --- input_bound.py, velocity.py: the agent-level bounds on hand-worked states ---------------
+
+SHRINK_COS8 = (1.0 - 1e-9) * math.cos(math.pi / 8)  # the inscribed 8-gon's inner radius factor
+
+
+def _ring(start: float) -> torch.Tensor:
+    """The 8-gon's unit normals with a vertex at angle `start`: `start + (2k + 1) pi / 8`."""
+    ang = [start + (2 * k + 1) * math.pi / 8 for k in range(8)]
+    return torch.tensor([[math.cos(a), math.sin(a)] for a in ang], dtype=D)
+
+
+def _two_speeds(nominal=None) -> ShieldState:
+    """dt 0.5: agent 0 at v = (0.5, 0), stop action (-1, 0); agent 1 at v = (0, -1.2),
+    above v_max, stop action (0, 2.4) with norm 2.4 > u_max = 2."""
+    x = torch.tensor([[[0.0, 0.0], [5.0, 0.0]]], dtype=D)
+    v = torch.tensor([[[0.5, 0.0], [0.0, -1.2]]], dtype=D)
+    return ShieldState(x, v, x.new_zeros(1, 0, 2), DYN, nominal=nominal)
+
+
+def test_input_bound_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints import InputBound
+
+    b, s = InputBound(2.0), _two_speeds()
+    assert b.sides == 8 and b.eta == 1.0 and b.extra_repr() == "u_max=2.0, sides=8"
+    u = torch.tensor([[[1.0, 1.0], [0.0, 2.0]]], dtype=D)
+    # max(u_max^2, ||u_stop||^2) - ||u||^2: 4 - 2 and 5.76 - 4
+    assert torch.allclose(b.margin(s, u), torch.tensor([[[2.0], [1.76]]], dtype=D), atol=1e-12)
+    # reach: max(u_max, ||u_stop||) + ||u_stop||
+    assert torch.allclose(b.reach(s), torch.tensor([[3.0, 4.8]], dtype=D), atol=1e-12)
+    # along u_stop + a d: a = -||d||^2, b = -2 u_stop . d, c = max(4, s2) - s2
+    d = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=D)
+    qa, qb, qc = b.quadratic(s, d)
+    assert qa.shape == (1, 2, 1)
+    assert torch.allclose(torch.cat([qa, qb, qc], -1),
+                          torch.tensor([[[-1.0, 2.0, 3.0], [-1.0, -4.8, 0.0]]], dtype=D), atol=1e-12)
+    # the QP rows: the 8-gon with a vertex along u_stop, radius max(u_max, ||u_stop||)
+    rows = b.stop_rows(s)
+    assert rows.norm == 1.0 and rows.coupling == "agent" and bool(rows.mask.all())
+    assert torch.allclose(rows.g[0, 0], _ring(math.pi), atol=1e-12)
+    assert torch.allclose(rows.g[0, 1], _ring(math.pi / 2), atol=1e-12)
+    cos_k = torch.tensor([math.cos((2 * k + 1) * math.pi / 8) for k in range(8)], dtype=D)
+    assert torch.allclose(rows.h[0, 0], 2.0 * SHRINK_COS8 - cos_k, atol=1e-12)
+    assert torch.allclose(rows.h[0, 1], 2.4 * SHRINK_COS8 - 2.4 * cos_k, atol=1e-12)
+    lin = b.linearize(s)  # the same rows in u: g . u <= r shrink cos(pi / 8)
+    assert torch.equal(lin.g, rows.g)
+    assert torch.allclose(lin.h, torch.tensor([2.0, 2.4], dtype=D).view(1, 2, 1).expand(1, 2, 8)
+                          * SHRINK_COS8, atol=1e-12)
+    assert InputBound(2.0, sides=5).normals.shape == (5, 2)
+    for bad in ({"u_max": 0.0}, {"u_max": 2.0, "sides": 2}):
+        with pytest.raises(ValueError, match=r"InputBound\.(u_max|sides)"):
+            InputBound(**bad)
+
+
+def test_velocity_limit_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints import VelocityLimit
+
+    b, s = VelocityLimit(1.0), _two_speeds()
+    assert b.sides == 8 and b.eta == 1.0 and b.extra_repr() == "v_max=1.0, sides=8"
+    assert b.speed == 1.0 and b.tightening(s) is None and b.reach(s) == 2.0  # v_max / dt
+    # 1 - ||v + dt u||^2: v_1 = (1, 0) and (0, -1.2 + 0.5 * 2) = (0, -0.2)
+    u = torch.tensor([[[1.0, 0.0], [0.0, 2.0]]], dtype=D)
+    assert torch.allclose(b.margin(s, u), torch.tensor([[[0.0], [0.96]]], dtype=D), atol=1e-12)
+    # along u_stop + a d: v_1 = a dt d, so a = -dt^2 ||d||^2, b = 0, c = v_max^2
+    d = torch.tensor([[[2.0, 0.0], [0.0, 1.0]]], dtype=D)
+    qa, qb, qc = b.quadratic(s, d)
+    assert torch.allclose(torch.cat([qa, qb, qc], -1),
+                          torch.tensor([[[-1.0, 0.0, 1.0], [-0.25, 0.0, 1.0]]], dtype=D), atol=1e-12)
+    # no nominal: the vertex at angle 0; rows g . (u - u_stop) <= (v_max / dt) shrink cos(pi/8)
+    rows = b.stop_rows(s)
+    assert rows.norm == 1.0 and bool(rows.mask.all()) and rows.h.shape == (1, 2, 8)
+    assert torch.allclose(rows.g[0, 0], _ring(0.0), atol=1e-12)
+    assert torch.allclose(rows.h, torch.full((1, 2, 8), 2.0 * SHRINK_COS8, dtype=D), atol=1e-12)
+    lin = b.linearize(s)  # in u: h + g . u_stop
+    assert torch.allclose(lin.h[0, 0], 2.0 * SHRINK_COS8 + rows.g[0, 0] @ s.u_stop[0, 0], atol=1e-12)
+    # a nominal: the vertex along its change from the stop action, (0, 1) and (-1, 0)
+    nominal = torch.tensor([[[-1.0, 1.0], [-1.0, 2.4]]], dtype=D)
+    rows = b.stop_rows(_two_speeds(nominal))
+    assert torch.allclose(rows.g[0, 0], _ring(math.pi / 2), atol=1e-12)
+    assert torch.allclose(rows.g[0, 1], _ring(math.pi), atol=1e-12)
+    # a velocity error E: the disc v_max - E, tightened by 2 v_max E - E^2
+    b.set_error(0.25)
+    assert b.speed == 0.75 and b.reach(s) == 1.5
+    t = b.tightening(s)
+    assert t.shape == (1, 2, 1) and torch.allclose(t, torch.full_like(t, 0.4375), atol=1e-15)
+    assert torch.allclose(b.stop_rows(_two_speeds()).h,
+                          torch.full((1, 2, 8), 1.5 * SHRINK_COS8, dtype=D), atol=1e-12)
+    for err in (1.0, 1.5):
+        with pytest.raises(ValueError, match=r"VelocityLimit: the velocity error .* must be < v_max = 1.0"):
+            VelocityLimit(1.0).set_error(err)
+    for bad in ({"v_max": -1.0}, {"v_max": 1.0, "sides": 1}):
+        with pytest.raises(ValueError, match=r"VelocityLimit\.(v_max|sides)"):
+            VelocityLimit(**bad)
