@@ -69,13 +69,15 @@ GROUPS = {
     "certificate": Group(
         ("safe_coverage/shield/certificate.py", "safe_coverage/shield/certify.py"),
         r"^safe_coverage\.shield\.(certificate|certify)\.", tuple(SHIELD_TESTS)),
-    # the robust rollouts (350 s of the group's 430 s of tests) would run for every
-    # survivor of a function they reach; the builders' margins have their own tests
+    # the builders' own tests and the shield's; a survivor runs every selected test that
+    # reaches its function (here most of them), so the rollout, options, robust and
+    # property suites (410 s of the certificate group's 430 s) are left out
     "constraints": Group(
         ("safe_coverage/shield/constraints/*",), r"^safe_coverage\.shield\.constraints\.",
-        ("tests/test_constraints_unit.py", *SHIELD_TESTS),
-        ("tests/test_robust.py::test_robust_shield_keeps_the_true_state_safe_where_the_plain_one_does_not",
-         "tests/test_robust.py::test_zero_disturbance_is_bit_identical")),
+        ("tests/test_constraints_unit.py", "tests/test_builders_reference.py",
+         "tests/test_certificate.py", "tests/test_shield.py"),
+        ("tests/test_shield.py::test_property_exactly_safe",
+         "tests/test_shield.py::test_property_minimal_correction")),
     "model": Group(
         ("safe_coverage/envs/model.py", "safe_coverage/envs/graph.py"),
         r"^safe_coverage\.envs\.(model|graph)\.",
