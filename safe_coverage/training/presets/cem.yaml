@@ -18,7 +18,7 @@ num_envs: 256
 frames_per_batch: 20480
 init_random_frames: 0
 buffer_size: 256
-total_frames: 100000000
+total_frames: 102400000
 time_budget_s: 3600
 num_threads: 1
 shield_backend: native
