@@ -305,3 +305,58 @@ def test_velocity_limit_by_hand():
     for bad in ({"v_max": -1.0}, {"v_max": 1.0, "sides": 1}):
         with pytest.raises(ValueError, match=r"VelocityLimit\.(v_max|sides)"):
             VelocityLimit(**bad)
+
+
+def test_boundary_builder_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints import BoundaryBuilder
+
+    b = BoundaryBuilder((0.0, 0.0), (20.0, 20.0), margin=0.2)
+    assert b.bounds.tolist() == pytest.approx([19.8, -0.2, 19.8, -0.2], abs=1e-12)
+    assert b.extra_repr() == "low=(0.0, 0.0), high=(20.0, 20.0), margin=0.2, eta=0.5"
+    # dt 0.5: agent 0 at x (5, 7), v (0.4, -0.2), so xi = (5.2, 6.9); agent 1 at rest at (19, 0.5)
+    x = torch.tensor([[[5.0, 7.0], [19.0, 0.5]]], dtype=D)
+    v = torch.tensor([[[0.4, -0.2], [0.0, 0.0]]], dtype=D)
+    s = ShieldState(x, v, x.new_zeros(1, 0, 2), DYN)
+    h0 = torch.tensor([[[14.6, 5.0, 12.9, 6.7], [0.8, 18.8, 19.3, 0.3]]], dtype=D)  # +x -x +y -y
+    assert torch.allclose(b.barrier(s), h0, atol=1e-12)
+    assert b.tightening(s) is None
+    # u_0 = (2, 0): xi_1 = xi + dt v + dt^2 u = (5.9, 6.8); u_1 = (0, -2): xi_1 = (19, 0)
+    u = torch.tensor([[[2.0, 0.0], [0.0, -2.0]]], dtype=D)
+    after = torch.tensor([[[13.9, 5.7, 13.0, 6.6], [0.8, 18.8, 19.8, -0.2]]], dtype=D)
+    assert torch.allclose(b.margin(s, u), after - 0.5 * h0, atol=1e-12)
+    # along u_stop + a d: linear, b = -dt^2 n . d, c = eta h
+    d = torch.tensor([[[1.0, 2.0], [0.0, -4.0]]], dtype=D)
+    qa, qb, qc = b.quadratic(s, d)
+    assert torch.equal(qa, torch.zeros_like(qa))
+    assert torch.allclose(qb, torch.tensor([[[-0.25, 0.25, -0.5, 0.5], [0.0, 0.0, 1.0, -1.0]]],
+                                           dtype=D), atol=1e-12)
+    assert torch.allclose(qc, 0.5 * h0, atol=1e-12)
+    rows = b.stop_rows(s)  # dt^2 n . (u - u_stop) <= eta h
+    assert rows.norm == 0.25 and rows.g.shape == (1, 2, 4, 2) and bool(rows.mask.all())
+    assert torch.equal(rows.g[0, 1], 0.25 * torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0],
+                                                          [0.0, -1.0]], dtype=D))
+    assert torch.allclose(rows.h, 0.5 * h0, atol=1e-12)
+    # in u: + dt^2 n . u_stop, u_stop = (-0.8, 0.4) and (0, 0)
+    lin = b.linearize(s)
+    assert torch.allclose(lin.h[0, 0], torch.tensor([7.1, 2.7, 6.55, 3.25], dtype=D), atol=1e-12)
+    assert torch.allclose(lin.h[0, 1], 0.5 * h0[0, 1], atol=1e-12)
+    # a position error E: every wall tightened by E
+    b.set_error(0.1)
+    assert torch.equal(b.tightening(s), torch.full_like(h0, 0.1))
+    assert torch.allclose(b.stop_rows(ShieldState(x, v, x.new_zeros(1, 0, 2), DYN)).h,
+                          0.5 * h0 - 0.1, atol=1e-12)
+    assert BoundaryBuilder((0, 0), (1, 1), eta=1.0).extra_repr().endswith("margin=0.0, eta=1.0")
+    refused = [
+        (((0, 0, 0), (1, 1)), {}, r"BoundaryBuilder.low/high must be pairs \(x, y\)"),
+        (((0, 0), (1,)), {}, r"BoundaryBuilder.low/high must be pairs \(x, y\)"),
+        (((0, -math.inf), (1, 1)), {}, r"BoundaryBuilder.low/high must be finite"),
+        (((0, 0), (1, math.nan)), {}, r"BoundaryBuilder.low/high must be finite"),
+        (((0, 0), (0.4, 20)), {"margin": 0.2}, r"by more than 2 \* margin = 0.4 in both"),
+        (((0, 0), (20, 0.4)), {"margin": 0.2}, r"BoundaryBuilder.high=\(20, 0.4\): must exceed"),
+        (((0, 0), (20, 20)), {"margin": -0.1}, r"BoundaryBuilder.margin"),
+    ]
+    for args, kwargs, match in refused:
+        with pytest.raises(ValueError, match=match):
+            BoundaryBuilder(*args, **kwargs)
