@@ -360,3 +360,98 @@ def test_boundary_builder_by_hand():
     for args, kwargs, match in refused:
         with pytest.raises(ValueError, match=match):
             BoundaryBuilder(*args, **kwargs)
+
+
+# --- state.py: the pair index and the step's state ---------------------------------------
+
+
+def test_pair_index_by_hand():
+    from safe_coverage.shield.constraints import PairIndex
+
+    p = PairIndex(3)  # pairs (0, 1), (0, 2), (1, 2)
+    assert p.n == 3 and p.n_pairs == 3 and p.i.tolist() == [0, 0, 1] and p.j.tolist() == [1, 2, 2]
+    assert p.incidence.dtype == torch.float64
+    assert p.incidence.tolist() == [[1, -1, 0], [1, 0, -1], [0, 1, -1]]
+    assert p.slot_other.tolist() == [[1, 2], [0, 2], [0, 1]]
+    assert p.slot_pair.tolist() == [[0, 1], [0, 2], [1, 2]]
+    assert p.slot_sign.dtype == torch.float64
+    assert p.slot_sign.tolist() == [[1, 1], [-1, 1], [-1, -1]]
+    # pair (0, 1) with k = 2: (0, 2) and (1, 2); (0, 2) with k = 1: (0, 1), (1, 2); (1, 2), k = 0
+    assert p.third_ik.tolist() == [[1], [0], [0]] and p.third_jk.tolist() == [[2], [2], [1]]
+    q = PairIndex(4, dtype=torch.float32)
+    assert q.incidence.dtype == q.slot_sign.dtype == torch.float32
+    assert q.i.tolist() == [0, 0, 0, 1, 1, 2] and q.j.tolist() == [1, 2, 3, 2, 3, 3]
+    assert q.slot_pair[3].tolist() == [2, 4, 5] and q.slot_sign[1].tolist() == [-1, 1, 1]
+    assert q.third_ik[5].tolist() == [1, 3] and q.third_jk[5].tolist() == [2, 4]  # (2,3), k = 0, 1
+    for n, shapes in ((1, ((1, 0), (0, 0))), (2, ((2, 1), (1, 0)))):
+        r = PairIndex(n)
+        assert tuple(r.slot_other.shape) == tuple(r.slot_pair.shape) == shapes[0]
+        assert tuple(r.third_ik.shape) == tuple(r.third_jk.shape) == shapes[1]
+    assert PairIndex(2).slot_pair.tolist() == [[0], [0]]
+    t = q.tensors()
+    assert sorted(t) == sorted(["i", "j", "incidence", "slot_pair", "slot_sign", "slot_other",
+                                "third_ik", "third_jk"])
+    back = PairIndex.from_tensors(4, t)
+    assert back.n == 4 and all(getattr(back, k) is v for k, v in t.items())
+
+
+def _three() -> ShieldState:
+    """dt 0.5; agent 0 at (0, 0) moving at (2, 0), so xi_0 = (1, 0); agents 1, 2 at rest
+    at (3, 0) and (0, 4)."""
+    x = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]], dtype=D)
+    v = torch.tensor([[[2.0, 0.0], [0.0, 0.0], [0.0, 0.0]]], dtype=D)
+    return ShieldState(x, v, torch.tensor([[[9.0, 9.0], [1.0, 1.0]]], dtype=D), DYN)
+
+
+def test_shield_state_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints.state import ShieldState as State
+
+    s = _three()
+    assert (s.batch_size, s.n_agents, s.n_obstacles) == (1, 3, 2)
+    assert s.dtype == torch.float64 and s.device == torch.device("cpu")
+    assert s.dt == 0.5 and s.dt2 == 0.25 and s.reach_bound() == math.inf
+    assert s.xi.tolist() == [[[1.0, 0.0], [3.0, 0.0], [0.0, 4.0]]]
+    assert s.u_stop.tolist() == [[[-4.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]
+    # xi + dt v + dt^2 u
+    assert s.predict(torch.ones(1, 3, 2, dtype=D)).tolist() == [[[2.25, 0.25], [3.25, 0.25],
+                                                                 [0.25, 4.25]]]
+    assert s.pair_diff.tolist() == [[[-2.0, 0.0], [1.0, -4.0], [3.0, -4.0]]]
+    assert s.pair_dist2.tolist() == [[4.0, 17.0, 25.0]]
+    assert torch.allclose(s.pair_dist, torch.tensor([[2.0, 17**0.5, 5.0]], dtype=D), atol=1e-15)
+    assert s.dist2.tolist() == [[[0, 4, 17], [4, 0, 25], [17, 25, 0]]]
+    assert s.pairwise(s.u_stop).tolist() == [[[-4.0, 0.0], [-4.0, 0.0], [0.0, 0.0]]]
+    assert s.to_slots(s.pair_dist2).tolist() == [[[4, 17], [4, 25], [17, 25]]]
+    assert s.to_slots(s.pair_diff).shape == (1, 3, 2, 2)
+    assert s.slot_diff.tolist() == [[[[-2, 0], [1, -4]], [[2, 0], [3, -4]], [[-1, 4], [-3, 4]]]]
+    vals = torch.tensor([[1.0, 2.0, 3.0]], dtype=D)
+    assert s.pairs_to_matrix(vals, -1).tolist() == [[[-1, 1, 2], [1, -1, 3], [2, 3, -1]]]
+    assert s.pairs_to_matrix(vals).tolist() == [[[0, 1, 2], [1, 0, 3], [2, 3, 0]]]
+    # the memo: one value per key (and owner); another owner recomputes
+    calls = []
+    first = s.memo("k", lambda: calls.append(1) or "a")
+    assert (first, s.memo("k", lambda: "b"), calls) == ("a", "a", [1])
+    owner = object()
+    assert s.memo("k", lambda: "c", owner=owner) == "c" and s.memo("k", lambda: "d", owner) == "c"
+    # a reach bound is returned as given; states of the same size share one pair index
+    r = torch.ones(1, 3, dtype=D)
+    assert State(s.position, s.velocity, s.obstacles, DYN, reach=r).reach_bound() is r
+    assert State(s.position, s.velocity, s.obstacles, DYN, reach=2.0).reach_bound() == 2.0
+    assert _three().pairs is s.pairs
+    f32 = State(s.position.float(), s.velocity.float(), s.obstacles.float(), DYN)
+    assert f32.pairs is not s.pairs and f32.pairs.incidence.dtype == torch.float32
+    x = s.position
+    refused = [
+        ((x[0], x[0], s.obstacles), r"ShieldState.position must be \[B, N, 2\], got \(3, 2\)"),
+        ((torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), s.obstacles),
+         r"ShieldState.position must be \[B, N, 2\], got \(1, 3, 3\)"),
+        ((x, torch.zeros(1, 2, 2), s.obstacles),
+         r"ShieldState.velocity must have the shape of position \(1, 3, 2\), got \(1, 2, 2\)"),
+        ((x, x, torch.zeros(2, 1, 2)), r"ShieldState.obstacles must be \[B, K, 2\] with B=1, got \(2, 1, 2\)"),
+        ((x, x, torch.zeros(1, 1, 3)), r"ShieldState.obstacles must be \[B, K, 2\] with B=1"),
+        ((x, x, torch.zeros(1, 2)), r"ShieldState.obstacles must be \[B, K, 2\] with B=1"),
+    ]
+    for args, match in refused:
+        with pytest.raises(ValueError, match=match):
+            State(*args, DYN)
