@@ -455,3 +455,68 @@ def test_shield_state_by_hand():
     for args, match in refused:
         with pytest.raises(ValueError, match=match):
             State(*args, DYN)
+
+
+# --- obstacle.py --------------------------------------------------------------------------
+
+
+def _near_obstacles() -> ShieldState:
+    """dt 0.5; agent 0 at rest at (0, 0); agent 1 at (8, 0) moving at (2, 0), so xi_1 = (9, 0)
+    and u_stop_1 = (-4, 0). Obstacles (3, 4), absent (NaN), (10, 0): squared distances
+    25, -, 100 from xi_0 and 52, -, 1 from xi_1."""
+    x = torch.tensor([[[0.0, 0.0], [8.0, 0.0]]], dtype=D)
+    v = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=D)
+    obs = torch.tensor([[[3.0, 4.0], [math.nan, math.nan], [10.0, 0.0]]], dtype=D)
+    return ShieldState(x, v, obs, DYN)
+
+
+def test_obstacle_builder_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints import ObstacleBuilder
+
+    inf = math.inf
+    b, s = ObstacleBuilder(0.5, sensing_radius=6.0), _near_obstacles()
+    assert b.extra_repr() == "safe_distance=0.5, sensing_radius=6.0, eta=0.5"
+    assert b.barrier(s).tolist() == [[[24.75, inf, 99.75], [51.75, inf, 0.75]]]
+    assert b.active(s).tolist() == [[[True, False, False], [False, False, True]]]
+    # u = 0: xi_0 stays, xi_1 goes to (10, 0), onto the obstacle: -R_o^2 - (1 - eta) h
+    m = b.margin(s, torch.zeros(1, 2, 2, dtype=D))
+    assert m.tolist() == [[[12.375, inf, inf], [inf, inf, -0.625]]]
+    # along u_stop + a d: a = dt^4 ||d||^2, b = 2 dt^2 e . d, c = eta h (inactive: 0, 0, inf)
+    d = torch.tensor([[[1.0, 0.0], [3.0, 2.0]]], dtype=D)
+    qa, qb, qc = b.quadratic(s, d)
+    assert qa.tolist() == [[[0.0625, 0.0, 0.0], [0.0, 0.0, 0.8125]]]
+    assert qb.tolist() == [[[-1.5, 0.0, 0.0], [0.0, 0.0, -1.5]]]
+    assert qc.tolist() == [[[12.375, inf, inf], [inf, inf, 0.375]]]
+    rows = b.stop_rows(s)  # -2 dt^2 e . (u - u_stop) <= eta h, e from the obstacle (0 if absent)
+    assert rows.g.tolist() == [[[[1.5, 2.0], [0.0, 0.0], [5.0, 0.0]],
+                                [[-3.0, 2.0], [-4.5, 0.0], [0.5, 0.0]]]]
+    assert rows.h.tolist() == [[[12.375, -0.125, 49.875], [25.875, 40.375, 0.375]]]
+    assert torch.equal(rows.mask, b.active(s))
+    assert torch.allclose(rows.norm, torch.tensor([[[2.5, 0.0, 5.0], [52**0.5 / 2, 4.5, 0.5]]],
+                                                  dtype=D), atol=1e-15)
+    lin = b.linearize(s)  # + g . u_stop
+    assert lin.h.tolist() == [[[12.375, -0.125, 49.875], [37.875, 58.375, -1.625]]]
+    # every obstacle when no sensing radius is given
+    assert ObstacleBuilder(0.5).active(_near_obstacles()).tolist() == [[[True, False, True],
+                                                                        [True, False, True]]]
+    # a position error E: ||xi - o|| >= s + E with s^2 = R_o^2 + (1 - eta) h
+    assert b.tightening(s) is None
+    b.set_error(0.1)
+    s = _near_obstacles()
+    want = torch.tensor([[[0.2 * 12.625**0.5 + 0.01, 0.0, 0.0],
+                          [0.0, 0.0, 0.2 * 0.625**0.5 + 0.01]]], dtype=D)
+    assert torch.allclose(b.tightening(s), want, rtol=0, atol=1e-15)
+    assert torch.allclose(b.stop_rows(s).h, torch.tensor(
+        [[[12.375, -0.125, 49.875], [25.875, 40.375, 0.375]]], dtype=D) - want, atol=1e-14)
+    # no obstacles: empty rows and coefficients
+    x = torch.zeros(2, 3, 2, dtype=D)
+    empty = ShieldState(x, x, x.new_zeros(2, 0, 2), DYN)
+    rows = b.stop_rows(empty)
+    assert rows.g.shape == (2, 3, 0, 2) and rows.h.shape == rows.mask.shape == (2, 3, 0)
+    assert rows.mask.dtype == torch.bool and rows.norm == 1.0
+    assert all(t.shape == (2, 3, 0) for t in b.quadratic(empty, x))
+    for bad in ({"safe_distance": 0.0}, {"safe_distance": 1.0, "sensing_radius": -1.0}):
+        with pytest.raises(ValueError, match=r"ObstacleBuilder\.(safe_distance|sensing_radius)"):
+            ObstacleBuilder(**bad)
