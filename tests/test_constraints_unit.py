@@ -520,3 +520,115 @@ def test_obstacle_builder_by_hand():
     for bad in ({"safe_distance": 0.0}, {"safe_distance": 1.0, "sensing_radius": -1.0}):
         with pytest.raises(ValueError, match=r"ObstacleBuilder\.(safe_distance|sensing_radius)"):
             ObstacleBuilder(**bad)
+
+
+# --- _polygon.py: the inscribed polygons and the chord fan ---------------------------------
+
+
+def test_polygon_normals_and_rotation_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints._polygon import (
+        _rotate,
+        check_sides,
+        polygon_normals,
+        rotate_to,
+    )
+
+    h = 0.5**0.5
+    sq = polygon_normals(4)  # the square with a vertex at angle 0: normals at 45, 135, ... deg
+    assert sq.dtype == torch.float64 and sq.shape == (4, 2)
+    assert torch.allclose(sq, torch.tensor([[h, h], [-h, h], [-h, -h], [h, -h]], dtype=D), atol=1e-15)
+    assert polygon_normals(3, dtype=torch.float32).dtype == torch.float32
+    assert torch.allclose(polygon_normals(3)[1], torch.tensor([-1.0, 0.0], dtype=D), atol=1e-15)
+    # rotated so the vertex points along (0, 3), (-2, 0); a zero direction keeps angle 0
+    dirs = torch.tensor([[0.0, 3.0], [-2.0, 0.0], [0.0, 0.0]], dtype=D)
+    r = rotate_to(sq, dirs)
+    assert r.shape == (3, 4, 2)
+    assert torch.allclose(r[0], torch.tensor([[-h, h], [-h, -h], [h, -h], [h, h]], dtype=D), atol=1e-15)
+    assert torch.allclose(r[1], -sq, atol=1e-15) and torch.equal(r[2], sq)
+    # (cx + i cy)(nx + i ny), with broadcasting
+    p = _rotate(torch.tensor([[0.0], [2.0]]), torch.tensor([[1.0], [0.0]]),
+                torch.tensor([1.0, 3.0]), torch.tensor([2.0, -1.0]))
+    assert p.tolist() == [[[-2.0, 1.0], [1.0, 3.0]], [[2.0, 4.0], [6.0, -2.0]]]
+    assert check_sides("X", 3) == 3
+    with pytest.raises(ValueError, match="X.sides"):
+        check_sides("X", 2)
+
+
+def test_the_compiled_rotation_is_the_complex_product(monkeypatch):
+    from safe_coverage.shield.constraints import _polygon
+
+    args = (torch.tensor([[0.6], [-1.0]], dtype=D), torch.tensor([[0.8], [0.5]], dtype=D),
+            torch.tensor([1.0, 0.0, -2.0], dtype=D), torch.tensor([0.0, 1.0, 3.0], dtype=D))
+    eager = _polygon._rotate(*args)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    assert torch.allclose(_polygon._rotate(*args), eager, rtol=0, atol=1e-15)
+    assert eager[1, 2].tolist() == [-1.0 * -2.0 - 0.5 * 3.0, -1.0 * 3.0 + 0.5 * -2.0]
+
+
+def _fan_cases():
+    """Random discs around z = 0: axis, dist <= radius, reach (some unbounded)."""
+    g = torch.Generator().manual_seed(3)
+    n = 64
+    ang = torch.rand(n, generator=g, dtype=D) * 2 * math.pi
+    axis = torch.stack([ang.cos(), ang.sin()], -1) * (0.1 + 3 * torch.rand(n, 1, generator=g, dtype=D))
+    radius = 0.5 + 2 * torch.rand(n, generator=g, dtype=D)
+    dist = radius * torch.rand(n, generator=g, dtype=D)
+    dist[:4] = radius[:4]  # z = 0 on the circle
+    dist[4:6] = 0.0  # z = 0 at the centre
+    reach = 0.2 + 3 * torch.rand(n, generator=g, dtype=D)
+    reach[-8:] = math.inf
+    return axis, dist, radius, reach
+
+
+def test_chord_fan_is_an_inner_approximation_that_admits_z0():
+    # the rows judged in plain numpy: unit normals; z = 0 feasible (slack >= 0, exactly 0
+    # on its first chord when z = 0 is on the circle); every point within reach that meets
+    # all rows lies in the disc; the vertex on the axis is on the circle and meets the rows
+    import numpy as np
+
+    from safe_coverage.shield.constraints._polygon import chord_fan
+
+    axis, dist, radius, reach = _fan_cases()
+    rng = np.random.default_rng(0)
+    for chords in (1, 2, 3, 4):
+        normals, slack = chord_fan(axis, dist, radius, reach, chords)
+        assert normals.shape == (64, 2 * chords, 2) and slack.shape == (64, 2 * chords)
+        n, sl = normals.numpy(), slack.numpy()
+        assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+        assert (sl >= -1e-12).all()
+        assert np.allclose(sl[:4, 0], 0.0, atol=1e-12) and np.allclose(sl[:4, chords], 0.0, atol=1e-12)
+        a = axis.numpy() / np.linalg.norm(axis.numpy(), axis=-1, keepdims=True)
+        r, d, re = radius.numpy(), dist.numpy(), reach.numpy()
+        centre = -d[:, None] * a
+        top = (r - d)[:, None] * a  # the vertex on the axis
+        assert (np.einsum("bkc,bc->bk", n, top) <= sl + 1e-9).all()
+        # the mirrored half: the normals reflected about the axis
+        refl = 2 * np.einsum("bkc,bc->bk", n[:, :chords], a)[..., None] * a[:, None] - n[:, :chords]
+        assert np.allclose(n[:, chords:], refl, atol=1e-12)
+        lim = np.where(np.isfinite(re), re, 3 * r + 1)
+        z = rng.normal(size=(64, 4000, 2))
+        z *= (lim[:, None] * rng.random((64, 4000)) ** 0.5 / np.linalg.norm(z, axis=-1))[..., None]
+        inside_rows = (np.einsum("bkc,bpc->bpk", n, z) <= sl[:, None, :]).all(-1)
+        in_disc = np.linalg.norm(z - centre[:, None], axis=-1) <= r[:, None] + 1e-9
+        assert inside_rows.any() and not (inside_rows & ~in_disc).any()
+
+
+def test_chord_fan_by_hand_for_one_chord():
+    # K = 1, z = 0 on a circle of radius 1 (dist = radius = 1) along the x axis, reach 1:
+    # the circle meets ||z|| = 1 at theta_E = 60 deg from the axis, where the vertex is
+    # r_in (cos 60, sin 60) - (1, 0); the chord from (0, 0) has its normal at 30 deg
+    from safe_coverage.shield.constraints._polygon import chord_fan
+
+    one = torch.ones(1, dtype=D)
+    normals, slack = chord_fan(torch.tensor([[2.0, 0.0]], dtype=D), one, one, one, 1)
+    r_in = 1 - 1e-9
+    # reach^2 (1 + 1e-6) in the law of cosines: cos theta_E = (r_in^2 + 1 - 1.000001) / (2 r_in)
+    ce = (r_in * r_in - 1e-6) / (2 * r_in)
+    se = (1 - ce * ce) ** 0.5
+    tx, ty = r_in * ce - 1.0, r_in * se
+    ln = (tx * tx + ty * ty) ** 0.5
+    want = torch.tensor([[[ty / ln, -tx / ln], [ty / ln, tx / ln]]], dtype=D)
+    assert torch.allclose(normals, want, atol=1e-12) and torch.equal(slack, torch.zeros(1, 2, dtype=D))
+    assert abs(float(normals[0, 0, 0]) - math.cos(math.pi / 6)) < 1e-6
