@@ -141,9 +141,11 @@ def test_unit_rows_by_hand_with_every_kind_of_norm_hint():
         ug, uh = unit_rows(g, h, norm)
         assert torch.allclose(ug, torch.tensor(want_g, dtype=D), rtol=0, atol=1e-15)
         assert torch.allclose(uh, torch.tensor([[[2.0, 0.5]]], dtype=D), rtol=0, atol=1e-15)
-        ug, uh = unit_rows(g, h, norm, scale=3.0)
-        assert torch.allclose(ug, 3 * torch.tensor(want_g, dtype=D), rtol=0, atol=1e-15)
-        assert torch.allclose(uh, torch.tensor([[[6.0, 1.5]]], dtype=D), rtol=0, atol=1e-15)
+        for scale in (2.0, 3.0):
+            ug, uh = unit_rows(g, h, norm, scale=scale)
+            assert torch.allclose(ug, scale * torch.tensor(want_g, dtype=D), rtol=0, atol=1e-15)
+            assert torch.allclose(uh, scale * torch.tensor([[[2.0, 0.5]]], dtype=D), rtol=0,
+                                  atol=1e-15)
     # a norm hint broadcast over the rows, and a zero row scaled by 1 / sqrt(tiny) (finite)
     ug, uh = unit_rows(g, h, torch.tensor([[[2.0]]], dtype=D))
     assert ug.tolist() == [[[[1.5, 2.0], [0.0, 1.0]]]] and uh.tolist() == [[[5.0, 0.5]]]
