@@ -634,3 +634,72 @@ def test_chord_fan_by_hand_for_one_chord():
     want = torch.tensor([[[ty / ln, -tx / ln], [ty / ln, tx / ln]]], dtype=D)
     assert torch.allclose(normals, want, atol=1e-12) and torch.equal(slack, torch.zeros(1, 2, dtype=D))
     assert abs(float(normals[0, 0, 0]) - math.cos(math.pi / 6)) < 1e-6
+
+
+# --- collision.py -------------------------------------------------------------------------
+
+
+def test_collision_builder_by_hand():
+    import pytest
+
+    from safe_coverage.shield.constraints import CollisionBuilder, ConstraintBuilder
+
+    inf, r17 = math.inf, 17**0.5
+    # _three(): xi = (1, 0), (3, 0), (0, 4); pairs (0,1), (0,2), (1,2) at squared distances
+    # 4, 17, 25; u_stop = (-4, 0), 0, 0. R_m = 0.5 (4 R_m^2 = 1), neighbours up to 4.5 m
+    b, s = CollisionBuilder(0.5, neighbour_radius=4.5), _three()
+    assert b.extra_repr() == "uav_radius=0.5, neighbour_radius=4.5, eta=0.5"
+    assert b.barrier(s).tolist() == [[3.0, 16.0, 24.0]]
+    assert b.active(s).tolist() == [[True, True, False]]
+    assert CollisionBuilder(0.5).active(_three()).tolist() == [[True, True, True]]
+    # u = 0: xi_0 -> (2, 0); pairs (-1, 0), (2, -4): h_1 = 0, 19; minus (1 - eta) h
+    assert b.margin(s, torch.zeros(1, 3, 2, dtype=D)).tolist() == [[[-1.5], [11.0], [inf]]]
+    d = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [2.0, 2.0]]], dtype=D)  # pair dirs (1,-1), (-1,-2)
+    qa, qb, qc = b.quadratic(s, d)
+    assert qa.tolist() == [[[0.125], [0.3125], [0.0]]]  # dt^4 ||d_ij||^2
+    assert qb.tolist() == [[[-1.0], [3.5], [0.0]]]  # 2 dt^2 xi_ij . d_ij
+    assert qc.tolist() == [[[1.5], [8.0], [inf]]]  # eta h
+    rows = b.stop_rows(s)  # -2 dt^2 xi_ij . (delta_i - delta_j) <= eta h
+    assert rows.coupling == "pair" and rows.g.tolist() == [[[[1.0, 0.0]], [[-0.5, 2.0]], [[-1.5, 2.0]]]]
+    assert rows.h.tolist() == [[[1.5], [8.0], [12.0]]]
+    assert rows.mask.tolist() == [[[True], [True], [False]]]
+    assert torch.allclose(rows.norm, torch.tensor([[[1.0], [r17 / 2], [2.5]]], dtype=D), atol=1e-15)
+    assert b.linearize(s).h.tolist() == [[[-2.5], [10.0], [12.0]]]  # + g . (u_stop_i - u_stop_j)
+    # decentralized: each agent's half rows per slot (others 1, 2 / 0, 2 / 0, 1)
+    u = torch.zeros(1, 3, 2, dtype=D)  # u - u_stop = (4, 0), 0, 0
+    assert b.local_margin(s, u).tolist() == [[[-3.25, 6.0], [0.75, inf], [4.0, inf]]]
+    la, lb, lc = b.local_quadratic(s, d)
+    assert torch.equal(la, torch.zeros(1, 3, 2, dtype=D))
+    assert lb.tolist() == [[[-1.0, 0.5], [0.0, 0.0], [3.0, 0.0]]]
+    assert lc.tolist() == [[[0.75, 4.0], [0.75, inf], [4.0, inf]]]
+    lr = b.local_rows(s)
+    assert lr.norm == 1.0 and lr.coupling == "agent" and lr.g.shape == (1, 3, 2, 2)
+    want_g = torch.tensor([[[[1.0, 0.0], [-1 / r17, 4 / r17]], [[-1.0, 0.0], [-0.6, 0.8]],
+                            [[1 / r17, -4 / r17], [0.6, -0.8]]]], dtype=D)
+    want_h = torch.tensor([[[0.75, 8 / r17], [0.75, 2.4], [8 / r17, 2.4]]], dtype=D)
+    assert torch.allclose(lr.g, want_g, atol=1e-15) and torch.allclose(lr.h, want_h, atol=1e-15)
+    assert lr.mask.tolist() == [[[True, True], [True, False], [True, False]]]
+    # the generic split gives the same half rows; another share scales them
+    gen = ConstraintBuilder.local_rows(b, s, 0.5)
+    assert torch.allclose(gen.g, want_g, atol=1e-15) and torch.allclose(gen.h, want_h, atol=1e-15)
+    assert torch.allclose(b.local_rows(s, 0.3).h, 0.6 * want_h, atol=1e-15)
+    # a pair error E: ||xi_ij|| >= s + E, s^2 = 4 R_m^2 + (1 - eta) h: tightened by 2 E s + E^2
+    assert b.tightening(s) is None and b.local_tightening(s) is None
+    b.set_error(0.1)
+    s = _three()
+    t = torch.tensor([0.2 * 2.5**0.5 + 0.01, 0.61, 0.0], dtype=D)
+    assert torch.allclose(b.tightening(s), t.view(1, 3, 1), rtol=0, atol=1e-15)
+    half = torch.tensor([[[t[0], t[1]], [t[0], t[2]], [t[1], t[2]]]], dtype=D) / 2
+    assert torch.allclose(b.local_tightening(s), half, rtol=0, atol=1e-15)
+    assert torch.allclose(b.stop_rows(s).h, torch.tensor([[[1.5], [8.0], [12.0]]], dtype=D)
+                          - t.view(1, 3, 1), atol=1e-14)
+    inv = torch.tensor([[[0.5, 1 / r17], [0.5, 0.2], [1 / r17, 0.2]]], dtype=D)
+    lc_t = torch.tensor([[[0.75, 4.0], [0.75, 6.0], [4.0, 6.0]]], dtype=D) - half
+    assert torch.allclose(b.local_rows(s).h, 2 * lc_t * inv, atol=1e-14)
+    for kwargs, match in (({"uav_radius": 0.0}, r"CollisionBuilder\.uav_radius"),
+                          ({"uav_radius": 0.5, "neighbour_radius": -1.0},
+                           r"CollisionBuilder\.neighbour_radius"),
+                          ({"uav_radius": 0.5, "neighbour_radius": 1.0},
+                           r"CollisionBuilder.neighbour_radius=1.0: must exceed 2 \* uav_radius = 1")):
+        with pytest.raises(ValueError, match=match):
+            CollisionBuilder(**kwargs)
