@@ -261,6 +261,13 @@ def test_input_bound_by_hand():
     assert torch.allclose(lin.h, torch.tensor([2.0, 2.4], dtype=D).view(1, 2, 1).expand(1, 2, 8)
                           * SHRINK_COS8, atol=1e-12)
     assert InputBound(2.0, sides=5).normals.shape == (5, 2)
+    # u_max = 3 covers both stop actions: 3 + ||u_stop||
+    assert torch.allclose(InputBound(3.0).reach(s), torch.tensor([[4.0, 5.4]], dtype=D), atol=1e-12)
+    # a float32 state gets float32 rows (the float64 normals follow the state)
+    s32 = ShieldState(s.position.float(), s.velocity.float(), s.obstacles.float(), DYN)
+    r32 = InputBound(2.0).stop_rows(s32)
+    assert r32.g.dtype == r32.h.dtype == torch.float32
+    assert torch.allclose(r32.g.double(), rows.g, atol=1e-6)
     for bad in ({"u_max": 0.0}, {"u_max": 2.0, "sides": 2}):
         with pytest.raises(ValueError, match=r"InputBound\.(u_max|sides)"):
             InputBound(**bad)
