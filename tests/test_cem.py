@@ -120,6 +120,7 @@ def test_the_update_moves_the_mean_to_the_elites_and_floors_the_std():
     assert pop.std.tolist() == pytest.approx([math.sqrt(2), 0.5])  # std [1.414, 0] floored
     assert logs["fitness_best"] == pytest.approx(0.9)
     assert logs["fitness_of_mean"] == pytest.approx(0.1)
+    assert (logs["w_cohesion"], logs["w_need"]) == pytest.approx((2.0, 2.0))
     assert torch.equal(pop.members[0], pi.weights) and int(pop.generation) == 1
 
 

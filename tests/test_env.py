@@ -516,3 +516,68 @@ def test_observe_agent_id_appends_one_hot():
     check_env_specs(env)
     with pytest.raises(ConfigError, match="observe_agent_id"):
         make_config("a", observe_agent_id="yes")
+
+
+def test_potential_shaping_rewards_the_distance_closed_and_ends_at_zero():
+    g = 0.9
+    env = make(n_pois=2, max_steps=50, reward_distance_form="potential", reward_shaping_gamma=g)
+    env.reset()
+    poi = torch.tensor([[[10.0, 10.0], [10.0, 16.0]]], dtype=DT)
+    start = torch.tensor([[[10.0, 10.0], [10.0, 11.0], [11.0, 10.0], [11.0, 11.0]]], dtype=DT)
+    cov = torch.tensor([[3.5, 0.0]], dtype=DT)  # PoI 0 completes this step, PoI 1 stays open
+    vel = torch.zeros(1, 4, 2, dtype=DT)
+    vel[0, 1, 1] = 1.0  # UAV 1 flies towards PoI 1 at 1 m/s
+    env.set_state(position=start, velocity=vel, poi=poi, coverage=cov)
+    u = torch.zeros(1, 4, 2, dtype=DT)
+    out = env.step(TensorDict({("agents", "action"): u}, [1]))["next"]
+    y1 = env.get_state()["position"][0, 1, 1].item()
+    assert y1 == pytest.approx(11.0 + env.config.dt)
+    d_before, d_after = 5.0, 16.0 - y1  # PoI 1's nearest UAV (UAV 1) before / after
+    phi_before, phi_after = -d_before, -d_after  # R^d = 1; PoI 0 is covered at t_k
+    r = out["agents", "reward"][0, 0, 0].item()
+    assert r == pytest.approx(75.0 + g * phi_after - phi_before, abs=1e-9)
+    # the last PoI completes: Phi(s') = 0, so the term is -Phi(s) alone
+    env.set_state(position=torch.tensor([[[10.0, 16.0], [10.0, 15.0], [11.0, 16.0], [11.0, 15.0]]],
+                                        dtype=DT), velocity=torch.zeros(1, 4, 2, dtype=DT),
+                  coverage=torch.tensor([[4.0, 3.9]], dtype=DT))
+    out = env.step(TensorDict({("agents", "action"): torch.zeros(1, 4, 2, dtype=DT)}, [1]))["next"]
+    assert out["agents", "reward"][0, 0, 0].item() == pytest.approx(1500.0 + 75.0 - 0.0, abs=1e-9)
+
+
+def test_potential_shaping_telescopes_over_an_episode():
+    # with gamma = 1 the distance terms of an episode sum to Phi(s_T) - Phi(s_0)
+    from safe_coverage.envs.model import distance_potential
+
+    kw = dict(n_pois=6, max_steps=12, reward_complete=0.0, reward_poi=0.0,
+              penalty_connectivity=0.0, penalty_collision=0.0)
+    env = make(reward_distance_form="potential", reward_shaping_gamma=1.0, **kw)
+    td = env.reset()
+    s0 = env.get_state()
+    phi0 = distance_potential(env.config, torch.cdist(s0["position"], s0["poi"]).square(),
+                              s0["coverage"] >= env.config.coverage_target)
+    gen = torch.Generator().manual_seed(0)
+    total = 0.0
+    for _ in range(12):
+        a = torch.rand(1, 4, 2, generator=gen, dtype=DT) * 2 - 1
+        td.set(("agents", "action"), a)
+        out = env.step(td)["next"]
+        total += out["agents", "reward"][0, 0, 0].item()
+        td = out
+    s = env.get_state()
+    phi = distance_potential(env.config, torch.cdist(s["position"], s["poi"]).square(),
+                             s["coverage"] >= env.config.coverage_target)
+    assert total == pytest.approx((phi - phi0).item(), rel=1e-9, abs=1e-9)
+
+
+def test_shaping_settings_are_checked():
+    from safe_coverage.envs import ConfigError
+    from safe_coverage.training import TrainConfig, TrainConfigError
+
+    with pytest.raises(ConfigError, match="reward_distance_form"):
+        make(reward_distance_form="bonus")
+    with pytest.raises(ConfigError, match="reward_shaping_gamma"):
+        make(reward_shaping_gamma=0.0)
+    with pytest.raises(TrainConfigError, match="env.reward_shaping_gamma=0.95"):
+        TrainConfig(gamma=0.95, env_overrides={"reward_distance_form": "potential"})
+    TrainConfig(gamma=0.95, env_overrides={"reward_distance_form": "potential",
+                                           "reward_shaping_gamma": 0.95})

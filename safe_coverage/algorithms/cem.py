@@ -236,6 +236,7 @@ class CEMPopulation(TensorDictModuleBase):
         self.generation += 1
         logs = {"fitness_mean": float(fitness.mean()), "fitness_best": float(fitness.max()),
                 "fitness_of_mean": float(fitness[0]), "std_mean": float(self.std.mean())}
+        logs.update({f"w_{name}": float(w) for name, w in zip(self.policy.features, mu)})
         self.sample()
         return logs
 

@@ -108,6 +108,13 @@ class CoverageConfig:
     """R^s, staged reward per newly covered PoI."""
     reward_distance: float = 1.0
     """R^d, factor of the distance penalty to uncovered PoIs."""
+    reward_distance_form: Literal["penalty", "potential"] = "penalty"
+    """The distance term of eq. (25): `penalty`, the paper's `-R^d sum_j d_j(t_k)` every
+    step; `potential`, potential-based shaping `gamma Phi(s') - Phi(s)` with
+    `Phi = -R^d sum_j d_j` (Ng, Harada and Russell, 1999; `Phi = 0` once every PoI is
+    covered), which leaves the optimal policies unchanged."""
+    reward_shaping_gamma: float = 0.97
+    """gamma of the potential-based shaping (set it to the learner's discount)."""
     penalty_connectivity: float = 50.0
     """R^c, penalty when lambda_2 (on xi) < epsilon + connectivity_buffer."""
     penalty_collision: float = 30.0
@@ -188,6 +195,11 @@ class CoverageConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 fail(name, "must be a non-negative finite number")
+        if self.reward_distance_form not in ("penalty", "potential"):
+            fail("reward_distance_form", "accepted values: 'penalty', 'potential'")
+        g = self.reward_shaping_gamma
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 < g <= 1:
+            fail("reward_shaping_gamma", "must be in (0, 1]")
         if self.near_radius >= self.comm_radius:
             fail("near_radius", f"R_eps must be < comm_radius R_c = {self.comm_radius}")
         if 2 * self.uav_radius >= self.comm_radius:

@@ -28,6 +28,7 @@ from .model import (
     connectivity_penalty,
     coverage_error,
     coverage_reward,
+    distance_potential,
     double_integrator_step,
     sensing_quality,
 )
@@ -248,6 +249,10 @@ class CoverageEnv(EnvBase):
         poi, obst = s["poi"], s["obstacles"]
         d2_poi = squared_distance(pos, poi)  # [B,N,M]
         covered_before = s["coverage"] >= cfg.coverage_target
+        phi_before = None
+        if cfg.reward_distance_form == "potential":
+            phi_before = distance_potential(cfg, squared_distance(s["position"], poi),
+                                            covered_before)
         gain = sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius, sqdist=d2_poi)
         cov = s["coverage"] + gain.sum(-2)  # eq. (6)
         covered = cov >= cfg.coverage_target
@@ -257,7 +262,7 @@ class CoverageEnv(EnvBase):
 
         xi = compensated_position(pos, vel, cfg.dt)
         d2_xi = squared_distance(xi)
-        r_cov = coverage_reward(cfg, d2_poi, covered, newly)  # [B]
+        r_cov = coverage_reward(cfg, d2_poi, covered, newly, phi_before)  # [B]
         r_con, _ = connectivity_penalty(cfg, xi, sqdist=d2_xi)  # [B]
         r_col = collision_penalty(cfg, d2_xi, squared_distance(xi, obst))  # [B,N]
         reward = (r_cov + r_con).unsqueeze(-1) + r_col  # [B,N]

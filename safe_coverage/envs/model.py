@@ -28,6 +28,7 @@ __all__ = [
     "sensing_quality",
     "coverage_error",
     "coverage_reward",
+    "distance_potential",
     "connectivity_penalty",
     "collision_penalty",
     "collision_flags",
@@ -95,26 +96,40 @@ def coverage_error(coverage: Tensor, target: float) -> Tensor:
     return (target - coverage).clamp_min(0.0).sum(-1)
 
 
+def distance_potential(cfg: CoverageConfig, uav_poi_sqdist: Tensor, covered: Tensor) -> Tensor:
+    """`Phi = -R^d sum_{j uncovered} min_i ||x_i - p_j||`, `[B]` (eq. 25's distance term)."""
+    nearest = uav_poi_sqdist.amin(-2).sqrt()  # [B, M]
+    return -cfg.reward_distance * torch.where(covered, torch.zeros_like(nearest), nearest).sum(-1)
+
+
 def coverage_reward(
-    cfg: CoverageConfig, uav_poi_sqdist: Tensor, covered: Tensor, newly_covered: Tensor
+    cfg: CoverageConfig, uav_poi_sqdist: Tensor, covered: Tensor, newly_covered: Tensor,
+    potential_before: Tensor | None = None,
 ) -> Tensor:
     """Eq. (25), the team's coverage reward R^cov (the same for every UAV), `[B]`.
 
     `R^a [all covered] + R^s (|M(t_k)| - |M(t_{k-1})|) - R^d sum_{j uncovered} min_i ||x_i - p_j||`
 
+    With `cfg.reward_distance_form == "potential"` the distance term is
+    `gamma Phi(s_k) - Phi(s_{k-1})` (`distance_potential`, `Phi(s_k) = 0` when every
+    PoI is covered; `gamma = cfg.reward_shaping_gamma`).
+
     Args:
         uav_poi_sqdist: `[B, N, M]` squared UAV-PoI distances at t_k.
         covered: `[B, M]` bool, Gamma_N(p_j, t_k) >= C*.
         newly_covered: `[B]` number of PoIs covered during this step.
+        potential_before: `[B]` `Phi(s_{k-1})` (needed by the potential form).
     """
-    nearest = uav_poi_sqdist.amin(-2).sqrt()  # [B, M]
-    dist_pen = torch.where(covered, torch.zeros_like(nearest), nearest).sum(-1)
-    complete = covered.all(-1).to(nearest.dtype)
-    return (
-        cfg.reward_complete * complete
-        + cfg.reward_poi * newly_covered.to(nearest.dtype)
-        - cfg.reward_distance * dist_pen
-    )
+    phi = distance_potential(cfg, uav_poi_sqdist, covered)
+    complete = covered.all(-1).to(phi.dtype)
+    if cfg.reward_distance_form == "potential":
+        if potential_before is None:
+            raise ValueError("coverage_reward: the potential form needs potential_before")
+        distance_term = cfg.reward_shaping_gamma * phi * (1 - complete) - potential_before
+    else:
+        distance_term = phi
+    return cfg.reward_complete * complete + cfg.reward_poi * newly_covered.to(phi.dtype) \
+        + distance_term
 
 
 def connectivity_penalty(

@@ -298,6 +298,13 @@ class TrainConfig:
         unknown = sorted(set(self.shield_options) - set(shield_option_names()))
         if unknown:
             fail("shield_options", f"unknown key(s) {unknown}; accepted: {shield_option_names()}")
+        if self.env_overrides.get("reward_distance_form") == "potential":
+            shaping = self.env_overrides.get("reward_shaping_gamma",
+                                             CoverageConfig.reward_shaping_gamma)
+            if shaping != self.gamma:
+                fail("env_overrides", f"potential-based shaping keeps the optimal policies only "
+                                      f"with the learner's discount: set "
+                                      f"env.reward_shaping_gamma={self.gamma} (gamma)")
         validate_actor_encoder(self, fail)
         get_algorithm(self.algo).validate_config(self, fail)
 
