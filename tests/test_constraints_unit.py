@@ -175,10 +175,14 @@ def test_no_builder_made_after_another_is_freed_reads_its_cached_rows():
         CollisionBuilder,
         InputBound,
         ObstacleBuilder,
+        VelocityLimit,
     )
 
     makers = {
         "input": (lambda: InputBound(2.0), lambda: InputBound(3.0)),
+        "velocity": (lambda: VelocityLimit(1.0), lambda: VelocityLimit(0.5)),
+        "connectivity": (lambda: ConnectivityBuilder(6.0, 3.0),
+                         lambda: ConnectivityBuilder(5.5, 3.0)),
         "boundary": (lambda: BoundaryBuilder((-5, -5), (5, 5)),
                      lambda: BoundaryBuilder((-6, -6), (6, 6))),
         "collision": (lambda: CollisionBuilder(0.5), lambda: CollisionBuilder(0.25)),
@@ -308,6 +312,13 @@ def test_velocity_limit_by_hand():
     assert t.shape == (1, 2, 1) and torch.allclose(t, torch.full_like(t, 0.4375), atol=1e-15)
     assert torch.allclose(b.stop_rows(_two_speeds()).h,
                           torch.full((1, 2, 8), 1.5 * SHRINK_COS8, dtype=D), atol=1e-12)
+    fast = VelocityLimit(2.0)
+    fast.set_error(0.5)  # 2 * 2 * 0.5 - 0.25
+    assert torch.equal(fast.tightening(s), torch.full((1, 2, 1), 1.75, dtype=D))
+    # a float32 state gets float32 rows (the float64 normals follow the state)
+    s32 = ShieldState(s.position.float(), s.velocity.float(), s.obstacles.float(), DYN)
+    r32 = VelocityLimit(1.0).stop_rows(s32)
+    assert r32.g.dtype == r32.h.dtype == torch.float32
     for err in (1.0, 1.5):
         with pytest.raises(ValueError, match=r"VelocityLimit: the velocity error .* must be < v_max = 1.0"):
             VelocityLimit(1.0).set_error(err)
