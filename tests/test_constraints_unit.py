@@ -368,6 +368,15 @@ def test_boundary_builder_by_hand():
     assert torch.allclose(b.stop_rows(ShieldState(x, v, x.new_zeros(1, 0, 2), DYN)).h,
                           0.5 * h0 - 0.1, atol=1e-12)
     assert BoundaryBuilder((0, 0), (1, 1), eta=1.0).extra_repr().endswith("margin=0.0, eta=1.0")
+    # a box just wider than 2 * margin (0.5 > 0.4) is accepted
+    assert BoundaryBuilder((0, 0), (0.5, 20), margin=0.2).bounds[1].item() == pytest.approx(-0.2)
+    # a float32 state gets float32 barriers, margins, coefficients and rows
+    s32 = ShieldState(x.float(), v.float(), x.new_zeros(1, 0, 2).float(), DYN)
+    b32 = BoundaryBuilder((0.0, 0.0), (20.0, 20.0), margin=0.2)
+    outs = [b32.barrier(s32), b32.margin(s32, u.float()), *b32.quadratic(s32, d.float()),
+            b32.stop_rows(s32).g, b32.stop_rows(s32).h]
+    assert all(o.dtype == torch.float32 for o in outs)
+    assert torch.allclose(outs[0].double(), h0, atol=1e-5)
     refused = [
         (((0, 0, 0), (1, 1)), {}, r"BoundaryBuilder.low/high must be pairs \(x, y\)"),
         (((0, 0), (1,)), {}, r"BoundaryBuilder.low/high must be pairs \(x, y\)"),
