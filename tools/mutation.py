@@ -203,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", type=int, default=40, help="mutants per module (0: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--minutes", type=float, default=40.0, help="wall-clock limit of the run")
-    ap.add_argument("--only", default=None, help="regex on mutant names to restrict the run")
+    ap.add_argument("--only", default=None,
+                    help="regex on mutant names to restrict the run (or the rerun)")
     ap.add_argument("--out", type=Path, default=None, help="write the report as JSON")
     ap.add_argument("--report-only", action="store_true", help="read the results of a run")
     ap.add_argument("--retest-survivors", action="store_true",
@@ -259,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
             # mutmut forgets the verdicts of every mutant a changed test file reaches:
             # those are "not checked" now and run again with the survivors
             again = [n for n in (picked or status)
-                     if status.get(n, "not checked") in ("survived", "no tests", "not checked")]
+                     if status.get(n, "not checked") in ("survived", "no tests", "not checked")
+                     and (args.only is None or re.search(args.only, n))]
             for rel in ("tests", "pyproject.toml"):
                 src, dst = ROOT / rel, work / rel
                 if src.is_dir():
