@@ -12,7 +12,7 @@ cem_population: 16
 cem_elite_frac: 0.25
 cem_smoothing: 0.3
 cem_std_init: 2.0
-cem_std_min: 0.1
+cem_std_min: 0.5
 cem_steps_weight: 0.01
 num_envs: 256
 frames_per_batch: 20480
