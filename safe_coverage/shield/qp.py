@@ -64,12 +64,18 @@ def true_first(mask: Tensor) -> Tensor:
 
 
 class QPStatus(enum.IntEnum):
-    """Per-problem outcome reported by a backend."""
+    """Per-problem outcome reported by a backend.
+
+    `MAX_ITER`: the iteration cap stopped the solver; `TIME_LIMIT`: the call's wall-clock
+    budget ran out before (or while) the problem was solved (`QPBackend.solve`'s
+    `time_limit_s`). Only `SOLVED` answers are trusted.
+    """
 
     SOLVED = 0
     INFEASIBLE = 1
     MAX_ITER = 2
     ERROR = 3
+    TIME_LIMIT = 4
 
 
 @dataclass

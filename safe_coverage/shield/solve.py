@@ -26,6 +26,8 @@ continued outside the graph or an agent failed its check.
 from __future__ import annotations
 
 import abc
+import inspect
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -66,6 +68,7 @@ class SolveReport:
         qp_calls: solver calls (constraint generation makes several).
         qp_rows: the most rows one call saw.
         qp_unsolved: problems without a trusted answer.
+        qp_timed_out: problems the time budget left unsolved (they get the stop action).
         solve_time: seconds inside the solver.
         qp_continued: in-graph strategies: problems solved further outside the graph
             (`None`: not an in-graph strategy).
@@ -76,6 +79,7 @@ class SolveReport:
     qp_calls: int = 0
     qp_rows: int = 0
     qp_unsolved: int = 0
+    qp_timed_out: int = 0
     solve_time: float = 0.0
     qp_continued: int | None = None
 
@@ -175,13 +179,29 @@ class ConstraintGeneration(SolveStrategy):
         rounds: rounds of constraint generation (`0`: every kept row at once).
         tightening: the rows' tightening; an answer's miss below it is left to the
             certificate.
+        time_limit_s: the wall-clock budget of one `solve` (all its rounds), `None`:
+            none. Each backend call gets what is left of it (`QPBackend.solve`'s
+            `time_limit_s`, where the backend's `solve` takes that keyword; else the
+            budget is checked between calls); a problem left unsolved for want of time
+            (`QPStatus.TIME_LIMIT`, or not reached) gets the stop action and is not
+            trusted, so the certificate flags it.
     """
 
-    def __init__(self, backend: Any, name: str, *, rounds: int, tightening: float) -> None:
+    def __init__(
+        self,
+        backend: Any,
+        name: str,
+        *,
+        rounds: int,
+        tightening: float,
+        time_limit_s: float | None = None,
+    ) -> None:
         self.backend = backend
         self.name = name
         self.rounds = rounds
         self.tightening = tightening
+        self.time_limit_s = time_limit_s
+        self._takes_budget = _takes_keyword(backend.solve, "time_limit_s")
 
     def solve(self, problems: Problems, warn: Warn) -> Solved:
         p = problems
@@ -197,18 +217,22 @@ class ConstraintGeneration(SolveStrategy):
             t.index_select(0, idx) for t in (p.g, p.s, p.keep, p.work, p.nominal, p.stop)
         )
         n_calls, n_solved, t_solve, m_seen = 0, 0, 0.0, 0
+        deadline = math.inf if self.time_limit_s is None else time.perf_counter() + self.time_limit_s
+        timed_out = torch.zeros(Q, dtype=torch.bool, device=u_qp.device)
         for round_ in range(self.rounds + 1):
             last = round_ == self.rounds
             x, status, dt_solve, m_used = self._solve_subset(
-                un, us, g, s, ia, ib, sb, keep if last else work, warn
+                un, us, g, s, ia, ib, sb, keep if last else work, warn, deadline
             )
             n_calls += 1
             n_solved += int(idx.numel())
             t_solve += dt_solve
             m_seen = max(m_seen, m_used)
-            good = torch.isfinite(x.reshape(x.shape[0], -1).sum(-1))
+            late = status == int(QPStatus.TIME_LIMIT)
+            good = torch.isfinite(x.reshape(x.shape[0], -1).sum(-1)) & ~late
             x = torch.where(good.view(-1, 1, 1), x, us)
             ok = (status == int(QPStatus.SOLVED)) & good
+            timed_out.index_copy_(0, idx, late)
             u_qp.index_copy_(0, idx, x)
             solved.index_copy_(0, idx, ok)
             if last:
@@ -230,12 +254,22 @@ class ConstraintGeneration(SolveStrategy):
             qp_calls=n_calls,
             qp_rows=m_seen,
             qp_unsolved=int((~solved).sum()),
+            qp_timed_out=int(timed_out.sum()),
             solve_time=t_solve,
         )
+        if report.qp_timed_out:
+            warn(
+                "time_limit",
+                f"CBFShield: the QP stage ran out of its time budget (time_limit_s="
+                f"{self.time_limit_s}) with backend {self.name!r}; {report.qp_timed_out} of "
+                f"{n_qp} problems took the stop action (flagged shield_fallback). Raise "
+                "time_limit_s, or pass None for no budget (warned once per shield)",
+            )
         return Solved(u_qp, solved, report)
 
-    def _solve_subset(self, u_nom, u_stop, g, s, ia, ib, sb, rows, warn: Warn):
-        """Solve the problems `u_nom [q, n, 2]` with the row mask `rows [q, m]` (compacted).
+    def _solve_subset(self, u_nom, u_stop, g, s, ia, ib, sb, rows, warn: Warn, deadline: float):
+        """Solve the problems `u_nom [q, n, 2]` with the row mask `rows [q, m]` (compacted),
+        within what is left before `deadline` (`time.perf_counter()`).
 
         Returns `(x [q, n, 2], status [q], seconds, rows used)`.
         """
@@ -261,8 +295,13 @@ class ConstraintGeneration(SolveStrategy):
         G = dense_rows(gs, ia_s, ib_s, sb_s, n_agents)
         problem = QPProblem.projection(u_nom.reshape(q, 2 * n_agents), G, h, ks)
         t0 = time.perf_counter()
+        left = deadline - t0
+        if left <= 0:  # nothing left of the budget: not attempted
+            status = torch.full((q,), int(QPStatus.TIME_LIMIT), dtype=torch.long, device=u_nom.device)
+            return u_stop.clone(), status, 0.0, m_max
+        budget = {"time_limit_s": left} if self._takes_budget and math.isfinite(left) else {}
         try:
-            sol = self.backend.solve(problem)
+            sol = self.backend.solve(problem, **budget)
             x = sol.x.to(dtype=u_nom.dtype, device=u_nom.device).reshape(q, n_agents, 2)
             status = sol.status.to(u_nom.device).reshape(-1)
         except Exception as err:  # never raise mid-rollout: fall back to the stop action
@@ -274,3 +313,16 @@ class ConstraintGeneration(SolveStrategy):
             x = u_stop.clone()
             status = torch.full((q,), int(QPStatus.ERROR), dtype=torch.long, device=u_nom.device)
         return x, status, time.perf_counter() - t0, m_max
+
+
+def _takes_keyword(fn: Callable[..., Any], name: str) -> bool:
+    """Whether `fn` accepts the keyword argument `name` (by name or `**kwargs`)."""
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(
+        (p.name == name and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD))
+        or p.kind == p.VAR_KEYWORD
+        for p in params
+    )

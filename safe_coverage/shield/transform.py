@@ -85,7 +85,8 @@ class ShieldOutput:
             `[B]` joint / `[B, N]` decentralized), `unsafe` `[B]`, `alpha` (the
             certificate's step, same shape as `pass_through`), `n_qp` (problems
             needing a solve), `qp_solves` / `qp_calls` / `qp_rows` (constraint
-            generation), `qp_unsolved`, `solve_time` (inside the backend), `time`,
+            generation), `qp_unsolved`, `qp_timed_out` (left unsolved by the time
+            budget), `solve_time` (inside the backend), `time`,
             and the stages `time_build` (nominal check and rows), `time_qp` (the QP
             stage, backend included) and `time_certify` [s]; a strategy that starts
             inside the compiled build graph also `qp_continued` (problems solved
@@ -185,6 +186,17 @@ class CBFShield(Transform):
         pending_key: with `Disturbance(delay=True)`, where the env reports the action it
             applies at its next step (`[..., N, 2]`, the previous step's certified
             action); the shield certifies its action for the state that one produces.
+        time_limit_s: the wall-clock budget [s] of one call's QP stage (`None`: none).
+            Every backend call gets what is left of it (`QPBackend.solve`'s
+            `time_limit_s`: a backend's loop over problems stops there, a native solver
+            with a time limit gets the rest); the problems left unsolved take the stop
+            action, certified and flagged (`shield_fallback`), with one warning. A call
+            can overrun it by one problem's iteration-capped work (one chunk for
+            `proxqp-batch`). The torch and native backends' own strategies run fixed
+            step caps instead (milliseconds). Default `None`: every backend's work is
+            bounded by its iteration caps alone (`QPBackend.iteration_caps`) and the
+            results do not depend on the machine's speed; a budget makes them depend on
+            it in every step that reaches it.
 
     Examples:
         >>> from safe_coverage.shield import CBFShield, DoubleIntegrator
@@ -231,6 +243,7 @@ class CBFShield(Transform):
         compile: bool = False,
         disturbance: Disturbance | None = None,
         pending_key: NestedKey = ("agents", "action_pending"),
+        time_limit_s: float | None = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"CBFShield(mode={mode!r}); accepted values: {list(MODES)}")
@@ -265,6 +278,11 @@ class CBFShield(Transform):
             ("intervention_tol", intervention_tol),
         ):
             check_positive("CBFShield", name, value, allow_zero=True)
+        if time_limit_s is not None:
+            try:
+                time_limit_s = check_positive("CBFShield", "time_limit_s", time_limit_s)
+            except ValueError as err:
+                raise ValueError(f"{err} of seconds, or None (no wall-clock budget)") from None
         if dtype != torch.float64:
             raise ValueError(
                 f"CBFShield(dtype={dtype!r}): the computing dtype must be torch.float64 (float32 "
@@ -309,6 +327,7 @@ class CBFShield(Transform):
         self.generation_rounds = check_int(
             "CBFShield", "generation_rounds", generation_rounds, minimum=0
         )
+        self.time_limit_s = time_limit_s
         self.compute_dtype = dtype
         self.compile = bool(compile)
         self.disturbance = disturbance
@@ -333,6 +352,7 @@ class CBFShield(Transform):
             self.backend_name,
             rounds=self.generation_rounds,
             tightening=self.qp_tightening,
+            time_limit_s=self.time_limit_s,
         )
         own = getattr(self.backend, "solve_strategy", None)
         strategy = own(mode, n_agents=n_agents, compile=self.compile) if own else None

@@ -12,11 +12,19 @@ contract every caller relies on:
 - `primal_residual` is filled with `QPProblem.primal_residual`,
 - a numerically bad or infeasible problem never raises; only programmer errors
   (wrong dtype, mixed devices, unknown settings) do.
+
+Every backend's work per call is bounded twice: by its iteration caps
+(`QPBackend.iteration_caps`, validated at construction: never unbounded) and, where
+the caller gives one, by a wall-clock budget (`solve(problem, time_limit_s=...)`):
+a backend's own loop over problems checks `QPBackend.time_left` between problems and
+hands the rest of the budget to a native solver that has a time limit; the problems the
+budget leaves unsolved come back as `QPStatus.TIME_LIMIT`.
 """
 
 from __future__ import annotations
 
 import abc
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -25,6 +33,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import torch
 from torch import Tensor
 
+from safe_coverage.shield._checks import check_positive
 from safe_coverage.shield.qp import QPProblem, QPSolution, QPStatus
 
 if TYPE_CHECKING:
@@ -75,6 +84,12 @@ class QPBackend(abc.ABC):
     #: The setting that compiles the backend's own kernels (`None`: it has none);
     #: `CBFShield(compile=True)` turns it on unless the shield's `backend_settings` set it.
     compile_setting: ClassVar[str | None] = None
+    #: The settings that cap the backend's iterations per problem, each mapped to whether
+    #: `None` is accepted (it then means the backend's own finite default). A cap is an
+    #: integer `>= 1`; `None` elsewhere, `0`, a float or `inf` (unbounded work) is refused.
+    iteration_caps: ClassVar[Mapping[str, bool]] = {}
+    #: `time.perf_counter()` at which the current `solve` call's budget ends.
+    _deadline: float = math.inf
 
     def __init__(self, **settings: Any) -> None:
         accepted = self.valid_settings()
@@ -86,6 +101,16 @@ class QPBackend(abc.ABC):
                 f"valid settings are: {valid}"
             )
         self.settings: dict[str, Any] = {**self.default_settings, **settings}
+        for key, none_ok in self.iteration_caps.items():
+            value = self.settings.get(key)
+            if value is None and (none_ok or key not in self.settings):
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                default = "; None: the backend's finite default" if none_ok else ""
+                raise ValueError(
+                    f"QP backend {self.name!r}: setting {key}={value!r} must be an integer >= 1 "
+                    f"(an iteration cap per problem; unbounded work is refused{default})"
+                )
 
     def __repr__(self) -> str:
         changed = {k: v for k, v in self.settings.items() if self.default_settings.get(k) != v}
@@ -141,11 +166,27 @@ class QPBackend(abc.ABC):
             The raw solution; `solve` makes `x` finite and adds residuals.
         """
 
-    def solve(self, problem: QPProblem) -> QPSolution:
+    def time_left(self) -> float:
+        """Seconds left of the current `solve` call's budget (`inf` without one).
+
+        A backend's `_solve` that loops over problems checks it between problems
+        (and may pass it to a native solver's own time limit).
+        """
+        return self._deadline - time.perf_counter()
+
+    def solve(self, problem: QPProblem, *, time_limit_s: float | None = None) -> QPSolution:
         """Solve every QP of the batch.
 
         Args:
             problem: a batch of `B` QPs with `n` variables and `m` rows.
+
+        Keyword Args:
+            time_limit_s: the call's wall-clock budget in seconds (`None`: none). The
+                problems it leaves unsolved get `QPStatus.TIME_LIMIT` (and a finite
+                `x`); `0` solves nothing. A backend's loop over problems checks it between
+                problems and passes the rest to a native solver's time limit where there is
+                one, so a call can overrun it by one problem's iteration-capped work; a
+                batched kernel (`torch`, `native`) runs its capped steps to the end.
 
         Returns:
             A `QPSolution` on the problem's dtype and device. `x` is always
@@ -154,6 +195,7 @@ class QPBackend(abc.ABC):
         Raises:
             TypeError: if the problem's tensors are not floating point or do not
                 share one dtype and device (a programmer error, not a numerical one).
+            ValueError: if `time_limit_s` is not `None` or a finite number `>= 0`.
 
         Examples:
             >>> import torch
@@ -166,10 +208,20 @@ class QPBackend(abc.ABC):
             tensor([[0.5000, 1.0000]], dtype=torch.float64)
         """
         _validate(problem)
+        if time_limit_s is not None:
+            check_positive(f"{type(self).__name__}.solve", "time_limit_s", time_limit_s,
+                           allow_zero=True)
         t0 = time.perf_counter()
         clean, bad = _screen_nonfinite(problem)
-        raw = self._solve(clean)
         B, n, m = problem.batch_size, problem.n_vars, problem.n_constraints
+        if time_limit_s is not None and time_limit_s <= 0:
+            raw = _timed_out(clean)
+        else:
+            self._deadline = math.inf if time_limit_s is None else t0 + float(time_limit_s)
+            try:
+                raw = self._solve(clean)
+            finally:
+                self._deadline = math.inf
         x = raw.x.to(dtype=problem.dtype, device=problem.device).reshape(B, n)
         status = raw.status.to(dtype=torch.int64, device=problem.device).reshape(B)
         finite = torch.isfinite(x).all(-1)
@@ -196,6 +248,14 @@ class QPBackend(abc.ABC):
             backend=self.name,
             info=dict(raw.info or {}),
         )
+
+
+def _timed_out(problem: QPProblem) -> RawSolution:
+    """Every problem unsolved for want of time (`x = 0`, status `TIME_LIMIT`)."""
+    B, n = problem.batch_size, problem.n_vars
+    x = problem.q.new_zeros(B, n)
+    status = torch.full((B,), int(QPStatus.TIME_LIMIT), dtype=torch.int64, device=x.device)
+    return RawSolution(x=x, status=status, info={"timed_out": B})
 
 
 def _validate(problem: QPProblem) -> None:

@@ -55,7 +55,7 @@ __all__ = ["NativeBackend", "native_available", "native_compact", "native_dual_a
 
 _SOURCE = Path(__file__).with_name("native_gi.c")
 # the kernel's status codes (GI_SOLVED ... in native_gi.c) are QPStatus's values
-assert [int(s) for s in QPStatus] == [0, 1, 2, 3]
+assert [int(s) for s in QPStatus][:4] == [0, 1, 2, 3]
 #: Largest number of variables the kernel accepts (its stack arrays).
 NMAX = 32
 _LIB: ctypes.CDLL | None = None
@@ -401,6 +401,7 @@ class NativeBackend(QPBackend):
         "max_iter": None,
         "threads": None,
     }
+    iteration_caps: ClassVar[dict[str, bool]] = {"max_iter": True}
 
     def __init__(self, **settings: Any) -> None:
         super().__init__(**settings)

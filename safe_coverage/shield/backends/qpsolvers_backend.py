@@ -8,6 +8,12 @@ time). `proxqp` is the exception to the qpsolvers route: it drives
 device. A problem without active rows is solved directly (`x = -P^{-1} q` via a
 Cholesky factor) instead of being handed to a solver.
 
+Under a wall-clock budget (`QPBackend.solve(problem, time_limit_s=...)`) the loop checks
+the clock before every problem; the problems it does not reach are `TIME_LIMIT`, and the
+rest of the budget is passed to the solver's own time limit where it has one (OSQP and
+Clarabel `time_limit`; ProxQP, PIQP and DAQP have none here, so one problem's work is
+bounded by its iteration caps alone).
+
 The default settings of each class were chosen so that every backend agrees with a
 tight reference (DAQP at 1e-12 tolerances, and exact enumeration for `n = 2`) on the
 shield's own projection problems; the measurements are in `docs/backends.md`.
@@ -29,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import math
 import os
 import sys
 import time
@@ -66,6 +73,8 @@ class QPSolversBackend(QPBackend):
     solver: ClassVar[str] = ""
     native_module: ClassVar[str] = ""
     batched: ClassVar[bool] = False
+    #: The native solver's time-limit setting (seconds), given the rest of the budget.
+    native_time_limit: ClassVar[str | None] = None
     #: Exceptions from a solver that mean "this problem failed", not "the code is wrong".
     _problem_errors: ClassVar[tuple[type[BaseException], ...]] = (
         ArithmeticError,
@@ -109,18 +118,27 @@ class QPSolversBackend(QPBackend):
         return _status_from_text(_native_status_text(solution))
 
     def _solve_one(
-        self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray
+        self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, time_left: float
     ) -> tuple[np.ndarray | None, np.ndarray | None, QPStatus, float]:
         """Solve one QP (active rows only, `G` has at least one row).
+
+        Args:
+            P, q, G, h: the problem (float64).
+            time_left: seconds left of the call's budget (`inf`: none).
 
         Returns:
             `(x or None, z or None, status, native solve seconds)`.
         """
         from qpsolvers import Problem, solve_problem
 
+        kwargs = self.solver_kwargs()
+        key = self.native_time_limit
+        if key is not None and math.isfinite(time_left):
+            own = kwargs.get(key) or math.inf  # OSQP: 0 disables its limit
+            kwargs[key] = min(own, max(time_left, 1e-6))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # OSQP/Clarabel warn on every failure
-            sol = solve_problem(Problem(P, q, G, h), solver=self.solver, **self.solver_kwargs())
+            sol = solve_problem(Problem(P, q, G, h), solver=self.solver, **kwargs)
         return sol.x, sol.z, self._status(sol), float(sol.solve_time or 0.0)
 
     def _solve(self, problem: QPProblem) -> RawSolution:
@@ -141,8 +159,12 @@ class QPSolversBackend(QPBackend):
                 if x_free is not None:
                     x[b], status[b] = x_free, int(QPStatus.SOLVED)
                 continue
+            left = self.time_left()
+            if left <= 0:  # the budget is spent: the rest is not attempted
+                x[b], status[b] = _best_effort(P[b], q[b], n), int(QPStatus.TIME_LIMIT)
+                continue
             try:
-                xb, zb, st, t = self._solve_one(P[b], q[b], G[b][rows], h[b][rows])
+                xb, zb, st, t = self._solve_one(P[b], q[b], G[b][rows], h[b][rows], left)
             except catch as exc:
                 errors.append(f"problem {b}: {type(exc).__name__}: {exc}")
                 x[b] = _best_effort(P[b], q[b], n)
@@ -158,7 +180,7 @@ class QPSolversBackend(QPBackend):
                     status[b] = int(QPStatus.ERROR)
             if zb is not None and np.size(zb) == rows.sum():
                 z[b, rows] = np.asarray(zb, dtype=np.float64)
-        info = {"native_solve_time": native_time, "solver": self.solver}
+        info = {"native_solve_time": native_time, "solver": self.solver, "timed_out": _count(status, QPStatus.TIME_LIMIT)}
         if errors:
             info["errors"] = errors
         dev = problem.device
@@ -168,6 +190,10 @@ class QPSolversBackend(QPBackend):
             z=torch.from_numpy(z).to(dev, problem.dtype),
             info=info,
         )
+
+
+def _count(status: np.ndarray, code: QPStatus) -> int:
+    return int((status == int(code)).sum())
 
 
 def _unconstrained(P: np.ndarray, q: np.ndarray) -> np.ndarray | None:
@@ -218,11 +244,14 @@ def _native_status_text(solution: Any) -> str:
 
 
 def _status_from_text(text: str) -> QPStatus:
-    """Classify a native status string (`"PROXQP_PRIMAL_INFEASIBLE"`, `"MaxIterations"`)."""
+    """Classify a native status string (`"PROXQP_PRIMAL_INFEASIBLE"`, `"MaxIterations"`,
+    `"run time limit reached"`, `"MaxTime"`)."""
     t = text.lower()
     if "infeas" in t:
         return QPStatus.INFEASIBLE
-    if "iter" in t or "time" in t:
+    if "time" in t:
+        return QPStatus.TIME_LIMIT
+    if "iter" in t:
         return QPStatus.MAX_ITER
     if not t:
         # The solver reported no solution and qpsolvers did not pass its status on
@@ -254,6 +283,7 @@ class DAQPBackend(QPSolversBackend):
         "dual_tol": 1e-12,
         "iter_limit": 1000,
     }
+    iteration_caps: ClassVar[dict[str, bool]] = {"iter_limit": False}
 
     @classmethod
     def native_settings(cls) -> frozenset[str]:
@@ -278,8 +308,12 @@ PROXQP_SETTINGS: dict[str, Any] = {
     "eps_duality_gap_abs": 1e-9,
     "eps_duality_gap_rel": 0.0,
     "max_iter": 1_000,
+    "max_iter_in": 20,
     "initial_guess": "NO_INITIAL_GUESS",
 }
+#: ProxQP's iteration caps: outer iterations and inner (semi-smooth Newton) ones per outer
+#: iteration, so at most their product in all (ProxQP's own `max_iter_in` is 1500).
+PROXQP_CAPS: dict[str, bool] = {"max_iter": False, "max_iter_in": False}
 
 
 def proxqp_dense_qp(
@@ -346,6 +380,7 @@ class ProxQPBackend(QPSolversBackend):
     solver = "proxqp"
     native_module = "proxsuite"
     default_settings: ClassVar[dict[str, Any]] = dict(PROXQP_SETTINGS)
+    iteration_caps: ClassVar[dict[str, bool]] = PROXQP_CAPS
 
     @classmethod
     def native_settings(cls) -> frozenset[str]:
@@ -354,7 +389,7 @@ class ProxQPBackend(QPSolversBackend):
         return _public_attrs(proxsuite.proxqp.dense.QP(1, 0, 1).settings)
 
     def _solve_one(
-        self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray
+        self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, time_left: float
     ) -> tuple[np.ndarray | None, np.ndarray | None, QPStatus, float]:
         qp = proxqp_dense_qp(P, q, G, h, self.settings)
         t0 = time.perf_counter()
@@ -387,6 +422,7 @@ class PIQPBackend(QPSolversBackend):
         "max_iter": 250,
         "backend": "dense",
     }
+    iteration_caps: ClassVar[dict[str, bool]] = {"max_iter": False}
 
     @classmethod
     def native_settings(cls) -> frozenset[str]:
@@ -425,6 +461,8 @@ class OSQPBackend(QPSolversBackend):
         "polish_refine_iter": 10,
         "adaptive_rho_interval": 25,
     }
+    iteration_caps: ClassVar[dict[str, bool]] = {"max_iter": False}
+    native_time_limit = "time_limit"
 
     def _solve(self, problem: QPProblem) -> RawSolution:
         with _stdout_fd_silenced():
@@ -459,6 +497,8 @@ class ClarabelBackend(QPSolversBackend):
         "tol_gap_rel": 1e-11,
         "max_iter": 200,
     }
+    iteration_caps: ClassVar[dict[str, bool]] = {"max_iter": False}
+    native_time_limit = "time_limit"
 
     @classmethod
     def native_settings(cls) -> frozenset[str]:

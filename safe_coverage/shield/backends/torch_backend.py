@@ -54,7 +54,9 @@ __all__ = [
     "from_projection",
 ]
 
-_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (int(s) for s in QPStatus)
+_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (
+    int(s) for s in (QPStatus.SOLVED, QPStatus.INFEASIBLE, QPStatus.MAX_ITER, QPStatus.ERROR)
+)
 
 
 #: The backend's compiled kernels, shared by every instance of the process.
@@ -116,6 +118,7 @@ class TorchBackend(QPBackend):
         "chunk_elements": 1 << 22,
         "compile": False,
     }
+    iteration_caps: ClassVar[dict[str, bool]] = {"max_iter": True}
     _methods = ("auto", "enumerate", "planar", "active-set", "ipm")
     _ipm_dtypes = ("float64", "input")
 

@@ -17,7 +17,9 @@ from safe_coverage.shield.qp import QPStatus, rowdot
 
 __all__ = ["das_init", "das_step", "dual_active_set"]
 
-_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (int(s) for s in QPStatus)
+_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (
+    int(s) for s in (QPStatus.SOLVED, QPStatus.INFEASIBLE, QPStatus.MAX_ITER, QPStatus.ERROR)
+)
 
 
 def das_init(y0: Tensor, blocked: Tensor) -> tuple[Tensor, ...]:

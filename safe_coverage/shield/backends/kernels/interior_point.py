@@ -22,7 +22,9 @@ from safe_coverage.shield.qp import QPStatus, rownorm
 
 __all__ = ["interior_point"]
 
-_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (int(s) for s in QPStatus)
+_SOLVED, _INFEASIBLE, _MAX_ITER, _ERROR = (
+    int(s) for s in (QPStatus.SOLVED, QPStatus.INFEASIBLE, QPStatus.MAX_ITER, QPStatus.ERROR)
+)
 
 
 def _max_step(v: Tensor, dv: Tensor) -> Tensor:

@@ -38,7 +38,9 @@ from torch import Tensor
 from safe_coverage.shield.backends.kernels.projection import default_tol, unit_rows
 from safe_coverage.shield.qp import QPStatus
 
-_SOLVED, _INFEASIBLE, _MAX_ITER, _ = (int(s) for s in QPStatus)
+_SOLVED, _INFEASIBLE, _MAX_ITER = (
+    int(s) for s in (QPStatus.SOLVED, QPStatus.INFEASIBLE, QPStatus.MAX_ITER)
+)
 
 
 __all__ = [
