@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torch import nn
+from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import EnvBase
@@ -83,10 +83,16 @@ class ExpertMixture(TensorDictModuleBase):
             return tensordict
         v_cmd, u = self.expert.command(tensordict)
         tensordict.set(EXPERT_VCMD, v_cmd)
+        return self.mix(tensordict, u)
+
+    def mix(self, tensordict: TensorDictBase, expert_u: Tensor) -> TensorDictBase:
+        """Execute `expert_u` in each env with probability `beta`, else the learner's
+        action already in `tensordict`."""
         learner_u = tensordict.get((GROUP, "action"))
         B = learner_u.shape[0]
         use_expert = torch.rand(B, 1, 1, device=learner_u.device) < self.beta
-        tensordict.set((GROUP, "action"), torch.where(use_expert, u.to(learner_u.dtype), learner_u))
+        tensordict.set((GROUP, "action"),
+                       torch.where(use_expert, expert_u.to(learner_u.dtype), learner_u))
         return tensordict
 
 

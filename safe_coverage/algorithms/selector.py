@@ -52,7 +52,7 @@ from torchrl.modules import MLP
 from ..envs.config import CoverageConfig
 from ..envs.model import velocity_tracking_acceleration
 from .base import GROUP, AlgorithmParts, register_algorithm
-from .dagger import DAgger, validate_expert_mix
+from .dagger import DAgger, ExpertMixture, validate_expert_mix
 
 __all__ = ["RuleSelector", "RuleSelectorLoss", "RuleSelectorMixture", "SelectorDAgger"]
 
@@ -215,32 +215,19 @@ class RuleSelector(TensorDictModuleBase):
         return tensordict
 
 
-class RuleSelectorMixture(TensorDictModuleBase):
+class RuleSelectorMixture(ExpertMixture):
     """The collection policy: planner or selector per env and step, planner scores as labels.
 
     Writes `("agents", "action")`, `expert_rule_scores` `[B, R]` and
-    `expert_labelled` `[B]` (true at the planner's re-plan steps). `beta` anneals
-    linearly from `beta_init` to `beta_end` over `annealing_num_steps` frames
-    (`step`). Under `ExplorationType.DETERMINISTIC` the selector alone acts.
+    `expert_labelled` `[B]` (true at the planner's re-plan steps). `beta` anneals as
+    DAgger's (`ExpertMixture`). Under `ExplorationType.DETERMINISTIC` the selector
+    alone acts.
     """
 
     def __init__(self, learner: RuleSelector, expert: nn.Module, beta_init: float,
                  beta_end: float, annealing_num_steps: int) -> None:
-        super().__init__()
-        self.learner, self.expert = learner, expert
-        self.in_keys = list(dict.fromkeys([*learner.in_keys, *expert.in_keys]))
+        super().__init__(learner, expert, beta_init, beta_end, annealing_num_steps)
         self.out_keys = [(GROUP, "action"), EXPERT_SCORES, LABELLED]
-        self.beta_init, self.beta_end = float(beta_init), float(beta_end)
-        self.annealing_num_steps = max(int(annealing_num_steps), 1)
-        self.register_buffer("frames", torch.zeros((), dtype=torch.int64))
-
-    @property
-    def beta(self) -> float:
-        f = min(int(self.frames) / self.annealing_num_steps, 1.0)
-        return self.beta_init + f * (self.beta_end - self.beta_init)
-
-    def step(self, frames: int = 1) -> None:
-        self.frames += frames
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.learner(tensordict)
@@ -255,9 +242,7 @@ class RuleSelectorMixture(TensorDictModuleBase):
             scores = torch.zeros(B, R, dtype=learner_u.dtype, device=learner_u.device)
         tensordict.set(EXPERT_SCORES, scores.to(learner_u.dtype))
         tensordict.set(LABELLED, labelled)
-        use_expert = torch.rand(B, 1, 1, device=learner_u.device) < self.beta
-        tensordict.set((GROUP, "action"), torch.where(use_expert, u.to(learner_u.dtype), learner_u))
-        return tensordict
+        return self.mix(tensordict, u)
 
 
 class RuleSelectorLoss(nn.Module):
