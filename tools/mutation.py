@@ -270,6 +270,12 @@ def main(argv: list[str] | None = None) -> int:
                     shutil.copy2(src, dst)
             if args.group is not None:
                 select_group(work, GROUPS[args.group])
+            meta = work / "measured.json"
+            if meta.is_file():  # the code measured stays; the tests are the checkout's now
+                head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                                      capture_output=True, text=True).stdout.strip()
+                meta.write_text(json.dumps({**json.loads(meta.read_text()),
+                                            "survivors_rerun_with_tests_of": head}))
             print(f"rerunning {len(again)} survivors with the current tests")
             run_by_module(work, env, again, args.minutes * 60)
     status = results(work, env)
