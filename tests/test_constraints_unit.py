@@ -730,3 +730,15 @@ def test_collision_builder_by_hand():
                            r"CollisionBuilder.neighbour_radius=1.0: must exceed 2 \* uav_radius = 1")):
         with pytest.raises(ValueError, match=match):
             CollisionBuilder(**kwargs)
+
+
+def test_a_state_builds_and_caches_its_pair_index(monkeypatch):
+    # with an empty cache (a test process may have cached every size already)
+    from safe_coverage.shield.constraints import state as state_mod
+
+    monkeypatch.setattr(state_mod, "_PAIR_CACHE", {})
+    x = torch.zeros(1, 5, 2, dtype=torch.float32)
+    a = ShieldState(x, x, x.new_zeros(1, 0, 2), DYN)
+    assert a.pairs.n == 5 and a.pairs.n_pairs == 10 and a.pairs.incidence.dtype == torch.float32
+    assert list(state_mod._PAIR_CACHE) == [(5, "cpu", torch.float32)]
+    assert ShieldState(x, x, x.new_zeros(1, 0, 2), DYN).pairs is a.pairs
