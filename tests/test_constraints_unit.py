@@ -416,6 +416,9 @@ def test_pair_index_by_hand():
         r = PairIndex(n)
         assert tuple(r.slot_other.shape) == tuple(r.slot_pair.shape) == shapes[0]
         assert tuple(r.third_ik.shape) == tuple(r.third_jk.shape) == shapes[1]
+        # empty index tensors are int64 too (index_select refuses float indices)
+        idx = (r.slot_other, r.slot_pair, r.third_ik, r.third_jk)
+        assert all(t.dtype == torch.long for t in idx)
     assert PairIndex(2).slot_pair.tolist() == [[0], [0]]
     t = q.tensors()
     assert sorted(t) == sorted(["i", "j", "incidence", "slot_pair", "slot_sign", "slot_other",
