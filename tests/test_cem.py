@@ -202,3 +202,19 @@ def test_the_policy_refuses_bad_arguments():
         CostAssignmentPolicy(cfg, features=("cohesion",), weights=[1.0, 2.0])
     with pytest.raises(ValueError, match="accepted values"):
         CostAssignmentPolicy(cfg, features=("cohesion",), matching="auction")
+
+
+def test_the_shipped_policy_reproduces_its_recorded_evaluation():
+    import json
+
+    from safe_coverage.experiments import shipped_checkpoint
+    from safe_coverage.experiments.table import rollout_cell
+
+    path = shipped_checkpoint("cem", "b")
+    record = json.loads(path.with_suffix(".json").read_text())
+    want = record["eval_100_episodes_seed777"]
+    metrics, _, _ = rollout_cell("cem", "b", episodes=100, seed=777, checkpoint=path)
+    assert metrics["coverage_rate"].mean().item() == pytest.approx(want["coverage"]["mean"], abs=1e-9)
+    assert metrics["steps"].mean().item() == pytest.approx(want["steps"]["mean"], abs=1e-9)
+    assert metrics["collision_episode"].max().item() == 0
+    assert metrics["connectivity_episode"].min().item() == 1
