@@ -588,7 +588,7 @@ def test_polygon_normals_and_rotation_by_hand():
         check_sides("X", 2)
 
 
-def test_the_compiled_rotation_is_the_complex_product(monkeypatch):
+def test_the_traced_rotation_branch_is_the_complex_product(monkeypatch):
     from safe_coverage.shield.constraints import _polygon
 
     args = (torch.tensor([[0.6], [-1.0]], dtype=D), torch.tensor([[0.8], [0.5]], dtype=D),
@@ -664,6 +664,13 @@ def test_chord_fan_by_hand_for_one_chord():
     want = torch.tensor([[[ty / ln, -tx / ln], [ty / ln, tx / ln]]], dtype=D)
     assert torch.allclose(normals, want, atol=1e-12) and torch.equal(slack, torch.zeros(1, 2, dtype=D))
     assert abs(float(normals[0, 0, 0]) - math.cos(math.pi / 6)) < 1e-6
+    # K = 3 chords, unbounded reach: theta_E = pi, phi = pi / 3, the inscribed hexagon;
+    # chord k's normal points at (k + 1/2) phi from the axis, mirrored on the other side
+    normals, _ = chord_fan(torch.tensor([[1.0, 0.0]], dtype=D), 0.5 * one, one,
+                           torch.full((1,), math.inf, dtype=D), 3)
+    ang = [(k + 0.5) * math.pi / 3 for k in range(3)]
+    want = [[math.cos(a), math.sin(a)] for a in ang] + [[math.cos(a), -math.sin(a)] for a in ang]
+    assert torch.allclose(normals[0], torch.tensor(want, dtype=D), atol=1e-6)
 
 
 # --- collision.py -------------------------------------------------------------------------
