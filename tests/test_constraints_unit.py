@@ -1,8 +1,9 @@
-"""Constraint-builder helpers on configurations worked out by hand.
+"""The constraint builders and their helpers on configurations worked out by hand.
 
-Which communication edges are critical (Definition 1), which the triangle rule drops
-(Remark 2), in both of their forms (pairs `i < j` and `[B, N, N]` matrices), on
-positions whose distances are written in the comments.
+Which communication edges are critical (Definition 1) and which the triangle rule drops
+(Remark 2); the rows' arithmetic, the pair index and the step's state; the input, speed,
+boundary, obstacle and collision builders; the inscribed polygons and the chord fan (judged
+in numpy); the builders' per-step memo. The numbers are written in the comments.
 """
 
 from __future__ import annotations
