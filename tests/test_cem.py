@@ -218,3 +218,18 @@ def test_the_shipped_policy_reproduces_its_recorded_evaluation():
     assert metrics["steps"].mean().item() == pytest.approx(want["steps"]["mean"], abs=1e-9)
     assert metrics["collision_episode"].max().item() == 0
     assert metrics["connectivity_episode"].min().item() == 1
+
+
+def test_a_resumed_search_continues_bit_for_bit(tmp_path):
+    """3 generations straight == 2, a checkpoint, --resume, 1 more: the same mean, std,
+    population and counters."""
+    straight = Trainer(_cfg(total_frames=3 * 640, logdir=str(tmp_path / "straight")))
+    straight.train()
+    Trainer(_cfg(total_frames=2 * 640, logdir=str(tmp_path / "resumed"))).train()
+    resumed = Trainer(_cfg(total_frames=3 * 640, logdir=str(tmp_path / "resumed")))
+    resumed.train(resume=True)
+    assert straight.counters == resumed.counters
+    a, b = straight.parts.exploration_module, resumed.parts.exploration_module
+    for name in ("std", "members", "generation"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert torch.equal(straight.parts.policy.weights, resumed.parts.policy.weights)
