@@ -18,15 +18,13 @@ cell, since other jobs share its cores.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
+from _results import write_results
 
 from safe_coverage.training import Trainer, load_config
 from safe_coverage.training.distributed import checked_batches, push_weights
@@ -95,15 +93,8 @@ def main(argv=None) -> list[dict[str, Any]]:
         rows.append(run_cell(cell, args.seconds, args.preset))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
     print(table(rows))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"command": "python benchmarks/bench_collectors.py " + " ".join(argv or []),
-            "seconds": args.seconds, "preset": args.preset, "torch": torch.__version__,
-            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-            "cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-            "load_average_1_5_15_min_at_end": os.getloadavg()}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    print(f"wrote {out}")
+    write_results(args.out, "bench_collectors.py", argv, rows, seconds=args.seconds,
+                  preset=args.preset)
     return rows
 
 

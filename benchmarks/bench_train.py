@@ -26,15 +26,13 @@ time is not included. Prints a Markdown table and writes JSON (``--out``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
+from _results import write_results
 
 from safe_coverage.training import Trainer, load_config, parse_override_items
 
@@ -166,15 +164,8 @@ def main(argv=None) -> list[dict[str, Any]]:
         print(table(rows[-1:]).splitlines()[-1], flush=True)
     md = table(rows)
     print(md)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"command": "python benchmarks/bench_train.py " + " ".join(argv or []),
-            "seconds": args.seconds, "scenario": args.scenario, "torch": torch.__version__,
-            "threads": torch.get_num_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-            "cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-            "load_average_1_5_15_min_at_end": os.getloadavg()}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    print(f"wrote {out}")
+    write_results(args.out, "bench_train.py", argv, rows, seconds=args.seconds,
+                  scenario=args.scenario)
     return rows
 
 
