@@ -721,6 +721,7 @@ def test_collision_builder_by_hand():
     gen = ConstraintBuilder.local_rows(b, s, 0.5)
     assert torch.allclose(gen.g, want_g, atol=1e-15) and torch.allclose(gen.h, want_h, atol=1e-15)
     assert torch.allclose(b.local_rows(s, 0.3).h, 0.6 * want_h, atol=1e-15)
+    assert torch.allclose(b.local_rows(s, 1.5).h, 3.0 * want_h, atol=1e-15)
     # a pair error E: ||xi_ij|| >= s + E, s^2 = 4 R_m^2 + (1 - eta) h: tightened by 2 E s + E^2
     assert b.tightening(s) is None and b.local_tightening(s) is None
     b.set_error(0.1)
@@ -738,9 +739,13 @@ def test_collision_builder_by_hand():
                           ({"uav_radius": 0.5, "neighbour_radius": -1.0},
                            r"CollisionBuilder\.neighbour_radius"),
                           ({"uav_radius": 0.5, "neighbour_radius": 1.0},
-                           r"CollisionBuilder.neighbour_radius=1.0: must exceed 2 \* uav_radius = 1")):
+                           r"CollisionBuilder.neighbour_radius=1.0: must exceed 2 \* uav_radius = 1$"),
+                          ({"uav_radius": 0.2, "neighbour_radius": 0.4},
+                           r"neighbour_radius=0.4: must exceed 2 \* uav_radius = 0.4$")):
         with pytest.raises(ValueError, match=match):
             CollisionBuilder(**kwargs)
+    # any radius above 2 R_m is accepted, 2.5 R_m included
+    assert CollisionBuilder(0.2, neighbour_radius=0.5).neighbour_radius == 0.5
 
 
 def test_a_state_builds_and_caches_its_pair_index(monkeypatch):
@@ -753,3 +758,100 @@ def test_a_state_builds_and_caches_its_pair_index(monkeypatch):
     assert a.pairs.n == 5 and a.pairs.n_pairs == 10 and a.pairs.incidence.dtype == torch.float32
     assert list(state_mod._PAIR_CACHE) == [(5, "cpu", torch.float32)]
     assert ShieldState(x, x, x.new_zeros(1, 0, 2), DYN).pairs is a.pairs
+
+
+def test_neighbourhoods_include_the_exact_radius():
+    from safe_coverage.shield.constraints import CollisionBuilder, ObstacleBuilder
+
+    # _three(): squared pair distances 4, 17, 25; the pair (1, 2) is exactly 5 m apart
+    assert CollisionBuilder(0.5, neighbour_radius=5.0).active(_three()).tolist() == [
+        [True, True, True]]
+    # _near_obstacles(): the obstacle (3, 4) is exactly 5 m from xi_0 = (0, 0)
+    assert ObstacleBuilder(0.5, sensing_radius=5.0).active(_near_obstacles()).tolist() == [
+        [[True, False, False], [False, False, True]]]
+
+
+def test_collision_tightening_by_hand_for_a_close_pair():
+    from safe_coverage.shield.constraints import CollisionBuilder
+
+    # agents at rest at (0, 0), (1, 0), (0, 3): squared distances 1, 9, 10; R_m = 0.2
+    # (4 R_m^2 = 0.16), eta = 0.25: h = 0.84, 8.84, 9.84 and
+    # s^2 = 4 R_m^2 + (1 - eta) h = 0.79, 6.79, 7.54 (the close pair's below 1);
+    # with E = 0.1 the tightening is 2 E s + E^2
+    x = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 3.0]]], dtype=D)
+    s = ShieldState(x, torch.zeros_like(x), x.new_zeros(1, 0, 2), DYN)
+    b = CollisionBuilder(0.2, eta=0.25)
+    b.set_error(0.1)
+    t = torch.tensor([0.2 * s2**0.5 + 0.01 for s2 in (0.79, 6.79, 7.54)], dtype=D)
+    assert torch.allclose(b.tightening(s), t.view(1, 3, 1), rtol=0, atol=1e-15)
+    # the rows: eta h - t; each agent's half of it per slot (others 1, 2 / 0, 2 / 0, 1)
+    eta_h = torch.tensor([0.21, 2.21, 2.46], dtype=D)
+    assert torch.allclose(b.stop_rows(s).h, (eta_h - t).view(1, 3, 1), rtol=0, atol=1e-15)
+    half = torch.tensor([[[t[0], t[1]], [t[0], t[2]], [t[1], t[2]]]], dtype=D) / 2
+    assert torch.allclose(b.local_tightening(s), half, rtol=0, atol=1e-15)
+
+
+def test_obstacle_barrier_marks_each_envs_absent_obstacles():
+    from safe_coverage.shield.constraints import ObstacleBuilder
+
+    # two envs of two agents at rest; env 0 lacks obstacle 0, env 1 obstacle 1.
+    # env 0: agents (0, 0), (2, 0), obstacle (1, 1): squared distances 2, 2;
+    # env 1: agents (0, 0), (0, 3), obstacle (0, 1): squared distances 1, 4. R_o = 0.5
+    x = torch.tensor([[[0.0, 0.0], [2.0, 0.0]], [[0.0, 0.0], [0.0, 3.0]]], dtype=D)
+    nan, inf = math.nan, math.inf
+    obs = torch.tensor([[[nan, nan], [1.0, 1.0]], [[0.0, 1.0], [inf, 0.0]]], dtype=D)
+    s = ShieldState(x, torch.zeros_like(x), obs, DYN)
+    b = ObstacleBuilder(0.5)
+    assert b.barrier(s).tolist() == [[[inf, 1.75], [inf, 1.75]], [[0.75, inf], [3.75, inf]]]
+    assert b.active(s).tolist() == [[[False, True], [False, True]], [[True, False], [True, False]]]
+
+
+def test_obstacle_quadratic_with_one_obstacle():
+    from safe_coverage.shield.constraints import ObstacleBuilder
+
+    # _near_obstacles() with only the obstacle (10, 0): sensed by agent 1 only (1 m from
+    # xi_1 = (9, 0)); along u_stop + a d: a = dt^4 ||d||^2, b = 2 dt^2 e . d, c = eta h
+    x = torch.tensor([[[0.0, 0.0], [8.0, 0.0]]], dtype=D)
+    v = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=D)
+    s = ShieldState(x, v, torch.tensor([[[10.0, 0.0]]], dtype=D), DYN)
+    d = torch.tensor([[[1.0, 0.0], [3.0, 2.0]]], dtype=D)
+    qa, qb, qc = ObstacleBuilder(0.5, sensing_radius=6.0).quadratic(s, d)
+    assert qa.tolist() == [[[0.0], [0.8125]]]
+    assert qb.tolist() == [[[0.0], [-1.5]]]
+    assert qc.tolist() == [[[math.inf], [0.375]]]
+
+
+def test_no_robust_builder_made_after_another_is_freed_reads_its_cached_tightening():
+    # the id-reuse check of the robust forms: the tightening's memo entry holds its builder
+    from safe_coverage.shield.constraints import CollisionBuilder, ObstacleBuilder
+
+    def robust(builder, error):
+        builder.set_error(error)
+        return builder
+
+    makers = {
+        "collision": (lambda: robust(CollisionBuilder(0.5), 0.1),
+                      lambda: robust(CollisionBuilder(0.5), 0.2)),
+        "obstacle": (lambda: robust(ObstacleBuilder(1.0), 0.1),
+                     lambda: robust(ObstacleBuilder(1.0), 0.2)),
+    }
+    for name, (make_old, make_new) in makers.items():
+        b, s = make_old(), _obstacle_state()
+        t = b.tightening(s)
+        assert b.tightening(s) is t, name  # once per step
+        keys = [k for k in s.cache if str(k).endswith(f"/{id(b)}")]
+        assert keys and all(s.cache[k][0] is b for k in keys), (name, keys)
+        want = make_new().tightening(_obstacle_state())
+        assert not torch.equal(want, make_old().tightening(_obstacle_state())), name
+        s = _obstacle_state()
+        reused = 0
+        for _ in range(20):
+            old = make_old()
+            old.tightening(s)
+            old_id = id(old)
+            del old
+            new = make_new()
+            reused += id(new) == old_id
+            assert torch.equal(new.tightening(s), want), name
+            del new
+        assert reused == 0, name
