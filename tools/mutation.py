@@ -74,7 +74,8 @@ GROUPS = {
     # property suites (410 s of the certificate group's 430 s) are left out
     "constraints": Group(
         ("safe_coverage/shield/constraints/*",), r"^safe_coverage\.shield\.constraints\.",
-        ("tests/test_constraints_unit.py", "tests/test_builders_reference.py",
+        ("tests/test_constraints_unit.py", "tests/test_constraints_base_unit.py",
+         "tests/test_connectivity_unit.py", "tests/test_builders_reference.py",
          "tests/test_certificate.py", "tests/test_shield.py"),
         ("tests/test_shield.py::test_property_exactly_safe",
          "tests/test_shield.py::test_property_minimal_correction")),
