@@ -94,9 +94,11 @@ def graph_connected(adj: Tensor) -> Tensor:
 def spanning_tree_edges(dist2: Tensor, radius: float) -> Tensor:
     """The minimum spanning forest of the communication graph (batched Prim).
 
-    Edges are the pairs with `dist2 <= radius**2`, weighted by their distance; ties go
-    to the lower agent index. Keeping every forest edge within `R_c` keeps each
-    connected component connected, and any other edge may break.
+    Edges are the pairs with `dist2 <= radius**2`, weighted by their distance. Ties:
+    of equally close agents the lower index joins the tree first, and an agent equally
+    close to several tree agents links to the one that joined first. Keeping every
+    forest edge within `R_c` keeps each connected component connected, and any other
+    edge may break.
 
     Args:
         dist2: `[B, N, N]` squared distances (zero diagonal).
