@@ -264,3 +264,127 @@ def test_state_tensordicts_live_on_the_env_device():
     out = env.set_state(step=[1, 2])
     assert out.device == env.device and out["done"].device == env.device
     assert env._state["step"].device == env.device
+
+
+# ----------------------------------------------------------------------------- construction
+def test_construction_refuses_bad_arguments_naming_them():
+    from safe_coverage.envs.config import ConfigError, make_config
+
+    with pytest.raises(ValueError, match=r"^pass either config or scenario, not both$"):
+        CoverageEnv(make_config("a"), scenario="b")
+    with pytest.raises(TypeError, match=r"^config must be a CoverageConfig, got dict$"):
+        CoverageEnv({"n_agents": 4})
+    for bad in (0, -1, 2.0, "2"):
+        with pytest.raises(ValueError, match=rf"^num_envs={bad!r}: must be a positive integer$"):
+            CoverageEnv(num_envs=bad)
+    with pytest.raises(ValueError, match=r"^dtype=torch.float16: accepted values: torch.float32, "
+                                         r"torch.float64$"):
+        CoverageEnv(dtype=torch.float16)
+    # float32 coordinates are refused beyond FLOAT32_MAX_AREA = 128 m, float64 ones are not
+    with pytest.raises(ConfigError, match=r"^CoverageConfig.area_size=256.0 with dtype=torch.float32"):
+        CoverageEnv(area_size=256.0)
+    assert CoverageEnv(area_size=256.0, dtype=torch.float64).config.area_size == 256.0
+
+
+def test_a_config_alone_and_a_config_with_overrides():
+    from safe_coverage.envs.config import make_config
+
+    cfg = make_config("c")
+    env = CoverageEnv(cfg)
+    assert env.config is cfg and env.batch_size == torch.Size([1])  # num_envs defaults to 1
+    env = CoverageEnv(cfg, num_envs=3, n_pois=7)
+    assert env.config == cfg.replace(n_pois=7) and env.config.n_obstacles == cfg.n_obstacles
+    assert env.reset()["poi_position"].shape == (3, 7, 2)
+    assert CoverageEnv().config == make_config("a")
+
+
+def test_derived_buffers_stay_out_of_the_state_dict():
+    env = CoverageEnv(num_envs=2, seed=0, action_type="discrete")
+    assert env._others.shape == (4, 3) and env.action_table.shape == (9, 2)
+    assert not {"_others", "action_table"} & set(env.state_dict())
+
+
+def test_fixed_obstacles_must_clear_the_start_square_by_r_o_plus_the_margin():
+    # start square of side 3 around (10, 10); R_o + spawn_margin = 0.5 + 0.5 = 1
+    base = dict(n_obstacles=1, obstacle_safe_distance=0.5, spawn_margin=0.5)
+
+    def env(p):
+        return CoverageEnv(num_envs=1, seed=0, dtype=torch.float64, obstacle_positions=(p,), **base)
+
+    msg = r"^CoverageConfig.obstacle_positions: obstacle \(%s\) is closer than R_o \+ spawn_margin = 1 "
+    for p in [(12.5, 10.0), (7.5, 10.0), (10.0, 12.5), (10.0, 7.5),  # exactly 1 m from a side
+              (11.5 + 0.8, 11.5 + 0.8)]:  # 0.8 m from each side: 1.13 m from the corner
+        assert env(p).reset()["obstacle_position"].tolist() == [[list(p)]]
+    for p in [(12.49, 10.0), (10.0, 12.49), (10.0, 7.51), (11.5 + 0.7, 11.5 + 0.7)]:
+        with pytest.raises(ValueError, match=msg % (r"%s, %s" % p)):
+            env(p)
+
+
+# ----------------------------------------------------------------------------- reset
+def test_reset_draws_centres_uavs_obstacles_and_pois_from_the_env_generator_in_order():
+    from safe_coverage.envs.layout import (sample_obstacles, sample_pois, sample_spawn_centers,
+                                           sample_uavs)
+
+    env = CoverageEnv(scenario="c", num_envs=64, seed=3, dtype=torch.float64,
+                      spawn_region="random")
+    gen = torch.Generator().manual_seed(0)
+    gen.set_state(env._generator.get_state())
+    torch.manual_seed(123)  # the global stream must not matter
+    td = env.reset()
+    cfg, f64 = env.config, torch.float64
+    center = sample_spawn_centers(cfg, 64, gen, "cpu", f64)
+    pos = sample_uavs(cfg, 64, gen, "cpu", f64, center=center)
+    obst = sample_obstacles(cfg, 64, gen, "cpu", f64, center=center)
+    poi = sample_pois(cfg, 64, gen, "cpu", f64)
+    assert torch.equal(td["agents", "position"], pos) and td["agents", "position"].dtype == f64
+    assert torch.equal(td["obstacle_position"], obst) and torch.equal(td["poi_position"], poi)
+    # the start squares are random, and every obstacle clears the UAVs of its own square
+    centroid = pos.mean(1)
+    assert float((centroid - 10.0).abs().amax()) > 3.0
+    need = cfg.obstacle_safe_distance + cfg.spawn_margin
+    gap = (obst.unsqueeze(2) - pos.unsqueeze(1)).norm(dim=-1)  # [B, K, N]
+    assert float(gap.min()) >= need
+
+
+def test_partial_reset_redraws_only_the_masked_envs_and_keeps_the_others_done_flags():
+    env = CoverageEnv(num_envs=3, seed=0, dtype=torch.float64, max_steps=50)
+    env.reset()
+    env.set_state(step=[5, 6, 7])
+    before = env.get_state()
+    mask = torch.tensor([[True], [False], [True]])
+    done = torch.tensor([[True], [True], [False]])
+    trunc = torch.tensor([[False], [True], [False]])
+    from tensordict import TensorDict
+
+    td = TensorDict({"_reset": mask, "done": done, "terminated": done & ~trunc,
+                     "truncated": trunc}, batch_size=[3])
+    out = env._reset(td)
+    after = env.get_state()
+    assert after["step"].tolist() == [0, 6, 0]
+    assert torch.equal(after["position"][1], before["position"][1])
+    assert not torch.equal(after["position"][0], before["position"][0])
+    assert not torch.equal(after["poi"][2], before["poi"][2])
+    assert out["done"].squeeze(-1).tolist() == [False, True, False]
+    assert out["terminated"].squeeze(-1).tolist() == [False, False, False]
+    assert out["truncated"].squeeze(-1).tolist() == [False, True, False]
+    assert out.device == env.device
+
+
+# ----------------------------------------------------------------------------- observation
+def test_lambda2_with_linear_weights_is_the_fiedler_value_of_the_weighted_graph():
+    import numpy as np
+
+    env = CoverageEnv(num_envs=1, seed=0, dtype=torch.float64, laplacian_weights="linear")
+    env.reset()
+    pos = torch.tensor([[[5.0, 5.0], [7.0, 5.0], [5.0, 9.0], [9.5, 9.0]]], dtype=torch.float64)
+    out = env.set_state(position=pos)
+    p = pos[0].numpy()
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    a = np.where((d <= 6.0) & (d > 0), 1.0 - d / 6.0, 0.0)  # R_c = 6
+    lap = np.diag(a.sum(1)) - a
+    want = np.sort(np.linalg.eigvalsh(lap))[1]
+    assert want > 0.1
+    assert float(out["lambda2"]) == pytest.approx(want, abs=1e-9)
+    binary = CoverageEnv(num_envs=1, seed=0, dtype=torch.float64)
+    binary.reset()
+    assert float(binary.set_state(position=pos)["lambda2"]) != pytest.approx(want, abs=1e-3)
