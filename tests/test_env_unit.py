@@ -347,27 +347,39 @@ def test_reset_draws_centres_uavs_obstacles_and_pois_from_the_env_generator_in_o
 
 
 def test_partial_reset_redraws_only_the_masked_envs_and_keeps_the_others_done_flags():
-    env = CoverageEnv(num_envs=3, seed=0, dtype=torch.float64, max_steps=50)
-    env.reset()
-    env.set_state(step=[5, 6, 7])
-    before = env.get_state()
-    mask = torch.tensor([[True], [False], [True]])
-    done = torch.tensor([[True], [True], [False]])
-    trunc = torch.tensor([[False], [True], [False]])
     from tensordict import TensorDict
 
-    td = TensorDict({"_reset": mask, "done": done, "terminated": done & ~trunc,
-                     "truncated": trunc}, batch_size=[3])
+    env = CoverageEnv(num_envs=4, seed=0, dtype=torch.float64, max_steps=50)
+    env.reset()
+    env.set_state(step=[5, 6, 7, 8])
+    before = env.get_state()
+    mask = torch.tensor([[True], [False], [False], [True]])
+    # env 1 ended covered (terminated), env 2 at the horizon (truncated)
+    term = torch.tensor([[True], [True], [False], [False]])
+    trunc = torch.tensor([[False], [False], [True], [True]])
+    td = TensorDict({"_reset": mask, "done": term | trunc, "terminated": term,
+                     "truncated": trunc}, batch_size=[4])
     out = env._reset(td)
     after = env.get_state()
-    assert after["step"].tolist() == [0, 6, 0]
-    assert torch.equal(after["position"][1], before["position"][1])
+    assert after["step"].tolist() == [0, 6, 7, 0]
+    for b in (1, 2):
+        for key in ("position", "velocity", "poi", "coverage"):
+            assert torch.equal(after[key][b], before[key][b]), (b, key)
     assert not torch.equal(after["position"][0], before["position"][0])
-    assert not torch.equal(after["poi"][2], before["poi"][2])
-    assert out["done"].squeeze(-1).tolist() == [False, True, False]
-    assert out["terminated"].squeeze(-1).tolist() == [False, False, False]
-    assert out["truncated"].squeeze(-1).tolist() == [False, True, False]
+    assert not torch.equal(after["poi"][3], before["poi"][3])
+    assert out["done"].squeeze(-1).tolist() == [False, True, True, False]
+    assert out["terminated"].squeeze(-1).tolist() == [False, True, False, False]
+    assert out["truncated"].squeeze(-1).tolist() == [False, False, True, False]
     assert out.device == env.device
+
+
+def test_full_reset_output_carries_every_done_key_false():
+    env = CoverageEnv(num_envs=3, seed=0)
+    out = env._reset(None)
+    for key in ("done", "terminated", "truncated"):
+        assert out[key].shape == (3, 1) and out[key].dtype == torch.bool, key
+        assert not bool(out[key].any()), key
+    assert env.get_state()["step"].tolist() == [0, 0, 0]
 
 
 # ----------------------------------------------------------------------------- observation
