@@ -453,3 +453,87 @@ def test_the_compiled_branches_give_the_eager_results(monkeypatch):
     steady = Requirement(lambda al: al)
     cert.certify_joint([rows, steady], s, cand)
     assert len(steady.calls) == 2, "compiled: the requirement is always checked again"
+
+
+# ---------------------------------------------------------------- robust margins
+class TightQuad(Quad):
+    """`Quad` with a fixed `tightening` (joint `[B, C]`) and `local_tightening` (`[B, N, C]`)."""
+
+    def __init__(self, a, b, c, tight, *, local=None, local_tight=None):
+        super().__init__(a, b, c, local=local, name="tight")
+        self.tight = torch.as_tensor(tight, dtype=D)
+        self.local_tight = None if local_tight is None else torch.as_tensor(local_tight, dtype=D)
+
+    def tightening(self, state):
+        return self.tight
+
+    def local_tightening(self, state):
+        return self.local_tight
+
+
+def test_robust_constants_by_hand():
+    c = torch.tensor([0.5, 0.2, -1e-12, 3.0], dtype=D)
+    tight = torch.tensor([0.5, 0.3, 0.1, 1.0], dtype=D)
+    c_rob, c_line = cert.robust_constants(c, tight)
+    # c_robust = max(c, 0) - t; the line search keeps it where >= 0, else max(c, 0)
+    assert c_rob.tolist() == pytest.approx([0.0, -0.1, -0.1, 2.0], abs=1e-15)
+    assert c_line.tolist() == pytest.approx([0.0, 0.2, 0.0, 2.0], abs=1e-15)
+    assert c_line[0] == 0.0  # exactly at the robust bound: the robust constant, not c
+    c0, line = cert.robust_constants(c, None)
+    assert c0.tolist() == [0.5, 0.2, 0.0, 3.0] and torch.equal(line, c0)
+
+
+def test_certify_joint_and_local_pull_back_to_the_robust_condition():
+    # q(alpha) = 1 - alpha holds up to 1; tightened by 0.5 it holds up to 0.5
+    s = state(B=2, N=2)
+    cand = torch.randn(2, 2, 2, generator=torch.Generator().manual_seed(5), dtype=D)
+    q = TightQuad(t([0.0], [0.0]), t([-1.0], [-1.0]), t([1.0], [1.0]), t([0.5], [0.0]))
+    steady = Requirement(lambda al: al)
+    res = cert.certify_joint([q, steady], s, cand)
+    assert res.alpha.tolist() == [0.5 * SHRINK, 1.0]
+    assert res.exact_ok.tolist() == [False, True]
+    assert len(steady.calls) >= 2, "a robust shield checks the requirement at the candidate"
+    exact = Quad(t([0.0], [0.0]), t([-1.0], [-1.0]), t([1.0], [1.0]))
+    assert cert.certify_joint([exact, steady], s, cand).alpha.tolist() == [1.0, 1.0]
+    # the robust requirement at the candidate: rows that pass do not excuse a broken one
+    broken = Requirement(lambda al: torch.where(torch.arange(2) == 1, 0.5 * al, al))
+    ok = TightQuad(t([0.0], [0.0]), t([-1.0], [-1.0]), t([3.0], [3.0]), t([0.5], [0.5]))
+    res = cert.certify_joint([ok, broken], s, cand)
+    assert res.exact_ok.tolist() == [True, False] and res.alpha.tolist()[0] == 1.0
+    assert res.alpha.tolist()[1] < 1.0
+    la, lb = torch.zeros(2, 2, 1, dtype=D), torch.full((2, 2, 1), -1.0, dtype=D)
+    lc = torch.ones(2, 2, 1, dtype=D)
+    lq = TightQuad(t([0.0]), t([0.0]), t([0.0]), t([0.0]), local=[la, lb, lc],
+                   local_tight=t([[0.5], [0.0]], [[0.0], [0.75]]))
+    res = cert.certify_local([lq], s, cand)
+    assert res.alpha.tolist() == [[0.5 * SHRINK, 1.0], [1.0, 0.25 * SHRINK]]
+
+
+def test_stack_tightenings_lays_zeros_in_an_untightened_builders_layout():
+    s = state(B=1, N=2)
+    tq = TightQuad(t([0.0]), t([0.0]), t([1.0]), t([0.5]), local=[torch.zeros(1, 2, 1, dtype=D)] * 3,
+                   local_tight=t([[0.25], [0.75]]))
+    plain = Quad(t([0.0, 0.0]), t([0.0, 0.0]), t([1.0, 2.0]), local=[torch.ones(1, 2, 3, dtype=D)] * 3)
+    assert cert.stack_tightenings([plain], s) is None
+    joint = cert.stack_tightenings([tq, plain], s)
+    assert joint.tolist() == [[0.5, 0.0, 0.0]]
+    local = cert.stack_tightenings([tq, plain], s, local=True)
+    assert local.tolist() == [[[0.25, 0.0, 0.0, 0.0], [0.75, 0.0, 0.0, 0.0]]]
+    d = torch.zeros(1, 2, 2, dtype=D)
+    assert joint.shape == cert.stack_quadratics([tq, plain], s, d)[2].shape
+    assert local.shape == cert.stack_quadratics([tq, plain], s, d, local=True)[2].shape
+
+
+def test_joint_violation_reads_the_requirement_along_u_minus_u_stop():
+    s = state(B=3)
+    assert float(s.u_stop.abs().amax()) > 0.1  # moving agents: u_stop = -v / dt != 0
+
+    class Along(Requirement):
+        def joint_requirement(self, state, direction, alpha):
+            self.direction = direction.clone()
+            return alpha
+
+    req = Along(lambda al: al)
+    u = torch.randn(3, 2, 2, generator=torch.Generator().manual_seed(9), dtype=D)
+    cert.joint_violation([req], s, u)
+    assert torch.equal(req.direction, u - s.u_stop)
