@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from _builders import NoFlyZone
 
 from safe_coverage.shield import DoubleIntegrator
 from safe_coverage.shield.constraints import (
@@ -42,31 +43,6 @@ def three() -> ShieldState:
 
 
 # --- minimal builders that use the base class's default forms -------------------------------
-
-
-class NoFlyZone(ConstraintBuilder):
-    """The module docstring's agent builder: `h(xi_i) = ||xi_i - c||^2 - r^2`, rows in `u`
-    form (`linearize`) only, so `stop_rows` and the local forms are the base class's."""
-
-    name = "no_fly"
-    coupling = "agent"
-
-    def __init__(self, center, radius, *, eta=0.5):
-        super().__init__(eta=eta)
-        self.register_buffer("center", torch.as_tensor(center, dtype=D))
-        self.radius = float(radius)
-
-    def _h(self, xi):
-        return ((xi - self.center.to(xi)) ** 2).sum(-1, keepdim=True) - self.radius**2
-
-    def linearize(self, state):
-        e = state.xi - self.center.to(state.xi)
-        g = (-2 * state.dt2 * e).unsqueeze(-2)
-        h = self.eta * self._h(state.xi) + (g * state.u_stop.unsqueeze(-2)).sum(-1)
-        return Rows(g=g, h=h, mask=torch.ones_like(h, dtype=torch.bool), coupling="agent")
-
-    def margin(self, state, u):
-        return self._h(state.predict(u)) - (1 - self.eta) * self._h(state.xi)
 
 
 # Two rows per pair, `w . (u_i - u_j) <= c` (norms 5, 2 / 1, 1 / 0.5, 2); pair (0,2)'s

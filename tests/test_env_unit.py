@@ -311,19 +311,23 @@ def test_fixed_obstacles_must_clear_the_start_square_by_r_o_plus_the_margin():
     def env(p):
         return CoverageEnv(num_envs=1, seed=0, dtype=torch.float64, obstacle_positions=(p,), **base)
 
-    msg = r"^CoverageConfig.obstacle_positions: obstacle \(%s\) is closer than R_o \+ spawn_margin = 1 "
+    msg = r"^CoverageConfig.obstacle_positions: obstacle \({}, {}\) is closer than R_o \+ spawn_margin = 1 "
     for p in [(12.5, 10.0), (7.5, 10.0), (10.0, 12.5), (10.0, 7.5),  # exactly 1 m from a side
               (11.5 + 0.8, 11.5 + 0.8)]:  # 0.8 m from each side: 1.13 m from the corner
         assert env(p).reset()["obstacle_position"].tolist() == [[list(p)]]
     for p in [(12.49, 10.0), (10.0, 12.49), (10.0, 7.51), (11.5 + 0.7, 11.5 + 0.7)]:
-        with pytest.raises(ValueError, match=msg % (r"%s, %s" % p)):
+        with pytest.raises(ValueError, match=msg.format(*p)):
             env(p)
 
 
 # ----------------------------------------------------------------------------- reset
 def test_reset_draws_centres_uavs_obstacles_and_pois_from_the_env_generator_in_order():
-    from safe_coverage.envs.layout import (sample_obstacles, sample_pois, sample_spawn_centers,
-                                           sample_uavs)
+    from safe_coverage.envs.layout import (
+        sample_obstacles,
+        sample_pois,
+        sample_spawn_centers,
+        sample_uavs,
+    )
 
     env = CoverageEnv(scenario="c", num_envs=64, seed=3, dtype=torch.float64,
                       spawn_region="random")

@@ -14,6 +14,7 @@ import _geometry as ref
 import numpy as np
 import pytest
 import torch
+from _builders import NoFlyZone
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -28,7 +29,6 @@ from safe_coverage.shield import (
     ObstacleBuilder,
     QPSolution,
     QPStatus,
-    Rows,
     ShieldState,
     VelocityLimit,
 )
@@ -400,30 +400,6 @@ def test_first_crossing_closed_form():
 
 
 # ----------------------------------------------------------------------------- a user builder
-class NoFlyZone(ConstraintBuilder):
-    """The tutorial builder of constraints/base.py, verbatim in spirit: no quadratic()."""
-
-    name = "no_fly"
-    coupling = "agent"
-
-    def __init__(self, center, radius, *, eta=0.5):
-        super().__init__(eta=eta)
-        self.register_buffer("center", torch.as_tensor(center, dtype=torch.float64))
-        self.radius = float(radius)
-
-    def _h(self, xi):
-        return ((xi - self.center.to(xi)) ** 2).sum(-1, keepdim=True) - self.radius**2
-
-    def linearize(self, state):
-        e = state.xi - self.center.to(state.xi)
-        g = (-2 * state.dt2 * e).unsqueeze(-2)
-        h = self.eta * self._h(state.xi) + (g * state.u_stop.unsqueeze(-2)).sum(-1)
-        return Rows(g=g, h=h, mask=torch.ones_like(h, dtype=torch.bool), coupling="agent")
-
-    def margin(self, state, u):
-        return self._h(state.predict(u)) - (1 - self.eta) * self._h(state.xi)
-
-
 @pytest.mark.parametrize("mode", ["joint", "decentralized"])
 def test_user_builder_in_one_file(mode):
     sh = CBFShield(
