@@ -74,9 +74,13 @@ def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
     # without a folder: the shipped file, named as such
     assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp", "--episodes", "2",
                  "--out", str(out), "--quiet"]) == 0
-    row = json.loads((out / "table1.json").read_text())["rows"][0]
-    assert row["checkpoint"] == str(shipped_checkpoint("marlsp", "a"))
+    data = json.loads((out / "table1.json").read_text())
+    row = data["rows"][0]
+    # named inside the package: no path of this machine or install in the shipped record
+    assert row["checkpoint"] == "safe_coverage/checkpoints/marlsp_a.pt"
+    assert data["cells"][0]["checkpoint"] == row["checkpoint"]
     assert row["note"] == "shipped marlsp_a.pt"
+    assert str(shipped_checkpoint("marlsp", "a").parent) not in (out / "table1.json").read_text()
 
 
 @pytest.mark.parametrize("flag,value,accepted", [("--algos", "marlsb", "marlsp"),
@@ -275,6 +279,16 @@ def test_shipped_files_hold_no_machine_paths():
         data = torch.load(f.with_suffix(".pt"), map_location="cpu", weights_only=True)
         blob = json.dumps({"config": data["config"], "provenance": data["provenance"]}, default=str)
         assert not re.search(r'"/|\s/(work|home|tmp|root|Users)/', blob), f.with_suffix(".pt").name
+
+
+def test_shipped_results_data_hold_no_machine_paths():
+    """The logs and tables under docs/results_data and benchmarks/results name runs and
+    checkpoints relative to the repository, never by a path of the machine that made them."""
+    files = [*(ROOT / "docs" / "results_data").rglob("*.json"),
+             *(ROOT / "benchmarks" / "results").rglob("*.json")]
+    assert len(files) > 50
+    for f in files:
+        assert not re.search(r"/(work|home|root|Users)/", f.read_text()), f.relative_to(ROOT)
 
 
 def test_ship_writes_into_the_run_folder_without_machine_paths(tmp_path, capsys):

@@ -143,7 +143,9 @@ class Cell:
     note: str = ""
     """Why the cell is empty, or the checkpoint's file name."""
     checkpoint: str | None = None
-    """The exact checkpoint file evaluated (`None` for a controller or an empty cell)."""
+    """The exact checkpoint file evaluated, as given; a shipped one as
+    `safe_coverage/checkpoints/NAME.pt`, the same on every machine (`None` for a
+    controller or an empty cell)."""
     rollout: TensorDictBase | None = None
     """The `[episodes, T]` rollout (only with `evaluate_cell(..., keep_rollout=True)`)."""
     config: Any = None
@@ -253,7 +255,12 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
     note = ""
     if path is not None:
         shipped = shipped_checkpoint(algo, scenario)
-        note = f"shipped {Path(path).name}" if shipped and Path(path) == shipped else path
+        if shipped and Path(path).resolve() == shipped.resolve():
+            # named inside the package, the same on every machine and install
+            path = f"safe_coverage/checkpoints/{shipped.name}"
+            note = f"shipped {shipped.name}"
+        else:
+            note = path
     return Cell(algo, scenario, aggregate(metrics), note=note,
                 checkpoint=path, rollout=rollout if keep_rollout else None,
                 config=config if keep_rollout else None)
