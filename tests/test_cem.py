@@ -71,6 +71,44 @@ def test_every_feature_matches_its_definition_on_a_hand_made_state():
     assert torch.isfinite(F).all()
 
 
+def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
+    """`NAME*progress` = (fraction of PoIs covered) x `NAME`, per env; zero at the start."""
+    cfg = make_config("a", n_agents=2, n_pois=4)
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    cs = cfg.coverage_target
+    x, v = [[0.0, 0.0], [4.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]
+    p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0], [6.0, 6.0]]
+    names = ("cohesion", "need*progress", "cohesion*progress", "isolation*progress")
+    pi = CostAssignmentPolicy(cfg, features=names)
+    ref = CostAssignmentPolicy(cfg, features=("cohesion", "need", "isolation"))
+    for cov, rho in (([0.0, 1.0, 0.0, 0.0], 0.0), ([0.0, 1.0, cs, 0.0], 0.25),
+                     ([cs, 1.0, cs, cs + 1.0], 0.75)):
+        td = _state(env, x, v, p, cov)
+        X, V, P, C = (td["agents", "position"], td["agents", "velocity"], td["poi_position"],
+                      td["poi_coverage"])
+        F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P))
+        R = ref.feature_tensor(X, V, P, C, torch.cdist(X, P))
+        torch.testing.assert_close(F[..., 0], R[..., 0])
+        torch.testing.assert_close(F[..., 1], rho * R[..., 1])
+        torch.testing.assert_close(F[..., 2], rho * R[..., 0])
+        torch.testing.assert_close(F[..., 3], rho * R[..., 2])
+        assert rho == 0.0 or F[..., 2].abs().max() > 0
+
+
+def test_progress_gated_features_validate_train_and_load(tmp_path):
+    cfg = _cfg(cem_features=("cohesion", "cohesion*progress"), cem_init={"cohesion*progress": 5.0},
+               total_frames=640, logdir=str(tmp_path / "run"))
+    trainer = Trainer(cfg)
+    trainer.train()
+    trained = load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
+    assert trained.policy.features == ("cohesion", "cohesion*progress")
+    assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
+    with pytest.raises(TrainConfigError, match="suffix '\\*progress'"):
+        _cfg(cem_features=("cohesion", "wind*progress"))
+    with pytest.raises(ValueError, match="suffix"):
+        CostAssignmentPolicy(make_config("a"), features=("cohesion*later",))
+
+
 @pytest.mark.parametrize("matching,ref", [("hungarian", HungarianAssignmentPolicy),
                                           ("greedy", GreedyAssignmentPolicy)])
 def test_the_cohesion_feature_alone_is_the_hand_made_rule(matching, ref):

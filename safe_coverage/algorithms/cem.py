@@ -58,6 +58,7 @@ from .base import Algorithm, AlgorithmParts, register_algorithm
 
 __all__ = [
     "FEATURES",
+    "PROGRESS",
     "CEM",
     "CEMObjective",
     "CEMPopulation",
@@ -78,6 +79,16 @@ FEATURES: dict[str, str] = {
     "distance_sq": r"$\|x_i - p_j\|^2 / R_c$",
 }
 """The cost features $f_k(i, j)$ by name, with their definitions."""
+
+PROGRESS = "*progress"
+"""Suffix of a gated feature: `NAME*progress` is $\rho\, f_{NAME}(i, j)$, with $\rho$ the
+fraction of the env's PoIs already covered, so that the weight of `NAME` can change in
+the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME*progress`)."""
+
+
+def is_feature(name: str) -> bool:
+    """Whether `name` is a cost feature: a name of `FEATURES`, or one with `PROGRESS`."""
+    return isinstance(name, str) and name.removesuffix(PROGRESS) in FEATURES
 
 MATCHINGS = {"hungarian": hungarian_assignment, "greedy": greedy_assignment}
 
@@ -107,10 +118,10 @@ class CostAssignmentPolicy(AssignmentPolicy):
                  action_key: tuple[str, ...] = ("agents", "action")) -> None:
         super().__init__(config, cohesion=0.0, action_key=action_key)
         features = tuple(features)
-        unknown = [f for f in features if f not in FEATURES]
+        unknown = [f for f in features if not is_feature(f)]
         if unknown or not features or len(set(features)) != len(features):
             raise ValueError(f"features={list(features)}: a non-empty list of distinct names "
-                             f"of {list(FEATURES)}")
+                             f"of {list(FEATURES)}, each optionally with the suffix {PROGRESS!r}")
         if matching not in MATCHINGS:
             raise ValueError(f"matching={matching!r}: accepted values: {list(MATCHINGS)}")
         self.features, self.matching = features, matching
@@ -126,35 +137,44 @@ class CostAssignmentPolicy(AssignmentPolicy):
         """The features `[B, N, M, K]` (finite everywhere)."""
         cfg = self.config
         B, N, M = dist.shape
+        base = {name: self._feature(name, x, v, poi, coverage, dist)
+                for name in dict.fromkeys(f.removesuffix(PROGRESS) for f in self.features)}
+        progress = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1).view(B, 1, 1)
+        return torch.stack([base[f] if not f.endswith(PROGRESS)
+                            else progress * base[f.removesuffix(PROGRESS)]
+                            for f in self.features], -1)
+
+    def _feature(self, name: str, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
+                 dist: Tensor) -> Tensor:
+        """The ungated feature `name` of `FEATURES`, `[B, N, M]`."""
+        cfg = self.config
+        B, N, M = dist.shape
         rc = cfg.comm_radius
-        out = []
-        for name in self.features:
-            if name in ("cohesion", "cohesion_sq"):
-                coh = torch.cdist(x.mean(-2, keepdim=True), poi).expand(B, N, M)
-                f = coh if name == "cohesion" else coh.square() / rc
-            elif name == "need":
-                need = (cfg.coverage_target - coverage).clamp(0, cfg.coverage_target)
-                f = (rc * need / cfg.coverage_target).unsqueeze(1).expand(B, N, M)
-            elif name == "isolation":
-                pp = torch.cdist(poi, poi)
-                other = (coverage < cfg.coverage_target).unsqueeze(1) & \
-                    ~torch.eye(M, dtype=torch.bool, device=poi.device)
-                pp = torch.where(other, pp, torch.full_like(pp, 2 * rc))
-                f = pp.amin(-1).clamp(max=2 * rc).unsqueeze(1).expand(B, N, M)
-            elif name == "spread":
-                f = dist.amax(1, keepdim=True).expand(B, N, M)
-            elif name == "heading":
-                delta = poi.unsqueeze(1) - x.unsqueeze(2)  # [B,N,M,2]
-                f = -cfg.dt * (delta * v.unsqueeze(2)).sum(-1) / dist.clamp_min(1e-6)
-            elif name == "crowding":
-                others = dist.unsqueeze(1).expand(B, N, N, M)
-                self_ = torch.eye(N, dtype=torch.bool, device=x.device).view(1, N, N, 1)
-                f = torch.where(self_, torch.full_like(others, 2 * rc), others).amin(2)
-                f = f.clamp(max=2 * rc)
-            else:  # distance_sq
-                f = dist.square() / rc
-            out.append(f)
-        return torch.stack(out, -1)
+        if name in ("cohesion", "cohesion_sq"):
+            coh = torch.cdist(x.mean(-2, keepdim=True), poi).expand(B, N, M)
+            f = coh if name == "cohesion" else coh.square() / rc
+        elif name == "need":
+            need = (cfg.coverage_target - coverage).clamp(0, cfg.coverage_target)
+            f = (rc * need / cfg.coverage_target).unsqueeze(1).expand(B, N, M)
+        elif name == "isolation":
+            pp = torch.cdist(poi, poi)
+            other = (coverage < cfg.coverage_target).unsqueeze(1) & \
+                ~torch.eye(M, dtype=torch.bool, device=poi.device)
+            pp = torch.where(other, pp, torch.full_like(pp, 2 * rc))
+            f = pp.amin(-1).clamp(max=2 * rc).unsqueeze(1).expand(B, N, M)
+        elif name == "spread":
+            f = dist.amax(1, keepdim=True).expand(B, N, M)
+        elif name == "heading":
+            delta = poi.unsqueeze(1) - x.unsqueeze(2)  # [B,N,M,2]
+            f = -cfg.dt * (delta * v.unsqueeze(2)).sum(-1) / dist.clamp_min(1e-6)
+        elif name == "crowding":
+            others = dist.unsqueeze(1).expand(B, N, N, M)
+            self_ = torch.eye(N, dtype=torch.bool, device=x.device).view(1, N, N, 1)
+            f = torch.where(self_, torch.full_like(others, 2 * rc), others).amin(2)
+            f = f.clamp(max=2 * rc)
+        else:  # distance_sq
+            f = dist.square() / rc
+        return f
 
     def learned_cost(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor, dist: Tensor,
                      weights: Tensor | None = None) -> Tensor:
@@ -331,8 +351,9 @@ class CEM(Algorithm):
         from ..envs.config import make_config
 
         feats = cfg.cem_features
-        if not feats or len(set(feats)) != len(feats) or any(f not in FEATURES for f in feats):
-            fail("cem_features", f"must be a non-empty list of distinct names of {list(FEATURES)}")
+        if not feats or len(set(feats)) != len(feats) or not all(map(is_feature, feats)):
+            fail("cem_features", f"must be a non-empty list of distinct names of {list(FEATURES)}, "
+                                 f"each optionally with the suffix {PROGRESS!r}")
         init = cfg.cem_init
         if any(k not in feats for k in init) or any(
                 isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
