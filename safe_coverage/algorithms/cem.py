@@ -81,7 +81,7 @@ FEATURES: dict[str, str] = {
 """The cost features $f_k(i, j)$ by name, with their definitions."""
 
 PROGRESS = "*progress"
-"""Suffix of a gated feature: `NAME*progress` is $\rho\, f_{NAME}(i, j)$, with $\rho$ the
+r"""Suffix of a gated feature: `NAME*progress` is $\rho\, f_{NAME}(i, j)$, with $\rho$ the
 fraction of the env's PoIs already covered, so that the weight of `NAME` can change in
 the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME*progress`)."""
 
