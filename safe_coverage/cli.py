@@ -86,6 +86,34 @@ def _env_overrides(args: argparse.Namespace) -> dict:
     return parse_override_items(args.set, scope="env")
 
 
+def _controller_options(items: list[str], algos: list[str]) -> dict[str, dict]:
+    """`NAME.KEY=VALUE` items -> `{NAME: {KEY: VALUE}}` (values read as YAML), each
+    checked against the controller's keywords at once."""
+    from .envs import make_config
+    from .overrides import OverrideError, split_item
+    from .policies import controller_names, make_controller
+
+    out: dict[str, dict] = {}
+    for item in items:
+        try:
+            key, value = split_item(item)
+        except OverrideError as exc:
+            raise CLIError(f"--controller-options: {exc}") from None
+        name, dot, option = key.partition(".")
+        if not dot or not option or name not in controller_names():
+            raise CLIError(f"--controller-options {item}: expected NAME.KEY=VALUE with NAME one of "
+                           f"{controller_names()} (e.g. lookahead.horizon=episode)")
+        if not any(a.removesuffix("+shield") == name for a in algos):
+            raise CLIError(f"--controller-options {item}: {name} is not in --algos")
+        out.setdefault(name, {})[option] = value
+    for name, opts in out.items():
+        try:
+            make_controller(name, make_config("a"), **opts)
+        except (TypeError, ValueError) as exc:
+            raise CLIError(f"--controller-options for {name}: {exc}") from None
+    return out
+
+
 def _check_backend(name: str) -> None:
     from .shield.backends import get_backend
 
@@ -262,6 +290,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     overrides = _env_overrides(args)
+    options = _controller_options(args.controller_options, algos)
     checkpoints = find_checkpoints(algos, scenarios, args.checkpoint_dir)
     _quiet_torchrl(args)
     out = Path(args.out)
@@ -274,7 +303,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             cell = evaluate_cell(a, sc, episodes=args.episodes, seed=args.seed,
                                  checkpoint=checkpoints.get((a, sc)), device=args.device,
                                  gradient_max_steps=args.gradient_max_steps,
-                                 env_overrides=overrides, keep_rollout=args.figures)
+                                 env_overrides=overrides, keep_rollout=args.figures,
+                                 **({"controller_options": options} if options else {}))
             if args.figures and cell.rollout is not None:
                 from .viz import plot_trajectory
 
@@ -291,7 +321,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     md = write_table(cells, out, meta={
         "command": args.command_line, "episodes": args.episodes, "seed": args.seed,
         "checkpoint_dir": args.checkpoint_dir, "env_overrides": overrides,
-        "wall_time_s": time.perf_counter() - t0},
+        "controller_options": options, "wall_time_s": time.perf_counter() - t0},
         paper=not overrides)  # the paper's values are for its own environments only
     _say(args, md, f"wrote {out}/table1.md, table1.csv, table1.json"
          + (" and the trajectory figures" if args.figures else ""))
@@ -459,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gradient-max-steps", type=int, default=200,
                    help="horizon of the gradient controller")
     e.add_argument("--device", default="cpu", help="device of the envs and policies")
+    e.add_argument("--controller-options", nargs="*", default=[], metavar="NAME.KEY=VALUE",
+                   help="keyword arguments of a hand-made controller, for NAME and NAME+shield; "
+                        "values are YAML (e.g. lookahead.horizon=episode lookahead.replan_every=20)")
     _add_set(e, "CoverageConfig fields (FIELD or env.FIELD), e.g. poi_layout=scattered for an "
                 "out-of-distribution test")
     e.add_argument("--figures", action="store_true",

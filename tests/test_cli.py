@@ -83,6 +83,40 @@ def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
     assert str(shipped_checkpoint("marlsp", "a").parent) not in (out / "table1.json").read_text()
 
 
+def test_evaluate_passes_controller_options_and_records_them(tmp_path):
+    """--controller-options NAME.KEY=VALUE reach NAME and NAME+shield, are written in the
+    meta and the row's note; the planner that picks one rule per episode is the best of
+    its rules' whole episodes, so it covers at least as much as the rule it would hold."""
+    out = tmp_path / "out"
+    assert main(["evaluate", "--scenarios", "a", "--algos", "lookahead+shield,hungarian+shield",
+                 "--controller-options", "lookahead.horizon=episode", "lookahead.replan_every=80",
+                 "hungarian.cohesion=40", "--episodes", "3", "--seed", "5", "--out", str(out),
+                 "--quiet"]) == 0
+    data = json.loads((out / "table1.json").read_text())
+    assert data["meta"]["controller_options"] == {
+        "lookahead": {"horizon": "episode", "replan_every": 80}, "hungarian": {"cohesion": 40}}
+    rows = {r["algo"]: r for r in data["rows"]}
+    assert rows["lookahead+shield"]["note"] == "horizon=episode, replan_every=80"
+    assert rows["hungarian+shield"]["note"] == "cohesion=40"
+    # Hungarian with cohesion 40 is one of the planner's nine rules
+    assert rows["lookahead+shield"]["coverage"] >= rows["hungarian+shield"]["coverage"]
+    assert rows["lookahead+shield"]["connectivity"] == 1.0 and rows["lookahead+shield"]["collision"] == 0.0
+
+
+@pytest.mark.parametrize("items,match", [
+    (["lookahead.horizon=forever"], "for lookahead: horizon='forever': must be a positive integer or 'episode'"),
+    (["lookahed.horizon=3"], "expected NAME.KEY=VALUE with NAME one of"),
+    (["horizon=3"], "expected NAME.KEY=VALUE"),
+    (["lookahead.foo=3"], "unknown option(s) ['foo']"),
+    (["greedy.cohesion=3"], "greedy is not in --algos"),
+    (["lookahead.horizon"], "KEY=VALUE"),
+])
+def test_evaluate_refuses_bad_controller_options_in_one_line(capsys, tmp_path, items, match):
+    line = _error(capsys, ["evaluate", "--algos", "lookahead+shield", "--controller-options", *items,
+                           "--out", str(tmp_path)])
+    assert match in line
+
+
 @pytest.mark.parametrize("flag,value,accepted", [("--algos", "marlsb", "marlsp"),
                                                  ("--scenarios", "z", "lab")])
 def test_evaluate_unknown_names_list_the_accepted_ones(capsys, tmp_path, flag, value, accepted):

@@ -162,6 +162,30 @@ def test_lookahead_scores_are_the_candidates_simulated_one_by_one():
         assert torch.allclose(u[b], cands[int(best[b])].command(td)[1][b])
 
 
+def test_an_episode_horizon_scores_each_env_to_the_end_of_its_own_episode():
+    """horizon='episode': env b is simulated max_steps - step_count_b steps, so its scores
+    equal a fixed horizon of that length; at step 0 they equal horizon = max_steps."""
+    cfg = CFG.replace(max_steps=9)
+    cands = [GreedyAssignmentPolicy(cfg, cohesion=0.0), HungarianAssignmentPolicy(cfg, cohesion=20.0)]
+    env = CoverageEnv(cfg, num_envs=3, seed=7)
+    td = env.reset()
+    episode = LookaheadPlanner(cfg, candidates=cands, horizon="episode")
+    torch.testing.assert_close(episode.scores(td),
+                               LookaheadPlanner(cfg, candidates=cands, horizon=9).scores(td))
+    pol = GreedyAssignmentPolicy(cfg)
+    for _ in range(2):
+        td = env.step(pol(td))["next"]
+    td.set("step_count", torch.tensor([[2], [5], [8]]))  # three envs at different steps
+    got = episode.scores(td)
+    for b, left in enumerate((7, 4, 1)):
+        want = LookaheadPlanner(cfg, candidates=cands, horizon=left).scores(td)[b]
+        torch.testing.assert_close(got[b], want)
+    with pytest.raises(ValueError, match="positive integer or 'episode'"):
+        LookaheadPlanner(cfg, horizon="forever")
+    with pytest.raises(ValueError, match="replan_every='episode'"):
+        LookaheadPlanner(cfg, replan_every="episode")
+
+
 def test_shielded_controller_rows_are_safe_and_timed():
     from safe_coverage.experiments.table import controller_names as rows
     from safe_coverage.experiments.table import rollout_cell

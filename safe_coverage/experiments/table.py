@@ -71,14 +71,15 @@ def controller_shield() -> dict[str, Any]:
     return {"mode": "joint", "backend": backend, "connectivity_edges": "mst"}
 
 
-def _controller(algo: str, cfg: Any):
+def _controller(algo: str, cfg: Any, options: dict[str, dict[str, Any]] | None = None):
     """The non-learned controller named `algo` (`NAME` or `NAME+shield`) for an env
-    config, with the shield options its simulation uses (the lookahead planner's)."""
+    config, with the shield options its simulation uses (the lookahead planner's) and
+    `options[NAME]` (keyword arguments of the controller)."""
     from ..policies import make_controller
 
     name = algo.removesuffix(SHIELD_SUFFIX)
     shield = controller_shield() if algo.endswith(SHIELD_SUFFIX) else None
-    return make_controller(name, cfg, shield_options=shield)
+    return make_controller(name, cfg, shield_options=shield, **(options or {}).get(name, {}))
 
 
 def controller_names() -> list[str]:
@@ -168,6 +169,7 @@ def rollout_cell(
     gradient_max_steps: int = 200,
     device: str = "cpu",
     env_overrides: dict[str, Any] | None = None,
+    controller_options: dict[str, dict[str, Any]] | None = None,
 ) -> tuple[dict[str, torch.Tensor], TensorDictBase, Any]:
     """Run one algorithm on one scenario, all episodes as one batched env.
 
@@ -181,7 +183,9 @@ def rollout_cell(
     `{"poi_layout": "scattered"}`) change the env for out-of-distribution tests; a
     learned policy with an MLP actor needs the observation size it was trained with
     (same N, M, K), a deepsets actor (`actor_encoder="deepsets"`) runs on any M and K
-    (`fit_policy_to_env`).
+    (`fit_policy_to_env`). `controller_options` maps a controller's name to its keyword
+    arguments (`{"lookahead": {"horizon": "episode", "replan_every": 20}}`), for both
+    `NAME` and `NAME+shield`.
 
     Returns:
         `(per-episode metrics, rollout, env config)`.
@@ -206,7 +210,7 @@ def rollout_cell(
 
             env = TransformedEnv(env, CBFShield.for_env(env, **controller_shield()))
         t0 = time.perf_counter()
-        metrics, rollout = run_episodes(env, _controller(algo, cfg))
+        metrics, rollout = run_episodes(env, _controller(algo, cfg, controller_options))
         metrics["wall_s_per_episode"] = _wall_per_episode(t0, episodes)
         return metrics, rollout, cfg
     if checkpoint is None:
@@ -252,7 +256,9 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
             return Cell(algo, scenario, None, note=f"no checkpoint shipped for {algo} on ({scenario})")
     metrics, rollout, config = rollout_cell(algo, scenario, checkpoint=checkpoint, **kwargs)
     path = str(Path(checkpoint)) if checkpoint is not None else None
-    note = ""
+    name = algo.removesuffix(SHIELD_SUFFIX)
+    options = (kwargs.get("controller_options") or {}).get(name, {}) if path is None else {}
+    note = ", ".join(f"{k}={v}" for k, v in options.items())
     if path is not None:
         shipped = shipped_checkpoint(algo, scenario)
         if shipped and Path(path).resolve() == shipped.resolve():

@@ -33,7 +33,11 @@ from torch import Tensor
 from ..envs.config import CoverageConfig
 from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
 
-__all__ = ["LookaheadPlanner", "default_candidates"]
+__all__ = ["EPISODE", "LookaheadPlanner", "default_candidates"]
+
+EPISODE = "episode"
+"""`LookaheadPlanner(horizon=EPISODE)`: simulate every env to the end of its episode
+(`max_steps - step_count` steps), so that the score is the episode's own outcome."""
 
 
 def default_candidates(config: CoverageConfig) -> list[AssignmentPolicy]:
@@ -51,7 +55,10 @@ class LookaheadPlanner(TensorDictModuleBase):
 
     Keyword Args:
         candidates: the rules to choose from (default: `default_candidates`).
-        horizon: simulated steps ahead `H` (`>= 1`).
+        horizon: simulated steps ahead `H` (`>= 1`), or `"episode"`: each env to the end
+            of its episode, `H_b = max_steps - step_count_b` (the score is then the
+            episode's outcome under each rule; with `replan_every = max_steps` the
+            planner picks one rule per episode at its start).
         replan_every: real steps between re-plans (`>= 1`).
         shield_options: keyword arguments of `CBFShield.for_env` for the simulation env
             (`mode`, `backend`, `connectivity_edges`, ...); use the real env's shield
@@ -81,8 +88,11 @@ class LookaheadPlanner(TensorDictModuleBase):
         if config.action_type != "continuous":
             raise ValueError("LookaheadPlanner needs CoverageConfig.action_type='continuous'")
         for name, v in (("horizon", horizon), ("replan_every", replan_every)):
+            if name == "horizon" and v == EPISODE:
+                continue
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}={v!r}: must be a positive integer")
+                raise ValueError(f"{name}={v!r}: must be a positive integer"
+                                 + (f" or {EPISODE!r}" if name == "horizon" else ""))
         self.candidates = list(candidates) if candidates is not None else default_candidates(config)
         if not self.candidates:
             raise ValueError("candidates: give at least one assignment rule")
@@ -129,21 +139,31 @@ class LookaheadPlanner(TensorDictModuleBase):
         from ..envs import CoverageEnv
 
         state = CoverageEnv.state_from_tensordict(tensordict)
-        B, R, H = state.batch_size[0], len(self.candidates), self.horizon
+        B, R = state.batch_size[0], len(self.candidates)
         x0 = state["position"]
+        # every env's horizon H_b: `horizon`, or the steps left in its episode
+        if self.horizon == EPISODE:
+            steps = tensordict.get("step_count").reshape(B).to(x0.device)
+            h = (self.config.max_steps - steps).clamp_min(1)
+        else:
+            h = torch.full((B,), self.horizon, dtype=torch.long, device=x0.device)
         sim = self._sim_env(B * R, x0.device, x0.dtype)
         base = sim.base_env if hasattr(sim, "base_env") else sim
         td = base.set_state(**state.repeat_interleave(R, 0))
         target = self.config.coverage_target
-        finished_at = torch.full((B, R), float(H), dtype=x0.dtype, device=x0.device)
-        for k in range(H):
+        H = h.to(x0.dtype).view(B, 1).expand(B, R)
+        finished_at = H.clone()
+        cov = td.get("poi_coverage").reshape(B, R, -1)
+        for k in range(int(h.max())):
             view = td.reshape(B, R)
             u = torch.stack([c.command(view[:, r])[1] for r, c in enumerate(self.candidates)], 1)
             td.set(("agents", "action"), u.reshape(B * R, *u.shape[2:]))
             td = sim.step(td).get("next")
-            done = (td.get("poi_coverage") >= target).all(-1).reshape(B, R)
+            now = td.get("poi_coverage").reshape(B, R, -1)
+            live = (k < h).view(B, 1)  # envs still inside their horizon
+            done = (now >= target).all(-1) & live
             finished_at = torch.where(done & (finished_at == H), float(k + 1), finished_at)
-        cov = td.get("poi_coverage").reshape(B, R, -1)
+            cov = torch.where(live.unsqueeze(-1), now, cov)  # the coverage at t + H_b
         n_cov = (cov >= target).sum(-1).to(x0.dtype)
         err = (target - cov).clamp_min(0).sum(-1)
         bonus = torch.where(finished_at < H, (H - finished_at) / H, 0.0)
