@@ -72,13 +72,13 @@ def test_every_feature_matches_its_definition_on_a_hand_made_state():
 
 
 def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
-    """`NAME*progress` = (fraction of PoIs covered) x `NAME`, per env; zero at the start."""
+    """`NAME_progress` = (fraction of PoIs covered) x `NAME`, per env; zero at the start."""
     cfg = make_config("a", n_agents=2, n_pois=4)
     env = CoverageEnv(cfg, num_envs=1, seed=0)
     cs = cfg.coverage_target
     x, v = [[0.0, 0.0], [4.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]
     p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0], [6.0, 6.0]]
-    names = ("cohesion", "need*progress", "cohesion*progress", "isolation*progress")
+    names = ("cohesion", "need_progress", "cohesion_progress", "isolation_progress")
     pi = CostAssignmentPolicy(cfg, features=names)
     ref = CostAssignmentPolicy(cfg, features=("cohesion", "need", "isolation"))
     for cov, rho in (([0.0, 1.0, 0.0, 0.0], 0.0), ([0.0, 1.0, cs, 0.0], 0.25),
@@ -96,15 +96,15 @@ def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
 
 
 def test_progress_gated_features_validate_train_and_load(tmp_path):
-    cfg = _cfg(cem_features=("cohesion", "cohesion*progress"), cem_init={"cohesion*progress": 5.0},
+    cfg = _cfg(cem_features=("cohesion", "cohesion_progress"), cem_init={"cohesion_progress": 5.0},
                total_frames=640, logdir=str(tmp_path / "run"))
     trainer = Trainer(cfg)
     trainer.train()
     trained = load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
-    assert trained.policy.features == ("cohesion", "cohesion*progress")
+    assert trained.policy.features == ("cohesion", "cohesion_progress")
     assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
-    with pytest.raises(TrainConfigError, match="suffix '\\*progress'"):
-        _cfg(cem_features=("cohesion", "wind*progress"))
+    with pytest.raises(TrainConfigError, match="suffix '_progress'"):
+        _cfg(cem_features=("cohesion", "wind_progress"))
     with pytest.raises(ValueError, match="suffix"):
         CostAssignmentPolicy(make_config("a"), features=("cohesion*later",))
 

@@ -80,10 +80,10 @@ FEATURES: dict[str, str] = {
 }
 """The cost features $f_k(i, j)$ by name, with their definitions."""
 
-PROGRESS = "*progress"
-r"""Suffix of a gated feature: `NAME*progress` is $\rho\, f_{NAME}(i, j)$, with $\rho$ the
+PROGRESS = "_progress"
+r"""Suffix of a gated feature: `NAME_progress` is $\rho\, f_{NAME}(i, j)$, with $\rho$ the
 fraction of the env's PoIs already covered, so that the weight of `NAME` can change in
-the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME*progress`)."""
+the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME_progress`)."""
 
 
 def is_feature(name: str) -> bool:
