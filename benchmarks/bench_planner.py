@@ -5,7 +5,8 @@ batched episodes (one env per episode, same seed, so the same layouts), interlea
 `--repeats` times in one process; coverage and steps are deterministic, the wall-clock
 per episode is the median over the repeats. `sim steps / step` is what a setting
 simulates per real env-step: `R * H / replan_every` for the planner (`R` = 9 rules),
-0 for a reactive rule.
+0 for a reactive rule. The last column is each setting's coverage minus the first
+setting's, episode by episode (the same layouts), with its 95 % half-width.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_planner.py --scenarios a b c d --episodes 32 --repeats 3
 """
@@ -23,10 +24,12 @@ from torchrl.envs import TransformedEnv
 
 from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.evaluation.metrics import aggregate, run_episodes
+from safe_coverage.experiments import shipped_checkpoint
 from safe_coverage.experiments.table import controller_shield
 from safe_coverage.policies import make_controller
 from safe_coverage.policies.lookahead import EPISODE, default_candidates
 from safe_coverage.shield import CBFShield
+from safe_coverage.training import load_trained
 
 SETTINGS: dict[str, tuple[str, dict]] = {
     "greedy (cohesion 10)": ("greedy", {}),
@@ -34,19 +37,30 @@ SETTINGS: dict[str, tuple[str, dict]] = {
     "lookahead H=40, every 4 (default)": ("lookahead", {"horizon": 40, "replan_every": 4}),
     "lookahead H=episode, every 20": ("lookahead", {"horizon": EPISODE, "replan_every": 20}),
     "lookahead H=episode, once": ("lookahead", {"horizon": EPISODE, "replan_every": None}),
+    "lookahead H=episode, every 20, + shipped cem rule": (
+        "lookahead", {"horizon": EPISODE, "replan_every": 20, "learned": "cem"}),
 }
+"""Label -> (controller, options). `replan_every=None`: once, at step 0; `learned: ALGO`:
+the nine rules plus the shipped `ALGO_SCENARIO.pt` policy (an assignment rule) as a
+tenth candidate."""
 
 
-def resolve(label: str, T: int) -> tuple[str, dict]:
-    """The controller name and its options (`replan_every=None`: once, at step 0)."""
+def resolve(label: str, scenario: str) -> tuple[str, dict]:
+    """The controller name and its keyword arguments for `scenario`."""
+    cfg = make_config(scenario)
     name, opts = SETTINGS[label]
-    if name == "lookahead" and opts["replan_every"] is None:
-        opts = {**opts, "replan_every": T}
+    opts = dict(opts)
+    if name == "lookahead":
+        opts["replan_every"] = opts["replan_every"] or cfg.max_steps
+        learned = opts.pop("learned", None)
+        if learned is not None:
+            opts["candidates"] = [*default_candidates(cfg),
+                                  load_trained(shipped_checkpoint(learned, scenario)).policy]
     return name, opts
 
 
 def sim_steps_per_step(name: str, opts: dict, T: int, R: int) -> float:
-    """Simulated env-steps per real env-step (the planner's extra cost)."""
+    """Simulated env-steps per real env-step (the planner's extra cost; `R` rules)."""
     if name != "lookahead":
         return 0.0
     every = opts["replan_every"]
@@ -55,15 +69,18 @@ def sim_steps_per_step(name: str, opts: dict, T: int, R: int) -> float:
     return R * sum(H) / T
 
 
-def run(scenario: str, label: str, episodes: int, seed: int) -> tuple[dict, float]:
+def run(scenario: str, label: str, episodes: int, seed: int
+        ) -> tuple[dict, torch.Tensor, float]:
+    """`(aggregate, per-episode coverage, wall s per episode)` of one setting."""
     cfg = make_config(scenario)
-    name, opts = resolve(label, cfg.max_steps)
+    name, opts = resolve(label, scenario)
     base = CoverageEnv(cfg, num_envs=episodes, seed=seed)
     env = TransformedEnv(base, CBFShield.for_env(base, **controller_shield()))
     policy = make_controller(name, cfg, shield_options=controller_shield(), **opts)
     t0 = time.perf_counter()
     metrics, _ = run_episodes(env, policy)
-    return aggregate(metrics), (time.perf_counter() - t0) / episodes
+    wall = (time.perf_counter() - t0) / episodes
+    return aggregate(metrics), metrics["coverage_rate"].double(), wall
 
 
 def main() -> None:
@@ -77,31 +94,39 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     rows = []
-    print("| scenario | controller | coverage | steps | sim steps / step | s / episode (median) | x reactive greedy |")
-    print("|---|---|---|---|---|---|---|")
+    print("| scenario | controller | coverage | steps | sim steps / step | s / episode (median) "
+          "| x first | coverage - first's (paired, 95 % CI) |")
+    print("|---|---|---|---|---|---|---|---|")
     for sc in a.scenarios:
         T = make_config(sc).max_steps
-        R = len(default_candidates(make_config(sc)))
         walls: dict[str, list[float]] = {s: [] for s in a.settings}
         aggs: dict[str, dict] = {}
+        per_episode: dict[str, torch.Tensor] = {}
         for _ in range(a.repeats):  # interleaved: every setting once per repeat
             for label in a.settings:
-                aggs[label], w = run(sc, label, a.episodes, a.seed)
+                aggs[label], per_episode[label], w = run(sc, label, a.episodes, a.seed)
                 walls[label].append(w)
-        ref = statistics.median(walls[a.settings[0]])
+        first = a.settings[0]
+        ref = statistics.median(walls[first])
         for label in a.settings:
-            name, opts = resolve(label, T)
+            name, opts = resolve(label, sc)
+            R = len(opts.get("candidates") or default_candidates(make_config(sc)))
             med = statistics.median(walls[label])
+            diff = per_episode[label] - per_episode[first]  # the same layouts: paired
+            half = 1.96 * float(diff.std()) / len(diff) ** 0.5 if len(diff) > 1 else 0.0
             row = dict(scenario=sc, controller=label, coverage=aggs[label]["coverage_rate"]["mean"],
+                       coverage_ci95=aggs[label]["coverage_rate"]["ci95"],
                        steps=aggs[label]["steps"]["mean"],
                        connected=aggs[label]["connectivity_episode"]["mean"],
                        collision=aggs[label]["collision_episode"]["mean"],
                        sim_steps_per_step=sim_steps_per_step(name, opts, T, R),
                        wall_s_per_episode=walls[label], wall_s_per_episode_median=med,
-                       ratio_to_first=med / ref)
+                       ratio_to_first=med / ref, coverage_minus_first=float(diff.mean()),
+                       coverage_minus_first_ci95=half)
             rows.append(row)
             print(f"| ({sc}) | {label} | {row['coverage']:.3f} | {row['steps']:.1f} | "
-                  f"{row['sim_steps_per_step']:.1f} | {med:.3f} | {med / ref:.1f} |", flush=True)
+                  f"{row['sim_steps_per_step']:.1f} | {med:.3f} | {med / ref:.1f} | "
+                  f"{diff.mean():+.4f} ± {half:.4f} |", flush=True)
     write_results(a.out, "bench_planner.py", sys.argv[1:], rows, episodes=a.episodes,
                   seed=a.seed, repeats=a.repeats,
                   shield=controller_shield())
