@@ -304,7 +304,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                  checkpoint=checkpoints.get((a, sc)), device=args.device,
                                  gradient_max_steps=args.gradient_max_steps,
                                  env_overrides=overrides, keep_rollout=args.figures,
-                                 **({"controller_options": options} if options else {}))
+                                 controller_options=options)
             if args.figures and cell.rollout is not None:
                 from .viz import plot_trajectory
 
