@@ -60,6 +60,38 @@ def test_tiny_run_finite_losses_logs_and_checkpoint(algo, tmp_path):
     assert ck["counters"]["frames"] == 256 and ck["config"]["algo"] == algo
 
 
+def test_shielded_iql_learns_indices_through_the_shield_and_stays_safe(tmp_path):
+    """iql_shield: the continuous env behind the shield, discrete indices on top; the
+    buffer holds the chosen indices, every step is connected and collision-free, and the
+    shipped-style reload rebuilds the same env."""
+    from safe_coverage.envs import DiscreteActions
+    from safe_coverage.training import make_env
+    from safe_coverage.training.loading import load_trained
+
+    cfg = tiny("iql", tmp_path, iql_shield=True)
+    tr = Trainer(cfg)
+    out = tr.train()
+    env = make_env(cfg)
+    assert isinstance(env.transform[-1], DiscreteActions)
+    assert env.base_env.config.action_type == "continuous"
+    batch = tr.buffer.sample()
+    assert not batch["agents", "action"].is_floating_point()  # the policy's index, kept
+    td = env.rollout(3, tr.parts.exploration_policy, break_when_any_done=False)
+    assert not td["agents", "action"].is_floating_point()
+    assert td["next", "agents", "action_safe"].shape == (*td["agents", "action"].shape, 2)
+    assert out["counters"]["frames"] == 256
+    hist = [h for h in out["history"] if "train/connectivity_episode" in h]
+    assert hist and all(h["train/connectivity_episode"] == 1 and h["train/collision_episode"] == 0
+                        for h in hist)
+    trained = load_trained(tmp_path / "iql" / "checkpoints" / "final.pt")
+    ev = trained.make_env(num_envs=3, seed=1)
+    td = ev.rollout(20, trained.policy, break_when_any_done=False)
+    assert bool(td["next", "connected"].all()) and not bool(td["next", "collision"].any())
+    # the paper's baseline is unchanged: the discrete env, no shield
+    plain = make_env(tiny("iql", tmp_path / "plain"))
+    assert plain.config.action_type == "discrete" and not hasattr(plain, "transform")
+
+
 @pytest.mark.parametrize("critic_input", ["observations", "state", "local"])
 def test_critic_loss_falls_on_fixed_batch(critic_input, tmp_path):
     cfg = tiny("maddpg", tmp_path, total_frames=128, lr_critic=3e-3, critic_input=critic_input)

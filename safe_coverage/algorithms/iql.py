@@ -2,7 +2,9 @@
 
 Every UAV learns its own `Q_i(o_i, .)` over the discrete-action variant of the env
 (`MultiAgentMLP`, `centralized=False`; `QValueModule`; `DQNLoss`), treating the
-others as part of the environment. Safety is reward-only, as in the paper.
+others as part of the environment. Safety is reward-only, as in the paper; with
+`TrainConfig.iql_shield` the same learners act through the CBF shield (the chosen
+direction's acceleration is filtered on the continuous env, `DiscreteActions`).
 Exploration: TorchRL's `EGreedyModule` with linearly annealed epsilon.
 """
 
@@ -39,6 +41,11 @@ class IQL(OffPolicyAlgorithm):
     @classmethod
     def has_centralized_critic(cls) -> bool:
         return False
+
+    @classmethod
+    def shielded(cls, cfg) -> bool:
+        """`TrainConfig.iql_shield` (default `False`: the paper's unshielded baseline)."""
+        return bool(cfg.iql_shield)
 
     @classmethod
     def build(cls, env: EnvBase, cfg) -> AlgorithmParts:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from .config import SCENARIOS, ConfigError, CoverageConfig, make_config, scenario_names
 from .coverage_env import CoverageEnv
+from .discrete import DiscreteActions
 from .observation import ObservationLayout
 
 __all__ = [
@@ -11,6 +12,7 @@ __all__ = [
     "ConfigError",
     "CoverageConfig",
     "CoverageEnv",
+    "DiscreteActions",
     "ObservationLayout",
     "make_config",
     "scenario_names",

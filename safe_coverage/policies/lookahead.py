@@ -16,7 +16,7 @@ step at which rule `r` covered every PoI) and the remaining coverage error
 $e = \\sum_j \\max(0, C^* - \\Gamma_N(p_j))$ as a tie-break. Ties go to the first
 candidate. Between re-plans the chosen rule runs as a reactive controller. With
 `horizon="episode"` each env's horizon is what is left of its episode,
-$H_b = T - \text{step\_count}_b$, so the score is the episode's own outcome.
+$H_b = T - \\text{step\\_count}_b$, so the score is the episode's own outcome.
 
 The planner is deterministic and uses global information; its cost is `R` simulated
 envs per real env for `horizon` steps every `replan_every` steps.

@@ -150,6 +150,10 @@ class TrainConfig:
     ppo_shield: bool = True
     """MAPPO / IPPO act through the CBF shield (the shield is part of the environment);
     `false` trains them unshielded (reward-only safety, as MADDPG)."""
+    iql_shield: bool = False
+    """IQL acts through the CBF shield: its discrete actions become accelerations
+    (`safe_coverage.envs.DiscreteActions`) that the shield filters on the continuous env;
+    `false` (the paper's baseline) trains it on the discrete env, unshielded."""
     init_policy_from: str | None = None
     """A checkpoint (full or slim, e.g. from imitation) whose policy weights initialise
     this run's policy before training starts (`None`: random initialisation). The

@@ -56,18 +56,25 @@ def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None 
     when the algorithm acts through it (`Algorithm.shielded(cfg)`)."""
     algo = get_algorithm(cfg.algo)
     overrides = dict(cfg.env_overrides)
-    if algo.supports_discrete_actions() and not algo.supports_continuous_actions():
+    discrete = algo.supports_discrete_actions() and not algo.supports_continuous_actions()
+    shielded = algo.shielded(cfg)
+    if discrete and not shielded:
         overrides["action_type"] = "discrete"
     env_cfg = make_config(cfg.scenario, **overrides)
-    env = CoverageEnv(env_cfg, num_envs=num_envs or cfg.num_envs, device=cfg.device,
-                      seed=cfg.seed if seed is None else seed)
-    if algo.shielded(cfg):
-        from ..shield import CBFShield
+    base = CoverageEnv(env_cfg, num_envs=num_envs or cfg.num_envs, device=cfg.device,
+                       seed=cfg.seed if seed is None else seed)
+    if not shielded:
+        return base
+    from ..shield import CBFShield
 
-        env = TransformedEnv(env, CBFShield.for_env(
-            env, mode=cfg.shield_mode, backend=cfg.shield_backend,
-            intervention_penalty=cfg.intervention_penalty, **cfg.shield_options,
-        ))
+    env = TransformedEnv(base, CBFShield.for_env(
+        base, mode=cfg.shield_mode, backend=cfg.shield_backend,
+        intervention_penalty=cfg.intervention_penalty, **cfg.shield_options,
+    ))
+    if discrete:  # indices -> accelerations, which the shield then filters
+        from ..envs import DiscreteActions
+
+        env.append_transform(DiscreteActions(base.action_table))
     return env
 
 
