@@ -40,4 +40,4 @@ def test_bad_tables_and_indices_are_refused():
         env.step(td.set(("agents", "action"), torch.zeros(2, 4)))
     discrete = CoverageEnv(make_config("a", action_type="discrete"), num_envs=2, seed=0)
     with pytest.raises(ValueError, match="continuous"):
-        TransformedEnv(discrete, DiscreteActions(base.action_table)).full_action_spec
+        _ = TransformedEnv(discrete, DiscreteActions(base.action_table)).full_action_spec
