@@ -134,9 +134,10 @@ class CostAssignmentPolicy(AssignmentPolicy):
 
     def feature_tensor(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
                        dist: Tensor) -> Tensor:
-        """The features `[B, N, M, K]` (finite everywhere)."""
+        """The features `[B, N, M, K]` (finite everywhere); a gated `NAME_progress` is
+        `NAME` times the env's covered fraction of PoIs."""
         cfg = self.config
-        B, N, M = dist.shape
+        B = dist.shape[0]
         base = {name: self._feature(name, x, v, poi, coverage, dist)
                 for name in dict.fromkeys(f.removesuffix(PROGRESS) for f in self.features)}
         progress = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1).view(B, 1, 1)
