@@ -90,6 +90,15 @@ def test_shielded_iql_learns_indices_through_the_shield_and_stays_safe(tmp_path)
     # the paper's baseline is unchanged: the discrete env, no shield
     plain = make_env(tiny("iql", tmp_path / "plain"))
     assert plain.config.action_type == "discrete" and not hasattr(plain, "transform")
+    # Table I puts no paper values beside it (the paper's IQL is unshielded) and says why
+    from safe_coverage.experiments import evaluate_cell, write_table
+
+    cell = evaluate_cell("iql", "a", checkpoint=tmp_path / "iql" / "checkpoints" / "final.pt",
+                         episodes=2, seed=3, env_overrides={"max_steps": 20})
+    assert not cell.paper_setting and cell.note.endswith(", behind the shield")
+    write_table([cell], tmp_path / "table")
+    row = json.loads((tmp_path / "table" / "table1.json").read_text())["rows"][0]
+    assert row["paper_coverage"] is None and row["connectivity"] == 1.0
 
 
 @pytest.mark.parametrize("critic_input", ["observations", "state", "local"])

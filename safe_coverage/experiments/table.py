@@ -149,6 +149,10 @@ class Cell:
     controller or an empty cell)."""
     rollout: TensorDictBase | None = None
     """The `[episodes, T]` rollout (only with `evaluate_cell(..., keep_rollout=True)`)."""
+    paper_setting: bool = True
+    """Whether the algorithm ran as in the paper, behind the shield exactly when the
+    paper's did (IQL trained with `iql_shield` did not); Table I shows the paper's values
+    beside a cell only then."""
     config: Any = None
     """The env's CoverageConfig (with the rollout)."""
 
@@ -259,6 +263,7 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
     name = algo.removesuffix(SHIELD_SUFFIX)
     options = (kwargs.get("controller_options") or {}).get(name, {}) if path is None else {}
     note = ", ".join(f"{k}={v}" for k, v in options.items())
+    paper_setting = True
     if path is not None:
         shipped = shipped_checkpoint(algo, scenario)
         if shipped and Path(path).resolve() == shipped.resolve():
@@ -267,9 +272,13 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
             note = f"shipped {shipped.name}"
         else:
             note = path
+        shielded = ("next", "agents", "action_safe") in rollout.keys(True)
+        paper_setting = shielded == ALGORITHMS[algo].uses_shield
+        if not paper_setting:
+            note += ", behind the shield" if shielded else ", without the shield"
     return Cell(algo, scenario, aggregate(metrics), note=note,
                 checkpoint=path, rollout=rollout if keep_rollout else None,
-                config=config if keep_rollout else None)
+                config=config if keep_rollout else None, paper_setting=paper_setting)
 
 
 def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | None = None,
@@ -287,7 +296,7 @@ def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | No
     ]
     rows = []
     for c in cells:
-        ref = PAPER_TABLE_I.get(c.algo, {}).get(c.scenario) if paper else None
+        ref = PAPER_TABLE_I.get(c.algo, {}).get(c.scenario) if paper and c.paper_setting else None
         paper_s = ", ".join(f"{v:g}" for v in ref) if ref else "-"
         if c.metrics is None:
             lines.append(f"| ({c.scenario}) | {c.algo} | - | - | - | - | {paper_s} | {c.note} |")
