@@ -86,6 +86,12 @@ def _env_overrides(args: argparse.Namespace) -> dict:
     return parse_override_items(args.set, scope="env")
 
 
+def _add_controller_options(p: argparse.ArgumentParser, where: str) -> None:
+    p.add_argument("--controller-options", nargs="*", default=[], metavar="NAME.KEY=VALUE",
+                   help=f"keyword arguments of a hand-made controller{where}; values are YAML "
+                        "(e.g. lookahead.horizon=episode lookahead.replan_every=20)")
+
+
 def _controller_options(items: list[str], algos: list[str]) -> dict[str, dict]:
     """`NAME.KEY=VALUE` items -> `{NAME: {KEY: VALUE}}` (values read as YAML), each
     checked against the controller's keywords at once."""
@@ -104,7 +110,8 @@ def _controller_options(items: list[str], algos: list[str]) -> dict[str, dict]:
             raise CLIError(f"--controller-options {item}: expected NAME.KEY=VALUE with NAME one of "
                            f"{controller_names()} (e.g. lookahead.horizon=episode)")
         if not any(a.removesuffix("+shield") == name for a in algos):
-            raise CLIError(f"--controller-options {item}: {name} is not in --algos")
+            raise CLIError(f"--controller-options {item}: {name} is not a controller this command "
+                           f"runs ({', '.join(algos)})")
         out.setdefault(name, {})[option] = value
     for name, opts in out.items():
         try:
@@ -130,12 +137,13 @@ def _quiet_torchrl(args: argparse.Namespace) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
-def _make_policy(name: str, env, shield_options: dict | None = None):
+def _make_policy(name: str, env, shield_options: dict | None = None, options: dict | None = None):
     from .policies import controller_names, make_controller
 
     if name in controller_names():
         base = env.base_env if hasattr(env, "base_env") else env
-        return make_controller(name, base.config, shield_options=shield_options)
+        return make_controller(name, base.config, shield_options=shield_options,
+                               **(options or {}).get(name, {}))
     if name == "random":
         return None
     zero = env.full_action_spec.zero()
@@ -156,6 +164,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     from .viz import animate_trajectory, plot_trajectory
 
     overrides = _env_overrides(args)
+    options = _controller_options(args.controller_options, [args.policy])
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
     config = make_config(args.scenario, **overrides)
@@ -170,7 +179,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
         env = TransformedEnv(env, CBFShield.for_env(env, mode=args.shield, backend=args.backend))
     policy = _make_policy(args.policy, env, None if args.shield == "none"
-                          else {"mode": args.shield, "backend": args.backend})
+                          else {"mode": args.shield, "backend": args.backend}, options)
     t0 = time.perf_counter()
     with tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
               disable=args.quiet) as bar:
@@ -190,6 +199,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         "command": args.command_line,
         "scenario": args.scenario,
         "policy": args.policy,
+        "controller_options": options,
         "shield": args.shield,
         "episodes": args.episodes,
         "seed": args.seed,
@@ -441,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"],
                    help="CBF shield mode (none: unshielded)")
     r.add_argument("--backend", default="torch", help="QP backend of the shield")
+    _add_controller_options(r, " (the --policy)")
     _add_set(r, "CoverageConfig fields (FIELD or env.FIELD)")
     r.add_argument("--out", default="out/rollout", help="output folder")
     r.add_argument("--gif", action="store_true", help="also write an animated GIF")
@@ -489,9 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gradient-max-steps", type=int, default=200,
                    help="horizon of the gradient controller")
     e.add_argument("--device", default="cpu", help="device of the envs and policies")
-    e.add_argument("--controller-options", nargs="*", default=[], metavar="NAME.KEY=VALUE",
-                   help="keyword arguments of a hand-made controller, for NAME and NAME+shield; "
-                        "values are YAML (e.g. lookahead.horizon=episode lookahead.replan_every=20)")
+    _add_controller_options(e, ", for NAME and NAME+shield")
     _add_set(e, "CoverageConfig fields (FIELD or env.FIELD), e.g. poi_layout=scattered for an "
                 "out-of-distribution test")
     e.add_argument("--figures", action="store_true",

@@ -103,12 +103,23 @@ def test_evaluate_passes_controller_options_and_records_them(tmp_path):
     assert rows["lookahead+shield"]["connectivity"] == 1.0 and rows["lookahead+shield"]["collision"] == 0.0
 
 
+def test_rollout_passes_controller_options(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["rollout", "--policy", "hungarian", "--controller-options", "hungarian.cohesion=40",
+                 "--episodes", "2", "--max-steps", "5", "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["controller_options"] == {
+        "hungarian": {"cohesion": 40}}
+    line = _error(capsys, ["rollout", "--policy", "greedy", "--controller-options", "hungarian.cohesion=4",
+                           "--out", str(tmp_path / "x")])
+    assert "hungarian is not a controller this command runs (greedy)" in line
+
+
 @pytest.mark.parametrize("items,match", [
     (["lookahead.horizon=forever"], "for lookahead: horizon='forever': must be a positive integer or 'episode'"),
     (["lookahed.horizon=3"], "expected NAME.KEY=VALUE with NAME one of"),
     (["horizon=3"], "expected NAME.KEY=VALUE"),
     (["lookahead.foo=3"], "unknown option(s) ['foo']"),
-    (["greedy.cohesion=3"], "greedy is not in --algos"),
+    (["greedy.cohesion=3"], "greedy is not a controller this command runs (lookahead+shield)"),
     (["lookahead.horizon"], "KEY=VALUE"),
 ])
 def test_evaluate_refuses_bad_controller_options_in_one_line(capsys, tmp_path, items, match):
