@@ -16,19 +16,15 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 
 import torch
 from _results import write_results
-from torchrl.envs import TransformedEnv
 
-from safe_coverage.envs import CoverageEnv, make_config
-from safe_coverage.evaluation.metrics import aggregate, run_episodes
-from safe_coverage.experiments import shipped_checkpoint
+from safe_coverage.envs import make_config
+from safe_coverage.evaluation.metrics import aggregate
+from safe_coverage.experiments import rollout_cell, shipped_checkpoint
 from safe_coverage.experiments.table import controller_shield
-from safe_coverage.policies import make_controller
 from safe_coverage.policies.lookahead import EPISODE, default_candidates
-from safe_coverage.shield import CBFShield
 from safe_coverage.training import load_trained
 
 SETTINGS: dict[str, tuple[str, dict]] = {
@@ -69,18 +65,13 @@ def sim_steps_per_step(name: str, opts: dict, T: int, R: int) -> float:
     return R * sum(H) / T
 
 
-def run(scenario: str, label: str, episodes: int, seed: int
+def run(scenario: str, name: str, opts: dict, episodes: int, seed: int
         ) -> tuple[dict, torch.Tensor, float]:
-    """`(aggregate, per-episode coverage, wall s per episode)` of one setting."""
-    cfg = make_config(scenario)
-    name, opts = resolve(label, scenario)
-    base = CoverageEnv(cfg, num_envs=episodes, seed=seed)
-    env = TransformedEnv(base, CBFShield.for_env(base, **controller_shield()))
-    policy = make_controller(name, cfg, shield_options=controller_shield(), **opts)
-    t0 = time.perf_counter()
-    metrics, _ = run_episodes(env, policy)
-    wall = (time.perf_counter() - t0) / episodes
-    return aggregate(metrics), metrics["coverage_rate"].double(), wall
+    """`(aggregate, per-episode coverage, wall s per episode)` of one setting: the
+    `NAME+shield` cell of Table I (`rollout_cell`) with the setting's options."""
+    metrics, _, _ = rollout_cell(f"{name}+shield", scenario, episodes=episodes, seed=seed,
+                                 controller_options={name: opts})
+    return aggregate(metrics), metrics["coverage_rate"].double(), float(metrics["wall_s_per_episode"][0])
 
 
 def main() -> None:
@@ -99,17 +90,17 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for sc in a.scenarios:
         T = make_config(sc).max_steps
+        settings = {label: resolve(label, sc) for label in a.settings}
         walls: dict[str, list[float]] = {s: [] for s in a.settings}
         aggs: dict[str, dict] = {}
         per_episode: dict[str, torch.Tensor] = {}
         for _ in range(a.repeats):  # interleaved: every setting once per repeat
-            for label in a.settings:
-                aggs[label], per_episode[label], w = run(sc, label, a.episodes, a.seed)
+            for label, (name, opts) in settings.items():
+                aggs[label], per_episode[label], w = run(sc, name, opts, a.episodes, a.seed)
                 walls[label].append(w)
         first = a.settings[0]
         ref = statistics.median(walls[first])
-        for label in a.settings:
-            name, opts = resolve(label, sc)
+        for label, (name, opts) in settings.items():
             R = len(opts.get("candidates") or default_candidates(make_config(sc)))
             med = statistics.median(walls[label])
             diff = per_episode[label] - per_episode[first]  # the same layouts: paired
