@@ -1,12 +1,16 @@
-"""Cost and coverage of the lookahead planner's settings against the reactive rules.
+"""Cost and coverage of the lookahead planner's settings against the reactive rules and
+the shipped learned policies.
 
-Every controller runs behind the Table I shield (`controller_shield`) on the same
-batched episodes (one env per episode, same seed, so the same layouts), interleaved
-`--repeats` times in one process; coverage and steps are deterministic, the wall-clock
-per episode is the median over the repeats. `sim steps / step` is what a setting
-simulates per real env-step: `R * H / replan_every` for the planner (`R` = 9 rules),
-0 for a reactive rule. The last column is each setting's coverage minus the first
-setting's, episode by episode (the same layouts), with its 95 % half-width.
+Every setting is a Table I cell (`rollout_cell`): a controller behind the Table I
+shield (`controller_shield`) with the setting's options, or a shipped checkpoint
+(`safe_coverage/checkpoints/ALGO_SCENARIO.pt`) in its own training env (shielded for
+every learned row here). All run on the same batched episodes (one env per episode,
+same seed, so the same layouts), interleaved `--repeats` times in one process, so the
+wall-clock times are comparable as ratios; coverage and steps are deterministic, the
+wall-clock per episode is the median over the repeats. `sim steps / step` is what a
+setting simulates per real env-step: `R * H / replan_every` for the planner (`R` = 9
+rules), 0 for a reactive controller. The last column is each setting's coverage minus
+the first setting's, episode by episode (the same layouts), with its 95 % half-width.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_planner.py --scenarios a b c d --episodes 32 --repeats 3
 """
@@ -22,7 +26,7 @@ from _results import write_results
 
 from safe_coverage.envs import make_config
 from safe_coverage.evaluation.metrics import aggregate
-from safe_coverage.experiments import rollout_cell, shipped_checkpoint
+from safe_coverage.experiments import learned_algos, rollout_cell, shipped_checkpoint
 from safe_coverage.experiments.table import controller_shield
 from safe_coverage.policies.lookahead import EPISODE, default_candidates
 from safe_coverage.training import load_trained
@@ -30,15 +34,20 @@ from safe_coverage.training import load_trained
 SETTINGS: dict[str, tuple[str, dict]] = {
     "greedy (cohesion 10)": ("greedy", {}),
     "hungarian (cohesion 10)": ("hungarian", {}),
+    "gradient law (eq. 28)": ("gradient", {}),
+    "marlsp (shipped)": ("marlsp", {}),
+    "dagger (shipped)": ("dagger", {}),
+    "selector (shipped)": ("selector", {}),
+    "cem (shipped)": ("cem", {}),
     "lookahead H=40, every 4 (default)": ("lookahead", {"horizon": 40, "replan_every": 4}),
     "lookahead H=episode, every 20": ("lookahead", {"horizon": EPISODE, "replan_every": 20}),
     "lookahead H=episode, once": ("lookahead", {"horizon": EPISODE, "replan_every": None}),
     "lookahead H=episode, every 20, + shipped cem rule": (
         "lookahead", {"horizon": EPISODE, "replan_every": 20, "learned": "cem"}),
 }
-"""Label -> (controller, options). `replan_every=None`: once, at step 0; `learned: ALGO`:
-the nine rules plus the shipped `ALGO_SCENARIO.pt` policy (an assignment rule) as a
-tenth candidate."""
+"""Label -> (controller or learned algorithm, options). `replan_every=None`: once, at
+step 0; `learned: ALGO`: the nine rules plus the shipped `ALGO_SCENARIO.pt` policy (an
+assignment rule) as a tenth candidate."""
 
 
 def resolve(label: str, scenario: str) -> tuple[str, dict]:
@@ -55,6 +64,12 @@ def resolve(label: str, scenario: str) -> tuple[str, dict]:
     return name, opts
 
 
+def cell_of(name: str) -> str:
+    """The Table I cell that runs `name`: a learned algorithm as itself, a controller
+    behind the shield."""
+    return name if name in learned_algos() else f"{name}+shield"
+
+
 def sim_steps_per_step(name: str, opts: dict, T: int, R: int) -> float:
     """Simulated env-steps per real env-step (the planner's extra cost; `R` rules)."""
     if name != "lookahead":
@@ -67,10 +82,16 @@ def sim_steps_per_step(name: str, opts: dict, T: int, R: int) -> float:
 
 def run(scenario: str, name: str, opts: dict, episodes: int, seed: int
         ) -> tuple[dict, torch.Tensor, float]:
-    """`(aggregate, per-episode coverage, wall s per episode)` of one setting: the
-    `NAME+shield` cell of Table I (`rollout_cell`) with the setting's options."""
-    metrics, _, _ = rollout_cell(f"{name}+shield", scenario, episodes=episodes, seed=seed,
-                                 controller_options={name: opts})
+    """`(aggregate, per-episode coverage, wall s per episode)` of one setting: its Table I
+    cell (`rollout_cell`), a controller with the setting's options, a learned algorithm
+    from its shipped checkpoint."""
+    cell = cell_of(name)
+    if cell == name:
+        metrics, _, _ = rollout_cell(cell, scenario, episodes=episodes, seed=seed,
+                                     checkpoint=shipped_checkpoint(name, scenario))
+    else:
+        metrics, _, _ = rollout_cell(cell, scenario, episodes=episodes, seed=seed,
+                                     controller_options={name: opts})
     return aggregate(metrics), metrics["coverage_rate"].double(), float(metrics["wall_s_per_episode"][0])
 
 
