@@ -23,11 +23,14 @@ RUNS: dict[str, dict[str, str]] = {
           "MAPPO from DAgger": "mappo_from_dagger_a", "rule selector": "selector_a",
           "CEM (cost weights)": "cem_a"},
     "b": {"MARLSP (fast)": "marlsp_b", "MADDPG (fast, no shield)": "maddpg_b",
-          "IQL (fast, no shield)": "iql_b", "DAgger": "dagger_b"},
+          "IQL (fast, no shield)": "iql_b", "DAgger": "dagger_b",
+          "CEM (cost weights)": "cem_40min/cem_b_s0_40m"},
     "c": {"MARLSP (fast)": "marlsp_c", "MADDPG (fast, no shield)": "maddpg_c",
-          "IQL (fast, no shield)": "iql_c", "DAgger": "dagger_c"},
+          "IQL (fast, no shield)": "iql_c", "DAgger": "dagger_c",
+          "CEM (cost weights)": "cem_40min/cem_c_s0_40m"},
     "d": {"MARLSP (fast, paper critical edges)": "marlsp_d", "MADDPG (fast, no shield)": "maddpg_d",
-          "IQL (fast, no shield)": "iql_d", "DAgger": "dagger_d"},
+          "IQL (fast, no shield)": "iql_d", "DAgger": "dagger_d",
+          "CEM (cost weights)": "cem_40min/cem_d_s0_40m"},
 }
 """Per scenario: legend label -> run folder under docs/results_data."""
 
