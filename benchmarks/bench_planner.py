@@ -86,12 +86,9 @@ def run(scenario: str, name: str, opts: dict, episodes: int, seed: int
     cell (`rollout_cell`), a controller with the setting's options, a learned algorithm
     from its shipped checkpoint."""
     cell = cell_of(name)
-    if cell == name:
-        metrics, _, _ = rollout_cell(cell, scenario, episodes=episodes, seed=seed,
-                                     checkpoint=shipped_checkpoint(name, scenario))
-    else:
-        metrics, _, _ = rollout_cell(cell, scenario, episodes=episodes, seed=seed,
-                                     controller_options={name: opts})
+    source = ({"checkpoint": shipped_checkpoint(name, scenario)} if cell == name
+              else {"controller_options": {name: opts}})
+    metrics, _, _ = rollout_cell(cell, scenario, episodes=episodes, seed=seed, **source)
     return aggregate(metrics), metrics["coverage_rate"].double(), float(metrics["wall_s_per_episode"][0])
 
 
@@ -110,7 +107,8 @@ def main() -> None:
           "| x first | coverage - first's (paired, 95 % CI) |")
     print("|---|---|---|---|---|---|---|---|")
     for sc in a.scenarios:
-        T = make_config(sc).max_steps
+        cfg = make_config(sc)
+        T, R_default = cfg.max_steps, len(default_candidates(cfg))
         settings = {label: resolve(label, sc) for label in a.settings}
         walls: dict[str, list[float]] = {s: [] for s in a.settings}
         aggs: dict[str, dict] = {}
@@ -122,7 +120,7 @@ def main() -> None:
         first = a.settings[0]
         ref = statistics.median(walls[first])
         for label, (name, opts) in settings.items():
-            R = len(opts.get("candidates") or default_candidates(make_config(sc)))
+            R = len(opts["candidates"]) if "candidates" in opts else R_default
             med = statistics.median(walls[label])
             diff = per_episode[label] - per_episode[first]  # the same layouts: paired
             half = 1.96 * float(diff.std()) / len(diff) ** 0.5 if len(diff) > 1 else 0.0
