@@ -119,8 +119,9 @@ def test_loss_regresses_centred_scores_and_counts_agreement(features):
     assert loss(td)["loss_agreement"].item() == 0.0
     # centred targets equal to the prediction: zero loss
     td["expert_rule_scores"] = q - q.mean(-1, keepdim=True) + offset
+    # (q - (q - mean q)) cancels in float32: an error of ~1e-7 |q| on a small mean q
     assert loss(td)["loss_selector"].item() == pytest.approx(
-        q.mean(-1).square().mean().item(), abs=1e-7)
+        q.mean(-1).square().mean().item(), rel=1e-3)
 
 
 @pytest.mark.parametrize("features", ["observation", "rules"])
