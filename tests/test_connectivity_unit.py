@@ -393,7 +393,7 @@ def moving_state(reach=None) -> ShieldState:
 
 def midpoint_discs(s: ShieldState, error: float = 0.0):
     """For agent a and its s-th other o: (d = xi_a - xi_o, the disc's radius
-    sqrt(|d|^2 / 4 + eta h+ / 4), robust: (radius - E / 2) (1 - 1e-9), kept), in plain Python."""
+    sqrt(|d|^2 / 4 + eta h+ / 4), robust: (radius - E / 2) (1 - 1e-7), kept), in plain Python."""
     xi = s.xi[0].tolist()
     kept = {(0, 1), (1, 2)}
     out = []
@@ -405,7 +405,7 @@ def midpoint_discs(s: ShieldState, error: float = 0.0):
             h = max(36.0 - d2, 0.0)
             r = math.sqrt(d2 / 4 + 0.5 * h / 4)
             if error:
-                r = max(r - error / 2, 0.0) * (1 - 1e-9)
+                r = max(r - error / 2, 0.0) * (1 - 1e-7)
             row.append((d, r, (min(a, o), max(a, o)) in kept))
         out.append(row)
     return out
@@ -564,7 +564,7 @@ def test_tangent_pair_rows_by_hand():
 @pytest.mark.parametrize("error", [0.0, 0.3, 5.0])
 def test_conservative_pair_rows_are_the_chord_fan_of_the_disc(error):
     """The pair's disc |xi_ij + z| <= sqrt(|xi_ij|^2 + eta h+) (robust: radius - E, times
-    1 - 1e-9) in z = dt^2 (delta_i - delta_j), over the reach dt^2 (reach_i + reach_j):
+    1 - 1e-7) in z = dt^2 (delta_i - delta_j), over the reach dt^2 (reach_i + reach_j):
     rows g = dt^2 n, h = slack, norm dt^2."""
     from safe_coverage.shield.constraints._polygon import chord_fan
 
@@ -581,7 +581,7 @@ def test_conservative_pair_rows_are_the_chord_fan_of_the_disc(error):
         d2 = d[0] ** 2 + d[1] ** 2
         r = math.sqrt(d2 + 0.5 * max(36.0 - d2, 0.0))
         if error:
-            r = max(r - error, 0.0) * (1 - 1e-9)
+            r = max(r - error, 0.0) * (1 - 1e-7)
         n, slack = chord_fan(torch.tensor(d, dtype=D), torch.tensor(math.sqrt(d2), dtype=D),
                              torch.tensor(r, dtype=D), 0.25 * (reach[0, i] + reach[0, j]).item(), 1)
         assert torch.allclose(rows.g[0, p], 0.25 * n, atol=1e-12, rtol=0), p

@@ -218,7 +218,7 @@ def test_no_builder_made_after_another_is_freed_reads_its_cached_rows():
 
 # --- input_bound.py, velocity.py: the agent-level bounds on hand-worked states ---------------
 
-SHRINK_COS8 = (1.0 - 1e-9) * math.cos(math.pi / 8)  # the inscribed 8-gon's inner radius factor
+SHRINK_COS8 = (1.0 - 1e-7) * math.cos(math.pi / 8)  # the inscribed 8-gon's inner radius factor
 
 
 def _ring(start: float) -> torch.Tensor:

@@ -33,6 +33,7 @@ from safe_coverage.shield import (
     VelocityLimit,
 )
 from safe_coverage.shield import certificate as cert
+from safe_coverage.shield.backends import available_backends
 from safe_coverage.shield.constraints import critical_edges, first_crossing, graph_connected
 
 D = torch.float64
@@ -534,6 +535,27 @@ def test_pass_through_bit_exact(mode):
     assert not out.intervened.any() and not out.fallback.any()
     assert bool((out.correction == 0).all())
     assert out.info["n_qp"] == 0
+
+
+@pytest.mark.parametrize("backend", available_backends())
+@pytest.mark.parametrize("mode", ["joint", "decentralized"])
+def test_full_speed_nominals_are_not_flagged(mode, backend):
+    """A nominal that commands exactly v_max (the assignment rules) puts the QP's answer on
+    a vertex of the speed polygon; a backend's feasibility tolerance must not carry it
+    across the exact speed disc, or the certificate pulls it back by rounding and flags a
+    fallback that is none. The polygons' margin (`POLYGON_SHRINK`) keeps it inside."""
+    g = torch.Generator().manual_seed(11)
+    x, v, obs = safe_states(g, 512, 4, 0, 0.9)
+    th = 2 * math.pi * torch.rand(512, 4, 1, generator=g, dtype=D)
+    v_des = VMAX * torch.cat([th.cos(), th.sin()], -1)
+    u = (v_des - v) / DT
+    u = u * (UMAX / u.norm(dim=-1, keepdim=True)).clamp(max=1.0)
+    out = shield(mode, backend=backend).filter(u, x, v, obs)
+    alpha = out.info["alpha"]
+    rounding = alpha > 1 - 1e-6
+    flagged = out.fallback.squeeze(-1) if mode == "joint" else out.info["fallback_agent"]
+    assert not (flagged & rounding).any(), f"{int((flagged & rounding).sum())} rounding pull-backs flagged"
+    assert exact_violation(list(paper_builders()), x, v, obs, out.action).max() <= 1e-9
 
 
 @pytest.mark.parametrize("mode", ["joint", "decentralized"])

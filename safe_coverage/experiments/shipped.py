@@ -10,6 +10,7 @@ a shipped file says nothing about the machine that trained it.
 from __future__ import annotations
 
 import json
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 from ..training import load_checkpoint, save_checkpoint
 from ..training.checkpoint import CheckpointError, slim_checkpoint
 
-__all__ = ["shipped_checkpoint", "ship_run"]
+__all__ = ["eval_key", "reevaluate_shipped", "shipped_checkpoint", "ship_run"]
 
 
 def shipped_checkpoint(algo: str, scenario: str) -> Path | None:
@@ -58,8 +59,6 @@ def ship_run(
     Raises:
         CheckpointError: the run folder has no such checkpoint.
     """
-    from .table import TABLE_COLUMNS, evaluate_cell
-
     run = Path(run)
     src = run / "checkpoints" / checkpoint
     if not src.is_file():
@@ -89,10 +88,57 @@ def ship_run(
     slim = load_checkpoint(dst)  # the slim copy keeps the run's config: without this machine's paths
     slim["config"] = cfg
     save_checkpoint(dst, {k: v for k, v in slim.items() if k not in ("format", "version")})
-    cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=episodes, seed=seed,
-                         checkpoint=dst)
     provenance["config"] = cfg
-    provenance[f"eval_{episodes}_episodes_seed{seed}"] = {
-        k: cell.metrics[m] for k, m in TABLE_COLUMNS.items()} if cell.metrics else cell.note
+    provenance[eval_key(episodes, seed)] = _evaluation(dst, cfg, episodes, seed)
     (out / f"{name}.json").write_text(json.dumps(provenance, indent=2) + "\n")
     return provenance
+
+
+def eval_key(episodes: int, seed: int) -> str:
+    """The key of a shipped JSON's evaluation record: `eval_{episodes}_episodes_seed{seed}`."""
+    return f"eval_{episodes}_episodes_seed{seed}"
+
+
+_EVAL_KEY = re.compile(r"^eval_(\d+)_episodes_seed(\d+)$")
+
+
+def _evaluation(checkpoint: Path, cfg: dict[str, Any], episodes: int, seed: int) -> Any:
+    """The Table I columns of `episodes` episodes of `seed` (`evaluate_cell`)."""
+    from .table import TABLE_COLUMNS, evaluate_cell
+
+    cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=episodes, seed=seed,
+                         checkpoint=checkpoint)
+    return {k: cell.metrics[m] for k, m in TABLE_COLUMNS.items()} if cell.metrics else cell.note
+
+
+def reevaluate_shipped(checkpoint: str | Path, *, write: bool = False) -> dict[str, Any]:
+    """Re-run every evaluation recorded in a shipped checkpoint's JSON with this code.
+
+    Each `eval_{episodes}_episodes_seed{seed}` record is evaluated again as `ship_run`
+    made it. With `write=True` the records that differ are replaced in the JSON (every
+    other field kept); the training provenance is not touched.
+
+    Returns:
+        `{record key: {"recorded": ..., "now": ..., "same": bool}}`.
+
+    Raises:
+        CheckpointError: no checkpoint, or no JSON with an evaluation record beside it.
+    """
+    path = Path(checkpoint)
+    meta = path.with_suffix(".json")
+    if not path.is_file() or not meta.is_file():
+        raise CheckpointError(f"{path}: a shipped checkpoint needs its .pt and .json files")
+    record = json.loads(meta.read_text())
+    keys = [k for k in record if _EVAL_KEY.match(k)]
+    if not keys:
+        raise CheckpointError(f"{meta}: no eval_EPISODES_episodes_seedSEED record")
+    cfg = load_checkpoint(path)["config"]
+    report: dict[str, Any] = {}
+    for key in keys:
+        episodes, seed = map(int, _EVAL_KEY.match(key).groups())
+        now = _evaluation(path, cfg, episodes, seed)
+        report[key] = {"recorded": record[key], "now": now, "same": now == record[key]}
+        record[key] = now
+    if write and not all(r["same"] for r in report.values()):
+        meta.write_text(json.dumps(record, indent=2) + "\n")
+    return report

@@ -11,8 +11,11 @@ from .._checks import check_int
 from .base import clamp_tiny
 
 #: Circumradius factor of the QP polygons: a QP answer at a vertex keeps a margin of
-#: ~2e-9 r^2 on the exact disc instead of sitting on it (no spurious certificate fallback).
-POLYGON_SHRINK = 1.0 - 1e-9
+#: ~2e-7 r^2 on the exact disc instead of sitting on it, more than the backends' feasibility
+#: tolerance carries it outwards (the torch-native backends overshoot a vertex by up to
+#: ~8e-9 r^2), so a full-speed answer is not pulled back by rounding and flagged as a
+#: certificate fallback (`tests/test_shield.py::test_full_speed_nominals_are_not_flagged`).
+POLYGON_SHRINK = 1.0 - 1e-7
 
 
 def polygon_normals(sides: int, dtype=torch.float64) -> Tensor:
