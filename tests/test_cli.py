@@ -354,6 +354,32 @@ def test_ship_writes_into_the_run_folder_without_machine_paths(tmp_path, capsys)
     assert str(tmp_path) not in json.dumps(load_checkpoint(run / "shipped" / "maddpg_d.pt")["config"])
 
 
+def test_reevaluate_shipped_replaces_only_a_stale_record(tmp_path):
+    from safe_coverage.experiments import reevaluate_shipped, ship_run
+    from safe_coverage.training.checkpoint import CheckpointError
+
+    run = tmp_path / "my_run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(shipped_checkpoint("maddpg", "d"), run / "checkpoints" / "final.pt")
+    ship_run(run, tmp_path / "out", episodes=2, seed=5)
+    pt, meta = tmp_path / "out" / "maddpg_d.pt", tmp_path / "out" / "maddpg_d.json"
+    fresh = json.loads(meta.read_text())
+    report = reevaluate_shipped(pt)
+    assert list(report) == ["eval_2_episodes_seed5"] and report["eval_2_episodes_seed5"]["same"]
+    stale = {**fresh, "eval_2_episodes_seed5": {"coverage": {"mean": -1.0}}}
+    meta.write_text(json.dumps(stale))
+    report = reevaluate_shipped(pt)  # a check: nothing written
+    assert not report["eval_2_episodes_seed5"]["same"]
+    assert json.loads(meta.read_text()) == stale
+    reevaluate_shipped(pt, write=True)
+    assert json.loads(meta.read_text()) == fresh  # the record again, every other field kept
+    meta.write_text(json.dumps({"checkpoint": "maddpg_d.pt"}))
+    with pytest.raises(CheckpointError, match="no eval_EPISODES_episodes_seedSEED record"):
+        reevaluate_shipped(pt)
+    with pytest.raises(CheckpointError, match=r"needs its \.pt and \.json"):
+        reevaluate_shipped(tmp_path / "none.pt")
+
+
 # --- 8. packaging -------------------------------------------------------------------------------
 def test_version_and_python_m(capsys):
     from safe_coverage import __version__
