@@ -21,7 +21,7 @@ RUNS: dict[str, dict[str, str]] = {
     "a": {"MARLSP (fast)": "marlsp_a", "MADDPG (fast, no shield)": "maddpg_a",
           "IQL (fast, no shield)": "iql_a", "DAgger": "dagger_a",
           "MAPPO from DAgger": "mappo_from_dagger_a", "rule selector": "selector_a",
-          "CEM (cost weights)": "cem_a"},
+          "CEM (cost weights)": "cem_40min/cem_a_s0_40m"},
     "b": {"MARLSP (fast)": "marlsp_b", "MADDPG (fast, no shield)": "maddpg_b",
           "IQL (fast, no shield)": "iql_b", "DAgger": "dagger_b",
           "CEM (cost weights)": "cem_40min/cem_b_s0_40m"},
