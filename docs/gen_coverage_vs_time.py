@@ -24,7 +24,7 @@ RUNS: dict[str, dict[str, str]] = {
           "CEM (cost weights)": "cem_40min/cem_a_s0_40m"},
     "b": {"MARLSP (fast)": "marlsp_b", "MADDPG (fast, no shield)": "maddpg_b",
           "IQL (fast, no shield)": "iql_b", "DAgger": "dagger_b",
-          "CEM (cost weights)": "cem_40min/cem_b_s0_40m"},
+          "CEM (cost weights)": "cem_gated_50min/cemg_b_s0_50m"},
     "c": {"MARLSP (fast)": "marlsp_c", "MADDPG (fast, no shield)": "maddpg_c",
           "IQL (fast, no shield)": "iql_c", "DAgger": "dagger_c",
           "CEM (cost weights)": "cem_40min/cem_c_s0_40m"},
