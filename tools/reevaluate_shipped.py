@@ -21,10 +21,8 @@ from pathlib import Path
 
 import torch
 
-from safe_coverage.experiments import reevaluate_shipped
+from safe_coverage.experiments import reevaluate_shipped, shipped_dir
 from safe_coverage.training.checkpoint import CheckpointError
-
-SHIPPED = Path(__file__).resolve().parents[1] / "safe_coverage" / "checkpoints"
 
 
 def _coverage(record) -> str:
@@ -38,12 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="write the comparison as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    names = args.names or sorted(f.stem for f in SHIPPED.glob("*.pt"))
+    shipped = shipped_dir()
+    names = args.names or sorted(f.stem for f in shipped.glob("*.pt"))
     results, changed = {}, 0
     print(f"{'checkpoint':<14} {'record':<28} {'coverage then':>13} {'now':>8}  same")
     for name in names:
         try:
-            report = reevaluate_shipped(SHIPPED / f"{name}.pt", write=args.write)
+            report = reevaluate_shipped(shipped / f"{name}.pt", write=args.write)
         except CheckpointError as e:
             print(f"reevaluate_shipped: {e}", file=sys.stderr)
             return 2

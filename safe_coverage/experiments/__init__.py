@@ -6,7 +6,7 @@ This floor imports `safe_coverage.training` (it loads checkpoints) and
 
 from __future__ import annotations
 
-from .shipped import eval_key, reevaluate_shipped, ship_run, shipped_checkpoint
+from .shipped import reevaluate_shipped, ship_run, shipped_checkpoint, shipped_dir
 from .table import (
     PAPER_TABLE_I,
     TABLE_COLUMNS,
@@ -30,9 +30,9 @@ __all__ = [
     "find_checkpoints",
     "learned_algos",
     "rollout_cell",
-    "eval_key",
     "reevaluate_shipped",
     "ship_run",
     "shipped_checkpoint",
+    "shipped_dir",
     "write_table",
 ]

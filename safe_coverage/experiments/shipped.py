@@ -18,13 +18,18 @@ from typing import Any
 from ..training import load_checkpoint, save_checkpoint
 from ..training.checkpoint import CheckpointError, slim_checkpoint
 
-__all__ = ["eval_key", "reevaluate_shipped", "shipped_checkpoint", "ship_run"]
+__all__ = ["reevaluate_shipped", "shipped_checkpoint", "shipped_dir", "ship_run"]
+
+
+def shipped_dir() -> Path:
+    """The package's folder of shipped policies (`ALGO_SCENARIO.pt` with its JSON)."""
+    return Path(str(resources.files("safe_coverage") / "checkpoints"))
 
 
 def shipped_checkpoint(algo: str, scenario: str) -> Path | None:
     """The checkpoint shipped in the package for `algo` on `scenario`, if any."""
-    f = resources.files("safe_coverage") / "checkpoints" / f"{algo}_{scenario}.pt"
-    return Path(str(f)) if f.is_file() else None
+    f = shipped_dir() / f"{algo}_{scenario}.pt"
+    return f if f.is_file() else None
 
 
 def ship_run(
@@ -89,13 +94,13 @@ def ship_run(
     slim["config"] = cfg
     save_checkpoint(dst, {k: v for k, v in slim.items() if k not in ("format", "version")})
     provenance["config"] = cfg
-    provenance[eval_key(episodes, seed)] = _evaluation(dst, cfg, episodes, seed)
+    provenance[_eval_key(episodes, seed)] = _evaluation(dst, cfg, episodes, seed)
     (out / f"{name}.json").write_text(json.dumps(provenance, indent=2) + "\n")
     return provenance
 
 
-def eval_key(episodes: int, seed: int) -> str:
-    """The key of a shipped JSON's evaluation record: `eval_{episodes}_episodes_seed{seed}`."""
+def _eval_key(episodes: int, seed: int) -> str:
+    """The key of a shipped JSON's evaluation record (parsed back by `_EVAL_KEY`)."""
     return f"eval_{episodes}_episodes_seed{seed}"
 
 
