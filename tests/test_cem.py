@@ -9,7 +9,12 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_coverage.algorithms import get_algorithm
-from safe_coverage.algorithms.cem import FEATURES, CEMPopulation, CostAssignmentPolicy
+from safe_coverage.algorithms.cem import (
+    FEATURES,
+    MOTION_SCALE,
+    CEMPopulation,
+    CostAssignmentPolicy,
+)
 from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.policies.assignment import (
     GreedyAssignmentPolicy,
@@ -107,6 +112,71 @@ def test_progress_gated_features_validate_train_and_load(tmp_path):
         _cfg(cem_features=("cohesion", "wind_progress"))
     with pytest.raises(ValueError, match="suffix"):
         CostAssignmentPolicy(make_config("a"), features=("cohesion*later",))
+
+
+def test_the_motion_terms_bend_the_heading_as_defined():
+    """UAV i flies along e_i + s sum_k w_k m_k(i) at min(v_max, d_i / dt)."""
+    cfg = make_config("a", n_agents=3, n_pois=3)
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    x = [[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]]  # centroid (2, 2)
+    p = [[0.0, -5.0], [6.0, 5.0], [5.0, 6.0]]  # each UAV's nearest PoI: 5 m down, up, right
+    td = _state(env, x, [[0.0, 0.0]] * 3, p, [0.0, 0.0, 0.0])
+    X = td["agents", "position"]
+    plain = CostAssignmentPolicy(cfg, features=("cohesion",), weights=[0.0])
+    names = ("cohesion", "centroid_pull", "consensus")
+    v0, _ = plain.command(td)
+    e = torch.tensor([[0.0, -1.0], [0.0, 1.0], [1.0, 0.0]])
+    torch.testing.assert_close(v0[0], e * cfg.v_max)  # the targets: 5 m away, full speed
+    # zero motion weights: the plain rule
+    pi = CostAssignmentPolicy(cfg, features=names, weights=[0.0, 0.0, 0.0])
+    torch.testing.assert_close(pi.command(td)[0], v0)
+    centroid = (torch.tensor([2.0, 2.0]) - X[0]) / cfg.comm_radius
+    consensus = e.mean(0) - e
+    for w_c, w_v in ((3.0, 0.0), (0.0, 4.0), (2.0, 7.0)):
+        pi = CostAssignmentPolicy(cfg, features=names, weights=[0.0, w_c, w_v])
+        u = e + MOTION_SCALE * (w_c * centroid + w_v * consensus)
+        want = u / u.norm(dim=-1, keepdim=True) * cfg.v_max
+        torch.testing.assert_close(pi.command(td)[0][0], want)
+    # per-env weights (a population) bend each env by its own member
+    env2 = CoverageEnv(cfg, num_envs=2, seed=0)
+    td2 = env2.reset()
+    pi = CostAssignmentPolicy(cfg, features=names, weights=[0.0, 0.0, 0.0])
+    w = torch.tensor([[0.0, 0.0, 0.0], [0.0, 5.0, 5.0]], dtype=torch.float64)
+    both = pi.command_with(td2.clone(), w)[0]
+    torch.testing.assert_close(both[0], plain.command(td2[:1].clone())[0][0])
+    alone = CostAssignmentPolicy(cfg, features=names, weights=[0.0, 5.0, 5.0])
+    torch.testing.assert_close(both[1], alone.command(td2[1:].clone())[0][0])
+
+
+def test_a_bend_that_cancels_the_heading_stops_the_uav_without_nan():
+    cfg = make_config("a", n_agents=2, n_pois=2)
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    # UAV 0 at the left, its PoI 6 m further left; centroid_pull of weight 1 / (s * 1/2)
+    # exactly cancels its heading (UAV 1's PoI lies across its pull: it still flies)
+    td = _state(env, [[0.0, 0.0], [6.0, 0.0]], [[0.0, 0.0]] * 2, [[-6.0, 0.0], [6.0, 6.0]],
+                [0.0, 0.0])
+    w = 1.0 / (MOTION_SCALE * 3.0 / cfg.comm_radius)
+    pi = CostAssignmentPolicy(cfg, features=("cohesion", "centroid_pull"), weights=[0.0, w])
+    v, u = pi.command(td)
+    assert torch.isfinite(v).all() and torch.isfinite(u).all()
+    assert v[0, 0].norm() < 1e-5 and v[0, 1].norm() > 0.5
+
+
+def test_motion_terms_validate_train_and_load(tmp_path):
+    cfg = _cfg(cem_features=("cohesion", "centroid_pull", "consensus"),
+               cem_init={"cohesion": 10.0, "consensus": 3.0}, total_frames=640,
+               logdir=str(tmp_path / "run"))
+    trainer = Trainer(cfg)
+    trainer.train()
+    trained = load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
+    assert trained.policy.motion_terms == ("centroid_pull", "consensus")
+    assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
+    with pytest.raises(TrainConfigError, match="at least one cost feature"):
+        _cfg(cem_features=("centroid_pull",), cem_init={})
+    with pytest.raises(TrainConfigError, match="motion terms"):
+        _cfg(cem_features=("cohesion", "consensus_progress"))
+    with pytest.raises(ValueError, match="at least one cost feature"):
+        CostAssignmentPolicy(make_config("a"), features=("consensus",))
 
 
 @pytest.mark.parametrize("matching,ref", [("hungarian", HungarianAssignmentPolicy),

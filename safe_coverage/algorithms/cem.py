@@ -9,9 +9,20 @@ $$
 
 with the features $f_k$ of `FEATURES` (all in metres, so the weights are unitless).
 The assignment is solved exactly (`cem_matching: hungarian`) or greedily, and every UAV
-flies to its PoI at up to $v_{max}$, as the hand-made rules do. One weight vector
-$w \in \mathbb{R}^K$ ($K$ = the chosen features) is the whole policy: it acts at a
-reactive controller's cost (one assignment per step, no simulation).
+flies to its PoI at up to $v_{max}$, as the hand-made rules do. Optional motion terms
+(`MOTION_TERMS`) bend the direction of flight with weights of their own: UAV $i$ with
+target $t_i$ flies along
+
+$$
+u_i \propto \hat e_i + s \sum_k w_k\, m_k(i), \qquad \hat e_i = \frac{t_i - x_i}{\|t_i - x_i\|},
+$$
+
+at the same speed $\min(v_{max}, \|t_i - x_i\| / \Delta t)$ ($s$ = `MOTION_SCALE`,
+which gives the motion weights the cost weights' scale). The team's own motion is what
+the shield's connectivity barrier brakes when the targets pull the UAVs apart; a term that
+keeps the headings together keeps the team at speed. One weight vector
+$w \in \mathbb{R}^K$ ($K$ = the chosen features and motion terms) is the whole policy:
+it acts at a reactive controller's cost (one assignment per step, no simulation).
 
 The weights are trained by the cross-entropy method (Rubinstein, 1999; the "CEM" of
 policy search, Szita and Lőrincz, 2006) on the task's own outcome behind the run's
@@ -58,6 +69,8 @@ from .base import Algorithm, AlgorithmParts, register_algorithm
 
 __all__ = [
     "FEATURES",
+    "MOTION_SCALE",
+    "MOTION_TERMS",
     "PROGRESS",
     "CEM",
     "CEMObjective",
@@ -86,9 +99,28 @@ fraction of the env's PoIs already covered, so that the weight of `NAME` can cha
 the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME_progress`)."""
 
 
+MOTION_TERMS: dict[str, str] = {
+    "centroid_pull": r"$(\bar x - x_i) / R_c$, towards the team centroid",
+    "consensus": r"$\frac{1}{N'} \sum_{l} \hat e_l - \hat e_i$ (over the $N'$ UAVs with a "
+                 r"target), towards the team's mean heading",
+}
+"""The motion terms $m_k(i)$ by name (dimensionless vectors), with their definitions."""
+
+MOTION_SCALE = 0.1
+r"""$s$: the direction is $\hat e_i + s \sum_k w_k m_k(i)$, so that a motion weight of a
+few units, like a cost weight, is a moderate bend."""
+
+
 def is_feature(name: str) -> bool:
-    """Whether `name` is a cost feature: a name of `FEATURES`, or one with `PROGRESS`."""
-    return isinstance(name, str) and name.removesuffix(PROGRESS) in FEATURES
+    """Whether `name` is a weight's name: a cost feature of `FEATURES` (optionally with the
+    suffix `PROGRESS`) or a motion term of `MOTION_TERMS`."""
+    return isinstance(name, str) and (name.removesuffix(PROGRESS) in FEATURES
+                                      or name in MOTION_TERMS)
+
+
+def _accepted() -> str:
+    return (f"distinct names of {list(FEATURES)} (each optionally with the suffix "
+            f"{PROGRESS!r}) or of the motion terms {list(MOTION_TERMS)}")
 
 MATCHINGS = {"hungarian": hungarian_assignment, "greedy": greedy_assignment}
 
@@ -100,7 +132,8 @@ class CostAssignmentPolicy(AssignmentPolicy):
         config: the env's `CoverageConfig`.
 
     Keyword Args:
-        features: names of `FEATURES` (the order of `weights`).
+        features: names of `FEATURES` (cost features, optionally gated) and of
+            `MOTION_TERMS`, in the order of `weights`; at least one cost feature.
         matching: `"hungarian"` or `"greedy"`.
         weights: initial weights, one per feature (default: zeros).
         action_key: where the acceleration is written.
@@ -119,9 +152,10 @@ class CostAssignmentPolicy(AssignmentPolicy):
         super().__init__(config, cohesion=0.0, action_key=action_key)
         features = tuple(features)
         unknown = [f for f in features if not is_feature(f)]
-        if unknown or not features or len(set(features)) != len(features):
-            raise ValueError(f"features={list(features)}: a non-empty list of distinct names "
-                             f"of {list(FEATURES)}, each optionally with the suffix {PROGRESS!r}")
+        cost = tuple(f for f in features if f not in MOTION_TERMS)
+        if unknown or not cost or len(set(features)) != len(features):
+            raise ValueError(f"features={list(features)}: a list of {_accepted()}, with at "
+                             "least one cost feature")
         if matching not in MATCHINGS:
             raise ValueError(f"matching={matching!r}: accepted values: {list(MATCHINGS)}")
         self.features, self.matching = features, matching
@@ -131,19 +165,29 @@ class CostAssignmentPolicy(AssignmentPolicy):
             raise ValueError(f"weights: {len(features)} finite numbers (one per feature), "
                              f"got {w.tolist()}")
         self.register_buffer("weights", w)
+        self.cost_features = cost
+        self.motion_terms = tuple(f for f in features if f in MOTION_TERMS)
+        index = {f: k for k, f in enumerate(features)}
+        self._cost_index = [index[f] for f in cost]
+        self._motion_index = [index[f] for f in self.motion_terms]
+
+    def _split(self, weights: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The cost and motion parts of `weights` (`[K]` or per env `[B, K]`)."""
+        w = self.weights if weights is None else weights
+        return w[..., self._cost_index], w[..., self._motion_index]
 
     def feature_tensor(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
                        dist: Tensor) -> Tensor:
-        """The features `[B, N, M, K]` (finite everywhere); a gated `NAME_progress` is
-        `NAME` times the env's covered fraction of PoIs."""
+        """The cost features `[B, N, M, K_c]` (`cost_features`, finite everywhere); a gated
+        `NAME_progress` is `NAME` times the env's covered fraction of PoIs."""
         cfg = self.config
         B = dist.shape[0]
         base = {name: self._feature(name, x, v, poi, coverage, dist)
-                for name in dict.fromkeys(f.removesuffix(PROGRESS) for f in self.features)}
+                for name in dict.fromkeys(f.removesuffix(PROGRESS) for f in self.cost_features)}
         progress = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1).view(B, 1, 1)
         return torch.stack([base[f] if not f.endswith(PROGRESS)
                             else progress * base[f.removesuffix(PROGRESS)]
-                            for f in self.features], -1)
+                            for f in self.cost_features], -1)
 
     def _feature(self, name: str, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
                  dist: Tensor) -> Tensor:
@@ -180,9 +224,8 @@ class CostAssignmentPolicy(AssignmentPolicy):
     def learned_cost(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor, dist: Tensor,
                      weights: Tensor | None = None) -> Tensor:
         """$c_{ij}(w)$ `[B, N, M]`, `inf` for covered PoIs; `weights` `[K]` or per env
-        `[B, K]` (default: `self.weights`)."""
-        w = self.weights if weights is None else weights
-        w = w.to(dist.dtype)
+        `[B, K]` (default: `self.weights`; only the cost features' entries count)."""
+        w = self._split(weights)[0].to(dist.dtype)
         w = w.view(-1, 1, 1, w.shape[-1]) if w.dim() == 2 else w
         c = dist + (self.feature_tensor(x, v, poi, coverage, dist) * w).sum(-1)
         uncovered = (coverage < self.config.coverage_target).unsqueeze(1)
@@ -190,6 +233,40 @@ class CostAssignmentPolicy(AssignmentPolicy):
 
     def assign(self, cost: Tensor) -> Tensor:
         return MATCHINGS[self.matching](cost)
+
+    def motion_tensor(self, x: Tensor, heading: Tensor, has: Tensor) -> Tensor:
+        """The motion terms `[B, N, 2, K_m]` (`motion_terms`) from the positions, the unit
+        headings to the targets `[B, N, 2]` and whether a UAV has one `[B, N]`."""
+        cfg = self.config
+        terms = []
+        for name in self.motion_terms:
+            if name == "centroid_pull":
+                terms.append((x.mean(-2, keepdim=True) - x) / cfg.comm_radius)
+            else:  # consensus
+                e = heading * has.unsqueeze(-1)
+                n = has.sum(-1, keepdim=True).clamp_min(1).unsqueeze(-1)
+                terms.append((e.sum(-2, keepdim=True) / n - e) * has.unsqueeze(-1))
+        return torch.stack(terms, -1)
+
+    def steer(self, x: Tensor, target: Tensor, has: Tensor, weights: Tensor | None = None
+              ) -> Tensor:
+        r"""`[B, N, 2]`: the velocity command towards `target` along $\hat e_i + s \sum_k
+        w_k m_k(i)$ at $\min(v_{max}, d_i / \Delta t)$; with no motion term it is
+        `velocity_towards`."""
+        if not self.motion_terms:
+            return self.velocity_towards(x, target, has)
+        cfg = self.config
+        delta = target - x
+        d = delta.norm(dim=-1, keepdim=True)
+        heading = delta / d.clamp_min(1e-9)
+        w = self._split(weights)[1].to(x.dtype)
+        w = w.view(-1, 1, 1, w.shape[-1]) if w.dim() == 2 else w
+        u = heading + MOTION_SCALE * (self.motion_tensor(x, heading, has) * w).sum(-1)
+        n = u.norm(dim=-1, keepdim=True)
+        # a bend that cancels the heading leaves the UAV where it is (never a NaN)
+        v = torch.where(n > 1e-9, u / n.clamp_min(1e-9), torch.zeros_like(u)) * \
+            torch.clamp(d / cfg.dt, max=cfg.v_max)
+        return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
 
     def command_with(self, tensordict: TensorDictBase, weights: Tensor | None = None
                      ) -> tuple[Tensor, Tensor]:
@@ -201,7 +278,7 @@ class CostAssignmentPolicy(AssignmentPolicy):
         poi, cov = tensordict.get("poi_position"), tensordict.get("poi_coverage")
         dist = torch.cdist(x, poi)
         cost = self.learned_cost(x, v, poi, cov, dist, weights)
-        v_cmd = self.velocity_towards(x, *self.targets_from(self.assign(cost), cost, dist, poi))
+        v_cmd = self.steer(x, *self.targets_from(self.assign(cost), cost, dist, poi), weights)
         u = velocity_tracking_acceleration(v_cmd, v, cfg.dt, cfg.v_max, cfg.u_max)
         return v_cmd.to(x.dtype), u.to(x.dtype)
 
@@ -352,9 +429,10 @@ class CEM(Algorithm):
         from ..envs.config import make_config
 
         feats = cfg.cem_features
-        if not feats or len(set(feats)) != len(feats) or not all(map(is_feature, feats)):
-            fail("cem_features", f"must be a non-empty list of distinct names of {list(FEATURES)}, "
-                                 f"each optionally with the suffix {PROGRESS!r}")
+        if (len(set(feats)) != len(feats) or not all(map(is_feature, feats))
+                or all(f in MOTION_TERMS for f in feats)):
+            fail("cem_features", f"must be a list of {_accepted()}, with at least one cost "
+                                 "feature")
         init = cfg.cem_init
         if any(k not in feats for k in init) or any(
                 isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
