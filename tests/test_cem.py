@@ -9,14 +9,10 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_coverage.algorithms import get_algorithm
-from safe_coverage.algorithms.cem import (
-    FEATURES,
-    MOTION_SCALE,
-    CEMPopulation,
-    CostAssignmentPolicy,
-)
+from safe_coverage.algorithms.cem import FEATURES, CEMPopulation, CostAssignmentPolicy
 from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.policies.assignment import (
+    MOTION_SCALE,
     GreedyAssignmentPolicy,
     HungarianAssignmentPolicy,
 )
@@ -146,6 +142,13 @@ def test_the_motion_terms_bend_the_heading_as_defined():
     torch.testing.assert_close(both[0], plain.command(td2[:1].clone())[0][0])
     alone = CostAssignmentPolicy(cfg, features=names, weights=[0.0, 5.0, 5.0])
     torch.testing.assert_close(both[1], alone.command(td2[1:].clone())[0][0])
+    # the hand-made rules take the same terms as options: the same commands
+    for ref in (GreedyAssignmentPolicy, HungarianAssignmentPolicy):
+        rule = ref(cfg, cohesion=0.0, centroid_pull=2.0, consensus=7.0)
+        learned = CostAssignmentPolicy(cfg, features=names, weights=[0.0, 2.0, 7.0],
+                                       matching="greedy" if ref is GreedyAssignmentPolicy
+                                       else "hungarian")
+        torch.testing.assert_close(rule.command(td)[0], learned.command(td)[0])
 
 
 def test_a_bend_that_cancels_the_heading_stops_the_uav_without_nan():

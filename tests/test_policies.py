@@ -115,6 +115,11 @@ def test_controller_registry_and_option_errors():
         make_controller("hungarian", CFG, foo=1)
     with pytest.raises(ValueError, match="cohesion"):
         GreedyAssignmentPolicy(CFG, cohesion=-1.0)
+    assert make_controller("greedy", CFG, consensus=3.0).motion_terms == ("consensus",)
+    with pytest.raises(ValueError, match="consensus=nan: must be a finite number"):
+        GreedyAssignmentPolicy(CFG, consensus=float("nan"))
+    with pytest.raises(ValueError, match="centroid_pull='x': must be a finite number"):
+        HungarianAssignmentPolicy(CFG, centroid_pull="x")
     with pytest.raises(ValueError, match="horizon"):
         LookaheadPlanner(CFG, horizon=0)
 

@@ -10,8 +10,8 @@ $$
 with the features $f_k$ of `FEATURES` (all in metres, so the weights are unitless).
 The assignment is solved exactly (`cem_matching: hungarian`) or greedily, and every UAV
 flies to its PoI at up to $v_{max}$, as the hand-made rules do. Optional motion terms
-(`MOTION_TERMS`) bend the direction of flight with weights of their own: UAV $i$ with
-target $t_i$ flies along
+(`safe_coverage.policies.assignment.MOTION_TERMS`, those of the hand-made rules) bend
+the direction of flight with weights of their own: UAV $i$ with target $t_i$ flies along
 
 $$
 u_i \propto \hat e_i + s \sum_k w_k\, m_k(i), \qquad \hat e_i = \frac{t_i - x_i}{\|t_i - x_i\|},
@@ -64,13 +64,16 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from ..envs.config import CoverageConfig
 from ..envs.model import velocity_tracking_acceleration
 from ..evaluation.metrics import episode_metrics
-from ..policies.assignment import AssignmentPolicy, greedy_assignment, hungarian_assignment
+from ..policies.assignment import (
+    MOTION_TERMS,
+    AssignmentPolicy,
+    greedy_assignment,
+    hungarian_assignment,
+)
 from .base import Algorithm, AlgorithmParts, register_algorithm
 
 __all__ = [
     "FEATURES",
-    "MOTION_SCALE",
-    "MOTION_TERMS",
     "PROGRESS",
     "CEM",
     "CEMObjective",
@@ -97,18 +100,6 @@ PROGRESS = "_progress"
 r"""Suffix of a gated feature: `NAME_progress` is $\rho\, f_{NAME}(i, j)$, with $\rho$ the
 fraction of the env's PoIs already covered, so that the weight of `NAME` can change in
 the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME_progress`)."""
-
-
-MOTION_TERMS: dict[str, str] = {
-    "centroid_pull": r"$(\bar x - x_i) / R_c$, towards the team centroid",
-    "consensus": r"$\frac{1}{N'} \sum_{l} \hat e_l - \hat e_i$ (over the $N'$ UAVs with a "
-                 r"target), towards the team's mean heading",
-}
-"""The motion terms $m_k(i)$ by name (dimensionless vectors), with their definitions."""
-
-MOTION_SCALE = 0.1
-r"""$s$: the direction is $\hat e_i + s \sum_k w_k m_k(i)$, so that a motion weight of a
-few units, like a cost weight, is a moderate bend."""
 
 
 def is_feature(name: str) -> bool:
@@ -170,6 +161,9 @@ class CostAssignmentPolicy(AssignmentPolicy):
         index = {f: k for k, f in enumerate(features)}
         self._cost_index = [index[f] for f in cost]
         self._motion_index = [index[f] for f in self.motion_terms]
+
+    def motion_weights(self) -> Tensor:
+        return self.weights[self._motion_index]
 
     def _split(self, weights: Tensor | None) -> tuple[Tensor, Tensor]:
         """The cost and motion parts of `weights` (`[K]` or per env `[B, K]`)."""
@@ -234,40 +228,6 @@ class CostAssignmentPolicy(AssignmentPolicy):
     def assign(self, cost: Tensor) -> Tensor:
         return MATCHINGS[self.matching](cost)
 
-    def motion_tensor(self, x: Tensor, heading: Tensor, has: Tensor) -> Tensor:
-        """The motion terms `[B, N, 2, K_m]` (`motion_terms`) from the positions, the unit
-        headings to the targets `[B, N, 2]` and whether a UAV has one `[B, N]`."""
-        cfg = self.config
-        terms = []
-        for name in self.motion_terms:
-            if name == "centroid_pull":
-                terms.append((x.mean(-2, keepdim=True) - x) / cfg.comm_radius)
-            else:  # consensus
-                e = heading * has.unsqueeze(-1)
-                n = has.sum(-1, keepdim=True).clamp_min(1).unsqueeze(-1)
-                terms.append((e.sum(-2, keepdim=True) / n - e) * has.unsqueeze(-1))
-        return torch.stack(terms, -1)
-
-    def steer(self, x: Tensor, target: Tensor, has: Tensor, weights: Tensor | None = None
-              ) -> Tensor:
-        r"""`[B, N, 2]`: the velocity command towards `target` along $\hat e_i + s \sum_k
-        w_k m_k(i)$ at $\min(v_{max}, d_i / \Delta t)$; with no motion term it is
-        `velocity_towards`."""
-        if not self.motion_terms:
-            return self.velocity_towards(x, target, has)
-        cfg = self.config
-        delta = target - x
-        d = delta.norm(dim=-1, keepdim=True)
-        heading = delta / d.clamp_min(1e-9)
-        w = self._split(weights)[1].to(x.dtype)
-        w = w.view(-1, 1, 1, w.shape[-1]) if w.dim() == 2 else w
-        u = heading + MOTION_SCALE * (self.motion_tensor(x, heading, has) * w).sum(-1)
-        n = u.norm(dim=-1, keepdim=True)
-        # a bend that cancels the heading leaves the UAV where it is (never a NaN)
-        v = torch.where(n > 1e-9, u / n.clamp_min(1e-9), torch.zeros_like(u)) * \
-            torch.clamp(d / cfg.dt, max=cfg.v_max)
-        return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
-
     def command_with(self, tensordict: TensorDictBase, weights: Tensor | None = None
                      ) -> tuple[Tensor, Tensor]:
         """The velocity command and its tracking acceleration `[B, N, 2]` of the
@@ -278,7 +238,8 @@ class CostAssignmentPolicy(AssignmentPolicy):
         poi, cov = tensordict.get("poi_position"), tensordict.get("poi_coverage")
         dist = torch.cdist(x, poi)
         cost = self.learned_cost(x, v, poi, cov, dist, weights)
-        v_cmd = self.steer(x, *self.targets_from(self.assign(cost), cost, dist, poi), weights)
+        v_cmd = self.steer(x, *self.targets_from(self.assign(cost), cost, dist, poi),
+                           self._split(weights)[1], self.motion_terms)
         u = velocity_tracking_acceleration(v_cmd, v, cfg.dt, cfg.v_max, cfg.u_max)
         return v_cmd.to(x.dtype), u.to(x.dtype)
 

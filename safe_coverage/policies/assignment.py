@@ -19,10 +19,20 @@ PoIs the team can reach together are worth more). Only uncovered PoIs
   small problem per env).
 
 A UAV left without a PoI (fewer uncovered PoIs than UAVs) heads for its nearest
-uncovered PoI; when every PoI is covered it stops. The velocity command points at the
-target with speed `min(v_max, d / dt)` (it arrives and hovers), and is tracked by
-the acceleration `u = clip((v_cmd - v) / dt, u_max)`. Neither controller looks at
-connectivity or collisions: put a shield (`CBFShield`) behind them for safety.
+uncovered PoI; when every PoI is covered it stops. The velocity command has speed
+`min(v_max, d / dt)` (it arrives and hovers) along the direction
+
+$$
+u_i \propto \hat e_i + s \sum_k w_k\, m_k(i), \qquad \hat e_i = \frac{t_i - x_i}{\|t_i - x_i\|},
+$$
+
+the unit vector to the target $t_i$ bent by the motion terms $m_k$ of `MOTION_TERMS`
+(weights `centroid_pull`, `consensus`; all zero by default: straight at the target;
+$s$ = `MOTION_SCALE`). It is tracked by the acceleration `u = clip((v_cmd - v) / dt, u_max)`.
+Neither controller looks at connectivity or collisions: put a shield (`CBFShield`)
+behind them for safety. The motion terms act where a team behind the shield loses time:
+when the targets pull the UAVs apart, the connectivity barrier brakes them, and headings
+kept closer together keep the team at speed.
 """
 
 from __future__ import annotations
@@ -38,6 +48,8 @@ from ..envs.config import CoverageConfig
 from ..envs.model import velocity_tracking_acceleration
 
 __all__ = [
+    "MOTION_SCALE",
+    "MOTION_TERMS",
     "AssignmentPolicy",
     "GreedyAssignmentPolicy",
     "HungarianAssignmentPolicy",
@@ -46,6 +58,17 @@ __all__ = [
 ]
 
 _INF = float("inf")
+
+MOTION_TERMS: dict[str, str] = {
+    "centroid_pull": r"$(\bar x - x_i) / R_c$, towards the team centroid",
+    "consensus": r"$\frac{1}{N'} \sum_{l} \hat e_l - \hat e_i$ (over the $N'$ UAVs with a "
+                 r"target), towards the team's mean heading",
+}
+"""The motion terms $m_k(i)$ by name (dimensionless vectors), with their definitions."""
+
+MOTION_SCALE = 0.1
+r"""$s$: the direction is $\hat e_i + s \sum_k w_k m_k(i)$, so that a motion weight of a
+few units, like a cohesion or cost weight, is a moderate bend."""
 
 
 class AssignmentPolicy(TensorDictModuleBase):
@@ -60,6 +83,8 @@ class AssignmentPolicy(TensorDictModuleBase):
     Keyword Args:
         cohesion: the weight $w_{coh}$ of the PoI's distance to the team centroid
             (`>= 0`; `0` is plain nearest-PoI assignment).
+        centroid_pull: the weight of the motion term `centroid_pull` (finite).
+        consensus: the weight of the motion term `consensus` (finite).
         action_key: where the acceleration is written.
     """
 
@@ -68,6 +93,8 @@ class AssignmentPolicy(TensorDictModuleBase):
         config: CoverageConfig,
         *,
         cohesion: float = 10.0,
+        centroid_pull: float = 0.0,
+        consensus: float = 0.0,
         action_key: tuple[str, ...] = ("agents", "action"),
     ) -> None:
         super().__init__()
@@ -81,8 +108,17 @@ class AssignmentPolicy(TensorDictModuleBase):
         cohesion = float(cohesion)
         if not (cohesion >= 0 and cohesion < _INF):
             raise ValueError(f"cohesion={cohesion!r}: must be a finite number >= 0")
+        motion = {"centroid_pull": centroid_pull, "consensus": consensus}
+        for name, w in motion.items():
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
+                raise ValueError(f"{name}={w!r}: must be a finite number")
         self.config = config
         self.cohesion = cohesion
+        # the motion terms the rule applies: the nonzero ones, in the order of MOTION_TERMS
+        self.motion_terms = tuple(k for k in MOTION_TERMS if motion[k] != 0)
+        self.register_buffer("_motion_weights", torch.tensor(
+            [float(motion[k]) for k in self.motion_terms], dtype=torch.float64),
+            persistent=False)
         self.action_key = action_key
         self.in_keys = [("agents", "position"), ("agents", "velocity"), "poi_position",
                         "poi_coverage"]
@@ -120,16 +156,56 @@ class AssignmentPolicy(TensorDictModuleBase):
         return target, has_any
 
     def velocity_command(self, x: Tensor, poi: Tensor, coverage: Tensor) -> Tensor:
-        """`[B, N, 2]`: towards the target at `min(v_max, d / dt)`; zero with none."""
-        return self.velocity_towards(x, *self.targets(x, poi, coverage))
+        """`[B, N, 2]`: to the target at `min(v_max, d / dt)` (`steer`); zero with none."""
+        return self.steer(x, *self.targets(x, poi, coverage))
 
     def velocity_towards(self, x: Tensor, target: Tensor, has: Tensor) -> Tensor:
-        """`[B, N, 2]`: the velocity command towards `target` (`targets`' output)."""
+        """`[B, N, 2]`: the velocity command straight at `target` (`targets`' output)."""
         cfg = self.config
         delta = target - x
         d = delta.norm(dim=-1, keepdim=True)
         speed = torch.clamp(d / cfg.dt, max=cfg.v_max)
         v = delta / d.clamp_min(1e-9) * speed
+        return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
+
+    def motion_weights(self) -> Tensor:
+        """The weights `[K]` of `motion_terms`."""
+        return self._motion_weights
+
+    def motion_tensor(self, x: Tensor, heading: Tensor, has: Tensor,
+                      names: tuple[str, ...]) -> Tensor:
+        """The motion terms `names` `[B, N, 2, K]` from the positions, the unit headings
+        to the targets `[B, N, 2]` and whether a UAV has a target `[B, N]`."""
+        terms = []
+        for name in names:
+            if name == "centroid_pull":
+                terms.append((x.mean(-2, keepdim=True) - x) / self.config.comm_radius)
+            else:  # consensus
+                e = heading * has.unsqueeze(-1)
+                n = has.sum(-1, keepdim=True).clamp_min(1).unsqueeze(-1)
+                terms.append((e.sum(-2, keepdim=True) / n - e) * has.unsqueeze(-1))
+        return torch.stack(terms, -1)
+
+    def steer(self, x: Tensor, target: Tensor, has: Tensor, weights: Tensor | None = None,
+              names: tuple[str, ...] | None = None) -> Tensor:
+        r"""`[B, N, 2]`: the velocity command to `target` along $\hat e_i + s \sum_k
+        w_k m_k(i)$ at `min(v_max, d / dt)`; `weights` `[K]` or per env `[B, K]` of the
+        motion terms `names` (default: the rule's own). Without motion terms it is
+        `velocity_towards`; a bend that cancels the heading leaves the UAV where it is."""
+        if weights is None:
+            weights, names = self.motion_weights(), self.motion_terms
+        if not names:
+            return self.velocity_towards(x, target, has)
+        cfg = self.config
+        delta = target - x
+        d = delta.norm(dim=-1, keepdim=True)
+        heading = delta / d.clamp_min(1e-9)
+        w = weights.to(x.dtype)
+        w = w.view(-1, 1, 1, w.shape[-1]) if w.dim() == 2 else w
+        u = heading + MOTION_SCALE * (self.motion_tensor(x, heading, has, names) * w).sum(-1)
+        n = u.norm(dim=-1, keepdim=True)
+        v = torch.where(n > 1e-9, u / n.clamp_min(1e-9), torch.zeros_like(u)) * \
+            torch.clamp(d / cfg.dt, max=cfg.v_max)
         return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
 
     def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
