@@ -21,18 +21,24 @@ RUNS: dict[str, dict[str, str]] = {
     "a": {"MARLSP (fast)": "marlsp_a", "MADDPG (fast, no shield)": "maddpg_a",
           "IQL (fast, no shield)": "iql_a", "DAgger": "dagger_a",
           "MAPPO from DAgger": "mappo_from_dagger_a", "rule selector": "selector_a",
-          "CEM (cost weights)": "cem_40min/cem_a_s0_40m"},
+          "CEM (cost weights)": "cem_40min/cem_a_s0_40m",
+          "CEM + motion terms": "cem_motion/cemm_a_s0_20m"},
     "b": {"MARLSP (fast)": "marlsp_b", "MADDPG (fast, no shield)": "maddpg_b",
           "IQL (fast, no shield)": "iql_b", "DAgger": "dagger_b",
           "CEM (cost weights)": "cem_gated_50min/cemg_b_s0_50m"},
     "c": {"MARLSP (fast)": "marlsp_c", "MADDPG (fast, no shield)": "maddpg_c",
           "IQL (fast, no shield)": "iql_c", "DAgger": "dagger_c",
-          "CEM (cost weights)": "cem_40min/cem_c_s0_40m"},
+          "CEM (cost weights)": "cem_40min/cem_c_s0_40m",
+          "CEM + motion terms": "cem_motion/cemm_c_s0_20m"},
     "d": {"MARLSP (fast, paper critical edges)": "marlsp_d", "MADDPG (fast, no shield)": "maddpg_d",
           "IQL (fast, no shield)": "iql_d", "DAgger": "dagger_d",
-          "CEM (cost weights)": "cem_40min/cem_d_s0_40m"},
+          "CEM (cost weights)": "cem_40min/cem_d_s0_40m",
+          "CEM + motion terms": "cem_motion/cemm_d_s0_20m"},
 }
 """Per scenario: legend label -> run folder under docs/results_data."""
+
+CONTINUES = {"MAPPO from DAgger": "DAgger", "CEM + motion terms": "CEM (cost weights)"}
+"""A run that starts from another's final policy: drawn from where that one ended."""
 
 CONTROLLERS = {  # legend label -> (results folder, algo)
     "greedy+shield": ("controllers_s777", "greedy+shield"),
@@ -51,9 +57,8 @@ def coverage(folder: str, algo: str, scenario: str) -> float:
 
 def main() -> None:
     for sc, runs in RUNS.items():
-        start = {}
-        if "MAPPO from DAgger" in runs:  # the fine-tuning run starts where DAgger ended
-            start["MAPPO from DAgger"] = float(wall_clock(DATA / runs["DAgger"])[1][-1]) / 60
+        start = {label: float(wall_clock(DATA / runs[before])[1][-1]) / 60
+                 for label, before in CONTINUES.items() if label in runs}
         path = plot_coverage_vs_time(
             {label: DATA / run for label, run in runs.items()},
             ROOT / "docs" / "img" / f"coverage_vs_time_{sc}.png",
