@@ -25,7 +25,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_coverage.envs import CoverageEnv, make_config
-from safe_coverage.evaluation.metrics import episode_metrics
+from safe_coverage.evaluation.metrics import aggregate, episode_metrics
 from safe_coverage.experiments import shipped_checkpoint
 from safe_coverage.experiments.table import controller_shield
 from safe_coverage.policies import make_controller
@@ -52,8 +52,10 @@ def rollout(scenario: str, policy, episodes: int, seed: int) -> dict[str, torch.
             "safe": (m["connectivity_episode"].bool() & (m["collision_episode"] == 0)).double()}
 
 
-def mean_ci(x: torch.Tensor) -> tuple[float, float]:
-    return float(x.mean()), float(1.96 * x.std() / max(x.numel(), 1) ** 0.5)
+def mean_ci(x: torch.Tensor) -> tuple[float, float | None]:
+    """`(mean, 95 % half-width)` of per-episode values (`aggregate`'s)."""
+    agg = aggregate({"x": x})["x"]
+    return agg["mean"], agg["ci95"]
 
 
 def main() -> None:

@@ -96,12 +96,16 @@ def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
         assert rho == 0.0 or F[..., 2].abs().max() > 0
 
 
-def test_progress_gated_features_validate_train_and_load(tmp_path):
-    cfg = _cfg(cem_features=("cohesion", "cohesion_progress"), cem_init={"cohesion_progress": 5.0},
-               total_frames=640, logdir=str(tmp_path / "run"))
-    trainer = Trainer(cfg)
+def _train_and_load(tmp_path, **fields):
+    """One generation of a tiny run with `fields`; the trainer and its loaded final policy."""
+    trainer = Trainer(_cfg(total_frames=640, logdir=str(tmp_path / "run"), **fields))
     trainer.train()
-    trained = load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
+    return trainer, load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
+
+
+def test_progress_gated_features_validate_train_and_load(tmp_path):
+    trainer, trained = _train_and_load(tmp_path, cem_features=("cohesion", "cohesion_progress"),
+                                       cem_init={"cohesion_progress": 5.0})
     assert trained.policy.features == ("cohesion", "cohesion_progress")
     assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
     with pytest.raises(TrainConfigError, match="suffix '_progress'"):
@@ -166,12 +170,9 @@ def test_a_bend_that_cancels_the_heading_stops_the_uav_without_nan():
 
 
 def test_motion_terms_validate_train_and_load(tmp_path):
-    cfg = _cfg(cem_features=("cohesion", "centroid_pull", "consensus"),
-               cem_init={"cohesion": 10.0, "consensus": 3.0}, total_frames=640,
-               logdir=str(tmp_path / "run"))
-    trainer = Trainer(cfg)
-    trainer.train()
-    trained = load_trained(tmp_path / "run" / "checkpoints" / "final.pt")
+    trainer, trained = _train_and_load(tmp_path,
+                                       cem_features=("cohesion", "centroid_pull", "consensus"),
+                                       cem_init={"cohesion": 10.0, "consensus": 3.0})
     assert trained.policy.motion_terms == ("centroid_pull", "consensus")
     assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
     with pytest.raises(TrainConfigError, match="at least one cost feature"):

@@ -159,13 +159,17 @@ class AssignmentPolicy(TensorDictModuleBase):
         """`[B, N, 2]`: to the target at `min(v_max, d / dt)` (`steer`); zero with none."""
         return self.steer(x, *self.targets(x, poi, coverage))
 
-    def velocity_towards(self, x: Tensor, target: Tensor, has: Tensor) -> Tensor:
-        """`[B, N, 2]`: the velocity command straight at `target` (`targets`' output)."""
-        cfg = self.config
+    def _heading_and_speed(self, x: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+        """The unit vector to `target` `[B, N, 2]` (zero at it) and the speed
+        `min(v_max, d / dt)` `[B, N, 1]`."""
         delta = target - x
         d = delta.norm(dim=-1, keepdim=True)
-        speed = torch.clamp(d / cfg.dt, max=cfg.v_max)
-        v = delta / d.clamp_min(1e-9) * speed
+        return delta / d.clamp_min(1e-9), torch.clamp(d / self.config.dt, max=self.config.v_max)
+
+    def velocity_towards(self, x: Tensor, target: Tensor, has: Tensor) -> Tensor:
+        """`[B, N, 2]`: the velocity command straight at `target` (`targets`' output)."""
+        heading, speed = self._heading_and_speed(x, target)
+        v = heading * speed
         return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
 
     def motion_weights(self) -> Tensor:
@@ -196,16 +200,12 @@ class AssignmentPolicy(TensorDictModuleBase):
             weights, names = self.motion_weights(), self.motion_terms
         if not names:
             return self.velocity_towards(x, target, has)
-        cfg = self.config
-        delta = target - x
-        d = delta.norm(dim=-1, keepdim=True)
-        heading = delta / d.clamp_min(1e-9)
+        heading, speed = self._heading_and_speed(x, target)
         w = weights.to(x.dtype)
         w = w.view(-1, 1, 1, w.shape[-1]) if w.dim() == 2 else w
         u = heading + MOTION_SCALE * (self.motion_tensor(x, heading, has, names) * w).sum(-1)
         n = u.norm(dim=-1, keepdim=True)
-        v = torch.where(n > 1e-9, u / n.clamp_min(1e-9), torch.zeros_like(u)) * \
-            torch.clamp(d / cfg.dt, max=cfg.v_max)
+        v = torch.where(n > 1e-9, u / n.clamp_min(1e-9), torch.zeros_like(u)) * speed
         return torch.where(has.unsqueeze(-1), v, torch.zeros_like(v))
 
     def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
