@@ -69,6 +69,7 @@ from ..policies.assignment import (
     AssignmentPolicy,
     greedy_assignment,
     hungarian_assignment,
+    tour_lengths,
 )
 from .base import Algorithm, AlgorithmParts, register_algorithm
 
@@ -93,6 +94,8 @@ FEATURES: dict[str, str] = {
     "heading": r"$-\Delta t\, v_i \cdot (p_j - x_i) / \|p_j - x_i\|$ (against the UAV's motion)",
     "crowding": r"$\min(2R_c, \min_{l \ne i} \|x_l - p_j\|)$, the nearest other UAV",
     "distance_sq": r"$\|x_i - p_j\|^2 / R_c$",
+    "tour": r"$L_j$, how far along the team's open tour from $\bar x$ the PoI lies "
+            r"(`safe_coverage.policies.assignment.tour_lengths`)",
 }
 """The cost features $f_k(i, j)$ by name, with their definitions."""
 
@@ -211,6 +214,10 @@ class CostAssignmentPolicy(AssignmentPolicy):
             self_ = torch.eye(N, dtype=torch.bool, device=x.device).view(1, N, N, 1)
             f = torch.where(self_, torch.full_like(others, 2 * rc), others).amin(2)
             f = f.clamp(max=2 * rc)
+        elif name == "tour":
+            uncovered = coverage < cfg.coverage_target
+            length = tour_lengths(x.mean(-2), poi, uncovered)
+            f = torch.where(uncovered, length, torch.zeros_like(length)).unsqueeze(1).expand(B, N, M)
         else:  # distance_sq
             f = dist.square() / rc
         return f

@@ -4,13 +4,17 @@ Both controllers re-plan every step from the true state. UAV `i` is charged, for
 `j`, the cost
 
 $$
-c_{ij} = \|x_i - p_j\| + w_{coh}\, \|p_j - \bar x\|, \qquad \bar x = \frac{1}{N}\sum_i x_i ,
+c_{ij} = \|x_i - p_j\| + w_{coh}\, \|p_j - \bar x\| + w_{tour}\, L_j,
+\qquad \bar x = \frac{1}{N}\sum_i x_i ,
 $$
 
 the distance to fly plus a cohesion term that prefers PoIs near the team's centroid
 (a team that spreads out is held back by the connectivity barrier of a shield, so
-PoIs the team can reach together are worth more). Only uncovered PoIs
-(`Gamma_N(p_j) < C*`) take part.
+PoIs the team can reach together are worth more) and an optional tour term (`tour`,
+default 0): $L_j$ is how far along a short open path from $\bar x$ through every
+uncovered PoI PoI $j$ lies (`tour_lengths`: nearest neighbour, then 2-opt), so that
+PoIs early on the team's route come first and no PoI is left behind for the end of the
+episode. Only uncovered PoIs (`Gamma_N(p_j) < C*`) take part.
 
 * `GreedyAssignmentPolicy` assigns the cheapest (UAV, PoI) pair, removes both, and
   repeats until every UAV has a PoI (sequential greedy matching, batched over envs).
@@ -55,6 +59,7 @@ __all__ = [
     "HungarianAssignmentPolicy",
     "greedy_assignment",
     "hungarian_assignment",
+    "tour_lengths",
 ]
 
 _INF = float("inf")
@@ -83,6 +88,8 @@ class AssignmentPolicy(TensorDictModuleBase):
     Keyword Args:
         cohesion: the weight $w_{coh}$ of the PoI's distance to the team centroid
             (`>= 0`; `0` is plain nearest-PoI assignment).
+        tour: the weight $w_{tour}$ of the PoI's position $L_j$ on the team's tour
+            (`>= 0`; `0`: no tour is computed).
         centroid_pull: the weight of the motion term `centroid_pull` (finite).
         consensus: the weight of the motion term `consensus` (finite).
         action_key: where the acceleration is written.
@@ -93,6 +100,7 @@ class AssignmentPolicy(TensorDictModuleBase):
         config: CoverageConfig,
         *,
         cohesion: float = 10.0,
+        tour: float = 0.0,
         centroid_pull: float = 0.0,
         consensus: float = 0.0,
         action_key: tuple[str, ...] = ("agents", "action"),
@@ -105,15 +113,17 @@ class AssignmentPolicy(TensorDictModuleBase):
                 f"{type(self).__name__} needs CoverageConfig.action_type='continuous', "
                 f"got {config.action_type!r}"
             )
-        cohesion = float(cohesion)
-        if not (cohesion >= 0 and cohesion < _INF):
-            raise ValueError(f"cohesion={cohesion!r}: must be a finite number >= 0")
+        for name, w in (("cohesion", cohesion), ("tour", tour)):
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not (0 <= w < _INF):
+                raise ValueError(f"{name}={w!r}: must be a finite number >= 0")
+        cohesion, tour = float(cohesion), float(tour)
         motion = {"centroid_pull": centroid_pull, "consensus": consensus}
         for name, w in motion.items():
             if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
                 raise ValueError(f"{name}={w!r}: must be a finite number")
         self.config = config
         self.cohesion = cohesion
+        self.tour = tour
         # the motion terms the rule applies: the nonzero ones, in the order of MOTION_TERMS
         self.motion_terms = tuple(k for k in MOTION_TERMS if motion[k] != 0)
         self.register_buffer("_motion_weights", torch.tensor(
@@ -131,8 +141,11 @@ class AssignmentPolicy(TensorDictModuleBase):
         centroid = x.mean(-2, keepdim=True)  # [B,1,2]
         cohesion = torch.cdist(centroid, poi)  # [B,1,M]
         c = dist + self.cohesion * cohesion
-        uncovered = (coverage < self.config.coverage_target).unsqueeze(1)
-        return torch.where(uncovered, c, torch.full_like(c, _INF))
+        uncovered = coverage < self.config.coverage_target
+        if self.tour:
+            length = tour_lengths(centroid.squeeze(-2), poi, uncovered)
+            c = c + self.tour * torch.where(uncovered, length, torch.zeros_like(length)).unsqueeze(1)
+        return torch.where(uncovered.unsqueeze(1), c, torch.full_like(c, _INF))
 
     def assign(self, cost: Tensor) -> Tensor:
         """PoI index `[B, N]` per UAV (`-1`: no PoI left for it)."""
@@ -290,3 +303,85 @@ def hungarian_assignment(cost: Tensor) -> Tensor:
             r, k = linear_sum_assignment(c[b][:, cols])
             out[b, r] = cols[k]
     return torch.from_numpy(out).to(cost.device)
+
+
+def tour_lengths(start: Tensor, poi: Tensor, uncovered: Tensor, max_rounds: int | None = None
+                 ) -> Tensor:
+    r"""How far along a short open path from `start` through the uncovered PoIs each PoI lies.
+
+    The path starts at `start` and visits every uncovered PoI once, without returning
+    (an open travelling-salesman path): built by nearest neighbour from `start`, then
+    shortened by 2-opt (the best segment reversal of each env per round, batched over the
+    envs, until no reversal shortens any env's path or after `max_rounds` rounds, default
+    `2 M`). $L_j$ is the path's length from `start` to PoI `j`.
+
+    Args:
+        start: `[B, 2]`, where the path starts (e.g. the team centroid).
+        poi: `[B, M, 2]` PoI positions.
+        uncovered: `[B, M]` bool, the PoIs the path visits.
+        max_rounds: the most 2-opt rounds (`>= 0`).
+
+    Returns:
+        `[B, M]`: $L_j$ for the uncovered PoIs, `inf` for the others (same dtype and
+        device as `poi`).
+
+    Examples:
+        >>> start = torch.zeros(1, 2)
+        >>> poi = torch.tensor([[[3.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])
+        >>> tour_lengths(start, poi, torch.ones(1, 3, dtype=torch.bool))
+        tensor([[3., 1., 2.]])
+    """
+    B, M, _ = poi.shape
+    dev = poi.device
+    nodes = torch.cat([start.to(poi.dtype).unsqueeze(1), poi], 1)  # node 0 is the start
+    D = torch.cdist(nodes, nodes)  # [B, M+1, M+1]
+    K = uncovered.sum(-1)  # path positions 1..K are the uncovered PoIs
+    rows = torch.arange(B, device=dev)
+    # nearest neighbour; positions past K repeat node 0 and are never read
+    free = torch.cat([torch.zeros(B, 1, dtype=torch.bool, device=dev), uncovered], 1)
+    path = torch.zeros(B, M + 1, dtype=torch.long, device=dev)
+    cur = torch.zeros(B, dtype=torch.long, device=dev)
+    for p in range(1, M + 1):
+        d = D[rows, cur].masked_fill(~free, _INF)
+        nxt = d.argmin(-1)
+        ok = free[rows, nxt]
+        nxt = torch.where(ok, nxt, torch.zeros_like(nxt))
+        path[:, p] = nxt
+        free[rows, nxt] = False
+        cur = torch.where(ok, nxt, cur)
+    # 2-opt: reversing positions i..j (1 <= i < j <= K) replaces the edges (i-1, i) and
+    # (j, j+1) by (i-1, j) and (i, j+1); the path is open, so at j = K only one edge changes
+    pos = torch.arange(M + 1, device=dev)
+    i_, j_ = pos.view(-1, 1), pos.view(1, -1)
+    im1, jp1 = (pos - 1).clamp_min(0), (pos + 1).clamp_max(M)
+    valid = (i_ >= 1) & (i_ < j_) & (j_ <= K.view(B, 1, 1))
+    at_end = j_ == K.view(B, 1, 1)
+    tol = 1e-6 * (1.0 + D.amax((-1, -2)))
+    act = rows[K >= 2]  # the envs whose path may still shorten
+    for _ in range(2 * M if max_rounds is None else max_rounds):
+        if act.numel() == 0:
+            break
+        n = act.numel()
+        pa = path[act]
+        idx = pa.unsqueeze(-1).expand(n, M + 1, M + 1)
+        Dp = D[act].gather(1, idx).gather(2, idx.transpose(1, 2))  # D between path positions
+        leg = Dp.gather(2, jp1.expand(n, 1, -1).transpose(1, 2)).squeeze(-1)  # (p, p+1)
+        # delta[i, j] = D(i-1, j) - D(i-1, i) + [j < K] (D(i, j+1) - D(j, j+1))
+        delta = (Dp.index_select(1, im1) - leg.index_select(1, im1).unsqueeze(-1)
+                 + torch.where(at_end[act], 0.0, Dp.index_select(2, jp1) - leg.unsqueeze(1)))
+        delta = delta.masked_fill(~valid[act], _INF).view(n, -1)
+        gain, best = delta.min(-1)
+        improve = gain < -tol[act]
+        act, pa, best = act[improve], pa[improve], best[improve]
+        bi, bj = (best // (M + 1)).view(-1, 1), (best % (M + 1)).view(-1, 1)
+        inside = (pos >= bi) & (pos <= bj)
+        path[act] = torch.gather(pa, 1, torch.where(inside, bi + bj - pos, pos))
+    legs = D[rows.view(B, 1), path[:, :-1], path[:, 1:]]
+    along = torch.cat([torch.zeros_like(legs[:, :1]), legs.cumsum(-1)], 1)  # [B, M+1]
+    along = torch.where(pos <= K.view(B, 1), along, torch.full_like(along, _INF))
+    out = torch.full_like(along, _INF)
+    # positions past K write node 0 (dropped below), so every PoI gets its own position
+    out.scatter_(1, torch.where(pos <= K.view(B, 1), path, torch.zeros_like(path)),
+                 torch.where(pos <= K.view(B, 1), along, torch.zeros_like(along)))
+    out = torch.where(uncovered, out[:, 1:], torch.full_like(poi[..., 0], _INF))
+    return out
