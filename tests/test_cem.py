@@ -69,6 +69,10 @@ def test_every_feature_matches_its_definition_on_a_hand_made_state():
     # for UAV 0, the nearest other UAV to PoI 1 is UAV 1, 4 m away
     assert F[0, 1, k["crowding"]] == pytest.approx(4.0, rel=1e-5)
     assert F[1, 0, k["distance_sq"]] == pytest.approx(25 / rc, rel=1e-5)
+    # the tour from the centroid (2, 0): PoI 0 (sqrt 13), then PoI 1 (sqrt 17 further)
+    assert F[1, 0, k["tour"]] == pytest.approx(math.sqrt(13), rel=1e-5)
+    assert F[0, 1, k["tour"]] == pytest.approx(math.sqrt(13) + math.sqrt(17), rel=1e-5)
+    assert F[0, 2, k["tour"]] == 0.0  # covered: finite, and its cost is inf anyway
     assert torch.isfinite(F).all()
 
 

@@ -19,6 +19,7 @@ from safe_coverage.policies import (
     controller_names,
     make_controller,
 )
+from safe_coverage.policies.assignment import tour_lengths
 
 CFG = make_config("a")
 
@@ -122,6 +123,77 @@ def test_controller_registry_and_option_errors():
         HungarianAssignmentPolicy(CFG, centroid_pull="x")
     with pytest.raises(ValueError, match="horizon"):
         LookaheadPlanner(CFG, horizon=0)
+
+
+def _path_lengths_are_a_path(start, poi, uncovered, lengths):
+    """Every env's uncovered PoIs in the order of `lengths` form a path from `start`
+    whose legs add up to `lengths`; returns the paths' total lengths `[B]`."""
+    totals = []
+    for b in range(poi.shape[0]):
+        js = [j for j in uncovered[b].nonzero().flatten().tolist()]
+        js.sort(key=lambda j: float(lengths[b, j]))
+        prev, run = start[b], 0.0
+        for j in js:
+            run += float((poi[b, j] - prev).norm())
+            assert float(lengths[b, j]) == pytest.approx(run, rel=1e-5, abs=1e-5)
+            prev = poi[b, j]
+        assert torch.isinf(lengths[b][~uncovered[b]]).all()
+        totals.append(run)
+    return torch.tensor(totals)
+
+
+def test_tour_lengths_is_a_path_and_2opt_undoes_a_nearest_neighbour_detour():
+    # nearest neighbour from the origin: (1,0), (4,3), (4,-4), (-4,3), 22.87 m; reversing
+    # its middle gives (1,0), (4,-4), (4,3), (-4,3): 1 + 5 + 7 + 8 = 21 m, the best path
+    start = torch.zeros(1, 2, dtype=torch.float64)
+    poi = torch.tensor([[[4.0, 3.0], [4.0, -4.0], [-4.0, 3.0], [1.0, 0.0]]], dtype=torch.float64)
+    every = torch.ones(1, 4, dtype=torch.bool)
+    out = tour_lengths(start, poi, every)
+    assert out.dtype == torch.float64
+    assert out.tolist() == [[13.0, 6.0, 21.0, 1.0]]
+    nearest = tour_lengths(start, poi, every, max_rounds=0)
+    assert torch.allclose(nearest, torch.tensor([[1 + 18 ** 0.5, 8 + 18 ** 0.5, 8 + 18 ** 0.5 + 113 ** 0.5, 1.0]],
+                                                dtype=torch.float64))
+    # covered PoIs are skipped; nothing uncovered -> every entry inf
+    assert tour_lengths(start, poi, torch.tensor([[False, True, False, True]])).tolist() == \
+        [[float("inf"), 6.0, float("inf"), 1.0]]
+    assert torch.isinf(tour_lengths(start, poi, torch.zeros(1, 4, dtype=torch.bool))).all()
+
+
+def test_tour_lengths_batched_is_each_env_alone_and_never_longer_than_nearest_neighbour():
+    g = torch.Generator().manual_seed(3)
+    B, M = 12, 9
+    start, poi = torch.rand(B, 2, generator=g) * 20, torch.rand(B, M, 2, generator=g) * 20
+    unc = torch.rand(B, M, generator=g) > 0.3
+    out = tour_lengths(start, poi, unc)
+    for b in range(B):  # envs that stop improving early leave the batch: same result alone
+        assert torch.equal(out[b], tour_lengths(start[b:b + 1], poi[b:b + 1], unc[b:b + 1])[0])
+    two_opt = _path_lengths_are_a_path(start, poi, unc, out)
+    nearest = _path_lengths_are_a_path(start, poi, unc, tour_lengths(start, poi, unc, max_rounds=0))
+    assert (two_opt <= nearest + 1e-5).all() and (two_opt < nearest - 1e-3).any()
+    # 2-opt's promise: no reversal of a stretch of the returned path shortens it
+    for b in range(B):
+        js = sorted(unc[b].nonzero().flatten().tolist(), key=lambda j: float(out[b, j]))
+        pts = torch.cat([start[b:b + 1], poi[b, js]])
+        for i, j in itertools.combinations(range(1, len(pts)), 2):
+            flipped = torch.cat([pts[:i], pts[i:j + 1].flip(0), pts[j + 1:]])
+            assert (flipped[1:] - flipped[:-1]).norm(dim=-1).sum() >= two_opt[b] - 1e-4
+
+
+def test_the_tour_term_adds_its_weight_times_the_tour_length():
+    env, td = _td([[0.0, 0.0], [2.0, 0.0]], [[1.0, 3.0], [-3.0, 0.0], [9.0, 0.0]],
+                  cov=[0.0, 0.0, CFG.coverage_target])
+    x, poi, cov = td["agents", "position"], td["poi_position"], td["poi_coverage"]
+    plain = HungarianAssignmentPolicy(env.config, cohesion=2.0)
+    toured = make_controller("hungarian", env.config, cohesion=2.0, tour=1.5)
+    assert toured.tour == 1.5 and plain.tour == 0.0
+    length = tour_lengths(x.mean(-2), poi, cov < CFG.coverage_target)
+    c0, c1 = plain.cost(x, poi, cov), toured.cost(x, poi, cov)
+    assert torch.isinf(c1[..., 2]).all() and torch.isinf(c0[..., 2]).all()
+    assert torch.allclose(c1[..., :2], c0[..., :2] + 1.5 * length[:, None, :2])
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match=r"tour=.*: must be a finite number >= 0"):
+            GreedyAssignmentPolicy(CFG, tour=bad)
 
 
 def test_env_state_copy_into_a_larger_batch_replays_the_same_future():
