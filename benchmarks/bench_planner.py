@@ -34,6 +34,7 @@ from safe_coverage.training import load_trained
 SETTINGS: dict[str, tuple[str, dict]] = {
     "greedy (cohesion 10)": ("greedy", {}),
     "hungarian (cohesion 10)": ("hungarian", {}),
+    "hungarian (cohesion 40, tour 2)": ("hungarian", {"cohesion": 40.0, "tour": 2.0}),
     "gradient law (eq. 28)": ("gradient", {}),
     "marlsp (shipped)": ("marlsp", {}),
     "dagger (shipped)": ("dagger", {}),

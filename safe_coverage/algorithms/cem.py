@@ -69,7 +69,7 @@ from ..policies.assignment import (
     AssignmentPolicy,
     greedy_assignment,
     hungarian_assignment,
-    tour_lengths,
+    tour_term,
 )
 from .base import Algorithm, AlgorithmParts, register_algorithm
 
@@ -215,9 +215,7 @@ class CostAssignmentPolicy(AssignmentPolicy):
             f = torch.where(self_, torch.full_like(others, 2 * rc), others).amin(2)
             f = f.clamp(max=2 * rc)
         elif name == "tour":
-            uncovered = coverage < cfg.coverage_target
-            length = tour_lengths(x.mean(-2), poi, uncovered)
-            f = torch.where(uncovered, length, torch.zeros_like(length)).unsqueeze(1).expand(B, N, M)
+            f = tour_term(x, poi, coverage < cfg.coverage_target).expand(B, N, M)
         else:  # distance_sq
             f = dist.square() / rc
         return f

@@ -11,8 +11,8 @@ $$
 the distance to fly plus a cohesion term that prefers PoIs near the team's centroid
 (a team that spreads out is held back by the connectivity barrier of a shield, so
 PoIs the team can reach together are worth more) and an optional tour term (`tour`,
-default 0): $L_j$ is how far along a short open path from $\bar x$ through every
-uncovered PoI PoI $j$ lies (`tour_lengths`: nearest neighbour, then 2-opt), so that
+default 0): $L_j$ is the distance along a short open path from $\bar x$ through every
+uncovered PoI up to PoI $j$ (`tour_lengths`: nearest neighbour, then 2-opt), so that
 PoIs early on the team's route come first and no PoI is left behind for the end of the
 episode. Only uncovered PoIs (`Gamma_N(p_j) < C*`) take part.
 
@@ -143,8 +143,7 @@ class AssignmentPolicy(TensorDictModuleBase):
         c = dist + self.cohesion * cohesion
         uncovered = coverage < self.config.coverage_target
         if self.tour:
-            length = tour_lengths(centroid.squeeze(-2), poi, uncovered)
-            c = c + self.tour * torch.where(uncovered, length, torch.zeros_like(length)).unsqueeze(1)
+            c = c + self.tour * tour_term(x, poi, uncovered)
         return torch.where(uncovered.unsqueeze(1), c, torch.full_like(c, _INF))
 
     def assign(self, cost: Tensor) -> Tensor:
@@ -303,6 +302,13 @@ def hungarian_assignment(cost: Tensor) -> Tensor:
             r, k = linear_sum_assignment(c[b][:, cols])
             out[b, r] = cols[k]
     return torch.from_numpy(out).to(cost.device)
+
+
+def tour_term(x: Tensor, poi: Tensor, uncovered: Tensor) -> Tensor:
+    """$L_j$ `[B, 1, M]` of the tour from the team centroid of `x [B, N, 2]`
+    (`tour_lengths`), `0` for covered PoIs (finite everywhere)."""
+    length = tour_lengths(x.mean(-2), poi, uncovered)
+    return torch.where(uncovered, length, torch.zeros_like(length)).unsqueeze(1)
 
 
 def tour_lengths(start: Tensor, poi: Tensor, uncovered: Tensor, max_rounds: int | None = None
