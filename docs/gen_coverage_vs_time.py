@@ -22,27 +22,32 @@ RUNS: dict[str, dict[str, str]] = {
           "IQL (fast, no shield)": "iql_a", "DAgger": "dagger_a",
           "MAPPO from DAgger": "mappo_from_dagger_a", "rule selector": "selector_a",
           "CEM (cost weights)": "cem_40min/cem_a_s0_40m",
-          "CEM + motion terms": "cem_motion/cemm_a_s0_20m"},
+          "CEM + motion terms": "cem_motion/cemm_a_s0_20m",
+          "CEM + tour and motion terms": "cem_tour/cemt_a_s0_20m"},
     "b": {"MARLSP (fast)": "marlsp_b", "MADDPG (fast, no shield)": "maddpg_b",
           "IQL (fast, no shield)": "iql_b", "DAgger": "dagger_b",
           "CEM (cost weights)": "cem_gated_50min/cemg_b_s0_50m"},
     "c": {"MARLSP (fast)": "marlsp_c", "MADDPG (fast, no shield)": "maddpg_c",
           "IQL (fast, no shield)": "iql_c", "DAgger": "dagger_c",
           "CEM (cost weights)": "cem_40min/cem_c_s0_40m",
-          "CEM + motion terms": "cem_motion/cemm_c_s0_20m"},
+          "CEM + motion terms": "cem_motion/cemm_c_s0_20m",
+          "CEM + tour and motion terms": "cem_tour/cemt_c_s0_20m"},
     "d": {"MARLSP (fast, paper critical edges)": "marlsp_d", "MADDPG (fast, no shield)": "maddpg_d",
           "IQL (fast, no shield)": "iql_d", "DAgger": "dagger_d",
           "CEM (cost weights)": "cem_40min/cem_d_s0_40m",
-          "CEM + motion terms": "cem_motion/cemm_d_s0_20m"},
+          "CEM + motion terms": "cem_motion/cemm_d_s0_20m",
+          "CEM + tour and motion terms": "cem_tour/cemt_d_s0_20m"},
 }
 """Per scenario: legend label -> run folder under docs/results_data."""
 
-CONTINUES = {"MAPPO from DAgger": "DAgger", "CEM + motion terms": "CEM (cost weights)"}
+CONTINUES = {"MAPPO from DAgger": "DAgger", "CEM + motion terms": "CEM (cost weights)",
+             "CEM + tour and motion terms": "CEM (cost weights)"}
 """A run that starts from another's final policy: drawn from where that one ended."""
 
 CONTROLLERS = {  # legend label -> (results folder, algo)
     "greedy+shield": ("controllers_s777", "greedy+shield"),
     "hungarian+shield": ("controllers_s777", "hungarian+shield"),
+    "hungarian+shield, cohesion 40, tour 2": ("controllers_tour_s777", "hungarian+shield"),
     "lookahead+shield": ("lookahead_s777", "lookahead+shield"),
     "lookahead+shield, to the episode's end, every 20": (
         "lookahead_episode_s777/plan_every20", "lookahead+shield"),
