@@ -310,6 +310,17 @@ def test_bad_settings_are_refused_naming_the_field(field, value, match):
     assert f"TrainConfig.{field}=" in str(err.value)
 
 
+def test_the_velocity_free_rule_interface_is_refused_not_run_with_another_cost():
+    env = CoverageEnv(num_envs=2, seed=0)
+    td = env.reset()
+    pi = CostAssignmentPolicy(env.config, features=("cohesion", "heading"), weights=[10.0, 5.0])
+    x, poi, cov = td["agents", "position"], td["poi_position"], td["poi_coverage"]
+    for call in (pi.cost, pi.targets, pi.velocity_command):
+        with pytest.raises(TypeError, match="needs the UAVs' velocities"):
+            call(x, poi, cov)
+    assert torch.isfinite(pi.command(td)[1]).all()
+
+
 def test_the_policy_refuses_bad_arguments():
     cfg = make_config("a")
     with pytest.raises(ValueError, match="distinct names"):

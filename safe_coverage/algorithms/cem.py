@@ -168,6 +168,13 @@ class CostAssignmentPolicy(AssignmentPolicy):
     def motion_weights(self) -> Tensor:
         return self.weights[self._motion_index]
 
+    def cost(self, x: Tensor, poi: Tensor, coverage: Tensor, dist: Tensor | None = None) -> Tensor:
+        """Refused: the learned cost also reads the UAVs' velocities (`learned_cost`), so the
+        velocity-free `cost` / `targets` / `velocity_command` of the hand-made rules would
+        silently run another rule; use `command(td)` or `command_with(td, weights)`."""
+        raise TypeError(f"{type(self).__name__}.cost needs the UAVs' velocities: use "
+                        "learned_cost(x, v, poi, coverage, dist) or command(tensordict)")
+
     def _split(self, weights: Tensor | None) -> tuple[Tensor, Tensor]:
         """The cost and motion parts of `weights` (`[K]` or per env `[B, K]`)."""
         w = self.weights if weights is None else weights
