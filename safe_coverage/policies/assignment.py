@@ -384,10 +384,10 @@ def tour_lengths(start: Tensor, poi: Tensor, uncovered: Tensor, max_rounds: int 
         path[act] = torch.gather(pa, 1, torch.where(inside, bi + bj - pos, pos))
     legs = D[rows.view(B, 1), path[:, :-1], path[:, 1:]]
     along = torch.cat([torch.zeros_like(legs[:, :1]), legs.cumsum(-1)], 1)  # [B, M+1]
-    along = torch.where(pos <= K.view(B, 1), along, torch.full_like(along, _INF))
+    on_path = pos <= K.view(B, 1)
     out = torch.full_like(along, _INF)
     # positions past K write node 0 (dropped below), so every PoI gets its own position
-    out.scatter_(1, torch.where(pos <= K.view(B, 1), path, torch.zeros_like(path)),
-                 torch.where(pos <= K.view(B, 1), along, torch.zeros_like(along)))
+    out.scatter_(1, torch.where(on_path, path, torch.zeros_like(path)),
+                 torch.where(on_path, along, torch.zeros_like(along)))
     out = torch.where(uncovered, out[:, 1:], torch.full_like(poi[..., 0], _INF))
     return out
