@@ -44,6 +44,9 @@ safe-coverage demo --checkpoint runs/marlsp_a/checkpoints/final.pt --episodes 10
 A run folder belongs to one run: `train` refuses a folder that holds a run unless
 `--resume` (continue it from `checkpoints/last.pt`) or `--overwrite` (delete it and start
 again); without `--logdir` every run gets a new `runs/ALGO_SCENARIO_sSEED_TIMESTAMP`.
+In the same way `rollout`, `evaluate` and `demo` refuse, before they run anything, an
+`--out` folder that already holds the files they write, and `ship` a `NAME.pt` or
+`NAME.json` already in its `--out`; `--overwrite` replaces them.
 
 This reference is generated from the parser (`python docs/gen_cli_reference.py`).
 """

@@ -154,6 +154,14 @@ def _make_policy(name: str, env, shield_options: dict | None = None, options: di
     return policy
 
 
+def _claim_outputs(args: argparse.Namespace, *paths: Path) -> None:
+    """Refuse, before any work, to replace the files of an earlier command unless --overwrite."""
+    taken = [p for p in paths if p.exists()]
+    if taken and not args.overwrite:
+        raise CLIError(f"{taken[0]} already exists (an earlier result); pass --overwrite to "
+                       "replace it, or another --out")
+
+
 def cmd_rollout(args: argparse.Namespace) -> int:
     """Run a controller on a scenario; print and write its metrics and a picture."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -168,6 +176,9 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
     config = make_config(args.scenario, **overrides)
+    out = Path(args.out)
+    _claim_outputs(args, out / "metrics.json", out / "trajectory.png",
+                   *([out / "trajectory.gif"] if args.gif else []))
     if args.shield != "none":
         _check_backend(args.backend)
     _quiet_torchrl(args)
@@ -193,7 +204,6 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     names = list(per_episode)
     label = f"{args.policy} ({args.scenario})"
     _say(args, format_table({label: agg}, names[:4]), format_table({label: agg}, names[4:]))
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {
         "command": args.command_line,
@@ -302,8 +312,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     overrides = _env_overrides(args)
     options = _controller_options(args.controller_options, algos)
     checkpoints = find_checkpoints(algos, scenarios, args.checkpoint_dir)
-    _quiet_torchrl(args)
     out = Path(args.out)
+    figures = ([out / f"trajectory_{a}_{sc}.png" for sc in scenarios for a in algos]
+               + [out / f"compare_{sc}.png" for sc in scenarios]) if args.figures else []
+    _claim_outputs(args, *(out / f"table1.{ext}" for ext in ("md", "csv", "json")), *figures)
+    _quiet_torchrl(args)
     t0 = time.perf_counter()
     cells = []
     for sc in scenarios:
@@ -345,8 +358,12 @@ def cmd_ship(args: argparse.Namespace) -> int:
     run = Path(args.run)
     out = Path(args.out) if args.out else run / "shipped"
     _quiet_torchrl(args)
-    provenance = ship_run(run, out, checkpoint=args.checkpoint, name=args.name,
-                          episodes=args.episodes, seed=args.seed, note=args.note)
+    try:
+        provenance = ship_run(run, out, checkpoint=args.checkpoint, name=args.name,
+                              episodes=args.episodes, seed=args.seed, note=args.note,
+                              overwrite=args.overwrite)
+    except FileExistsError as exc:
+        raise CLIError(str(exc)) from None
     name = Path(provenance["checkpoint"]).stem
     _say(args, json.dumps({k: v for k, v in provenance.items() if k != "config"}, indent=2),
          f"wrote {out / (name + '.pt')} and {out / (name + '.json')}")
@@ -372,6 +389,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 f"no MARLSP checkpoint is shipped for scenario ({scenario}); train one with "
                 f"`safe-coverage train --algo marlsp --scenario {scenario}` and pass --checkpoint")
     overrides = _env_overrides(args)
+    out = Path(args.out)
+    _claim_outputs(args, *(out / f for f in ("trajectory.png", "trajectory.gif", "metrics.json")))
     _quiet_torchrl(args)
     t0 = time.perf_counter()
     trained = load_trained(path)
@@ -390,7 +409,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     title = f"{algo.upper()} ({path.name})"
     _say(args, f"{title} on scenario ({scenario}), {args.episodes} episodes, seed {args.seed}",
          format_table({algo: agg}, [c for c in cols if c in agg]))
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = env.base_env.config if hasattr(env, "base_env") else env.config
     written = [plot_trajectory(rollout, cfg, out / "trajectory.png",
@@ -455,6 +473,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_set(r, "CoverageConfig fields (FIELD or env.FIELD)")
     r.add_argument("--out", default="out/rollout", help="output folder")
     r.add_argument("--gif", action="store_true", help="also write an animated GIF")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the files of an earlier command in --out")
     r.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     r.set_defaults(func=cmd_rollout)
 
@@ -507,6 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write each cell's episode-0 trajectory and a side-by-side "
                         "comparison per scenario (Fig. 7-9)")
     e.add_argument("--out", default="out/table1", help="output folder")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace the files of an earlier command in --out")
     e.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     e.set_defaults(func=cmd_evaluate)
 
@@ -522,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--episodes", type=int, default=100, help="evaluation episodes recorded")
     sh.add_argument("--seed", type=int, default=0, help="seed of the recorded evaluation")
     sh.add_argument("--note", default="", help="free text stored with the provenance")
+    sh.add_argument("--overwrite", action="store_true",
+                    help="replace a NAME.pt / NAME.json already in --out")
     sh.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     sh.set_defaults(func=cmd_ship)
 
@@ -537,6 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--checkpoint", default=None, help="a checkpoint file (default: shipped)")
     _add_set(d, "CoverageConfig fields (FIELD or env.FIELD)")
     d.add_argument("--out", default="out/demo", help="output folder")
+    d.add_argument("--overwrite", action="store_true",
+                   help="replace the files of an earlier command in --out")
     d.add_argument("--quiet", action="store_true", help="print nothing (errors still print)")
     d.set_defaults(func=cmd_demo)
     return p

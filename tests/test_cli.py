@@ -73,7 +73,7 @@ def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
     assert str(mine / "marlsp_a.pt") in (out / "table1.md").read_text()
     # without a folder: the shipped file, named as such
     assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp", "--episodes", "2",
-                 "--out", str(out), "--quiet"]) == 0
+                 "--out", str(out), "--overwrite", "--quiet"]) == 0
     data = json.loads((out / "table1.json").read_text())
     row = data["rows"][0]
     # named inside the package: no path of this machine or install in the shipped record
@@ -472,3 +472,41 @@ def test_no_import_runs_back_down_the_floors():
         text = f.read_text()
         assert not re.search(r"from \.\.(training|experiments)|import safe_coverage\.(training|experiments)",
                              text), f.name
+
+
+@pytest.mark.parametrize("command, written", [
+    (["rollout", "--episodes", "1", "--max-steps", "3"], "metrics.json"),
+    (["evaluate", "--scenarios", "a", "--algos", "greedy", "--episodes", "1", "--set",
+      "max_steps=3"], "table1.json"),
+    (["demo", "--episodes", "1", "--set", "max_steps=3"], "metrics.json"),
+])
+def test_outputs_of_an_earlier_command_are_not_replaced_without_overwrite(
+        capsys, tmp_path, command, written):
+    out = tmp_path / "out"
+    assert main([*command, "--out", str(out), "--quiet"]) == 0
+    first = (out / written).read_text()
+    (out / written).write_text(first + " ")  # marks the earlier result
+    line = _error(capsys, [*command, "--out", str(out), "--quiet"])
+    assert str(out) in line and "already exists" in line and "--overwrite" in line
+    assert (out / written).read_text() == first + " "  # refused before writing anything
+    assert main([*command, "--out", str(out), "--overwrite", "--quiet"]) == 0
+    assert (out / written).read_text() != first + " "
+
+
+def test_ship_refuses_to_replace_a_shipped_policy_without_overwrite(capsys, tmp_path):
+    from safe_coverage.experiments import ship_run
+
+    run = tmp_path / "run"
+    assert main(["train", "--algo", "iql", "--scenario", "a", "--logdir", str(run), "--quiet",
+                 "--set", *TRAIN_TINY]) == 0
+    ship = tmp_path / "ship"
+    assert main(["ship", str(run), "--out", str(ship), "--episodes", "1", "--quiet"]) == 0
+    before = (ship / "iql_a.pt").read_bytes()
+    line = _error(capsys, ["ship", str(run), "--out", str(ship), "--episodes", "1"])
+    assert str(ship / "iql_a.pt") in line and "--overwrite" in line
+    with pytest.raises(FileExistsError, match="iql_a.pt"):
+        ship_run(run, ship, episodes=1)
+    assert (ship / "iql_a.pt").read_bytes() == before
+    assert main(["ship", str(run), "--out", str(ship), "--episodes", "1", "--seed", "3",
+                 "--overwrite", "--quiet"]) == 0
+    assert "eval_1_episodes_seed3" in json.loads((ship / "iql_a.json").read_text())

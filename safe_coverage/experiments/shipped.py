@@ -41,6 +41,7 @@ def ship_run(
     episodes: int = 100,
     seed: int = 0,
     note: str = "",
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Slim `run/checkpoints/<checkpoint>` into `out/NAME.pt` and write `out/NAME.json`.
 
@@ -57,12 +58,14 @@ def ship_run(
         episodes: evaluation episodes recorded in the JSON.
         seed: seed of the evaluation.
         note: free text stored with the provenance.
+        overwrite: replace a `NAME.pt` / `NAME.json` already in `out` (else refused).
 
     Returns:
         The provenance written to the JSON file.
 
     Raises:
         CheckpointError: the run folder has no such checkpoint.
+        FileExistsError: `out` already holds `NAME.pt` or `NAME.json` and not `overwrite`.
     """
     run = Path(run)
     src = run / "checkpoints" / checkpoint
@@ -80,6 +83,10 @@ def ship_run(
     summary_file = run / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
     out = Path(out)
+    taken = [p for p in (out / f"{name}.pt", out / f"{name}.json") if p.exists()]
+    if taken and not overwrite:
+        raise FileExistsError(f"{taken[0]} already exists; replace it with overwrite=True "
+                              "(--overwrite), or choose another name or folder")
     provenance: dict[str, Any] = {
         "checkpoint": f"{name}.pt",
         "command": local(summary.get("command", "unknown (no summary.json in the run folder)")),
