@@ -100,6 +100,31 @@ def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
         assert rho == 0.0 or F[..., 2].abs().max() > 0
 
 
+def test_a_near_gated_feature_switches_on_an_uncovered_poi_within_rc_of_the_centroid():
+    """`NAME_near` = `NAME` while some uncovered PoI is within R_c of the team centroid,
+    0 while all of them are farther (a covered PoI nearby does not count)."""
+    cfg = make_config("a", n_agents=2, n_pois=3)
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    rc, cs = cfg.comm_radius, cfg.coverage_target
+    x, v = [[0.0, 0.0], [4.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]  # centroid (2, 0)
+    p = [[2.0, rc - 0.5], [2.0 + rc + 0.5, 0.0], [2.0, -(rc + 1.0)]]  # in, out, out
+    pi = CostAssignmentPolicy(cfg, features=("cohesion", "cohesion_near", "need_near"))
+    ref = CostAssignmentPolicy(cfg, features=("cohesion", "need"))
+    for cov, nu in (([0.0, 0.0, 0.0], 1.0), ([cs, 0.0, 0.0], 0.0), ([cs, 0.0, cs], 0.0),
+                    ([0.0, cs, cs], 1.0)):
+        td = _state(env, x, v, p, cov)
+        X, V, P, C = (td["agents", "position"], td["agents", "velocity"], td["poi_position"],
+                      td["poi_coverage"])
+        F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P))
+        R = ref.feature_tensor(X, V, P, C, torch.cdist(X, P))
+        torch.testing.assert_close(F[..., 0], R[..., 0])
+        torch.testing.assert_close(F[..., 1], nu * R[..., 0])
+        torch.testing.assert_close(F[..., 2], nu * R[..., 1])
+    assert pi.features == ("cohesion", "cohesion_near", "need_near")
+    with pytest.raises(ValueError, match="'_near'"):
+        CostAssignmentPolicy(cfg, features=("cohesion", "consensus_near"))
+
+
 def _train_and_load(tmp_path, **fields):
     """One generation of a tiny run with `fields`; the trainer and its loaded final policy."""
     trainer = Trainer(_cfg(total_frames=640, logdir=str(tmp_path / "run"), **fields))

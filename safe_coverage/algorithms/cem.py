@@ -75,6 +75,8 @@ from .base import Algorithm, AlgorithmParts, register_algorithm
 
 __all__ = [
     "FEATURES",
+    "GATES",
+    "NEAR",
     "PROGRESS",
     "CEM",
     "CEMObjective",
@@ -104,17 +106,32 @@ r"""Suffix of a gated feature: `NAME_progress` is $\rho\, f_{NAME}(i, j)$, with 
 fraction of the env's PoIs already covered, so that the weight of `NAME` can change in
 the course of an episode ($w + \rho\, w'$ with both `NAME` and `NAME_progress`)."""
 
+NEAR = "_near"
+r"""Suffix of a switched feature: `NAME_near` is $\nu\, f_{NAME}(i, j)$, with $\nu = 1$ while
+an uncovered PoI lies within $R_c$ of the team centroid and 0 while every uncovered PoI is
+farther, so that the weight of `NAME` is $w + w'$ while the team is among PoIs and $w$
+while it must travel to them (with both `NAME` and `NAME_near`)."""
+
+GATES = (PROGRESS, NEAR)
+"""The suffixes of the gated cost features."""
+
+
+def _ungated(name: str) -> str:
+    for gate in GATES:
+        if name.endswith(gate):
+            return name.removesuffix(gate)
+    return name
+
 
 def is_feature(name: str) -> bool:
-    """Whether `name` is a weight's name: a cost feature of `FEATURES` (optionally with the
-    suffix `PROGRESS`) or a motion term of `MOTION_TERMS`."""
-    return isinstance(name, str) and (name.removesuffix(PROGRESS) in FEATURES
-                                      or name in MOTION_TERMS)
+    """Whether `name` is a weight's name: a cost feature of `FEATURES` (optionally with one
+    of the suffixes `GATES`) or a motion term of `MOTION_TERMS`."""
+    return isinstance(name, str) and (_ungated(name) in FEATURES or name in MOTION_TERMS)
 
 
 def _accepted() -> str:
     return (f"distinct names of {list(FEATURES)} (each optionally with the suffix "
-            f"{PROGRESS!r}) or of the motion terms {list(MOTION_TERMS)}")
+            f"{' or '.join(map(repr, GATES))}) or of the motion terms {list(MOTION_TERMS)}")
 
 MATCHINGS = {"hungarian": hungarian_assignment, "greedy": greedy_assignment}
 
@@ -183,14 +200,22 @@ class CostAssignmentPolicy(AssignmentPolicy):
     def feature_tensor(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
                        dist: Tensor) -> Tensor:
         """The cost features `[B, N, M, K_c]` (`cost_features`, finite everywhere); a gated
-        `NAME_progress` is `NAME` times the env's covered fraction of PoIs."""
+        `NAME_progress` is `NAME` times the env's covered fraction of PoIs, `NAME_near`
+        `NAME` times whether an uncovered PoI lies within `R_c` of the team centroid."""
         cfg = self.config
         B = dist.shape[0]
         base = {name: self._feature(name, x, v, poi, coverage, dist)
-                for name in dict.fromkeys(f.removesuffix(PROGRESS) for f in self.cost_features)}
-        progress = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1).view(B, 1, 1)
-        return torch.stack([base[f] if not f.endswith(PROGRESS)
-                            else progress * base[f.removesuffix(PROGRESS)]
+                for name in dict.fromkeys(_ungated(f) for f in self.cost_features)}
+        gates = {}
+        if any(f.endswith(PROGRESS) for f in self.cost_features):
+            covered = coverage >= cfg.coverage_target
+            gates[PROGRESS] = covered.to(dist.dtype).mean(-1).view(B, 1, 1)
+        if any(f.endswith(NEAR) for f in self.cost_features):
+            coh = torch.cdist(x.mean(-2, keepdim=True), poi)  # [B, 1, M]
+            near = (coh <= cfg.comm_radius) & (coverage < cfg.coverage_target).unsqueeze(1)
+            gates[NEAR] = near.any(-1).to(dist.dtype).view(B, 1, 1)
+        return torch.stack([base[f] if f == _ungated(f)
+                            else gates[f[len(_ungated(f)):]] * base[_ungated(f)]
                             for f in self.cost_features], -1)
 
     def _feature(self, name: str, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
