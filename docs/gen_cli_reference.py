@@ -36,8 +36,8 @@ safe-coverage rollout --scenario a --policy gradient --episodes 100 --max-steps 
 safe-coverage rollout --scenario c --policy random --shield joint --backend daqp --out out/random_c
 safe-coverage train --algo marlsp --scenario a --preset fast --seed 0 --logdir runs/marlsp_a
 safe-coverage train --algo marlsp --scenario a --logdir runs/marlsp_a --resume --set total_frames=2e6
-safe-coverage evaluate --scenarios a,b,c,d --episodes 100 --checkpoint-dir runs/checkpoints --out out/table1
-safe-coverage ship runs/marlsp_a --episodes 100
+safe-coverage ship runs/marlsp_a --out my_checkpoints --episodes 100
+safe-coverage evaluate --scenarios a --algos marlsp --episodes 100 --checkpoint-dir my_checkpoints --out out/table1
 safe-coverage demo --checkpoint runs/marlsp_a/checkpoints/final.pt --episodes 10
 ```
 

@@ -154,6 +154,33 @@ def _make_policy(name: str, env, shield_options: dict | None = None, options: di
     return policy
 
 
+def _positive_int(text: str) -> int:
+    """argparse type of a count: an integer >= 1 (argparse names the option in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not >= 1")
+    return value
+
+
+def _check_device(device: str | None) -> None:
+    """A one-line error for a device this torch cannot use (before any env is built)."""
+    if device is None:
+        return
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise CLIError(f"--device {device!r}: not a torch device (e.g. cpu, cuda, cuda:1)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CLIError(f"--device {device}: CUDA is not available to this torch "
+                       f"({torch.__version__}); use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise CLIError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA "
+                       "device(s)")
+
+
 def _claim_outputs(args: argparse.Namespace, *paths: Path) -> None:
     """Refuse, before any work, to replace the files of an earlier command unless --overwrite."""
     taken = [p for p in paths if p.exists()]
@@ -179,6 +206,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _claim_outputs(args, out / "metrics.json", out / "trajectory.png",
                    *([out / "trajectory.gif"] if args.gif else []))
+    _check_device(args.device)
     if args.shield != "none":
         _check_backend(args.backend)
     _quiet_torchrl(args)
@@ -272,6 +300,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     logdir = _run_folder(args)
     overrides.update(algo=args.algo, scenario=args.scenario, seed=args.seed, logdir=str(logdir))
     if args.device:
+        _check_device(args.device)
         overrides["device"] = args.device
     if args.collector:
         overrides["collector"] = args.collector
@@ -311,6 +340,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from None
     overrides = _env_overrides(args)
     options = _controller_options(args.controller_options, algos)
+    _check_device(args.device)
     checkpoints = find_checkpoints(algos, scenarios, args.checkpoint_dir)
     out = Path(args.out)
     figures = ([out / f"trajectory_{a}_{sc}.png" for sc in scenarios for a in algos]
@@ -372,6 +402,7 @@ def cmd_ship(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """A trained policy on its scenario: metrics, a picture and an animation."""
+    from .algorithms.encoders import fit_policy_to_env
     from .evaluation import aggregate, run_episodes
     from .experiments import shipped_checkpoint
     from .training import load_trained
@@ -379,6 +410,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.checkpoint:
         path = Path(args.checkpoint)
+        if path.is_dir():
+            final = next((p for p in (path / "checkpoints" / "final.pt", path / "final.pt")
+                          if p.is_file()), None)
+            hint = f"; pass a file, e.g. {final}" if final else "; pass a checkpoint file"
+            raise CLIError(f"--checkpoint {path} is a folder{hint}")
         if not path.is_file():
             raise CLIError(f"--checkpoint {path} does not exist")
     else:
@@ -401,6 +437,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     env_kwargs = ({"env_overrides": {**trained.config.env_overrides, **overrides}}
                   if overrides else {})
     env = trained.make_env(num_envs=args.episodes, seed=args.seed, **env_kwargs)
+    try:
+        fit_policy_to_env(trained.policy, env.base_env.config if hasattr(env, "base_env")
+                          else env.config)
+    except ValueError as exc:
+        raise CLIError(f"--checkpoint {path.name}: {exc}") from None
     with torch.no_grad():
         metrics, rollout = run_episodes(env, trained.policy)
     agg = aggregate(metrics)
@@ -430,10 +471,10 @@ def _common() -> argparse.ArgumentParser:
     return c
 
 
-def _add_set(p: argparse.ArgumentParser, what: str) -> None:
+def _add_set(p: argparse.ArgumentParser, what: str,
+             example: str = "n_pois=10, spawn_center=[5,5], poi_layout=scattered") -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help=f"{what}; values are YAML, coerced to the field's type "
-                        "(e.g. n_pois=10, spawn_center=[5,5], poi_layout=scattered)")
+                   help=f"{what}; values are YAML, coerced to the field's type (e.g. {example})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -461,8 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--policy", default="gradient", choices=[*controller_names(), "random", "zero"],
                    help="a registered controller (safe_coverage.policies), or random / zero "
                         "accelerations")
-    r.add_argument("--episodes", type=int, default=100, help="episodes, run as one batched env")
-    r.add_argument("--max-steps", type=int, default=None,
+    r.add_argument("--episodes", type=_positive_int, default=100, help="episodes, run as one batched env")
+    r.add_argument("--max-steps", type=_positive_int, default=None,
                    help="horizon T (default: the scenario's)")
     r.add_argument("--seed", type=int, default=0, help="seed of the env generator")
     r.add_argument("--device", default="cpu", help="device of the env (and the shield)")
@@ -500,7 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the run in --logdir from its checkpoints/last.pt")
     t.add_argument("--overwrite", action="store_true",
                    help="delete the run already in --logdir and start again")
-    _add_set(t, "TrainConfig keys, env.FIELD for the env config, shield.KEY for the shield")
+    _add_set(t, "TrainConfig keys, env.FIELD for the env config, shield.KEY for the shield",
+             "lr_actor=1e-3, time_budget_s=600, env.n_pois=10, shield.connectivity_edges=mst")
     t.add_argument("--quiet", action="store_true", help="no progress bar, print nothing")
     t.set_defaults(func=cmd_train)
 
@@ -512,12 +554,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                           f"({', '.join(scenario_names())})")
     e.add_argument("--algos", default="marlsp,maddpg,iql,gradient",
                    help="comma-separated algorithms (learned ones and controllers)")
-    e.add_argument("--episodes", type=int, default=100, help="episodes per cell")
+    e.add_argument("--episodes", type=_positive_int, default=100, help="episodes per cell")
     e.add_argument("--seed", type=int, default=0, help="seed of the PoI layouts (same for every cell)")
     e.add_argument("--checkpoint-dir", default=None,
                    help="folder holding ALGO_SCENARIO.pt for every learned cell "
                         "(default: the shipped checkpoints)")
-    e.add_argument("--gradient-max-steps", type=int, default=200,
+    e.add_argument("--gradient-max-steps", type=_positive_int, default=200,
                    help="horizon of the gradient controller")
     e.add_argument("--device", default="cpu", help="device of the envs and policies")
     _add_controller_options(e, ", for NAME and NAME+shield")
@@ -541,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which checkpoint of the run")
     sh.add_argument("--name", default=None, help="file stem (default: ALGO_SCENARIO)")
     sh.add_argument("--out", default=None, help="output folder (default: RUN/shipped)")
-    sh.add_argument("--episodes", type=int, default=100, help="evaluation episodes recorded")
+    sh.add_argument("--episodes", type=_positive_int, default=100, help="evaluation episodes recorded")
     sh.add_argument("--seed", type=int, default=0, help="seed of the recorded evaluation")
     sh.add_argument("--note", default="", help="free text stored with the provenance")
     sh.add_argument("--overwrite", action="store_true",
@@ -556,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scenario", default=None, choices=scenario_names(),
                    help="scenario of the shipped MARLSP policy (default: a; with --checkpoint: "
                         "the checkpoint's)")
-    d.add_argument("--episodes", type=int, default=10, help="episodes, run as one batched env")
+    d.add_argument("--episodes", type=_positive_int, default=10, help="episodes, run as one batched env")
     d.add_argument("--seed", type=int, default=0, help="seed of the env generator")
     d.add_argument("--checkpoint", default=None, help="a checkpoint file (default: shipped)")
     _add_set(d, "CoverageConfig fields (FIELD or env.FIELD)")

@@ -6,6 +6,7 @@ test here asserts the message and the status.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -510,3 +511,69 @@ def test_ship_refuses_to_replace_a_shipped_policy_without_overwrite(capsys, tmp_
     assert main(["ship", str(run), "--out", str(ship), "--episodes", "1", "--seed", "3",
                  "--overwrite", "--quiet"]) == 0
     assert "eval_1_episodes_seed3" in json.loads((ship / "iql_a.json").read_text())
+
+
+def _a_run_folder(tmp_path) -> Path:
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(shipped_checkpoint("marlsp", "a"), run / "checkpoints" / "final.pt")
+    return run
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["rollout", "--episodes", "0"], "--episodes: 0 is not >= 1"),
+    (["rollout", "--max-steps", "-3"], "--max-steps: -3 is not >= 1"),
+    (["evaluate", "--episodes", "0"], "--episodes: 0 is not >= 1"),
+    (["ship", "some_run", "--episodes", "0"], "--episodes: 0 is not >= 1"),
+    (["demo", "--episodes", "-2"], "--episodes: -2 is not >= 1"),
+    (["rollout", "--device", "gpu9"], "--device 'gpu9': not a torch device"),
+])
+def test_counts_and_devices_are_refused_in_one_line(capsys, tmp_path, argv, words):
+    line = _error(capsys, [*argv, "--out", str(tmp_path / "out")] if argv[0] != "ship" else argv)
+    assert words in line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
+def test_an_unavailable_cuda_device_is_one_line(capsys, tmp_path):
+    for argv in (["rollout", "--device", "cuda", "--out", str(tmp_path / "r")],
+                 ["evaluate", "--algos", "gradient", "--device", "cuda:0", "--out", str(tmp_path / "e")],
+                 ["train", "--device", "cuda", "--logdir", str(tmp_path / "t")]):
+        assert "CUDA is not available" in _error(capsys, argv)
+
+
+def test_demo_names_what_is_wrong_with_its_checkpoint(capsys, tmp_path):
+    run = _a_run_folder(tmp_path)
+    line = _error(capsys, ["demo", "--checkpoint", str(run), "--out", str(tmp_path / "d")])
+    assert "is a folder" in line and str(run / "checkpoints" / "final.pt") in line
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint\n")
+    line = _error(capsys, ["demo", "--checkpoint", str(text), "--out", str(tmp_path / "d")])
+    assert "corrupt or unreadable" in line and len(line) < 250
+    line = _error(capsys, ["demo", "--set", "n_pois=10", "--episodes", "1",
+                           "--out", str(tmp_path / "d")])
+    assert "MLP actor" in line and "M=10" in line
+    assert not (tmp_path / "d").exists()
+
+
+def test_evaluate_on_a_runs_checkpoints_folder_points_at_ship(capsys, tmp_path):
+    run = _a_run_folder(tmp_path)
+    line = _error(capsys, ["evaluate", "--scenarios", "a", "--algos", "marlsp", "--checkpoint-dir",
+                           str(run / "checkpoints"), "--out", str(tmp_path / "e")])
+    assert "lacks marlsp_a.pt" in line and "safe-coverage ship" in line
+
+
+def test_each_commands_set_example_is_one_it_accepts():
+    """The --set example in `train --help` names TrainConfig keys and env.FIELD, which train
+    accepts; the env commands' example names CoverageConfig fields."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    examples = {}
+    for name in ("train", "rollout", "evaluate", "demo"):
+        text = next(a.help for a in sub.choices[name]._actions if "--set" in a.option_strings)
+        examples[name] = re.search(r"\(e\.g\. (.*)\)$", text).group(1).split(", ")
+    load_config("fast", parse_override_items(examples["train"]))
+    from safe_coverage.envs import make_config
+
+    for name in ("rollout", "evaluate", "demo"):
+        make_config("a", **parse_override_items(examples[name], scope="env"))

@@ -129,7 +129,10 @@ def find_checkpoints(algos: list[str], scenarios: list[str],
         held = sorted(p.name for p in folder.glob("*.pt")) or ["no .pt file"]
         raise CheckpointError(
             f"{folder} lacks {', '.join(missing)} (it holds {', '.join(held)}); pass the "
-            "algorithms and scenarios it has, or drop --checkpoint-dir for the shipped ones")
+            "algorithms and scenarios it has, or drop --checkpoint-dir for the shipped ones"
+            + ("; a run's checkpoints/ folder holds final.pt: `safe-coverage ship RUN --out "
+               "DIR` writes ALGO_SCENARIO.pt into DIR" if {"final.pt", "last.pt"} & set(held)
+               else ""))
     return found
 
 

@@ -114,7 +114,9 @@ def load_checkpoint(path: str | Path, *, expect: dict[str, Any] | None = None) -
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {exc}") from exc
+        # torch's own message runs to a page of weights_only advice: name the failure only
+        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable (torch.load raised "
+                              f"{type(exc).__name__}; --debug shows its message)") from exc
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a safe-coverage checkpoint")
     if data.get("version") != VERSION:
