@@ -506,3 +506,17 @@ def test_shipped_checkpoints_have_provenance_and_load(algo, scenario):
         with torch.no_grad():
             metrics, _ = run_episodes(env, trained.policy, max_steps=10)
         assert not metrics["collision_episode"].any() and metrics["connectivity_episode"].all()
+
+
+def test_a_second_run_into_a_used_logdir_is_refused_and_leaves_it_as_it_was(tmp_path):
+    """Trainer.train() never writes over another run: a logdir holding config.json or
+    checkpoints/ is refused unless resume=True (which continues it)."""
+    cfg = tiny("maddpg", tmp_path, total_frames=128)
+    Trainer(cfg).train()
+    run = tmp_path / "maddpg"
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        Trainer(cfg).train()
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    c = Trainer(tiny("maddpg", tmp_path, total_frames=192)).train(resume=True)["counters"]
+    assert c["frames"] == 192

@@ -312,7 +312,22 @@ class Trainer:
         return collector
 
     def train(self, resume: bool = False) -> dict[str, Any]:
+        """Train into `cfg.logdir` until `total_frames` (or `time_budget_s`).
+
+        Args:
+            resume: continue the run in `cfg.logdir` from its `checkpoints/last.pt`.
+
+        Raises:
+            FileExistsError: `cfg.logdir` already holds a run (`config.json` or
+                `checkpoints/`) and `resume` is False: a run never writes over another.
+        """
         cfg, p = self.cfg, self.parts
+        if not resume and ((self.logdir / "config.json").exists()
+                           or (self.logdir / "checkpoints").exists()):
+            raise FileExistsError(
+                f"TrainConfig.logdir={str(self.logdir)!r} already holds a run; pass "
+                "train(resume=True) to continue it, or another logdir (the command line's "
+                "--overwrite deletes it first)")
         self.logdir.mkdir(parents=True, exist_ok=True)
         if resume:
             last = self.logdir / "checkpoints" / "last.pt"
