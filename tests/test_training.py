@@ -520,3 +520,13 @@ def test_a_second_run_into_a_used_logdir_is_refused_and_leaves_it_as_it_was(tmp_
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
     c = Trainer(tiny("maddpg", tmp_path, total_frames=192)).train(resume=True)["counters"]
     assert c["frames"] == 192
+
+
+def test_a_budget_that_is_not_whole_batches_runs_whole_batches_without_torchrls_warning(tmp_path):
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        c = Trainer(tiny("maddpg", tmp_path, total_frames=100)).train()["counters"]
+    assert c["frames"] == 128  # two batches of 64, as the collector always ran
+    assert not [w for w in caught if "divisible" in str(w.message)]

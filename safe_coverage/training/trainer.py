@@ -271,8 +271,11 @@ class Trainer:
                 (`check_main_guard`), or the Ray cluster has too few CPUs.
         """
         cfg = self.cfg
+        # a collector runs whole batches: it collects up to the next multiple of
+        # frames_per_batch anyway, so ask for that (and spare the user TorchRL's warning)
+        whole = -(-total_frames // cfg.frames_per_batch) * cfg.frames_per_batch
         kwargs = dict(
-            frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, device=cfg.device,
+            frames_per_batch=cfg.frames_per_batch, total_frames=whole, device=cfg.device,
             init_random_frames=(0 if self.algorithm.on_policy()
                                 else max(0, cfg.init_random_frames - self.counters["frames"])),
             exploration_type=ExplorationType.RANDOM,
