@@ -61,7 +61,8 @@ def main(argv=None) -> dict:
     rows, note = [], ""
     for n in args.num_envs:
         ours = CoverageEnv(num_envs=n, device=args.device, seed=0)
-        vmas, note_n = (None, "skipped") if args.no_vmas else make_vmas(n, args.device)
+        vmas, note_n = ((None, "VMAS columns skipped (--no-vmas)") if args.no_vmas
+                         else make_vmas(n, args.device))
         note = note or note_n
         r_ours, r_vmas = [], []
         for _ in range(args.repeats):
