@@ -256,10 +256,6 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-def _is_run_folder(path: Path) -> bool:
-    return (path / "config.json").is_file() or (path / "checkpoints").is_dir()
-
-
 def _run_folder(args: argparse.Namespace) -> Path:
     """The run folder of `train`: unique by default; a used one only with --resume or
     --overwrite; --resume needs the folder's last checkpoint (and creates nothing)."""
@@ -285,7 +281,9 @@ def _run_folder(args: argparse.Namespace) -> Path:
         if not args.overwrite:
             raise CLIError(f"the run folder {logdir} is already used; pass --resume to continue "
                            "it, --overwrite to replace it, or another --logdir")
-        if not _is_run_folder(logdir):
+        from .training import is_run_folder
+
+        if not is_run_folder(logdir):
             raise CLIError(f"--overwrite: {logdir} is not a run folder (no config.json or "
                            "checkpoints/); refusing to delete it")
         shutil.rmtree(logdir)

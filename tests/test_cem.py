@@ -40,6 +40,13 @@ def _state(env: CoverageEnv, pos, vel, poi, cov):
     return td
 
 
+def _features_of(policy: CostAssignmentPolicy, td):
+    """`policy.feature_tensor` on the state in `td`."""
+    X, V = td["agents", "position"], td["agents", "velocity"]
+    P, C = td["poi_position"], td["poi_coverage"]
+    return policy.feature_tensor(X, V, P, C, torch.cdist(X, P))
+
+
 def test_every_feature_matches_its_definition_on_a_hand_made_state():
     cfg = make_config("a", n_agents=2, n_pois=3)
     env = CoverageEnv(cfg, num_envs=1, seed=0)
@@ -88,11 +95,7 @@ def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
     ref = CostAssignmentPolicy(cfg, features=("cohesion", "need", "isolation"))
     for cov, rho in (([0.0, 1.0, 0.0, 0.0], 0.0), ([0.0, 1.0, cs, 0.0], 0.25),
                      ([cs, 1.0, cs, cs + 1.0], 0.75)):
-        td = _state(env, x, v, p, cov)
-        X, V, P, C = (td["agents", "position"], td["agents", "velocity"], td["poi_position"],
-                      td["poi_coverage"])
-        F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P))
-        R = ref.feature_tensor(X, V, P, C, torch.cdist(X, P))
+        F, R = (_features_of(policy, _state(env, x, v, p, cov)) for policy in (pi, ref))
         torch.testing.assert_close(F[..., 0], R[..., 0])
         torch.testing.assert_close(F[..., 1], rho * R[..., 1])
         torch.testing.assert_close(F[..., 2], rho * R[..., 0])
@@ -112,11 +115,7 @@ def test_a_near_gated_feature_switches_on_an_uncovered_poi_within_rc_of_the_cent
     ref = CostAssignmentPolicy(cfg, features=("cohesion", "need"))
     for cov, nu in (([0.0, 0.0, 0.0], 1.0), ([cs, 0.0, 0.0], 0.0), ([cs, 0.0, cs], 0.0),
                     ([0.0, cs, cs], 1.0)):
-        td = _state(env, x, v, p, cov)
-        X, V, P, C = (td["agents", "position"], td["agents", "velocity"], td["poi_position"],
-                      td["poi_coverage"])
-        F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P))
-        R = ref.feature_tensor(X, V, P, C, torch.cdist(X, P))
+        F, R = (_features_of(policy, _state(env, x, v, p, cov)) for policy in (pi, ref))
         torch.testing.assert_close(F[..., 0], R[..., 0])
         torch.testing.assert_close(F[..., 1], nu * R[..., 0])
         torch.testing.assert_close(F[..., 2], nu * R[..., 1])

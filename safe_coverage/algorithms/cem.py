@@ -116,17 +116,18 @@ GATES = (PROGRESS, NEAR)
 """The suffixes of the gated cost features."""
 
 
-def _ungated(name: str) -> str:
+def _split_gate(name: str) -> tuple[str, str | None]:
+    """`NAME_gate` -> (`NAME`, gate suffix); an ungated name -> (name, None)."""
     for gate in GATES:
         if name.endswith(gate):
-            return name.removesuffix(gate)
-    return name
+            return name.removesuffix(gate), gate
+    return name, None
 
 
 def is_feature(name: str) -> bool:
     """Whether `name` is a weight's name: a cost feature of `FEATURES` (optionally with one
     of the suffixes `GATES`) or a motion term of `MOTION_TERMS`."""
-    return isinstance(name, str) and (_ungated(name) in FEATURES or name in MOTION_TERMS)
+    return isinstance(name, str) and (_split_gate(name)[0] in FEATURES or name in MOTION_TERMS)
 
 
 def _accepted() -> str:
@@ -204,19 +205,19 @@ class CostAssignmentPolicy(AssignmentPolicy):
         `NAME` times whether an uncovered PoI lies within `R_c` of the team centroid."""
         cfg = self.config
         B = dist.shape[0]
+        split = [_split_gate(f) for f in self.cost_features]
         base = {name: self._feature(name, x, v, poi, coverage, dist)
-                for name in dict.fromkeys(_ungated(f) for f in self.cost_features)}
-        gates = {}
-        if any(f.endswith(PROGRESS) for f in self.cost_features):
+                for name in dict.fromkeys(name for name, _ in split)}
+        used = {gate for _, gate in split}
+        gates = {None: 1.0}
+        if PROGRESS in used:
             covered = coverage >= cfg.coverage_target
             gates[PROGRESS] = covered.to(dist.dtype).mean(-1).view(B, 1, 1)
-        if any(f.endswith(NEAR) for f in self.cost_features):
+        if NEAR in used:
             coh = torch.cdist(x.mean(-2, keepdim=True), poi)  # [B, 1, M]
             near = (coh <= cfg.comm_radius) & (coverage < cfg.coverage_target).unsqueeze(1)
             gates[NEAR] = near.any(-1).to(dist.dtype).view(B, 1, 1)
-        return torch.stack([base[f] if f == _ungated(f)
-                            else gates[f[len(_ungated(f)):]] * base[_ungated(f)]
-                            for f in self.cost_features], -1)
+        return torch.stack([gates[gate] * base[name] for name, gate in split], -1)
 
     def _feature(self, name: str, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
                  dist: Tensor) -> Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import TrainConfig, TrainConfigError, load_config, parse_override_items, preset_names
 from .loading import TrainedPolicy, load_trained
-from .trainer import Trainer, make_env
+from .trainer import Trainer, is_run_folder, make_env
 
 __all__ = [
     "CheckpointError",
@@ -13,6 +13,7 @@ __all__ = [
     "TrainConfigError",
     "TrainedPolicy",
     "Trainer",
+    "is_run_folder",
     "load_trained",
     "load_checkpoint",
     "load_config",

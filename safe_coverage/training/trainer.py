@@ -46,9 +46,15 @@ from .distributed import (
 )
 from .logging import EpisodeTracker, RunLogger
 
-__all__ = ["SAFE_KEY", "Trainer", "load_policy_weights", "make_env"]
+__all__ = ["SAFE_KEY", "Trainer", "is_run_folder", "load_policy_weights", "make_env"]
 
 _POLICY_FIELDS = ("algo", "hidden", "depth", "share_params", "actor_output")
+
+
+def is_run_folder(path: str | Path) -> bool:
+    """Whether `path` holds a training run (its `config.json` or `checkpoints/`)."""
+    path = Path(path)
+    return (path / "config.json").is_file() or (path / "checkpoints").is_dir()
 
 
 def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
@@ -325,8 +331,7 @@ class Trainer:
                 `checkpoints/`) and `resume` is False: a run never writes over another.
         """
         cfg, p = self.cfg, self.parts
-        if not resume and ((self.logdir / "config.json").exists()
-                           or (self.logdir / "checkpoints").exists()):
+        if not resume and is_run_folder(self.logdir):
             raise FileExistsError(
                 f"TrainConfig.logdir={str(self.logdir)!r} already holds a run; pass "
                 "train(resume=True) to continue it, or another logdir (the command line's "
