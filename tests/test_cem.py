@@ -9,7 +9,12 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_coverage.algorithms import get_algorithm
-from safe_coverage.algorithms.cem import FEATURES, CEMPopulation, CostAssignmentPolicy
+from safe_coverage.algorithms.cem import (
+    FEATURES,
+    LATE_SCALE,
+    CEMPopulation,
+    CostAssignmentPolicy,
+)
 from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.policies.assignment import (
     MOTION_SCALE,
@@ -122,6 +127,63 @@ def test_a_near_gated_feature_switches_on_an_uncovered_poi_within_rc_of_the_cent
     assert pi.features == ("cohesion", "cohesion_near", "need_near")
     with pytest.raises(ValueError, match="'_near'"):
         CostAssignmentPolicy(cfg, features=("cohesion", "consensus_near"))
+
+
+def test_a_late_feature_switches_on_at_the_searched_threshold_per_env():
+    """`NAME_late` = `NAME` once the covered fraction reaches theta = clip(w / LATE_SCALE,
+    0, 1) and 0 before; with per-env weights, each env uses its own threshold."""
+    cfg = make_config("a", n_agents=2, n_pois=4)
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    cs = cfg.coverage_target
+    x, v = [[0.0, 0.0], [4.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]
+    p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0], [6.0, 6.0]]
+    names = ("cohesion", "cohesion_late", "need_late", "late_threshold")
+    pi = CostAssignmentPolicy(cfg, features=names, weights=[1.0, -1.0, 2.0, 0.5 * LATE_SCALE])
+    ref = CostAssignmentPolicy(cfg, features=("cohesion", "need"))
+    assert float(pi.threshold()) == 0.5
+    assert len(pi.cost_features) == 3  # the threshold weighs no feature
+    for cov, on in (([0.0, 1.0, 0.0, 0.0], 0.0), ([cs, 1.0, 0.0, 0.0], 0.0),
+                    ([cs, 1.0, cs, 0.0], 1.0), ([cs, 1.0, cs, cs + 1.0], 1.0)):
+        td = _state(env, x, v, p, cov)
+        F, R = _features_of(pi, td), _features_of(ref, td)
+        torch.testing.assert_close(F[..., 0], R[..., 0])
+        torch.testing.assert_close(F[..., 1], on * R[..., 0])
+        torch.testing.assert_close(F[..., 2], on * R[..., 1])
+        # the cost the threshold leads to: cohesion's weight 1 before, 0 after
+        X, V, P, C = (td[k] for k in (("agents", "position"), ("agents", "velocity"),
+                                      "poi_position", "poi_coverage"))
+        D = torch.cdist(X, P)
+        expected = D + (1 - on) * R[..., 0] + on * 2.0 * R[..., 1]
+        got = pi.learned_cost(X, V, P, C, D)
+        finite = torch.isfinite(got)
+        torch.testing.assert_close(got[finite], expected[finite])
+    # per env: two copies of a state with half the PoIs covered, thresholds 0.2 and 0.9
+    td = _state(env, x, v, p, [cs, 1.0, cs, 0.0])
+    X, V, P, C = (torch.cat([td[k]] * 2) for k in (("agents", "position"),
+                                                    ("agents", "velocity"),
+                                                    "poi_position", "poi_coverage"))
+    W = torch.tensor([[1.0, -1.0, 2.0, 2.0], [1.0, -1.0, 2.0, 9.0]], dtype=torch.float64)
+    torch.testing.assert_close(pi.threshold(W), torch.tensor([0.2, 0.9], dtype=torch.float64))
+    F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P), pi.threshold(W))
+    assert F[0, ..., 1].abs().max() > 0 and F[1, ..., 1].abs().max() == 0
+    # clipped to [0, 1]
+    W = torch.tensor([[0.0, 0.0, 0.0, -3.0], [0.0, 0.0, 0.0, 25.0]], dtype=torch.float64)
+    torch.testing.assert_close(pi.threshold(W), torch.tensor([0.0, 1.0], dtype=torch.float64))
+    for bad in (("cohesion", "cohesion_late"), ("cohesion", "late_threshold"),
+                ("late_threshold", "centroid_pull")):
+        with pytest.raises(ValueError, match="'late_threshold' exactly when"):
+            CostAssignmentPolicy(cfg, features=bad)
+
+
+def test_late_features_validate_train_and_load(tmp_path):
+    feats = ("cohesion", "cohesion_late", "late_threshold")
+    trainer, trained = _train_and_load(tmp_path, cem_features=feats,
+                                       cem_init={"cohesion": 10.0, "late_threshold": 5.0})
+    assert trained.policy.features == feats
+    assert torch.equal(trained.policy.weights, trainer.parts.policy.weights)
+    assert trained.policy.threshold() == trainer.parts.policy.threshold()
+    with pytest.raises(TrainConfigError, match="cem_features.*'late_threshold' exactly when"):
+        _cfg(cem_features=("cohesion", "cohesion_late"))
 
 
 def _train_and_load(tmp_path, **fields):

@@ -76,8 +76,11 @@ from .base import Algorithm, AlgorithmParts, register_algorithm
 __all__ = [
     "FEATURES",
     "GATES",
+    "LATE",
+    "LATE_SCALE",
     "NEAR",
     "PROGRESS",
+    "THRESHOLD",
     "CEM",
     "CEMObjective",
     "CEMPopulation",
@@ -112,7 +115,23 @@ an uncovered PoI lies within $R_c$ of the team centroid and 0 while every uncove
 farther, so that the weight of `NAME` is $w + w'$ while the team is among PoIs and $w$
 while it must travel to them (with both `NAME` and `NAME_near`)."""
 
-GATES = (PROGRESS, NEAR)
+LATE = "_late"
+r"""Suffix of a switched feature: `NAME_late` is $\mathbb{1}[\rho \ge \theta]\, f_{NAME}(i, j)$,
+with $\rho$ the env's covered fraction of PoIs and $\theta$ a threshold that is searched
+with the weights (the weight `THRESHOLD`), so that the weight of `NAME` is $w$ until the
+team has covered the fraction $\theta$ of the PoIs and $w + w'$ from then on (with both
+`NAME` and `NAME_late`)."""
+
+THRESHOLD = "late_threshold"
+r"""The weight $w_\theta$ that sets the threshold of the `_late` features,
+$\theta = \operatorname{clip}(w_\theta / s_\theta, 0, 1)$ with $s_\theta$ = `LATE_SCALE`:
+chosen in `cem_features` exactly when a `_late` feature is."""
+
+LATE_SCALE = 10.0
+r"""$s_\theta$: $w_\theta$ counts tenths of the PoIs, so a search step of the cost weights'
+size (1-2) moves the threshold by 0.1-0.2."""
+
+GATES = (PROGRESS, NEAR, LATE)
 """The suffixes of the gated cost features."""
 
 
@@ -126,13 +145,25 @@ def _split_gate(name: str) -> tuple[str, str | None]:
 
 def is_feature(name: str) -> bool:
     """Whether `name` is a weight's name: a cost feature of `FEATURES` (optionally with one
-    of the suffixes `GATES`) or a motion term of `MOTION_TERMS`."""
-    return isinstance(name, str) and (_split_gate(name)[0] in FEATURES or name in MOTION_TERMS)
+    of the suffixes `GATES`), a motion term of `MOTION_TERMS` or `THRESHOLD`."""
+    return isinstance(name, str) and (_split_gate(name)[0] in FEATURES or name in MOTION_TERMS
+                                      or name == THRESHOLD)
 
 
 def _accepted() -> str:
     return (f"distinct names of {list(FEATURES)} (each optionally with the suffix "
-            f"{' or '.join(map(repr, GATES))}) or of the motion terms {list(MOTION_TERMS)}")
+            f"{' or '.join(map(repr, GATES))}) or of the motion terms {list(MOTION_TERMS)}, "
+            f"with at least one cost feature, and {THRESHOLD!r} exactly when a "
+            f"{LATE!r} feature is chosen")
+
+
+def features_ok(features: tuple[str, ...] | list[str]) -> bool:
+    """Whether `features` name a valid weight vector (`_accepted`)."""
+    features = tuple(features)
+    late = any(_split_gate(f)[1] == LATE for f in features if isinstance(f, str))
+    return (all(map(is_feature, features)) and len(set(features)) == len(features)
+            and any(f not in MOTION_TERMS and f != THRESHOLD for f in features)
+            and late == (THRESHOLD in features))
 
 MATCHINGS = {"hungarian": hungarian_assignment, "greedy": greedy_assignment}
 
@@ -144,8 +175,9 @@ class CostAssignmentPolicy(AssignmentPolicy):
         config: the env's `CoverageConfig`.
 
     Keyword Args:
-        features: names of `FEATURES` (cost features, optionally gated) and of
-            `MOTION_TERMS`, in the order of `weights`; at least one cost feature.
+        features: names of `FEATURES` (cost features, optionally gated), of
+            `MOTION_TERMS` and `THRESHOLD` (with the `_late` features), in the order of
+            `weights`; at least one cost feature.
         matching: `"hungarian"` or `"greedy"`.
         weights: initial weights, one per feature (default: zeros).
         action_key: where the acceleration is written.
@@ -163,11 +195,9 @@ class CostAssignmentPolicy(AssignmentPolicy):
                  action_key: tuple[str, ...] = ("agents", "action")) -> None:
         super().__init__(config, cohesion=0.0, action_key=action_key)
         features = tuple(features)
-        unknown = [f for f in features if not is_feature(f)]
-        cost = tuple(f for f in features if f not in MOTION_TERMS)
-        if unknown or not cost or len(set(features)) != len(features):
-            raise ValueError(f"features={list(features)}: a list of {_accepted()}, with at "
-                             "least one cost feature")
+        if not features_ok(features):
+            raise ValueError(f"features={list(features)}: a list of {_accepted()}")
+        cost = tuple(f for f in features if f not in MOTION_TERMS and f != THRESHOLD)
         if matching not in MATCHINGS:
             raise ValueError(f"matching={matching!r}: accepted values: {list(MATCHINGS)}")
         self.features, self.matching = features, matching
@@ -182,6 +212,7 @@ class CostAssignmentPolicy(AssignmentPolicy):
         index = {f: k for k, f in enumerate(features)}
         self._cost_index = [index[f] for f in cost]
         self._motion_index = [index[f] for f in self.motion_terms]
+        self._threshold_index = [index[f] for f in features if f == THRESHOLD]
 
     def motion_weights(self) -> Tensor:
         return self.weights[self._motion_index]
@@ -198,11 +229,21 @@ class CostAssignmentPolicy(AssignmentPolicy):
         w = self.weights if weights is None else weights
         return w[..., self._cost_index], w[..., self._motion_index]
 
+    def threshold(self, weights: Tensor | None = None) -> Tensor | None:
+        """$\theta$ of the `_late` features (`THRESHOLD`), `[]` or per env `[B]`; None
+        without them."""
+        if not self._threshold_index:
+            return None
+        w = self.weights if weights is None else weights
+        return (w[..., self._threshold_index[0]] / LATE_SCALE).clamp(0.0, 1.0)
+
     def feature_tensor(self, x: Tensor, v: Tensor, poi: Tensor, coverage: Tensor,
-                       dist: Tensor) -> Tensor:
+                       dist: Tensor, threshold: Tensor | None = None) -> Tensor:
         """The cost features `[B, N, M, K_c]` (`cost_features`, finite everywhere); a gated
         `NAME_progress` is `NAME` times the env's covered fraction of PoIs, `NAME_near`
-        `NAME` times whether an uncovered PoI lies within `R_c` of the team centroid."""
+        `NAME` times whether an uncovered PoI lies within `R_c` of the team centroid,
+        `NAME_late` `NAME` times whether that fraction is >= `threshold` (`[]` or `[B]`;
+        default: `self.threshold()`)."""
         cfg = self.config
         B = dist.shape[0]
         split = [_split_gate(f) for f in self.cost_features]
@@ -210,9 +251,13 @@ class CostAssignmentPolicy(AssignmentPolicy):
                 for name in dict.fromkeys(name for name, _ in split)}
         used = {gate for _, gate in split}
         gates = {None: 1.0}
+        covered = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1)  # [B]
         if PROGRESS in used:
-            covered = coverage >= cfg.coverage_target
-            gates[PROGRESS] = covered.to(dist.dtype).mean(-1).view(B, 1, 1)
+            gates[PROGRESS] = covered.view(B, 1, 1)
+        if LATE in used:
+            theta = self.threshold() if threshold is None else threshold
+            late = covered >= theta.to(dist.dtype).expand(B)
+            gates[LATE] = late.to(dist.dtype).view(B, 1, 1)
         if NEAR in used:
             coh = torch.cdist(x.mean(-2, keepdim=True), poi)  # [B, 1, M]
             near = (coh <= cfg.comm_radius) & (coverage < cfg.coverage_target).unsqueeze(1)
@@ -259,7 +304,8 @@ class CostAssignmentPolicy(AssignmentPolicy):
         `[B, K]` (default: `self.weights`; only the cost features' entries count)."""
         w = self._split(weights)[0].to(dist.dtype)
         w = w.view(-1, 1, 1, w.shape[-1]) if w.dim() == 2 else w
-        c = dist + (self.feature_tensor(x, v, poi, coverage, dist) * w).sum(-1)
+        f = self.feature_tensor(x, v, poi, coverage, dist, self.threshold(weights))
+        c = dist + (f * w).sum(-1)
         uncovered = (coverage < self.config.coverage_target).unsqueeze(1)
         return torch.where(uncovered, c, torch.full_like(c, _INF))
 
@@ -428,10 +474,8 @@ class CEM(Algorithm):
         from ..envs.config import make_config
 
         feats = cfg.cem_features
-        if (len(set(feats)) != len(feats) or not all(map(is_feature, feats))
-                or all(f in MOTION_TERMS for f in feats)):
-            fail("cem_features", f"must be a list of {_accepted()}, with at least one cost "
-                                 "feature")
+        if not features_ok(feats):
+            fail("cem_features", f"must be a list of {_accepted()}")
         init = cfg.cem_init
         if any(k not in feats for k in init) or any(
                 isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
