@@ -17,7 +17,9 @@ The real runs (about an hour each on 2 CPU cores with the ``fast`` preset) are::
 
     safe-coverage train --algo marlsp --scenario a --preset fast --seed 0 --logdir runs/marlsp_a
     safe-coverage train --algo maddpg --scenario a --preset fast --seed 0 --logdir runs/maddpg_a
-    safe-coverage evaluate --scenarios a --checkpoint-dir runs/table1_checkpoints
+    safe-coverage ship runs/marlsp_a --out my_checkpoints --episodes 100
+    safe-coverage ship runs/maddpg_a --out my_checkpoints --episodes 100
+    safe-coverage evaluate --scenarios a --algos marlsp,maddpg --checkpoint-dir my_checkpoints
 
 Run ``python examples/train_and_evaluate.py`` (``--smoke`` for the small CI budget).
 """
@@ -25,6 +27,7 @@ Run ``python examples/train_and_evaluate.py`` (``--smoke`` for the small CI budg
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import os
 import tempfile
@@ -41,6 +44,7 @@ parser.add_argument("--logdir", default=None, help="where runs go (default: a te
 args = parser.parse_args()
 smoke = args.smoke or os.environ.get("SAFE_COVERAGE_SMOKE") == "1"
 torch.set_num_threads(1)
+logging.getLogger("torchrl").setLevel(logging.WARNING)  # the collectors' INFO lines
 logroot = Path(args.logdir or tempfile.mkdtemp(prefix="safe_coverage_"))
 
 # --- a tiny budget on top of the `fast` preset ---------------------------------------------
