@@ -42,9 +42,8 @@ def episode_arrays(rollout: TensorDictBase, env_index: int = 0) -> dict[str, np.
     }
 
 
-def _draw(ax, arrays: dict, config, t: int, title: str | None) -> None:
-    pos, cov = arrays["positions"], arrays["coverage"]
-    n = pos.shape[1]
+def _draw_static(ax, arrays: dict, config) -> None:
+    """What every frame shares: the arena, its obstacles and the axes."""
     L = config.area_size
     ax.clear()
     ax.set_xlim(-0.05 * L, 1.05 * L)
@@ -55,23 +54,41 @@ def _draw(ax, arrays: dict, config, t: int, title: str | None) -> None:
     for ob in arrays["obstacles"]:
         ax.add_patch(plt.Rectangle((ob[0] - side / 2, ob[1] - side / 2), side, side, color="black"))
         ax.add_patch(plt.Circle(ob, config.obstacle_safe_distance, fill=False, ls=":", color="black"))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def _draw_state(ax, arrays: dict, config, t: int) -> tuple[list, str]:
+    """The state at step `t` (PoIs, links, paths so far, UAVs): its artists and the
+    default title."""
+    pos, cov = arrays["positions"], arrays["coverage"]
+    n = pos.shape[1]
+    L = config.area_size
     covered = cov[t] >= config.coverage_target
-    ax.scatter(*arrays["poi"][~covered].T, s=18, c="black", zorder=3, label="PoI (uncovered)")
-    ax.scatter(*arrays["poi"][covered].T, s=18, c="tab:green", zorder=3, label="PoI (covered)")
+    artists = [
+        ax.scatter(*arrays["poi"][~covered].T, s=18, c="black", zorder=3, label="PoI (uncovered)"),
+        ax.scatter(*arrays["poi"][covered].T, s=18, c="tab:green", zorder=3, label="PoI (covered)"),
+    ]
     now = pos[t]
     for i in range(n):
         for j in range(i + 1, n):
             if np.linalg.norm(now[i] - now[j]) <= config.comm_radius:
-                ax.plot(*np.stack([now[i], now[j]]).T, color="gold", lw=1.2, zorder=1)
+                artists += ax.plot(*np.stack([now[i], now[j]]).T, color="gold", lw=1.2, zorder=1)
     for i in range(n):
         c = _COLORS[i % len(_COLORS)]
-        ax.plot(*pos[: t + 1, i].T, color=c, lw=1.2)
-        ax.scatter(*pos[0, i], marker="x", color=c, s=20)
-        ax.add_patch(plt.Circle(now[i], config.sensing_radius, fill=False, ls="--", color=c, lw=0.8))
-        ax.add_patch(plt.Circle(now[i], max(config.uav_radius, 0.01 * L), color=c, zorder=4))
-    ax.set_title(title or f"step {t}: {covered.sum()}/{covered.size} PoIs covered")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+        artists += ax.plot(*pos[: t + 1, i].T, color=c, lw=1.2)
+        artists.append(ax.scatter(*pos[0, i], marker="x", color=c, s=20))
+        artists.append(ax.add_patch(plt.Circle(now[i], config.sensing_radius, fill=False, ls="--",
+                                               color=c, lw=0.8)))
+        artists.append(ax.add_patch(plt.Circle(now[i], max(config.uav_radius, 0.01 * L), color=c,
+                                               zorder=4)))
+    return artists, f"step {t}: {covered.sum()}/{covered.size} PoIs covered"
+
+
+def _draw(ax, arrays: dict, config, t: int, title: str | None) -> None:
+    _draw_static(ax, arrays, config)
+    default = _draw_state(ax, arrays, config, t)[1]
+    ax.set_title(title or default)
 
 
 def plot_trajectory(
@@ -121,15 +138,35 @@ def plot_comparison(
 def animate_trajectory(
     rollout: TensorDictBase, config, path: str | Path, *, env_index: int = 0, fps: int = 8
 ) -> Path:
-    """Write an animated GIF of one episode (one frame per step)."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    """Write an animated GIF of one episode (one frame per step, `fps` frames a second).
 
+    The arena and axes are rendered once; each frame restores them and draws only the
+    state of its step (blitting), so a frame costs its own artists, not a whole figure.
+    """
+    from PIL import Image
+
+    if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
+        raise ValueError(f"animate_trajectory: fps must be an integer >= 1, got {fps!r}")
     arrays = episode_arrays(rollout, env_index)
-    fig, ax = plt.subplots(figsize=(5, 5))
-    frames = arrays["positions"].shape[0]
-    anim = FuncAnimation(fig, lambda t: _draw(ax, arrays, config, t, None), frames=frames)
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=70)
+    _draw_static(ax, arrays, config)
+    title = ax.set_title(" ")  # placed by the full render, blank in the background
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    frames = []
+    for t in range(arrays["positions"].shape[0]):
+        fig.canvas.restore_region(background)
+        artists, text = _draw_state(ax, arrays, config, t)
+        title.set_text(text)
+        for artist in sorted(artists, key=lambda a: a.get_zorder()) + [title]:
+            ax.draw_artist(artist)
+        rgb = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
+        frames.append(rgb.quantize(colors=256, method=Image.Quantize.MEDIANCUT))
+        for artist in artists:
+            artist.remove()
+    plt.close(fig)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=70)
-    plt.close(fig)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 / fps),
+                   loop=0)
     return path
