@@ -25,7 +25,8 @@ from safe_coverage.viz import plot_trajectory
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--smoke", action="store_true", help="small budget (CI)")
-parser.add_argument("--out", default="docs/img", help="folder for the picture")
+parser.add_argument("--out", default="out/img",
+                    help="folder for the picture (default out/img; the pages show docs/img)")
 args = parser.parse_args()
 smoke = args.smoke or os.environ.get("SAFE_COVERAGE_SMOKE") == "1"
 num_envs = 8 if smoke else 100

@@ -30,6 +30,7 @@ budget). Requires ``vmas`` (``pip install -e ".[vmas]"``).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 from pathlib import Path
 
@@ -55,7 +56,8 @@ from safe_coverage.shield import (  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--smoke", action="store_true", help="small budget (CI)")
-parser.add_argument("--out", default="docs/img", help="folder for the picture")
+parser.add_argument("--out", default="out/img",
+                    help="folder for the picture (default out/img; the pages show docs/img)")
 parser.add_argument("--envs", type=int, default=None, help="parallel episodes (seeds)")
 parser.add_argument("--steps", type=int, default=None, help="steps per episode")
 args = parser.parse_args()
@@ -63,6 +65,7 @@ smoke = args.smoke or os.environ.get("SAFE_COVERAGE_SMOKE") == "1"
 num_envs = args.envs or (16 if smoke else 64)
 steps = args.steps or (100 if smoke else 250)
 torch.set_num_threads(1)
+logging.getLogger("torchrl").setLevel(logging.WARNING)  # check_env_specs' INFO line
 N, SEED = 4, 0
 
 

@@ -220,8 +220,9 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     policy = _make_policy(args.policy, env, None if args.shield == "none"
                           else {"mode": args.shield, "backend": args.backend}, options)
     t0 = time.perf_counter()
+    # disable=None: a bar on a terminal only, none in a captured log
     with tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
-              disable=args.quiet) as bar:
+              disable=True if args.quiet else None) as bar:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(config.max_steps, policy, break_when_any_done=False,
                                   callback=lambda env_, td: bar.update(1))

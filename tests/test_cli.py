@@ -69,6 +69,9 @@ def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
     rows = {r["algo"]: r for r in data["rows"]}
     assert rows["marlsp"]["checkpoint"] == str(mine / "marlsp_a.pt")
     assert rows["gradient"]["checkpoint"] is None
+    for row, cell in zip(data["rows"], data["cells"]):  # the wall clock is in the rows too
+        assert row["wall_s_per_episode"] == cell["metrics"]["wall_s_per_episode"]["mean"] > 0
+    assert "wall_s_per_episode" in (out / "table1.csv").read_text().splitlines()[0]
     assert [c["checkpoint"] for c in data["cells"]] == [str(mine / "marlsp_a.pt"), None]
     assert data["meta"]["checkpoint_dir"] == str(mine)
     assert str(mine / "marlsp_a.pt") in (out / "table1.md").read_text()

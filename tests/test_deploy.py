@@ -173,6 +173,17 @@ def lab_controllers(policy, cfg, backend="torch"):
     return [UAVController(policy, i, config=cfg, backend=backend) for i in range(cfg.n_agents)]
 
 
+def test_bad_shield_options_are_refused_when_the_controller_is_built():
+    """Not at the first step in flight: an unknown key, a bad value, a bad backend."""
+    policy, cfg = build_policy()
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['bogus'\]; accepted: .*'eta'"):
+        UAVController(policy, 0, config=cfg, shield_options={"bogus": 1})
+    with pytest.raises(ValueError, match="shield_options=.*refused"):
+        UAVController(policy, 0, config=cfg, shield_options={"connectivity_edges": "some"})
+    with pytest.raises(ValueError, match="backend='nope' refused"):
+        UAVController(policy, 0, config=cfg, backend="nope")
+
+
 def test_controller_step_outputs_and_input_errors():
     policy, cfg = build_policy()
     ctrl = UAVController(policy, 2, config=cfg)

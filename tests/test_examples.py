@@ -89,6 +89,15 @@ def test_every_tutorial_page_includes_an_existing_example():
 
 
 @pytest.mark.parametrize("name", NAMES)
+def test_an_example_run_leaves_the_pages_pictures_alone(name):
+    """By default a script writes outside `docs/` (a smoke run must not replace the
+    full-budget picture a page shows); `--out docs/img` regenerates them on purpose."""
+    text = (EXAMPLES / f"{name}.py").read_text()
+    for default in re.findall(r'add_argument\(\s*"--(?:out|logdir)",\s*default=([^,)]+)', text):
+        assert "docs" not in default, f"examples/{name}.py writes to {default} by default"
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_example_has_a_docstring_and_a_smoke_switch(name):
     text = (EXAMPLES / f"{name}.py").read_text()
     assert text.startswith('"""'), f"examples/{name}.py must open with a docstring"

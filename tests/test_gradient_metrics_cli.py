@@ -116,6 +116,14 @@ def test_cli_rollout_writes_metrics_and_picture(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_cli_rollout_draws_no_progress_bar_into_a_captured_log(tmp_path, capsys):
+    """Without --quiet the table is printed, but the bar only goes to a terminal."""
+    assert main(["rollout", "--episodes", "2", "--max-steps", "5", "--out", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    assert "coverage_rate" in out
+    assert "\r" not in err and "rollout gradient" not in err, err
+
+
 def test_cli_rejects_unknown_override(tmp_path, capsys):
     assert main(["rollout", "--episodes", "2", "--set", "sensing_radus=2", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err

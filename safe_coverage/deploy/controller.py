@@ -223,6 +223,17 @@ class UAVController:
         self.shield_options = dict(shield_options or {})
         self.device = torch.device(device)
         self._shields: dict[int, Any] = {}
+        from ..training.config import shield_option_names
+
+        unknown = sorted(set(self.shield_options) - set(shield_option_names()))
+        if unknown:
+            raise ValueError(f"UAVController: shield_options has unknown key(s) {unknown}; "
+                             f"accepted: {shield_option_names()}")
+        try:  # the whole team's shield now: a bad value fails here, not in flight
+            self.shield(config.n_agents)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"UAVController: shield_options={self.shield_options} or "
+                             f"backend={self.backend!r} refused: {e}") from e
 
     # ------------------------------------------------------------------------------
     def shield(self, team_size: int):

@@ -314,7 +314,8 @@ def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | No
             row[f"paper_{k}"] = ref[list(TABLE_COLUMNS).index(k)] if ref else None
         if c.metrics:
             for extra in ("connectivity_step_rate", "collision_step_rate", "completed",
-                          "shield_intervention_rate", "shield_fallback_rate"):
+                          "shield_intervention_rate", "shield_fallback_rate",
+                          "wall_s_per_episode"):
                 if extra in c.metrics:
                     row[extra] = c.metrics[extra]["mean"]
         rows.append(row)
