@@ -241,8 +241,9 @@ def test_every_subcommand_reads_set_the_same_way(capsys, tmp_path, command):
     assert "must look like KEY=VALUE" in line
 
 
-def test_rollout_sets_a_tuple_field(tmp_path, capsys):
+def test_rollout_sets_a_tuple_field(tmp_path, capsys, monkeypatch):
     out = tmp_path / "r"
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)  # the bar is drawn on a terminal
     assert main(["rollout", "--episodes", "2", "--max-steps", "20", "--set", "spawn_center=[5,5]",
                  "dt=0.25", "u_max=4", "--out", str(out)]) == 0
     res = json.loads((out / "metrics.json").read_text())
