@@ -45,11 +45,24 @@ def _state(env: CoverageEnv, pos, vel, poi, cov):
     return td
 
 
+def _inputs(td):
+    """The policy's inputs in `td`: positions, velocities, PoIs, coverage."""
+    return (td["agents", "position"], td["agents", "velocity"], td["poi_position"],
+            td["poi_coverage"])
+
+
 def _features_of(policy: CostAssignmentPolicy, td):
     """`policy.feature_tensor` on the state in `td`."""
-    X, V = td["agents", "position"], td["agents", "velocity"]
-    P, C = td["poi_position"], td["poi_coverage"]
+    X, V, P, C = _inputs(td)
     return policy.feature_tensor(X, V, P, C, torch.cdist(X, P))
+
+
+def _two_uavs_four_pois():
+    """A one-env config of 2 UAVs and 4 PoIs, with a hand-made state `(x, v, p)`."""
+    cfg = make_config("a", n_agents=2, n_pois=4)
+    x, v = [[0.0, 0.0], [4.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]
+    p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0], [6.0, 6.0]]
+    return cfg, CoverageEnv(cfg, num_envs=1, seed=0), x, v, p
 
 
 def test_every_feature_matches_its_definition_on_a_hand_made_state():
@@ -61,9 +74,7 @@ def test_every_feature_matches_its_definition_on_a_hand_made_state():
     cov = [0.0, 1.0, cfg.coverage_target]  # the third PoI is covered
     td = _state(env, x, v, p, cov)
     pi = CostAssignmentPolicy(cfg, features=tuple(FEATURES))
-    X, V = td["agents", "position"], td["agents", "velocity"]
-    P, C = td["poi_position"], td["poi_coverage"]
-    F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P))[0]  # [N, M, K]
+    F = _features_of(pi, td)[0]  # [N, M, K]
     k = {name: i for i, name in enumerate(FEATURES)}
     rc, dt, cs = cfg.comm_radius, cfg.dt, cfg.coverage_target
     # centroid (2, 0): PoI 0 at distance sqrt(13), PoI 1 at sqrt(20)
@@ -90,11 +101,8 @@ def test_every_feature_matches_its_definition_on_a_hand_made_state():
 
 def test_a_progress_gated_feature_is_the_feature_times_the_covered_fraction():
     """`NAME_progress` = (fraction of PoIs covered) x `NAME`, per env; zero at the start."""
-    cfg = make_config("a", n_agents=2, n_pois=4)
-    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    cfg, env, x, v, p = _two_uavs_four_pois()
     cs = cfg.coverage_target
-    x, v = [[0.0, 0.0], [4.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]
-    p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0], [6.0, 6.0]]
     names = ("cohesion", "need_progress", "cohesion_progress", "isolation_progress")
     pi = CostAssignmentPolicy(cfg, features=names)
     ref = CostAssignmentPolicy(cfg, features=("cohesion", "need", "isolation"))
@@ -132,11 +140,8 @@ def test_a_near_gated_feature_switches_on_an_uncovered_poi_within_rc_of_the_cent
 def test_a_late_feature_switches_on_at_the_searched_threshold_per_env():
     """`NAME_late` = `NAME` once the covered fraction reaches theta = clip(w / LATE_SCALE,
     0, 1) and 0 before; with per-env weights, each env uses its own threshold."""
-    cfg = make_config("a", n_agents=2, n_pois=4)
-    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    cfg, env, x, v, p = _two_uavs_four_pois()
     cs = cfg.coverage_target
-    x, v = [[0.0, 0.0], [4.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]
-    p = [[0.0, 3.0], [4.0, 4.0], [10.0, 0.0], [6.0, 6.0]]
     names = ("cohesion", "cohesion_late", "need_late", "late_threshold")
     pi = CostAssignmentPolicy(cfg, features=names, weights=[1.0, -1.0, 2.0, 0.5 * LATE_SCALE])
     ref = CostAssignmentPolicy(cfg, features=("cohesion", "need"))
@@ -150,8 +155,7 @@ def test_a_late_feature_switches_on_at_the_searched_threshold_per_env():
         torch.testing.assert_close(F[..., 1], on * R[..., 0])
         torch.testing.assert_close(F[..., 2], on * R[..., 1])
         # the cost the threshold leads to: cohesion's weight 1 before, 0 after
-        X, V, P, C = (td[k] for k in (("agents", "position"), ("agents", "velocity"),
-                                      "poi_position", "poi_coverage"))
+        X, V, P, C = _inputs(td)
         D = torch.cdist(X, P)
         expected = D + (1 - on) * R[..., 0] + on * 2.0 * R[..., 1]
         got = pi.learned_cost(X, V, P, C, D)
@@ -159,9 +163,7 @@ def test_a_late_feature_switches_on_at_the_searched_threshold_per_env():
         torch.testing.assert_close(got[finite], expected[finite])
     # per env: two copies of a state with half the PoIs covered, thresholds 0.2 and 0.9
     td = _state(env, x, v, p, [cs, 1.0, cs, 0.0])
-    X, V, P, C = (torch.cat([td[k]] * 2) for k in (("agents", "position"),
-                                                    ("agents", "velocity"),
-                                                    "poi_position", "poi_coverage"))
+    X, V, P, C = (torch.cat([t] * 2) for t in _inputs(td))
     W = torch.tensor([[1.0, -1.0, 2.0, 2.0], [1.0, -1.0, 2.0, 9.0]], dtype=torch.float64)
     torch.testing.assert_close(pi.threshold(W), torch.tensor([0.2, 0.9], dtype=torch.float64))
     F = pi.feature_tensor(X, V, P, C, torch.cdist(X, P), pi.threshold(W))

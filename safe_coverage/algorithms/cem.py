@@ -251,7 +251,8 @@ class CostAssignmentPolicy(AssignmentPolicy):
                 for name in dict.fromkeys(name for name, _ in split)}
         used = {gate for _, gate in split}
         gates = {None: 1.0}
-        covered = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1)  # [B]
+        if used & {PROGRESS, LATE}:
+            covered = (coverage >= cfg.coverage_target).to(dist.dtype).mean(-1)  # [B]
         if PROGRESS in used:
             gates[PROGRESS] = covered.view(B, 1, 1)
         if LATE in used:

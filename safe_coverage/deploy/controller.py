@@ -152,6 +152,7 @@ class UAVController:
     ) -> None:
         from tensordict.nn import TensorDictSequential
 
+        from ..training.config import shield_option_names
         from ..training.loading import TrainedPolicy, load_trained
 
         if isinstance(policy, (str, Path)):
@@ -223,8 +224,6 @@ class UAVController:
         self.shield_options = dict(shield_options or {})
         self.device = torch.device(device)
         self._shields: dict[int, Any] = {}
-        from ..training.config import shield_option_names
-
         unknown = sorted(set(self.shield_options) - set(shield_option_names()))
         if unknown:
             raise ValueError(f"UAVController: shield_options has unknown key(s) {unknown}; "
