@@ -8,8 +8,8 @@ every learned row here). All run on the same batched episodes (one env per episo
 same seed, so the same layouts), interleaved `--repeats` times in one process, so the
 wall-clock times are comparable as ratios; coverage and steps are deterministic, the
 wall-clock per episode is the median over the repeats. `sim steps / step` is what a
-setting simulates per real env-step: `R * H / replan_every` for the planner (`R` = 9
-rules), 0 for a reactive controller. The last column is each setting's coverage minus
+setting simulates per real env-step: `R * H / replan_every` for the planner (`R`
+candidate rules, 9 by default), 0 for a reactive controller. The last column is each setting's coverage minus
 the first setting's, episode by episode (the same layouts), with its 95 % half-width.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_planner.py --scenarios a b c d --episodes 32 --repeats 3
@@ -27,9 +27,12 @@ from _results import write_results
 from safe_coverage.envs import make_config
 from safe_coverage.evaluation.metrics import aggregate
 from safe_coverage.experiments import learned_algos, rollout_cell, shipped_checkpoint
-from safe_coverage.experiments.table import controller_shield
-from safe_coverage.policies.lookahead import EPISODE, default_candidates
-from safe_coverage.training import load_trained
+from safe_coverage.experiments.table import controller_options_for, controller_shield
+from safe_coverage.policies.lookahead import EPISODE, default_candidates, make_candidates
+
+CEM_AND_SPREAD = ["cem", {"hungarian": {"cohesion": 0.0}}]
+"""Two candidates: the shipped learned rule and the Hungarian rule without cohesion (the
+rule the nine-rule planner switches to from its second re-plan on)."""
 
 SETTINGS: dict[str, tuple[str, dict]] = {
     "greedy (cohesion 10)": ("greedy", {}),
@@ -44,25 +47,39 @@ SETTINGS: dict[str, tuple[str, dict]] = {
     "lookahead H=episode, every 20": ("lookahead", {"horizon": EPISODE, "replan_every": 20}),
     "lookahead H=episode, once": ("lookahead", {"horizon": EPISODE, "replan_every": None}),
     "lookahead H=episode, every 20, + shipped cem rule": (
-        "lookahead", {"horizon": EPISODE, "replan_every": 20, "learned": "cem"}),
+        "lookahead", {"horizon": EPISODE, "replan_every": 20, "candidates": ["default", "cem"]}),
+    "lookahead H=episode, every 20, cem + hungarian cohesion 0": (
+        "lookahead", {"horizon": EPISODE, "replan_every": 20, "candidates": CEM_AND_SPREAD}),
+    "lookahead H=episode, every 40, cem + hungarian cohesion 0": (
+        "lookahead", {"horizon": EPISODE, "replan_every": 40, "candidates": CEM_AND_SPREAD}),
+    "lookahead H=episode, at 20 and 60, cem + hungarian cohesion 0": (
+        "lookahead", {"horizon": EPISODE, "first_plan": 20, "replan_every": 40,
+                      "candidates": CEM_AND_SPREAD}),
+    "lookahead H=episode, every 20, hungarian (cohesion 40, tour 2) + hungarian cohesion 0": (
+        "lookahead", {"horizon": EPISODE, "replan_every": 20,
+                      "candidates": [{"hungarian": {"cohesion": 40.0, "tour": 2.0}},
+                                     {"hungarian": {"cohesion": 0.0}}]}),
+    "lookahead H=episode, at 40, cem + hungarian cohesion 0": (
+        "lookahead", {"horizon": EPISODE, "first_plan": 40, "replan_every": 40,
+                      "candidates": CEM_AND_SPREAD}),
 }
 """Label -> (controller or learned algorithm, options). `replan_every=None`: once, at
-step 0; `learned: ALGO`: the nine rules plus the shipped `ALGO_SCENARIO.pt` policy (an
-assignment rule) as a tenth candidate."""
+step 0; `candidates` are the planner's candidate specs (`make_candidates`; `"cem"`: the
+shipped `cem_SCENARIO.pt` rule, `controller_options_for`)."""
 
 
-def resolve(label: str, scenario: str) -> tuple[str, dict]:
-    """The controller name and its keyword arguments for `scenario`."""
+def resolve(label: str, scenario: str) -> tuple[str, dict, int]:
+    """The controller name, its keyword arguments for `scenario` and its number of
+    candidate rules (the planner's; 0 for the others)."""
     cfg = make_config(scenario)
     name, opts = SETTINGS[label]
     opts = dict(opts)
-    if name == "lookahead":
-        opts["replan_every"] = opts["replan_every"] or cfg.max_steps
-        learned = opts.pop("learned", None)
-        if learned is not None:
-            opts["candidates"] = [*default_candidates(cfg),
-                                  load_trained(shipped_checkpoint(learned, scenario)).policy]
-    return name, opts
+    if name != "lookahead":
+        return name, opts, 0
+    opts["replan_every"] = opts["replan_every"] or cfg.max_steps
+    specs = controller_options_for(name, scenario, opts).get("candidates")
+    R = len(default_candidates(cfg) if specs is None else make_candidates(specs, cfg))
+    return name, opts, R
 
 
 def cell_of(name: str) -> str:
@@ -76,7 +93,7 @@ def sim_steps_per_step(name: str, opts: dict, T: int, R: int) -> float:
     if name != "lookahead":
         return 0.0
     every = opts["replan_every"]
-    plans = range(0, T, every)
+    plans = range(opts.get("first_plan", 0), T, every)
     H = [T - t if opts["horizon"] == EPISODE else opts["horizon"] for t in plans]
     return R * sum(H) / T
 
@@ -109,19 +126,18 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for sc in a.scenarios:
         cfg = make_config(sc)
-        T, R_default = cfg.max_steps, len(default_candidates(cfg))
+        T = cfg.max_steps
         settings = {label: resolve(label, sc) for label in a.settings}
         walls: dict[str, list[float]] = {s: [] for s in a.settings}
         aggs: dict[str, dict] = {}
         per_episode: dict[str, torch.Tensor] = {}
         for _ in range(a.repeats):  # interleaved: every setting once per repeat
-            for label, (name, opts) in settings.items():
+            for label, (name, opts, _) in settings.items():
                 aggs[label], per_episode[label], w = run(sc, name, opts, a.episodes, a.seed)
                 walls[label].append(w)
         first = a.settings[0]
         ref = statistics.median(walls[first])
-        for label, (name, opts) in settings.items():
-            R = len(opts["candidates"]) if "candidates" in opts else R_default
+        for label, (name, opts, R) in settings.items():
             med = statistics.median(walls[label])
             diff = per_episode[label] - per_episode[first]  # the same layouts: paired
             half = 1.96 * float(diff.std()) / len(diff) ** 0.5 if len(diff) > 1 else 0.0

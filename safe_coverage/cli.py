@@ -92,10 +92,12 @@ def _add_controller_options(p: argparse.ArgumentParser, where: str) -> None:
                         "(e.g. lookahead.horizon=episode lookahead.replan_every=20)")
 
 
-def _controller_options(items: list[str], algos: list[str]) -> dict[str, dict]:
+def _controller_options(items: list[str], algos: list[str], scenarios: list[str]) -> dict[str, dict]:
     """`NAME.KEY=VALUE` items -> `{NAME: {KEY: VALUE}}` (values read as YAML), each
-    checked against the controller's keywords at once."""
+    checked against the controller's keywords at once, for every scenario the command
+    runs."""
     from .envs import make_config
+    from .experiments.table import controller_options_for
     from .overrides import OverrideError, split_item
     from .policies import controller_names, make_controller
 
@@ -114,10 +116,11 @@ def _controller_options(items: list[str], algos: list[str]) -> dict[str, dict]:
                            f"runs ({', '.join(algos)})")
         out.setdefault(name, {})[option] = value
     for name, opts in out.items():
-        try:
-            make_controller(name, make_config("a"), **opts)
-        except (TypeError, ValueError) as exc:
-            raise CLIError(f"--controller-options for {name}: {exc}") from None
+        for sc in scenarios:
+            try:
+                make_controller(name, make_config(sc), **controller_options_for(name, sc, opts))
+            except (TypeError, ValueError) as exc:
+                raise CLIError(f"--controller-options for {name} on ({sc}): {exc}") from None
     return out
 
 
@@ -137,13 +140,15 @@ def _quiet_torchrl(args: argparse.Namespace) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
-def _make_policy(name: str, env, shield_options: dict | None = None, options: dict | None = None):
+def _make_policy(name: str, env, scenario: str, shield_options: dict | None = None,
+                 options: dict | None = None):
+    from .experiments.table import controller_options_for
     from .policies import controller_names, make_controller
 
     if name in controller_names():
         base = env.base_env if hasattr(env, "base_env") else env
         return make_controller(name, base.config, shield_options=shield_options,
-                               **(options or {}).get(name, {}))
+                               **controller_options_for(name, scenario, (options or {}).get(name, {})))
     if name == "random":
         return None
     zero = env.full_action_spec.zero()
@@ -199,7 +204,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     from .viz import animate_trajectory, plot_trajectory
 
     overrides = _env_overrides(args)
-    options = _controller_options(args.controller_options, [args.policy])
+    options = _controller_options(args.controller_options, [args.policy], [args.scenario])
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
     config = make_config(args.scenario, **overrides)
@@ -217,7 +222,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         from .shield import CBFShield
 
         env = TransformedEnv(env, CBFShield.for_env(env, mode=args.shield, backend=args.backend))
-    policy = _make_policy(args.policy, env, None if args.shield == "none"
+    policy = _make_policy(args.policy, env, args.scenario, None if args.shield == "none"
                           else {"mode": args.shield, "backend": args.backend}, options)
     t0 = time.perf_counter()
     # disable=None: a bar on a terminal only, none in a captured log
@@ -338,7 +343,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     overrides = _env_overrides(args)
-    options = _controller_options(args.controller_options, algos)
+    options = _controller_options(args.controller_options, algos, scenarios)
     _check_device(args.device)
     checkpoints = find_checkpoints(algos, scenarios, args.checkpoint_dir)
     out = Path(args.out)

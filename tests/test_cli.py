@@ -107,6 +107,23 @@ def test_evaluate_passes_controller_options_and_records_them(tmp_path):
     assert rows["lookahead+shield"]["connectivity"] == 1.0 and rows["lookahead+shield"]["collision"] == 0.0
 
 
+def test_evaluate_plans_over_each_scenarios_learned_rule(tmp_path):
+    """`lookahead.candidates` naming `cem` plans over that scenario's shipped rule: with it
+    as the only candidate the planner runs the rule itself, step for step."""
+    out = tmp_path / "out"
+    assert main(["evaluate", "--scenarios", "a,d", "--algos", "lookahead+shield,cem",
+                 "--controller-options", "lookahead.candidates=[cem]", "lookahead.replan_every=40",
+                 "lookahead.horizon=2", "--episodes", "2", "--seed", "5", "--out", str(out),
+                 "--quiet"]) == 0
+    data = json.loads((out / "table1.json").read_text())
+    assert data["meta"]["controller_options"]["lookahead"]["candidates"] == ["cem"]
+    rows = {(r["algo"], r["scenario"]): r for r in data["rows"]}
+    for sc in "ad":
+        plan, rule = rows["lookahead+shield", sc], rows["cem", sc]
+        assert (plan["coverage"], plan["steps"]) == (rule["coverage"], rule["steps"])
+        assert plan["note"].startswith("candidates=['cem']")
+
+
 def test_rollout_passes_controller_options(tmp_path, capsys):
     out = tmp_path / "r"
     assert main(["rollout", "--policy", "hungarian", "--controller-options", "hungarian.cohesion=40",
@@ -119,7 +136,9 @@ def test_rollout_passes_controller_options(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("items,match", [
-    (["lookahead.horizon=forever"], "for lookahead: horizon='forever': must be a positive integer or 'episode'"),
+    (["lookahead.horizon=forever"], "for lookahead on (a): horizon='forever': must be a positive integer or 'episode'"),
+    (["lookahead.candidates=[cemx]"], "for lookahead on (a): candidates: 'cemx' is not a candidate"),
+    (["lookahead.candidates=[default, marlsp]"], "marlsp_a.pt holds a TensorDictSequential, not an assignment rule"),
     (["lookahed.horizon=3"], "expected NAME.KEY=VALUE with NAME one of"),
     (["horizon=3"], "expected NAME.KEY=VALUE"),
     (["lookahead.foo=3"], "unknown option(s) ['foo']"),

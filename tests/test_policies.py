@@ -263,6 +263,121 @@ def test_an_episode_horizon_scores_each_env_to_the_end_of_its_own_episode():
         LookaheadPlanner(cfg, replan_every="episode")
 
 
+def test_the_planner_runs_each_rule_on_its_own_envs_only():
+    """Between re-plans each rule computes the commands of the envs that chose it, and
+    they are the ones it computes on the whole batch."""
+    cfg = make_config("a")
+    opts = {"mode": "joint", "backend": "torch", "connectivity_edges": "mst"}
+    env = CoverageEnv(cfg, num_envs=10, seed=3)
+    env = TransformedEnv(env, CBFShield.for_env(env, **opts))
+    planner = LookaheadPlanner(cfg, horizon=6, replan_every=5, shield_options=opts)
+    seen = []
+    for rule in planner.candidates:
+        rule.command = (lambda f: lambda td: seen.append(td.shape[0]) or f(td))(rule.command)
+    td = env.reset()
+    mixed = 0
+    for _ in range(12):
+        seen.clear()
+        v, u = planner.command(td)
+        choice = planner._choice
+        counts = torch.bincount(choice, minlength=len(planner.candidates))
+        assert sorted(seen[-int((counts > 0).sum()):]) == sorted(counts[counts > 0].tolist())
+        mixed += int((counts > 0).sum() > 1)
+        for r, rule in enumerate(planner.candidates):
+            envs = choice == r
+            if envs.any():
+                v_all, u_all = type(rule).command(rule, td)
+                assert torch.equal(u[envs], u_all[envs]) and torch.equal(v[envs], v_all[envs])
+        td = env.step(td.set(("agents", "action"), u)).get("next")
+    assert mixed > 0  # the batch held several rules at once
+
+
+def test_first_plan_runs_the_first_candidate_until_the_first_re_plan():
+    cfg = make_config("a")
+    env = CoverageEnv(cfg, num_envs=3, seed=2)
+    cands = [GreedyAssignmentPolicy(cfg, cohesion=0.0), HungarianAssignmentPolicy(cfg, cohesion=40.0)]
+    planner = LookaheadPlanner(cfg, candidates=cands, horizon=3, replan_every=4, first_plan=5)
+    td = env.reset()
+    planned = []
+    for t in range(14):
+        u = planner.command(td)[1]
+        planned.append(planner.last_scores is not None)
+        if t < 5:
+            assert torch.equal(u, cands[0].command(td)[1])
+        td = env.step(td.set(("agents", "action"), u)).get("next")
+    assert [t for t, p in enumerate(planned) if p] == [5, 9, 13]
+    with pytest.raises(ValueError, match="first_plan=-1: must be an integer >= 0"):
+        LookaheadPlanner(cfg, first_plan=-1)
+
+
+def test_candidate_specs_build_the_rules_they_name():
+    from safe_coverage.experiments import shipped_checkpoint
+    from safe_coverage.policies.lookahead import default_candidates, make_candidates
+    from safe_coverage.training import load_trained
+
+    cfg = make_config("b")
+    path = shipped_checkpoint("cem", "b")
+    rules = make_candidates(["default", "greedy", {"hungarian": {"cohesion": 0, "tour": 2}},
+                             str(path)], cfg)
+    nine = default_candidates(cfg)
+    assert len(rules) == len(nine) + 3
+    for got, want in zip(rules, nine):
+        assert (type(got), got.cohesion, got.tour) == (type(want), want.cohesion, want.tour)
+    assert (type(rules[9]), rules[9].cohesion) == (GreedyAssignmentPolicy, 10.0)
+    assert (type(rules[10]), rules[10].cohesion, rules[10].tour) == (HungarianAssignmentPolicy, 0.0, 2.0)
+    # the checkpoint's learned rule, bound to the planner's config, acts as it does alone
+    learned = load_trained(path).policy
+    assert rules[11].config is cfg and torch.equal(rules[11].weights, learned.weights)
+    env = TransformedEnv(CoverageEnv(cfg, num_envs=3, seed=4),
+                         CBFShield.for_env(CoverageEnv(cfg, num_envs=3, seed=4), mode="joint"))
+    td = env.reset()
+    for _ in range(5):
+        td = env.step(learned(td)).get("next")
+    assert torch.equal(rules[11].command(td)[1], learned.command(td)[1])
+    planner = LookaheadPlanner(cfg, candidates=[path], horizon=3, replan_every=3)
+    assert torch.equal(planner.command(td)[1], learned.command(td)[1])
+
+
+@pytest.mark.parametrize("specs,match", [
+    ([], "at least one"),
+    ("greedy", "a list of candidate specs"),
+    (["gredy"], "'gredy' is not a candidate spec.*'greedy', 'hungarian'"),
+    ([{"hungarian": {"cohesio": 1}}], r"unknown option\(s\) \['cohesio'\] of 'hungarian'; accepted: \['cohesion'"),
+    ([{"hungarian": 3}], "must be a mapping"),
+    ([{"hungarian": {}, "greedy": {}}], "is not a candidate spec"),
+    (["missing_cem.pt"], "checkpoint missing_cem.pt does not exist"),
+    ([7], "7 is not a candidate spec"),
+])
+def test_candidate_specs_refuse_what_they_cannot_build(specs, match):
+    with pytest.raises(ValueError, match=match):
+        LookaheadPlanner(CFG, candidates=specs)
+
+
+def test_a_candidate_checkpoint_must_hold_an_assignment_rule():
+    from safe_coverage.experiments import shipped_checkpoint
+
+    with pytest.raises(ValueError, match="marlsp_a.pt holds a .*not an assignment rule"):
+        LookaheadPlanner(CFG, candidates=[shipped_checkpoint("marlsp", "a")])
+
+
+def test_learned_candidates_resolve_to_each_scenarios_checkpoint():
+    from safe_coverage.experiments import shipped_checkpoint
+    from safe_coverage.experiments.table import controller_options_for
+
+    opts = {"candidates": ["cem", "runs/cem_{scenario}.pt", "default", {"greedy": {"cohesion": 0}}],
+            "replan_every": 20}
+    for sc in "abcd":
+        got = controller_options_for("lookahead", sc, opts)
+        assert got == {"candidates": [shipped_checkpoint("cem", sc), f"runs/cem_{sc}.pt", "default",
+                                      {"greedy": {"cohesion": 0}}], "replan_every": 20}
+    assert opts["candidates"][0] == "cem"  # the caller's options stay as given
+    assert controller_options_for("greedy", "a", {"cohesion": 3}) == {"cohesion": 3}
+    with pytest.raises(ValueError, match=r"no mappo checkpoint is shipped for \(b\)"):
+        controller_options_for("lookahead", "b", {"candidates": ["mappo"]})
+    with pytest.raises(ValueError, match="'cemx' is not a candidate.*cem"):
+        controller_options_for("lookahead", "a", {"candidates": ["cemx"]})
+
+
 def test_shielded_controller_rows_are_safe_and_timed():
     from safe_coverage.experiments.table import controller_names as rows
     from safe_coverage.experiments.table import rollout_cell

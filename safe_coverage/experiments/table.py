@@ -71,15 +71,50 @@ def controller_shield() -> dict[str, Any]:
     return {"mode": "joint", "backend": backend, "connectivity_edges": "mst"}
 
 
-def _controller(algo: str, cfg: Any, options: dict[str, dict[str, Any]] | None = None):
+def controller_options_for(name: str, scenario: str, options: dict[str, Any]) -> dict[str, Any]:
+    """Controller `name`'s keyword `options` for `scenario`: the lookahead planner's
+    `candidates` may name a learned algorithm (`"cem"`: its shipped checkpoint for
+    `scenario`) and checkpoint paths with `{scenario}` in them (`out/ckpt/cem_{scenario}.pt`);
+    both become that scenario's path. Everything else is passed on unchanged.
+
+    Raises:
+        ValueError: a learned algorithm without a checkpoint shipped for `scenario`.
+    """
+    from ..policies.lookahead import DEFAULT, RULES
+
+    specs = options.get("candidates")
+    if name != "lookahead" or not isinstance(specs, (list, tuple)):
+        return dict(options)
+    resolved = []
+    for spec in specs:
+        if isinstance(spec, str) and spec in learned_algos():
+            path = shipped_checkpoint(spec, scenario)
+            if path is None:
+                raise ValueError(f"candidates: no {spec} checkpoint is shipped for ({scenario}); "
+                                 "give a checkpoint path instead")
+            spec = path
+        elif isinstance(spec, str) and spec.endswith(".pt"):
+            spec = spec.replace("{scenario}", scenario)
+        elif isinstance(spec, str) and spec not in (DEFAULT, *RULES):
+            raise ValueError(f"candidates: {spec!r} is not a candidate; accepted: {DEFAULT!r}, a rule "
+                             f"name {sorted(RULES)} or {{RULE: {{OPTION: VALUE}}}}, a learned "
+                             "algorithm whose policy is an assignment rule (its shipped checkpoint: "
+                             "cem), or a checkpoint path ending in .pt")
+        resolved.append(spec)
+    return {**options, "candidates": resolved}
+
+
+def _controller(algo: str, cfg: Any, scenario: str, options: dict[str, dict[str, Any]] | None = None):
     """The non-learned controller named `algo` (`NAME` or `NAME+shield`) for an env
     config, with the shield options its simulation uses (the lookahead planner's) and
-    `options[NAME]` (keyword arguments of the controller)."""
+    `options[NAME]` (keyword arguments of the controller, `controller_options_for`
+    `scenario`)."""
     from ..policies import make_controller
 
     name = algo.removesuffix(SHIELD_SUFFIX)
     shield = controller_shield() if algo.endswith(SHIELD_SUFFIX) else None
-    return make_controller(name, cfg, shield_options=shield, **(options or {}).get(name, {}))
+    return make_controller(name, cfg, shield_options=shield,
+                           **controller_options_for(name, scenario, (options or {}).get(name, {})))
 
 
 def controller_names() -> list[str]:
@@ -217,7 +252,7 @@ def rollout_cell(
 
             env = TransformedEnv(env, CBFShield.for_env(env, **controller_shield()))
         t0 = time.perf_counter()
-        metrics, rollout = run_episodes(env, _controller(algo, cfg, controller_options))
+        metrics, rollout = run_episodes(env, _controller(algo, cfg, scenario, controller_options))
         metrics["wall_s_per_episode"] = _wall_per_episode(t0, episodes)
         return metrics, rollout, cfg
     if checkpoint is None:

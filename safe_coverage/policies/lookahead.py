@@ -1,7 +1,7 @@
 """A centralised lookahead planner over assignment rules (model-predictive rule selection).
 
-Every `replan_every` steps (one clock for the whole batch) the planner copies each env's true state into `R` copies
-of a simulation env (`CoverageEnv.get_state` / `CoverageEnv.set_state`; the planner
+Every `replan_every` steps from step `first_plan` on (one clock for the whole batch) the
+planner copies each env's true state into `R` copies of a simulation env (`CoverageEnv.get_state` / `CoverageEnv.set_state`; the planner
 sees only the tensordict, so it uses `CoverageEnv.state_from_tensordict`), runs each of
 its `R` candidate rules (assignment controllers with different weights) `horizon`
 steps ahead - behind the same shield as the real env when `shield_options` is given
@@ -14,17 +14,21 @@ $$
 the number of covered PoIs at the horizon, a bonus for finishing early (`k_r`: the
 step at which rule `r` covered every PoI) and the remaining coverage error
 $e = \\sum_j \\max(0, C^* - \\Gamma_N(p_j))$ as a tie-break. Ties go to the first
-candidate. Between re-plans the chosen rule runs as a reactive controller. With
+candidate. Between re-plans the chosen rule runs as a reactive controller, and before the
+first one the first candidate does. The candidates are hand-made rules or learned ones
+(a checkpoint of the `cem` algorithm's learned cost; `make_candidates`). With
 `horizon="episode"` each env's horizon is what is left of its episode,
 $H_b = T - \\text{step\\_count}_b$, so the score is the episode's own outcome.
 
 The planner is deterministic and uses global information; its cost is `R` simulated
-envs per real env for `horizon` steps every `replan_every` steps.
+envs per real env for `horizon` steps at every re-plan.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import inspect
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -35,11 +39,25 @@ from torch import Tensor
 from ..envs.config import CoverageConfig
 from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
 
-__all__ = ["EPISODE", "LookaheadPlanner", "default_candidates"]
+__all__ = ["DEFAULT", "EPISODE", "CandidateSpec", "LookaheadPlanner", "default_candidates",
+           "make_candidates"]
 
 EPISODE = "episode"
 """`LookaheadPlanner(horizon=EPISODE)`: simulate every env to the end of its episode
 (`max_steps - step_count` steps), so that the score is the episode's own outcome."""
+
+
+DEFAULT = "default"
+"""The candidate spec that stands for the nine rules of `default_candidates`."""
+
+RULES: dict[str, type[AssignmentPolicy]] = {
+    "greedy": GreedyAssignmentPolicy,
+    "hungarian": HungarianAssignmentPolicy,
+}
+"""The hand-made assignment rules a candidate spec can name."""
+
+CandidateSpec = AssignmentPolicy | str | Path | Mapping[str, Mapping[str, Any]]
+"""One item of `make_candidates`' list (see there)."""
 
 
 def default_candidates(config: CoverageConfig) -> list[AssignmentPolicy]:
@@ -49,6 +67,77 @@ def default_candidates(config: CoverageConfig) -> list[AssignmentPolicy]:
             + [HungarianAssignmentPolicy(config, cohesion=w) for w in (0.0, 5.0, 10.0, 20.0, 40.0)])
 
 
+def _is_checkpoint(spec: Any) -> bool:
+    return isinstance(spec, Path) or (isinstance(spec, str) and spec.endswith(".pt"))
+
+
+def make_candidates(specs: Sequence[CandidateSpec], config: CoverageConfig) -> list[AssignmentPolicy]:
+    """The planner's rules from a list of specs, each item one of:
+
+    - an `AssignmentPolicy`, used as it is;
+    - `"default"` (`DEFAULT`): the nine rules of `default_candidates`;
+    - `"greedy"` or `"hungarian"`: that rule at its default weights, or a one-key mapping
+      such as `{"hungarian": {"cohesion": 0}}`: that rule with these keyword arguments;
+    - a checkpoint (a `Path`, or a `str` ending in `.pt`): its trained policy, which must
+      be an assignment rule (the `cem` algorithm's learned cost); it runs with `config`,
+      like the hand-made candidates.
+
+    Raises:
+        ValueError: an empty list, an unknown rule name or option, a missing checkpoint,
+            or a checkpoint whose policy is not an assignment rule; each message names
+            the item and what is accepted.
+    """
+    accepted = (f"accepted: an AssignmentPolicy, {DEFAULT!r}, a rule name {sorted(RULES)}, "
+                "{RULE: {OPTION: VALUE}}, or a checkpoint path ending in .pt")
+    if isinstance(specs, (str, Path, Mapping)) or not isinstance(specs, Sequence):
+        raise ValueError(f"candidates: a list of candidate specs, got {specs!r}; {accepted}")
+    out: list[AssignmentPolicy] = []
+    for spec in specs:
+        if isinstance(spec, AssignmentPolicy):
+            out.append(spec)
+        elif spec == DEFAULT:
+            out.extend(default_candidates(config))
+        elif isinstance(spec, str) and spec in RULES:
+            out.append(RULES[spec](config))
+        elif isinstance(spec, Mapping) and len(spec) == 1 and next(iter(spec)) in RULES:
+            (name, options), = spec.items()
+            if not isinstance(options, Mapping):
+                raise ValueError(f"candidates: {spec!r}: the options of {name!r} must be a "
+                                 "mapping of keyword arguments")
+            known = [k for k in inspect.signature(RULES[name].__init__).parameters
+                     if k not in ("self", "config", "action_key")]
+            unknown = sorted(set(options) - set(known))
+            if unknown:
+                raise ValueError(f"candidates: {spec!r}: unknown option(s) {unknown} of {name!r}; "
+                                 f"accepted: {known}")
+            out.append(RULES[name](config, **options))
+        elif _is_checkpoint(spec):
+            out.append(_learned_rule(Path(spec), config))
+        else:
+            raise ValueError(f"candidates: {spec!r} is not a candidate spec; {accepted}")
+    if not out:
+        raise ValueError("candidates: give at least one assignment rule")
+    return out
+
+
+def _learned_rule(path: Path, config: CoverageConfig) -> AssignmentPolicy:
+    """The trained assignment rule in checkpoint `path`, bound to `config`."""
+    from ..training import load_trained
+    from ..training.checkpoint import CheckpointError
+
+    if not path.is_file():
+        raise ValueError(f"candidates: checkpoint {path} does not exist")
+    try:
+        policy = load_trained(path).policy
+    except CheckpointError as exc:
+        raise ValueError(f"candidates: {exc}") from None
+    if not isinstance(policy, AssignmentPolicy):
+        raise ValueError(f"candidates: checkpoint {path} holds a {type(policy).__name__}, not an "
+                         "assignment rule (train one with --algo cem)")
+    policy.config = config
+    return policy
+
+
 class LookaheadPlanner(TensorDictModuleBase):
     """Pick, per env, the assignment rule whose simulated future covers most.
 
@@ -56,12 +145,18 @@ class LookaheadPlanner(TensorDictModuleBase):
         config: the env's `CoverageConfig`.
 
     Keyword Args:
-        candidates: the rules to choose from (default: `default_candidates`).
+        candidates: the rules to choose from, a list of `AssignmentPolicy` objects or
+            specs (`make_candidates`: `"default"`, a rule name with its options, a
+            checkpoint of a learned rule); default: the nine of `default_candidates`.
         horizon: simulated steps ahead `H` (`>= 1`), or `"episode"`: each env to the end
             of its episode, `H_b = max_steps - step_count_b` (the score is then the
             episode's outcome under each rule; with `replan_every = max_steps` the
             planner picks one rule per episode at its start).
         replan_every: real steps between re-plans (`>= 1`).
+        first_plan: the step of the first re-plan (`>= 0`); before it every env runs the
+            first candidate, so a planner that need not choose at the start (its
+            first rule is the one to begin with) saves that plan's simulation. The
+            re-plans are at steps `first_plan + k * replan_every`.
         shield_options: keyword arguments of `CBFShield.for_env` for the simulation env
             (`mode`, `backend`, `connectivity_edges`, ...); use the real env's shield
             so that the plans are the ones the shield will let through. `None`: the
@@ -80,9 +175,10 @@ class LookaheadPlanner(TensorDictModuleBase):
         self,
         config: CoverageConfig,
         *,
-        candidates: Sequence[AssignmentPolicy] | None = None,
+        candidates: Sequence[CandidateSpec] | None = None,
         horizon: int = 40,
         replan_every: int = 4,
+        first_plan: int = 0,
         shield_options: dict[str, Any] | None = None,
         action_key: tuple[str, ...] = ("agents", "action"),
     ) -> None:
@@ -95,16 +191,14 @@ class LookaheadPlanner(TensorDictModuleBase):
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be a positive integer"
                                  + (f" or {EPISODE!r}" if name == "horizon" else ""))
-        self.candidates = list(candidates) if candidates is not None else default_candidates(config)
-        if not self.candidates:
-            raise ValueError("candidates: give at least one assignment rule")
-        for c in self.candidates:
-            if not isinstance(c, AssignmentPolicy):
-                raise TypeError(f"candidates: {type(c).__name__} is not an AssignmentPolicy")
+        if not isinstance(first_plan, int) or isinstance(first_plan, bool) or first_plan < 0:
+            raise ValueError(f"first_plan={first_plan!r}: must be an integer >= 0")
+        self.candidates = (default_candidates(config) if candidates is None
+                           else make_candidates(candidates, config))
         if shield_options is not None and not isinstance(shield_options, dict):
             raise TypeError("shield_options must be a dict of CBFShield.for_env keywords or None")
         self.config = config
-        self.horizon, self.replan_every = horizon, replan_every
+        self.horizon, self.replan_every, self.first_plan = horizon, replan_every, first_plan
         self.shield_options = None if shield_options is None else dict(shield_options)
         self.action_key = action_key
         self.in_keys = [("agents", "position"), ("agents", "velocity"), "poi_position",
@@ -175,8 +269,9 @@ class LookaheadPlanner(TensorDictModuleBase):
     def command(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         """The chosen rule's velocity command and acceleration, both `[B, N, 2]`.
 
-        Re-plans every env every `replan_every` calls (one clock for the batch, which
-        restarts when every env is at step 0, i.e. after a full reset). An env whose
+        Re-plans every env at calls `first_plan + k * replan_every` (one clock for the
+        batch, which restarts when every env is at step 0, i.e. after a full reset; before
+        the first re-plan every env runs the first candidate). An env whose
         episode restarts between re-plans (a partial reset, as in a collector) runs the
         rule chosen most often at the last re-plan until the next one, so the simulation
         always runs the whole batch at once.
@@ -188,7 +283,7 @@ class LookaheadPlanner(TensorDictModuleBase):
             self._choice = torch.zeros(B, dtype=torch.long, device=x.device)
             self._clock = 0
         self.last_scores = None
-        if self._clock % self.replan_every == 0:
+        if self._clock >= self.first_plan and (self._clock - self.first_plan) % self.replan_every == 0:
             with torch.no_grad():
                 self.last_scores = self.scores(tensordict)
             self._choice = self.last_scores.argmax(-1)
@@ -196,9 +291,23 @@ class LookaheadPlanner(TensorDictModuleBase):
         elif bool(fresh.any()):
             self._choice = torch.where(fresh, self._usual, self._choice)
         self._clock += 1
-        v_cmd, u = zip(*(c.command(tensordict) for c in self.candidates))
-        rows = torch.arange(B, device=x.device)
-        return (torch.stack(v_cmd, 1)[rows, self._choice], torch.stack(u, 1)[rows, self._choice])
+        return self._chosen_commands(tensordict)
+
+    def _chosen_commands(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """Each env's chosen rule's command, every rule run on its own envs only."""
+        v_cmd = u = None
+        for r, rule in enumerate(self.candidates):
+            envs = (self._choice == r).nonzero().squeeze(-1)
+            if envs.numel() == self._choice.numel():
+                return rule.command(tensordict)
+            if envs.numel() == 0:
+                continue
+            v_r, u_r = rule.command(tensordict[envs])
+            if v_cmd is None:
+                v_cmd = v_r.new_empty((self._choice.numel(), *v_r.shape[1:]))
+                u = u_r.new_empty((self._choice.numel(), *u_r.shape[1:]))
+            v_cmd[envs], u[envs] = v_r, u_r
+        return v_cmd, u
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.action_key, self.command(tensordict)[1])
