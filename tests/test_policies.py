@@ -263,35 +263,6 @@ def test_an_episode_horizon_scores_each_env_to_the_end_of_its_own_episode():
         LookaheadPlanner(cfg, replan_every="episode")
 
 
-def test_the_planner_runs_each_rule_on_its_own_envs_only():
-    """Between re-plans each rule computes the commands of the envs that chose it, and
-    they are the ones it computes on the whole batch."""
-    cfg = make_config("a")
-    opts = {"mode": "joint", "backend": "torch", "connectivity_edges": "mst"}
-    env = CoverageEnv(cfg, num_envs=10, seed=3)
-    env = TransformedEnv(env, CBFShield.for_env(env, **opts))
-    planner = LookaheadPlanner(cfg, horizon=6, replan_every=5, shield_options=opts)
-    seen = []
-    for rule in planner.candidates:
-        rule.command = (lambda f: lambda td: seen.append(td.shape[0]) or f(td))(rule.command)
-    td = env.reset()
-    mixed = 0
-    for _ in range(12):
-        seen.clear()
-        v, u = planner.command(td)
-        choice = planner._choice
-        counts = torch.bincount(choice, minlength=len(planner.candidates))
-        assert sorted(seen[-int((counts > 0).sum()):]) == sorted(counts[counts > 0].tolist())
-        mixed += int((counts > 0).sum() > 1)
-        for r, rule in enumerate(planner.candidates):
-            envs = choice == r
-            if envs.any():
-                v_all, u_all = type(rule).command(rule, td)
-                assert torch.equal(u[envs], u_all[envs]) and torch.equal(v[envs], v_all[envs])
-        td = env.step(td.set(("agents", "action"), u)).get("next")
-    assert mixed > 0  # the batch held several rules at once
-
-
 def test_first_plan_runs_the_first_candidate_until_the_first_re_plan():
     cfg = make_config("a")
     env = CoverageEnv(cfg, num_envs=3, seed=2)

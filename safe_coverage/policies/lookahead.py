@@ -291,23 +291,9 @@ class LookaheadPlanner(TensorDictModuleBase):
         elif bool(fresh.any()):
             self._choice = torch.where(fresh, self._usual, self._choice)
         self._clock += 1
-        return self._chosen_commands(tensordict)
-
-    def _chosen_commands(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """Each env's chosen rule's command, every rule run on its own envs only."""
-        v_cmd = u = None
-        for r, rule in enumerate(self.candidates):
-            envs = (self._choice == r).nonzero().squeeze(-1)
-            if envs.numel() == self._choice.numel():
-                return rule.command(tensordict)
-            if envs.numel() == 0:
-                continue
-            v_r, u_r = rule.command(tensordict[envs])
-            if v_cmd is None:
-                v_cmd = v_r.new_empty((self._choice.numel(), *v_r.shape[1:]))
-                u = u_r.new_empty((self._choice.numel(), *u_r.shape[1:]))
-            v_cmd[envs], u[envs] = v_r, u_r
-        return v_cmd, u
+        v_cmd, u = zip(*(c.command(tensordict) for c in self.candidates))
+        rows = torch.arange(B, device=x.device)
+        return (torch.stack(v_cmd, 1)[rows, self._choice], torch.stack(u, 1)[rows, self._choice])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.action_key, self.command(tensordict)[1])
