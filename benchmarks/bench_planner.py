@@ -58,6 +58,9 @@ SETTINGS: dict[str, tuple[str, dict]] = {
     "lookahead H=episode, every 20, cem + hungarian cohesion 0 and 5": (
         "lookahead", {"horizon": EPISODE, "replan_every": 20,
                       "candidates": [*CEM_AND_SPREAD, {"hungarian": {"cohesion": 5.0}}]}),
+    "lookahead H=episode, at 20 and 60, cem + hungarian cohesion 0 and 5": (
+        "lookahead", {"horizon": EPISODE, "first_plan": 20, "replan_every": 40,
+                      "candidates": [*CEM_AND_SPREAD, {"hungarian": {"cohesion": 5.0}}]}),
     "lookahead H=episode, every 20, hungarian (cohesion 40, tour 2) + hungarian cohesion 0": (
         "lookahead", {"horizon": EPISODE, "replan_every": 20,
                       "candidates": [{"hungarian": {"cohesion": 40.0, "tour": 2.0}},
