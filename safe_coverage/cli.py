@@ -147,8 +147,9 @@ def _make_policy(name: str, env, scenario: str, shield_options: dict | None = No
 
     if name in controller_names():
         base = env.base_env if hasattr(env, "base_env") else env
-        return make_controller(name, base.config, shield_options=shield_options,
-                               **controller_options_for(name, scenario, (options or {}).get(name, {})))
+        return make_controller(name, base.config, **{"shield_options": shield_options,
+                                                      **controller_options_for(
+                                                          name, scenario, (options or {}).get(name, {}))})
     if name == "random":
         return None
     zero = env.full_action_spec.zero()

@@ -331,6 +331,20 @@ def test_a_candidate_checkpoint_must_hold_an_assignment_rule():
         LookaheadPlanner(CFG, candidates=[shipped_checkpoint("marlsp", "a")])
 
 
+def test_a_planner_shield_option_replaces_the_rows_shield_and_is_checked_when_built():
+    from safe_coverage.experiments.table import _controller, controller_shield
+
+    cfg = make_config("a")
+    assert _controller("lookahead+shield", cfg, "a").shield_options == controller_shield()
+    assert _controller("lookahead", cfg, "a").shield_options is None
+    own = {"mode": "decentralized", "backend": "torch"}
+    assert _controller("lookahead+shield", cfg, "a", {"lookahead": {"shield_options": own}}).shield_options == own
+    with pytest.raises(ValueError, match=r"shield_options: unknown key\(s\) \['bogus'\]"):
+        LookaheadPlanner(cfg, shield_options={"bogus": 1})
+    with pytest.raises(ValueError, match="shield_options=.*backend.*nope"):
+        LookaheadPlanner(cfg, shield_options={"backend": "nope"})
+
+
 def test_learned_candidates_resolve_to_each_scenarios_checkpoint():
     from safe_coverage.experiments import shipped_checkpoint
     from safe_coverage.experiments.table import controller_options_for

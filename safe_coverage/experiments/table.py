@@ -108,13 +108,14 @@ def _controller(algo: str, cfg: Any, scenario: str, options: dict[str, dict[str,
     """The non-learned controller named `algo` (`NAME` or `NAME+shield`) for an env
     config, with the shield options its simulation uses (the lookahead planner's) and
     `options[NAME]` (keyword arguments of the controller, `controller_options_for`
-    `scenario`)."""
+    `scenario`; a `shield_options` among them replaces the row's shield in the
+    planner's simulation)."""
     from ..policies import make_controller
 
     name = algo.removesuffix(SHIELD_SUFFIX)
     shield = controller_shield() if algo.endswith(SHIELD_SUFFIX) else None
-    return make_controller(name, cfg, shield_options=shield,
-                           **controller_options_for(name, scenario, (options or {}).get(name, {})))
+    return make_controller(name, cfg, **{"shield_options": shield, **controller_options_for(
+        name, scenario, (options or {}).get(name, {}))})
 
 
 def controller_names() -> list[str]:

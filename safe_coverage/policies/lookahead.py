@@ -138,6 +138,24 @@ def _learned_rule(path: Path, config: CoverageConfig) -> AssignmentPolicy:
     return policy
 
 
+def _check_shield_options(config: CoverageConfig, options: dict[str, Any]) -> None:
+    """Build the simulation's shield once for `config`, so that a bad key or value is
+    refused when the planner is built, not at its first re-plan."""
+    import types
+
+    from ..shield import CBFShield
+    from ..training.config import shield_option_names
+
+    accepted = sorted({"mode", "backend", *shield_option_names()})
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ValueError(f"shield_options: unknown key(s) {unknown}; accepted: {accepted}")
+    try:
+        CBFShield.for_env(types.SimpleNamespace(config=config), **options)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"shield_options={options}: {exc}") from None
+
+
 class LookaheadPlanner(TensorDictModuleBase):
     """Pick, per env, the assignment rule whose simulated future covers most.
 
@@ -197,6 +215,8 @@ class LookaheadPlanner(TensorDictModuleBase):
                            else make_candidates(candidates, config))
         if shield_options is not None and not isinstance(shield_options, dict):
             raise TypeError("shield_options must be a dict of CBFShield.for_env keywords or None")
+        if shield_options is not None:
+            _check_shield_options(config, shield_options)
         self.config = config
         self.horizon, self.replan_every, self.first_plan = horizon, replan_every, first_plan
         self.shield_options = None if shield_options is None else dict(shield_options)
