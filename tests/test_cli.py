@@ -138,6 +138,8 @@ def test_rollout_passes_controller_options(tmp_path, capsys):
 @pytest.mark.parametrize("items,match", [
     (["lookahead.horizon=forever"], "for lookahead on (a): horizon='forever': must be a positive integer or 'episode'"),
     (["lookahead.candidates=[cemx]"], "for lookahead on (a): candidates: 'cemx' is not a candidate"),
+    (["lookahead.candidates=cem"], "candidates: a list such as [cem, {hungarian: {cohesion: 0}}], got 'cem'"),
+    (["lookahead.first_plan=200"], "first_plan=200: must be an integer in [0, max_steps = 80)"),
     (["lookahead.shield_options={bogus: 1}"], "shield_options: unknown key(s) ['bogus']; accepted: ['backend',"),
     (["lookahead.shield_options={eta: -1}"], "shield_options={'eta': -1}: CollisionBuilder.eta=-1"),
     (["lookahead.candidates=[default, marlsp]"], "marlsp_a.pt holds a TensorDictSequential, not an assignment rule"),

@@ -277,8 +277,9 @@ def test_first_plan_runs_the_first_candidate_until_the_first_re_plan():
             assert torch.equal(u, cands[0].command(td)[1])
         td = env.step(td.set(("agents", "action"), u)).get("next")
     assert [t for t, p in enumerate(planned) if p] == [5, 9, 13]
-    with pytest.raises(ValueError, match="first_plan=-1: must be an integer >= 0"):
-        LookaheadPlanner(cfg, first_plan=-1)
+    for bad in (-1, cfg.max_steps, 2.5):
+        with pytest.raises(ValueError, match=rf"first_plan={bad}: must be an integer in \[0, max_steps = 80\)"):
+            LookaheadPlanner(cfg, first_plan=bad)
 
 
 def test_candidate_specs_build_the_rules_they_name():
@@ -315,6 +316,7 @@ def test_candidate_specs_build_the_rules_they_name():
     (["gredy"], "'gredy' is not a candidate spec.*'greedy', 'hungarian'"),
     ([{"hungarian": {"cohesio": 1}}], r"unknown option\(s\) \['cohesio'\] of 'hungarian'; accepted: \['cohesion'"),
     ([{"hungarian": 3}], "must be a mapping"),
+    ([{"hungarian": {"cohesion": -1}}], r"candidates: \{'hungarian': \{'cohesion': -1\}\}: cohesion=-1: must be"),
     ([{"hungarian": {}, "greedy": {}}], "is not a candidate spec"),
     (["missing_cem.pt"], "checkpoint missing_cem.pt does not exist"),
     ([7], "7 is not a candidate spec"),

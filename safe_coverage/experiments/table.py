@@ -83,8 +83,11 @@ def controller_options_for(name: str, scenario: str, options: dict[str, Any]) ->
     from ..policies.lookahead import DEFAULT, RULES
 
     specs = options.get("candidates")
-    if name != "lookahead" or not isinstance(specs, (list, tuple)):
+    if name != "lookahead" or specs is None:
         return dict(options)
+    if not isinstance(specs, (list, tuple)):
+        raise ValueError(f"candidates: a list such as [cem, {{hungarian: {{cohesion: 0}}}}], "
+                         f"got {specs!r}")
     resolved = []
     for spec in specs:
         if isinstance(spec, str) and spec in learned_algos():

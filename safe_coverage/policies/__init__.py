@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from ..envs.config import CoverageConfig
 from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
 from .gradient import GradientCoveragePolicy
-from .lookahead import LookaheadPlanner, default_candidates
+from .lookahead import LookaheadPlanner, default_candidates, make_candidates
 
 __all__ = [
     "CONTROLLERS",
@@ -27,6 +27,7 @@ __all__ = [
     "LookaheadPlanner",
     "controller_names",
     "default_candidates",
+    "make_candidates",
     "make_controller",
 ]
 

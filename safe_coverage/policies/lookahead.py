@@ -90,7 +90,9 @@ def make_candidates(specs: Sequence[CandidateSpec], config: CoverageConfig) -> l
     accepted = (f"accepted: an AssignmentPolicy, {DEFAULT!r}, a rule name {sorted(RULES)}, "
                 "{RULE: {OPTION: VALUE}}, or a checkpoint path ending in .pt")
     if isinstance(specs, (str, Path, Mapping)) or not isinstance(specs, Sequence):
-        raise ValueError(f"candidates: a list of candidate specs, got {specs!r}; {accepted}")
+        raise ValueError(f"candidates: a list of candidate specs such as "
+                         f"['default'] or [{{'hungarian': {{'cohesion': 0}}}}, 'cem_a.pt'], "
+                         f"got {specs!r}")
     out: list[AssignmentPolicy] = []
     for spec in specs:
         if isinstance(spec, AssignmentPolicy):
@@ -110,7 +112,10 @@ def make_candidates(specs: Sequence[CandidateSpec], config: CoverageConfig) -> l
             if unknown:
                 raise ValueError(f"candidates: {spec!r}: unknown option(s) {unknown} of {name!r}; "
                                  f"accepted: {known}")
-            out.append(RULES[name](config, **options))
+            try:
+                out.append(RULES[name](config, **options))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"candidates: {spec!r}: {exc}") from None
         elif _is_checkpoint(spec):
             out.append(_learned_rule(Path(spec), config))
         else:
@@ -171,10 +176,10 @@ class LookaheadPlanner(TensorDictModuleBase):
             episode's outcome under each rule; with `replan_every = max_steps` the
             planner picks one rule per episode at its start).
         replan_every: real steps between re-plans (`>= 1`).
-        first_plan: the step of the first re-plan (`>= 0`); before it every env runs the
-            first candidate, so a planner that need not choose at the start (its
-            first rule is the one to begin with) saves that plan's simulation. The
-            re-plans are at steps `first_plan + k * replan_every`.
+        first_plan: the step of the first re-plan (`0 <= first_plan < max_steps`);
+            before it every env runs the first candidate, so a planner that need not
+            choose at the start (its first rule is the one to begin with) saves that
+            plan's simulation. The re-plans are at steps `first_plan + k * replan_every`.
         shield_options: keyword arguments of `CBFShield.for_env` for the simulation env
             (`mode`, `backend`, `connectivity_edges`, ...); use the real env's shield
             so that the plans are the ones the shield will let through. `None`: the
@@ -209,8 +214,10 @@ class LookaheadPlanner(TensorDictModuleBase):
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be a positive integer"
                                  + (f" or {EPISODE!r}" if name == "horizon" else ""))
-        if not isinstance(first_plan, int) or isinstance(first_plan, bool) or first_plan < 0:
-            raise ValueError(f"first_plan={first_plan!r}: must be an integer >= 0")
+        if (not isinstance(first_plan, int) or isinstance(first_plan, bool) or first_plan < 0
+                or first_plan >= config.max_steps):
+            raise ValueError(f"first_plan={first_plan!r}: must be an integer in [0, max_steps = "
+                             f"{config.max_steps}) (from step max_steps on the planner never plans)")
         self.candidates = (default_candidates(config) if candidates is None
                            else make_candidates(candidates, config))
         if shield_options is not None and not isinstance(shield_options, dict):
