@@ -326,6 +326,20 @@ def test_candidate_specs_refuse_what_they_cannot_build(specs, match):
         LookaheadPlanner(CFG, candidates=specs)
 
 
+def test_a_registered_assignment_rule_is_a_candidate_by_name(monkeypatch):
+    from safe_coverage.policies import CONTROLLERS, GradientCoveragePolicy
+
+    class Nearest(HungarianAssignmentPolicy):
+        pass
+
+    monkeypatch.setitem(CONTROLLERS, "nearest", Nearest)
+    rules = LookaheadPlanner(CFG, candidates=["nearest", {"nearest": {"cohesion": 0}}]).candidates
+    assert [type(r) for r in rules] == [Nearest, Nearest] and rules[1].cohesion == 0.0
+    assert GradientCoveragePolicy in CONTROLLERS.values()  # registered, but not an assignment rule
+    with pytest.raises(ValueError, match="'gradient' is not a candidate spec"):
+        LookaheadPlanner(CFG, candidates=["gradient"])
+
+
 def test_a_candidate_checkpoint_must_hold_an_assignment_rule():
     from safe_coverage.experiments import shipped_checkpoint
 

@@ -80,7 +80,7 @@ def controller_options_for(name: str, scenario: str, options: dict[str, Any]) ->
     Raises:
         ValueError: a learned algorithm without a checkpoint shipped for `scenario`.
     """
-    from ..policies.lookahead import DEFAULT, RULES
+    from ..policies.lookahead import DEFAULT, assignment_rules
 
     specs = options.get("candidates")
     if name != "lookahead" or specs is None:
@@ -98,9 +98,9 @@ def controller_options_for(name: str, scenario: str, options: dict[str, Any]) ->
             spec = path
         elif isinstance(spec, str) and spec.endswith(".pt"):
             spec = spec.replace("{scenario}", scenario)
-        elif isinstance(spec, str) and spec not in (DEFAULT, *RULES):
+        elif isinstance(spec, str) and spec not in (DEFAULT, *assignment_rules()):
             raise ValueError(f"candidates: {spec!r} is not a candidate; accepted: {DEFAULT!r}, a rule "
-                             f"name {sorted(RULES)} or {{RULE: {{OPTION: VALUE}}}}, a learned "
+                             f"name {list(assignment_rules())} or {{RULE: {{OPTION: VALUE}}}}, a learned "
                              "algorithm whose policy is an assignment rule (its shipped checkpoint: "
                              "cem), or a checkpoint path ending in .pt")
         resolved.append(spec)

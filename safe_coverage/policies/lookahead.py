@@ -1,8 +1,9 @@
 """A centralised lookahead planner over assignment rules (model-predictive rule selection).
 
 Every `replan_every` steps from step `first_plan` on (one clock for the whole batch) the
-planner copies each env's true state into `R` copies of a simulation env (`CoverageEnv.get_state` / `CoverageEnv.set_state`; the planner
-sees only the tensordict, so it uses `CoverageEnv.state_from_tensordict`), runs each of
+planner copies each env's true state into `R` copies of a simulation env
+(`CoverageEnv.get_state` / `CoverageEnv.set_state`; the planner sees only the tensordict,
+so it uses `CoverageEnv.state_from_tensordict`), runs each of
 its `R` candidate rules (assignment controllers with different weights) `horizon`
 steps ahead - behind the same shield as the real env when `shield_options` is given
 - and keeps, per env, the rule with the best score
@@ -39,8 +40,8 @@ from torch import Tensor
 from ..envs.config import CoverageConfig
 from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
 
-__all__ = ["DEFAULT", "EPISODE", "CandidateSpec", "LookaheadPlanner", "default_candidates",
-           "make_candidates"]
+__all__ = ["DEFAULT", "EPISODE", "CandidateSpec", "LookaheadPlanner", "assignment_rules",
+           "default_candidates", "make_candidates"]
 
 EPISODE = "episode"
 """`LookaheadPlanner(horizon=EPISODE)`: simulate every env to the end of its episode
@@ -50,11 +51,13 @@ EPISODE = "episode"
 DEFAULT = "default"
 """The candidate spec that stands for the nine rules of `default_candidates`."""
 
-RULES: dict[str, type[AssignmentPolicy]] = {
-    "greedy": GreedyAssignmentPolicy,
-    "hungarian": HungarianAssignmentPolicy,
-}
-"""The hand-made assignment rules a candidate spec can name."""
+def assignment_rules() -> dict[str, type[AssignmentPolicy]]:
+    """The registered controllers (`CONTROLLERS`) that are assignment rules, by name: the
+    rules a candidate spec can name (`greedy`, `hungarian`, and any registered since)."""
+    from . import CONTROLLERS
+
+    return {n: c for n, c in sorted(CONTROLLERS.items())
+            if isinstance(c, type) and issubclass(c, AssignmentPolicy)}
 
 CandidateSpec = AssignmentPolicy | str | Path | Mapping[str, Mapping[str, Any]]
 """One item of `make_candidates`' list (see there)."""
@@ -87,7 +90,8 @@ def make_candidates(specs: Sequence[CandidateSpec], config: CoverageConfig) -> l
             or a checkpoint whose policy is not an assignment rule; each message names
             the item and what is accepted.
     """
-    accepted = (f"accepted: an AssignmentPolicy, {DEFAULT!r}, a rule name {sorted(RULES)}, "
+    rules = assignment_rules()
+    accepted = (f"accepted: an AssignmentPolicy, {DEFAULT!r}, a rule name {list(rules)}, "
                 "{RULE: {OPTION: VALUE}}, or a checkpoint path ending in .pt")
     if isinstance(specs, (str, Path, Mapping)) or not isinstance(specs, Sequence):
         raise ValueError(f"candidates: a list of candidate specs such as "
@@ -99,21 +103,21 @@ def make_candidates(specs: Sequence[CandidateSpec], config: CoverageConfig) -> l
             out.append(spec)
         elif spec == DEFAULT:
             out.extend(default_candidates(config))
-        elif isinstance(spec, str) and spec in RULES:
-            out.append(RULES[spec](config))
-        elif isinstance(spec, Mapping) and len(spec) == 1 and next(iter(spec)) in RULES:
+        elif isinstance(spec, str) and spec in rules:
+            out.append(rules[spec](config))
+        elif isinstance(spec, Mapping) and len(spec) == 1 and next(iter(spec)) in rules:
             (name, options), = spec.items()
             if not isinstance(options, Mapping):
                 raise ValueError(f"candidates: {spec!r}: the options of {name!r} must be a "
                                  "mapping of keyword arguments")
-            known = [k for k in inspect.signature(RULES[name].__init__).parameters
+            known = [k for k in inspect.signature(rules[name].__init__).parameters
                      if k not in ("self", "config", "action_key")]
             unknown = sorted(set(options) - set(known))
             if unknown:
                 raise ValueError(f"candidates: {spec!r}: unknown option(s) {unknown} of {name!r}; "
                                  f"accepted: {known}")
             try:
-                out.append(RULES[name](config, **options))
+                out.append(rules[name](config, **options))
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"candidates: {spec!r}: {exc}") from None
         elif _is_checkpoint(spec):
