@@ -216,15 +216,16 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     if args.shield != "none":
         _check_backend(args.backend)
     _quiet_torchrl(args)
+    shield = None if args.shield == "none" else {
+        "mode": args.shield, "backend": args.backend, "connectivity_edges": args.connectivity_edges}
     env = CoverageEnv(config, num_envs=args.episodes, device=args.device, seed=args.seed)
     if args.shield != "none":
         from torchrl.envs import TransformedEnv
 
         from .shield import CBFShield
 
-        env = TransformedEnv(env, CBFShield.for_env(env, mode=args.shield, backend=args.backend))
-    policy = _make_policy(args.policy, env, args.scenario, None if args.shield == "none"
-                          else {"mode": args.shield, "backend": args.backend}, options)
+        env = TransformedEnv(env, CBFShield.for_env(env, **shield))
+    policy = _make_policy(args.policy, env, args.scenario, shield, options)
     t0 = time.perf_counter()
     # disable=None: a bar on a terminal only, none in a captured log
     with tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
@@ -246,6 +247,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         "policy": args.policy,
         "controller_options": options,
         "shield": args.shield,
+        "shield_options": shield,
         "episodes": args.episodes,
         "seed": args.seed,
         "config": config.to_dict(),
@@ -488,6 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .algorithms import ALGORITHMS
     from .envs import scenario_names
     from .policies import controller_names
+    from .shield.constraints.connectivity import EDGE_RULES
     from .training import preset_names
     from .training.distributed import COLLECTORS
 
@@ -515,6 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"],
                    help="CBF shield mode (none: unshielded)")
     r.add_argument("--backend", default="torch", help="QP backend of the shield")
+    r.add_argument("--connectivity-edges", default="critical", choices=list(EDGE_RULES),
+                   help="the shield's connectivity edges: critical (the paper's), all, or mst "
+                        "(a spanning tree: evaluate's NAME+shield rows)")
     _add_controller_options(r, " (the --policy)")
     _add_set(r, "CoverageConfig fields (FIELD or env.FIELD)")
     r.add_argument("--out", default="out/rollout", help="output folder")

@@ -7,6 +7,7 @@ test here asserts the message and the status.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import re
@@ -122,6 +123,27 @@ def test_evaluate_plans_over_each_scenarios_learned_rule(tmp_path):
         plan, rule = rows["lookahead+shield", sc], rows["cem", sc]
         assert (plan["coverage"], plan["steps"]) == (rule["coverage"], rule["steps"])
         assert plan["note"].startswith("candidates=['cem']")
+
+
+def test_rollout_connectivity_edges_reach_the_shield_and_the_planners_simulation(tmp_path, monkeypatch):
+    from safe_coverage.shield import CBFShield
+
+    seen = []
+    real = CBFShield.for_env.__func__
+
+    @functools.wraps(real)  # keeps the signature that the option checks read
+    def spy(cls, env, **kwargs):
+        seen.append(kwargs.get("connectivity_edges"))
+        return real(cls, env, **kwargs)
+
+    monkeypatch.setattr(CBFShield, "for_env", classmethod(spy))
+    out = tmp_path / "r"
+    assert main(["rollout", "--policy", "lookahead", "--shield", "joint", "--connectivity-edges", "mst",
+                 "--controller-options", "lookahead.horizon=2", "lookahead.replan_every=4",
+                 "--episodes", "2", "--max-steps", "5", "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["shield_options"] == {
+        "mode": "joint", "backend": "torch", "connectivity_edges": "mst"}
+    assert len(seen) >= 3 and set(seen) == {"mst"}  # the env's, the planner's check, its simulation
 
 
 def test_rollout_passes_controller_options(tmp_path, capsys):
