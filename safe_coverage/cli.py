@@ -97,9 +97,9 @@ def _controller_options(items: list[str], algos: list[str], scenarios: list[str]
     checked against the controller's keywords at once, for every scenario the command
     runs."""
     from .envs import make_config
-    from .experiments.table import controller_options_for
+    from .experiments.table import controller_for
     from .overrides import OverrideError, split_item
-    from .policies import controller_names, make_controller
+    from .policies import controller_names
 
     out: dict[str, dict] = {}
     for item in items:
@@ -115,10 +115,10 @@ def _controller_options(items: list[str], algos: list[str], scenarios: list[str]
             raise CLIError(f"--controller-options {item}: {name} is not a controller this command "
                            f"runs ({', '.join(algos)})")
         out.setdefault(name, {})[option] = value
-    for name, opts in out.items():
+    for name in out:
         for sc in scenarios:
             try:
-                make_controller(name, make_config(sc), **controller_options_for(name, sc, opts))
+                controller_for(name, make_config(sc), sc, None, out)
             except (TypeError, ValueError) as exc:
                 raise CLIError(f"--controller-options for {name} on ({sc}): {exc}") from None
     return out
@@ -142,14 +142,12 @@ def _quiet_torchrl(args: argparse.Namespace) -> None:
 
 def _make_policy(name: str, env, scenario: str, shield_options: dict | None = None,
                  options: dict | None = None):
-    from .experiments.table import controller_options_for
-    from .policies import controller_names, make_controller
+    from .experiments.table import controller_for
+    from .policies import controller_names
 
     if name in controller_names():
         base = env.base_env if hasattr(env, "base_env") else env
-        return make_controller(name, base.config, **{"shield_options": shield_options,
-                                                      **controller_options_for(
-                                                          name, scenario, (options or {}).get(name, {}))})
+        return controller_for(name, base.config, scenario, shield_options, options)
     if name == "random":
         return None
     zero = env.full_action_spec.zero()

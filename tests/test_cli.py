@@ -58,15 +58,20 @@ def test_evaluate_dir_lacking_a_file_is_an_error_not_the_shipped_one(capsys, tmp
     assert "lacks maddpg_a.pt" in line and "holds marlsp_a.pt" in line
 
 
+def _evaluated(out, *args: str) -> dict:
+    """Run `safe-coverage evaluate ARGS --out OUT --quiet` (it must succeed) and return its
+    `table1.json`."""
+    assert main(["evaluate", *args, "--out", str(out), "--quiet"]) == 0
+    return json.loads((out / "table1.json").read_text())
+
+
 def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     shutil.copy(shipped_checkpoint("marlsp", "a"), mine / "marlsp_a.pt")
     out = tmp_path / "out"
-    assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp,gradient", "--episodes", "2",
-                 "--gradient-max-steps", "10", "--checkpoint-dir", str(mine), "--out", str(out),
-                 "--quiet"]) == 0
-    data = json.loads((out / "table1.json").read_text())
+    data = _evaluated(out, "--scenarios", "a", "--algos", "marlsp,gradient", "--episodes", "2",
+                      "--gradient-max-steps", "10", "--checkpoint-dir", str(mine))
     rows = {r["algo"]: r for r in data["rows"]}
     assert rows["marlsp"]["checkpoint"] == str(mine / "marlsp_a.pt")
     assert rows["gradient"]["checkpoint"] is None
@@ -77,9 +82,7 @@ def test_evaluate_rows_name_the_exact_checkpoint(tmp_path):
     assert data["meta"]["checkpoint_dir"] == str(mine)
     assert str(mine / "marlsp_a.pt") in (out / "table1.md").read_text()
     # without a folder: the shipped file, named as such
-    assert main(["evaluate", "--scenarios", "a", "--algos", "marlsp", "--episodes", "2",
-                 "--out", str(out), "--overwrite", "--quiet"]) == 0
-    data = json.loads((out / "table1.json").read_text())
+    data = _evaluated(out, "--scenarios", "a", "--algos", "marlsp", "--episodes", "2", "--overwrite")
     row = data["rows"][0]
     # named inside the package: no path of this machine or install in the shipped record
     assert row["checkpoint"] == "safe_coverage/checkpoints/marlsp_a.pt"
@@ -92,12 +95,9 @@ def test_evaluate_passes_controller_options_and_records_them(tmp_path):
     """--controller-options NAME.KEY=VALUE reach NAME and NAME+shield, are written in the
     meta and the row's note; the planner that picks one rule per episode is the best of
     its rules' whole episodes, so it covers at least as much as the rule it would hold."""
-    out = tmp_path / "out"
-    assert main(["evaluate", "--scenarios", "a", "--algos", "lookahead+shield,hungarian+shield",
-                 "--controller-options", "lookahead.horizon=episode", "lookahead.replan_every=80",
-                 "hungarian.cohesion=40", "--episodes", "3", "--seed", "5", "--out", str(out),
-                 "--quiet"]) == 0
-    data = json.loads((out / "table1.json").read_text())
+    data = _evaluated(tmp_path / "out", "--scenarios", "a", "--algos", "lookahead+shield,hungarian+shield",
+                      "--controller-options", "lookahead.horizon=episode", "lookahead.replan_every=80",
+                      "hungarian.cohesion=40", "--episodes", "3", "--seed", "5")
     assert data["meta"]["controller_options"] == {
         "lookahead": {"horizon": "episode", "replan_every": 80}, "hungarian": {"cohesion": 40}}
     rows = {r["algo"]: r for r in data["rows"]}
@@ -111,12 +111,9 @@ def test_evaluate_passes_controller_options_and_records_them(tmp_path):
 def test_evaluate_plans_over_each_scenarios_learned_rule(tmp_path):
     """`lookahead.candidates` naming `cem` plans over that scenario's shipped rule: with it
     as the only candidate the planner runs the rule itself, step for step."""
-    out = tmp_path / "out"
-    assert main(["evaluate", "--scenarios", "a,d", "--algos", "lookahead+shield,cem",
-                 "--controller-options", "lookahead.candidates=[cem]", "lookahead.replan_every=40",
-                 "lookahead.horizon=2", "--episodes", "2", "--seed", "5", "--out", str(out),
-                 "--quiet"]) == 0
-    data = json.loads((out / "table1.json").read_text())
+    data = _evaluated(tmp_path / "out", "--scenarios", "a,d", "--algos", "lookahead+shield,cem",
+                      "--controller-options", "lookahead.candidates=[cem]", "lookahead.replan_every=40",
+                      "lookahead.horizon=2", "--episodes", "2", "--seed", "5")
     assert data["meta"]["controller_options"]["lookahead"]["candidates"] == ["cem"]
     rows = {(r["algo"], r["scenario"]): r for r in data["rows"]}
     for sc in "ad":

@@ -107,18 +107,22 @@ def controller_options_for(name: str, scenario: str, options: dict[str, Any]) ->
     return {**options, "candidates": resolved}
 
 
-def _controller(algo: str, cfg: Any, scenario: str, options: dict[str, dict[str, Any]] | None = None):
-    """The non-learned controller named `algo` (`NAME` or `NAME+shield`) for an env
-    config, with the shield options its simulation uses (the lookahead planner's) and
-    `options[NAME]` (keyword arguments of the controller, `controller_options_for`
-    `scenario`; a `shield_options` among them replaces the row's shield in the
-    planner's simulation)."""
+def controller_for(name: str, cfg: Any, scenario: str, shield_options: dict[str, Any] | None = None,
+                   options: dict[str, dict[str, Any]] | None = None):
+    """The registered controller `name` for an env config, with `options[name]` (its
+    keyword arguments, `controller_options_for` `scenario`) and, for the lookahead
+    planner's simulation, `shield_options` unless `options[name]` gives its own."""
     from ..policies import make_controller
 
-    name = algo.removesuffix(SHIELD_SUFFIX)
-    shield = controller_shield() if algo.endswith(SHIELD_SUFFIX) else None
-    return make_controller(name, cfg, **{"shield_options": shield, **controller_options_for(
+    return make_controller(name, cfg, **{"shield_options": shield_options, **controller_options_for(
         name, scenario, (options or {}).get(name, {}))})
+
+
+def _controller(algo: str, cfg: Any, scenario: str, options: dict[str, dict[str, Any]] | None = None):
+    """The non-learned controller named `algo` (`NAME` or `NAME+shield`, whose planner
+    simulates behind `controller_shield`) for an env config (`controller_for`)."""
+    shield = controller_shield() if algo.endswith(SHIELD_SUFFIX) else None
+    return controller_for(algo.removesuffix(SHIELD_SUFFIX), cfg, scenario, shield, options)
 
 
 def controller_names() -> list[str]:
