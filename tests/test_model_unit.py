@@ -242,3 +242,24 @@ def test_collision_limits_are_strict():
     assert model.collision_flags(cfg, touch, edge).tolist() == [False]
     assert model.collision_flags(cfg, touch * (1 - 2**-20), edge).tolist() == [True]
     assert model.collision_flags(cfg, touch, edge * (1 - 2**-20)).tolist() == [True]
+
+
+def test_connectivity_radius_buffer_fires_inside_the_safe_set():
+    """R^con with delta > 0 pays while a link of the team's spanning tree is longer than
+    R_c - delta, though the team is connected at R_c; delta = 0 pays only when it is not."""
+    cfg = CoverageConfig()  # R_c = 6
+    line = lambda gap: torch.tensor([[0.0, 0.0], [gap, 0.0], [2 * gap, 0.0], [3 * gap, 0.0]],
+                                    dtype=torch.float64)  # noqa: E731
+    xs = torch.stack([line(5.4), line(5.6), line(6.1)])
+    assert model.connectivity_penalty(cfg, xs)[1].tolist() == [False, False, True]
+    buffered = cfg.replace(connectivity_radius_buffer=0.5)  # the graph at 5.5 m
+    pen, low = model.connectivity_penalty(buffered, xs)
+    assert low.tolist() == [False, True, True]
+    assert pen.tolist() == [0.0, -cfg.penalty_connectivity, -cfg.penalty_connectivity]
+    # a team with one stretched link but a short spanning tree does not pay
+    square = torch.tensor([[[0.0, 0.0], [5.0, 0.0], [5.0, 5.0], [0.0, 5.0]]], dtype=torch.float64)
+    assert model.connectivity_penalty(buffered, square)[1].tolist() == [False]
+    with pytest.raises(ValueError, match="connectivity_radius_buffer"):
+        CoverageConfig(connectivity_radius_buffer=6.0)
+    with pytest.raises(ValueError, match="connectivity_radius_buffer"):
+        CoverageConfig(connectivity_radius_buffer=-0.1)

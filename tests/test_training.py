@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from safe_coverage import CoverageEnv
 from safe_coverage.cli import main
 from safe_coverage.training import (
     CheckpointError,
@@ -530,3 +531,35 @@ def test_a_budget_that_is_not_whole_batches_runs_whole_batches_without_torchrls_
         c = Trainer(tiny("maddpg", tmp_path, total_frames=100)).train()["counters"]
     assert c["frames"] == 128  # two batches of 64, as the collector always ran
     assert not [w for w in caught if "divisible" in str(w.message)]
+
+
+def test_marlsp_predicted_nominal_tuple_carries_the_nominal_step(tmp_path):
+    """nominal_outcome="predicted": the nominal tuple holds the nominal action's own step
+    (the env's step from the same state, penalties included), one-step; the safe tuple
+    the executed n-step one, unchanged."""
+    cfg = tiny("marlsp", tmp_path, total_frames=64, critic_actions="both",
+               init_random_frames=64, nominal_outcome="predicted")
+    assert cfg.n_steps > 1  # the fast preset's n-step targets
+    tr, collected = train_collecting(cfg)
+    batch = collected[0]
+    n = batch.numel()
+    stored = tr.buffer[:]
+    nominal, safe_tuple = stored[:n], stored[n:]
+    flat = batch.reshape(-1)
+    # an unshielded env stepped from each collected state with its nominal action
+    ref = CoverageEnv(tr.env.base_env.config, num_envs=n)
+    ref.set_state(**CoverageEnv.state_from_tensordict(flat))
+    step = ref.step(flat.select(("agents", "action")).clone())["next"]
+    scale = cfg.reward_scale
+    assert torch.allclose(nominal["next", "agents", "reward"], step["agents", "reward"] * scale)
+    assert torch.equal(nominal["next", "agents", "observation"], step["agents", "observation"])
+    assert torch.equal(nominal["next", "terminated"], step["terminated"])
+    assert (nominal["agents", "steps_to_next_obs"] == 1).all()
+    assert torch.equal(nominal["agents", "action"], flat["agents", "action"])
+    # the nominal steps the shield corrected collide or disconnect more often: the
+    # predicted tuple is not the executed one
+    assert not torch.equal(nominal["next", "agents", "observation"],
+                           safe_tuple["next", "agents", "observation"])
+    assert torch.equal(safe_tuple["agents", "action"], flat[SAFE_KEY])
+    with pytest.raises(TrainConfigError, match="nominal_outcome"):
+        tiny("marlsp", tmp_path, nominal_outcome="guessed")

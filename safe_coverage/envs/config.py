@@ -121,6 +121,12 @@ class CoverageConfig:
     """R^o, penalty per UAV pair / obstacle closer than the collision distance + buffer."""
     connectivity_buffer: float = 0.1
     """eta of R^con, buffer on lambda_2 (the paper gives no value)."""
+    connectivity_radius_buffer: float = 0.0
+    """delta of R^con [m]: lambda_2 is taken on the graph with radius `R_c - delta`, so
+    the penalty fires inside the safe set, while the team still is connected at `R_c`
+    (with binary weights and `eps + eta` below every connected graph's lambda_2: while
+    a link of the team's minimum spanning tree is longer than `R_c - delta`); 0 is the
+    graph of the shield's constraint (docs/coverage.md, "The connectivity reward")."""
     collision_buffer: float = 0.2
     """psi of R^col, buffer distance [m] (the paper gives no value)."""
 
@@ -190,7 +196,7 @@ class CoverageConfig:
         for name in (
             "connectivity_threshold", "reward_complete", "reward_poi", "reward_distance",
             "penalty_connectivity", "penalty_collision", "connectivity_buffer",
-            "collision_buffer", "spawn_margin", "poi_margin",
+            "connectivity_radius_buffer", "collision_buffer", "spawn_margin", "poi_margin",
         ):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -204,6 +210,10 @@ class CoverageConfig:
             fail("near_radius", f"R_eps must be < comm_radius R_c = {self.comm_radius}")
         if 2 * self.uav_radius >= self.comm_radius:
             fail("uav_radius", "2 R_m must be smaller than comm_radius")
+        if self.connectivity_radius_buffer >= self.comm_radius:
+            fail("connectivity_radius_buffer",
+                 f"must be < comm_radius R_c = {self.comm_radius} (R^con's graph radius is "
+                 "R_c - connectivity_radius_buffer)")
         if self.u_max < self.v_max / self.dt - 1e-12:
             fail(
                 "u_max",

@@ -243,9 +243,16 @@ class CoverageEnv(EnvBase):
         return clip_norm(action.to(self.dtype), cfg.u_max)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        cfg, s = self.config, self._state
         u = self._action_to_acceleration(tensordict.get((AGENTS, "action")))
-        pos, vel = self._integrate(s["position"], s["velocity"], u)
+        pos, vel = self._integrate(self._state["position"], self._state["velocity"], u)
+        self._state, out = self._transition(self._state, pos, vel)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _transition(self, s: dict, pos: torch.Tensor, vel: torch.Tensor) -> tuple[dict, dict]:
+        """The step from state `s` to the moved UAVs `pos, vel`: coverage eq. (6),
+        rewards eq. (24)-(25), episode end. Pure: returns the new state and the step's
+        output (observation, reward, done flags) and changes nothing."""
+        cfg = self.config
         poi, obst = s["poi"], s["obstacles"]
         d2_poi = squared_distance(pos, poi)  # [B,N,M]
         covered_before = s["coverage"] >= cfg.coverage_target
@@ -257,8 +264,7 @@ class CoverageEnv(EnvBase):
         cov = s["coverage"] + gain.sum(-2)  # eq. (6)
         covered = cov >= cfg.coverage_target
         newly = (covered & ~covered_before).sum(-1)
-        step = s["step"] + 1
-        s.update(position=pos, velocity=vel, coverage=cov, step=step)
+        new = dict(s, position=pos, velocity=vel, coverage=cov, step=s["step"] + 1)
 
         xi = compensated_position(pos, vel, cfg.dt)
         d2_xi = squared_distance(xi)
@@ -268,11 +274,34 @@ class CoverageEnv(EnvBase):
         reward = (r_cov + r_con).unsqueeze(-1) + r_col  # [B,N]
 
         terminated = covered.all(-1, keepdim=True)
-        truncated = (step >= cfg.max_steps).unsqueeze(-1) & ~terminated
-        out = self._observe(pos, vel)
+        truncated = (new["step"] >= cfg.max_steps).unsqueeze(-1) & ~terminated
+        out = self._observe(pos, vel, new)
         out[AGENTS].set("reward", reward.unsqueeze(-1))
         out.update(done=terminated | truncated, terminated=terminated, truncated=truncated)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return new, out
+
+    def predict_step(self, state: TensorDictBase, action: torch.Tensor) -> TensorDictBase:
+        """The outcome of applying `action` in `state`, predicted by the model eq. (4)
+        (no disturbance), without changing the env: what `step` would return as
+        `"next"` (observation, reward, done flags and the true state's keys).
+
+        Args:
+            state: true states in the `get_state` layout, any batch shape `[*]` (e.g.
+                `state_from_tensordict` of a collected `[B, T]` batch).
+            action: `[*, N, 2]` accelerations (norm-clipped to `u_max`, as the env does).
+
+        Returns:
+            a `[*]` TensorDict with the keys of the env's `"next"` output.
+        """
+        cfg = self.config
+        shape = state.batch_size
+        flat = state.reshape(-1)
+        s = {k: flat.get(k).to(self.dtype) if k != "step" else flat.get(k)
+             for k in self.STATE_FIELDS}
+        u = clip_norm(action.reshape(-1, cfg.n_agents, 2).to(self.dtype), cfg.u_max)
+        pos, vel = double_integrator_step(s["position"], s["velocity"], u, cfg.dt, cfg.v_max)
+        _, out = self._transition(s, pos, vel)
+        return TensorDict(out, batch_size=flat.batch_size, device=pos.device).reshape(shape)
 
     def _integrate(
         self, pos: torch.Tensor, vel: torch.Tensor, u: torch.Tensor
@@ -281,8 +310,9 @@ class CoverageEnv(EnvBase):
         with another motion model overrides it (`PerturbedCoverageEnv`)."""
         return double_integrator_step(pos, vel, u, self.config.dt, self.config.v_max)
 
-    def _observe(self, pos: torch.Tensor, vel: torch.Tensor) -> dict:
-        cfg, s = self.config, self._state
+    def _observe(self, pos: torch.Tensor, vel: torch.Tensor, s: dict | None = None) -> dict:
+        cfg = self.config
+        s = self._state if s is None else s
         d2 = squared_distance(pos)
         adj = adjacency(pos, cfg.comm_radius, cfg.laplacian_weights, sqdist=d2)
         lam2 = algebraic_connectivity(adj)

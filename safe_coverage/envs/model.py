@@ -137,12 +137,14 @@ def connectivity_penalty(
 ) -> tuple[Tensor, Tensor]:
     """R^con on the velocity-compensated graph: `-R^c` if `lambda_2(xi) < eps + eta`.
 
-    Returns `(penalty [B], low [B] bool)`. For binary weights and a threshold at or
+    lambda_2 is that of the graph with radius `R_c - delta`
+    (`cfg.connectivity_radius_buffer`; 0: the communication graph itself). Returns `(penalty [B], low [B] bool)`. For binary weights and a threshold at or
     below the smallest lambda_2 of any connected graph on N nodes (the path graph's
     `2(1 - cos(pi/N))`), "lambda_2 < threshold" is exactly "disconnected", so the
     eigenvalues are skipped and connectivity is tested exactly by reachability.
     """
-    adj = adjacency(xi, cfg.comm_radius, cfg.laplacian_weights, sqdist=sqdist)
+    radius = cfg.comm_radius - cfg.connectivity_radius_buffer
+    adj = adjacency(xi, radius, cfg.laplacian_weights, sqdist=sqdist)
     threshold = cfg.connectivity_threshold + cfg.connectivity_buffer
     if cfg.laplacian_weights == "binary" and threshold <= min_connected_lambda2(xi.shape[-2]):
         low = ~is_connected(adj)

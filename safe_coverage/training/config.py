@@ -206,6 +206,12 @@ class TrainConfig:
     critic_actions: Literal["safe", "nominal", "both"] = "both"
     """Which action(s) the critic learns from: the executed safe action, the policy's
     nominal action, or both tuples of Algorithm 1 (the batch holds each transition twice)."""
+    nominal_outcome: Literal["executed", "predicted"] = "executed"
+    """What the nominal tuple (MARLSP, `critic_actions` `nominal` or `both`) carries as
+    its reward and next observation: those of the executed safe step (`"executed"`), or
+    the nominal action's own, predicted by the env's model from the same state
+    (`"predicted"`, Algorithm 1's "pre-executed action": its penalties included; a
+    one-step transition)."""
     intervention_penalty: float = 0.0
     """Shield intervention penalty added to the reward (per unit correction norm)."""
     shield_options: dict[str, Any] = field(default_factory=dict)
@@ -256,6 +262,8 @@ class TrainConfig:
             fail("collector", f"accepted values: {', '.join(map(repr, COLLECTORS))}")
         if self.critic_actions not in ("safe", "nominal", "both"):
             fail("critic_actions", "accepted values: 'safe', 'nominal', 'both'")
+        if self.nominal_outcome not in ("executed", "predicted"):
+            fail("nominal_outcome", "accepted values: 'executed', 'predicted'")
         for name in ("num_envs", "total_frames", "frames_per_batch", "buffer_size", "batch_size",
                      "updates_per_batch", "hidden", "depth", "target_update_interval",
                      "eval_every_frames", "eval_episodes", "checkpoint_every_frames",
