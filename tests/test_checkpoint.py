@@ -10,6 +10,8 @@ resume (a killed and resumed run continues bit for bit) is
 
 from __future__ import annotations
 
+import functools
+
 import io
 import os
 import random
@@ -305,7 +307,38 @@ def test_save_writes_the_checkpoint_and_the_buffer_when_asked(tmp_path):
     tr2 = Trainer(tiny(tmp_path / "b", save_replay_buffer=True))
     tr2.buffer.extend(TensorDict({"x": torch.randn(4, 2)}, [4]))
     p2 = tr2.save()
-    assert (p2.parent / "replay_buffer").is_dir()
+    assert (p2.parent / load_checkpoint(p2)["replay_buffer"]).is_dir()
+
+
+def test_a_save_killed_while_writing_the_buffer_leaves_the_last_checkpoint_whole(tmp_path):
+    """The buffer is written before the checkpoint that names it: killed in the middle
+    of the next save, the run still resumes from the previous checkpoint with the
+    buffer of that checkpoint's step; a completed save removes the older buffer."""
+    tr = Trainer(tiny(tmp_path, save_replay_buffer=True))
+    tr.buffer.extend(TensorDict({"x": torch.arange(4.0)[:, None]}, [4]))
+    tr.counters["frames"] = 4
+    path = tr.save()
+    tr.buffer.extend(TensorDict({"x": torch.arange(4.0, 9.0)[:, None]}, [5]))
+    tr.counters["frames"] = 9
+    real = type(tr.buffer).dumps
+
+    def killed(buffer, where):
+        real(buffer, where)
+        raise KeyboardInterrupt  # the process dies before the checkpoint is written
+
+    tr.buffer.dumps = functools.partial(killed, tr.buffer)
+    with pytest.raises(KeyboardInterrupt):
+        tr.save()
+    back = Trainer(tiny(tmp_path, save_replay_buffer=True))
+    back.load(path)
+    assert back.counters["frames"] == 4 and len(back.buffer) == 4
+    assert torch.equal(back.buffer[:]["x"], torch.arange(4.0)[:, None])
+    tr.buffer.dumps = functools.partial(real, tr.buffer)
+    tr.save()
+    assert [p.name for p in path.parent.glob("replay_buffer*")] == ["replay_buffer_000000000009"]
+    again = Trainer(tiny(tmp_path, save_replay_buffer=True))
+    again.load(path)
+    assert again.counters["frames"] == 9 and len(again.buffer) == 9
 
 
 def test_load_restores_weights_optimisers_streams_and_buffer(tmp_path):

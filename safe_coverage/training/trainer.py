@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import json
 import random
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -203,9 +204,28 @@ class Trainer:
         self._base(self.env)._generator.set_state(data["env_generator"])
 
     def save(self, name: str = "last.pt") -> Path:
-        path = save_checkpoint(self.logdir / "checkpoints" / name, self.state())
+        """Write the checkpoint `checkpoints/name` (atomically); with
+        `save_replay_buffer` first the buffer, into `checkpoints/replay_buffer_<frames>`
+        (written under a temporary name, then renamed), which the checkpoint names: a
+        run killed at any moment leaves a checkpoint and the buffer of the same step.
+        Older buffers are deleted once the checkpoint that replaces them is written."""
+        folder = self.logdir / "checkpoints"
+        state = self.state()
         if self.cfg.save_replay_buffer:
-            self.buffer.dumps(self.logdir / "checkpoints" / "replay_buffer")
+            buffer_name = f"replay_buffer_{self.counters['frames']:012d}"
+            target = folder / buffer_name
+            if not target.is_dir():
+                tmp = folder / f"{buffer_name}.tmp"
+                shutil.rmtree(tmp, ignore_errors=True)
+                tmp.mkdir(parents=True)
+                self.buffer.dumps(tmp)
+                tmp.rename(target)
+            state["replay_buffer"] = buffer_name
+        path = save_checkpoint(folder / name, state)
+        if self.cfg.save_replay_buffer:
+            for old in folder.glob("replay_buffer*"):
+                if old.name != state["replay_buffer"]:
+                    shutil.rmtree(old, ignore_errors=True)
         return path
 
     def load(self, path: str | Path) -> None:
@@ -225,9 +245,14 @@ class Trainer:
         self.counters = dict(data["counters"])
         self._resumed = data
         self._restore_streams()
-        rb = Path(path).parent / "replay_buffer"
-        if self.cfg.save_replay_buffer and rb.exists():
-            self.buffer.loads(rb)
+        if self.cfg.save_replay_buffer:
+            rb = Path(path).parent / data.get("replay_buffer", "replay_buffer")
+            if rb.is_dir():
+                self.buffer.loads(rb)
+            elif "replay_buffer" in data:
+                raise CheckpointError(
+                    f"checkpoint {path} names its replay buffer {rb.name}, which is missing; "
+                    "resume without TrainConfig.save_replay_buffer to start an empty buffer")
 
     # ------------------------------------------------------------------ data
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
