@@ -24,8 +24,12 @@ import sys
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
+
+if TYPE_CHECKING:
+    from .shield import ShieldSpec
 
 __all__ = ["main", "build_parser", "format_table", "CLIError"]
 
@@ -140,7 +144,7 @@ def _quiet_torchrl(args: argparse.Namespace) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
-def _make_policy(name: str, env, scenario: str, shield_options: dict | None = None,
+def _make_policy(name: str, env, scenario: str, shield_options: ShieldSpec | None = None,
                  options: dict | None = None):
     from .experiments.table import controller_for
     from .policies import controller_names
@@ -200,6 +204,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
     from .envs import CoverageEnv, make_config
     from .evaluation import aggregate, episode_metrics
+    from .shield import ShieldSpec, shielded_env
     from .viz import animate_trajectory, plot_trajectory
 
     overrides = _env_overrides(args)
@@ -216,14 +221,11 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     _quiet_torchrl(args)
     shield = None if args.shield == "none" else {
         "mode": args.shield, "backend": args.backend, "connectivity_edges": args.connectivity_edges}
+    spec = None if shield is None else ShieldSpec.from_options(shield, where="rollout")
     env = CoverageEnv(config, num_envs=args.episodes, device=args.device, seed=args.seed)
-    if args.shield != "none":
-        from torchrl.envs import TransformedEnv
-
-        from .shield import CBFShield
-
-        env = TransformedEnv(env, CBFShield.for_env(env, **shield))
-    policy = _make_policy(args.policy, env, args.scenario, shield, options)
+    if spec is not None:
+        env = shielded_env(env, spec)
+    policy = _make_policy(args.policy, env, args.scenario, spec, options)
     t0 = time.perf_counter()
     # disable=None: a bar on a terminal only, none in a captured log
     with tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",

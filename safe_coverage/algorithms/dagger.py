@@ -155,7 +155,7 @@ class DAgger(Algorithm):
 
         base = env.base_env if hasattr(env, "base_env") else env
         learner = make_actor(env, cfg, make_actor_net(env, cfg))
-        shield = {"mode": cfg.shield_mode, "backend": cfg.shield_backend, **cfg.shield_options}
+        shield = cfg.shield_spec()  # the planner simulates behind the run's shield
         expert = make_controller(cfg.expert, base.config, shield_options=shield,
                                  **cfg.expert_options)
         mixture = ExpertMixture(learner, expert, cfg.expert_mix_init, cfg.expert_mix_end,

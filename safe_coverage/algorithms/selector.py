@@ -296,7 +296,7 @@ class SelectorDAgger(DAgger):
                                n_agents=obs_spec.shape[-2], obs_dim=obs_spec.shape[-1],
                                features=cfg.selector_features, hidden=cfg.hidden,
                                switch_margin=cfg.selector_margin, depth=cfg.depth, device=cfg.device)
-        shield = {"mode": cfg.shield_mode, "backend": cfg.shield_backend, **cfg.shield_options}
+        shield = cfg.shield_spec()  # the planner simulates behind the run's shield
         expert = make_controller("lookahead", base.config, shield_options=shield,
                                  **cfg.expert_options)
         mixture = RuleSelectorMixture(learner, expert, cfg.expert_mix_init, cfg.expert_mix_end,

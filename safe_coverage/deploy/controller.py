@@ -9,7 +9,6 @@ setpoint `v + dt u` that a ROS / PX4 bridge forwards to the flight controller.
 
 from __future__ import annotations
 
-import types
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ from torch import Tensor
 
 from ..envs.config import CoverageConfig, make_config
 from ..envs.observation import ObservationLayout
+from ..shield.spec import ShieldSpec
 from .actor import AgentActor
 from .export import ExportedActor, is_exported_file, load_exported_actor
 from .local import local_observation, other_agents
@@ -108,7 +108,7 @@ def _load(path: Path, device: str, load_trained) -> Any:
 class UAVController:
     """One UAV's policy + decentralized CBF shield, on plain tensors.
 
-    The shield is `CBFShield.for_env` in
+    The shield is `CBFShield.from_spec` of the config in
     `mode="decentralized"` for the *local team*: this UAV and the neighbours it knows
     (in index order). In decentralized mode every agent's QP and certificate use only
     the state (no other agent's action), so the output equals agent `i`'s row of the
@@ -128,7 +128,7 @@ class UAVController:
             taken from the checkpoint or the exported file otherwise).
         backend: the QP backend name (default: the run's `shield_backend`, else
             `"torch"`).
-        shield_options: keyword arguments of `CBFShield.for_env` (`eta`,
+        shield_options: `ShieldSpec` fields other than `mode` and `backend` (`eta`,
             `boundary`, `sides`, ...); the same on every UAV (default: the run's
             `shield_options`, or those stored by `export_actor`).
         device: where the actor runs.
@@ -152,7 +152,6 @@ class UAVController:
     ) -> None:
         from tensordict.nn import TensorDictSequential
 
-        from ..training.config import shield_option_names
         from ..training.loading import TrainedPolicy, load_trained
 
         if isinstance(policy, (str, Path)):
@@ -224,11 +223,12 @@ class UAVController:
         self.shield_options = dict(shield_options or {})
         self.device = torch.device(device)
         self._shields: dict[int, Any] = {}
-        unknown = sorted(set(self.shield_options) - set(shield_option_names()))
-        if unknown:
-            raise ValueError(f"UAVController: shield_options has unknown key(s) {unknown}; "
-                             f"accepted: {shield_option_names()}")
+        ShieldSpec.check_keys(self.shield_options, where="UAVController: shield_options",
+                              exclude=("mode", "backend"))
         try:  # the whole team's shield now: a bad value fails here, not in flight
+            self.shield_spec = ShieldSpec(mode="decentralized", backend=self.backend,
+                                          **self.shield_options)
+            """The shield's options (decentralized, on `backend`, with `shield_options`)."""
             self.shield(config.n_agents)
         except (TypeError, ValueError) as e:
             raise ValueError(f"UAVController: shield_options={self.shield_options} or "
@@ -241,14 +241,8 @@ class UAVController:
         if sh is None:
             from ..shield import CBFShield
 
-            # for_env reads the config's fields (duck-typed); the local team's size may be 1
-            cfg = types.SimpleNamespace(**{**self.config.to_dict(), "n_agents": team_size})
-            sh = CBFShield.for_env(
-                types.SimpleNamespace(config=cfg),
-                mode="decentralized",
-                backend=self.backend,
-                **self.shield_options,
-            )
+            # the config's radii and bounds; the local team's size may be 1
+            sh = CBFShield.from_spec(self.config, self.shield_spec, n_agents=team_size)
             self._shields[team_size] = sh
         return sh
 

@@ -254,11 +254,10 @@ def rollout_cell(
         cfg = make_config(scenario, **overrides)
         env = CoverageEnv(cfg, num_envs=episodes, seed=seed, device=device)
         if algo.endswith(SHIELD_SUFFIX):
-            from torchrl.envs import TransformedEnv
+            from ..shield import ShieldSpec, shielded_env
 
-            from ..shield import CBFShield
-
-            env = TransformedEnv(env, CBFShield.for_env(env, **controller_shield()))
+            env = shielded_env(env, ShieldSpec.from_options(controller_shield(),
+                                                            where="controller_shield()"))
         t0 = time.perf_counter()
         metrics, rollout = run_episodes(env, _controller(algo, cfg, scenario, controller_options))
         metrics["wall_s_per_episode"] = _wall_per_episode(t0, episodes)

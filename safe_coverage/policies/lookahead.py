@@ -38,6 +38,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
 from ..envs.config import CoverageConfig
+from ..shield.spec import ShieldSpec
 from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
 
 __all__ = ["DEFAULT", "EPISODE", "CandidateSpec", "LookaheadPlanner", "assignment_rules",
@@ -147,22 +148,21 @@ def _learned_rule(path: Path, config: CoverageConfig) -> AssignmentPolicy:
     return policy
 
 
-def _check_shield_options(config: CoverageConfig, options: dict[str, Any]) -> None:
-    """Build the simulation's shield once for `config`, so that a bad key or value is
-    refused when the planner is built, not at its first re-plan."""
-    import types
-
+def _simulation_spec(config: CoverageConfig, options: Any) -> ShieldSpec:
+    """The simulation's `ShieldSpec` from `shield_options` (a spec or a mapping of its
+    fields), its shield built once for `config`, so that a bad key or value is refused
+    when the planner is built, not at its first re-plan."""
     from ..shield import CBFShield
-    from ..training.config import shield_option_names
 
-    accepted = sorted({"mode", "backend", *shield_option_names()})
-    unknown = sorted(set(options) - set(accepted))
-    if unknown:
-        raise ValueError(f"shield_options: unknown key(s) {unknown}; accepted: {accepted}")
+    if not isinstance(options, (ShieldSpec, Mapping)):
+        raise TypeError("shield_options must be a ShieldSpec, a dict of its fields or None")
+    spec = options if isinstance(options, ShieldSpec) else ShieldSpec.from_options(
+        options, where="shield_options")
     try:
-        CBFShield.for_env(types.SimpleNamespace(config=config), **options)
+        CBFShield.from_spec(config, spec)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"shield_options={options}: {exc}") from None
+    return spec
 
 
 class LookaheadPlanner(TensorDictModuleBase):
@@ -184,10 +184,10 @@ class LookaheadPlanner(TensorDictModuleBase):
             before it every env runs the first candidate, so a planner that need not
             choose at the start (its first rule is the one to begin with) saves that
             plan's simulation. The re-plans are at steps `first_plan + k * replan_every`.
-        shield_options: keyword arguments of `CBFShield.for_env` for the simulation env
-            (`mode`, `backend`, `connectivity_edges`, ...); use the real env's shield
-            so that the plans are the ones the shield will let through. `None`: the
-            simulation is unshielded.
+        shield_options: the simulation env's shield, a `ShieldSpec` or a dict of its
+            fields (`mode`, `backend`, `connectivity_edges`, ...); use the real env's
+            shield so that the plans are the ones the shield will let through. `None`:
+            the simulation is unshielded.
         action_key: where the acceleration is written.
 
     Examples:
@@ -206,7 +206,7 @@ class LookaheadPlanner(TensorDictModuleBase):
         horizon: int = 40,
         replan_every: int = 4,
         first_plan: int = 0,
-        shield_options: dict[str, Any] | None = None,
+        shield_options: ShieldSpec | Mapping[str, Any] | None = None,
         action_key: tuple[str, ...] = ("agents", "action"),
     ) -> None:
         super().__init__()
@@ -224,13 +224,13 @@ class LookaheadPlanner(TensorDictModuleBase):
                              f"{config.max_steps}) (from step max_steps on the planner never plans)")
         self.candidates = (default_candidates(config) if candidates is None
                            else make_candidates(candidates, config))
-        if shield_options is not None and not isinstance(shield_options, dict):
-            raise TypeError("shield_options must be a dict of CBFShield.for_env keywords or None")
-        if shield_options is not None:
-            _check_shield_options(config, shield_options)
+        self.shield_spec = (None if shield_options is None
+                            else _simulation_spec(config, shield_options))
+        """The simulation's shield (`None`: unshielded)."""
         self.config = config
         self.horizon, self.replan_every, self.first_plan = horizon, replan_every, first_plan
-        self.shield_options = None if shield_options is None else dict(shield_options)
+        self.shield_options = (shield_options if shield_options is None
+                               or isinstance(shield_options, ShieldSpec) else dict(shield_options))
         self.action_key = action_key
         self.in_keys = [("agents", "position"), ("agents", "velocity"), "poi_position",
                         "poi_coverage", "obstacle_position", "step_count"]
@@ -252,12 +252,10 @@ class LookaheadPlanner(TensorDictModuleBase):
 
             env = CoverageEnv(self.config.replace(max_steps=2**62), num_envs=n, device=device,
                               dtype=dtype, seed=0)
-            if self.shield_options is not None:
-                from torchrl.envs import TransformedEnv
+            if self.shield_spec is not None:
+                from ..shield import shielded_env
 
-                from ..shield import CBFShield
-
-                env = TransformedEnv(env, CBFShield.for_env(env, **self.shield_options))
+                env = shielded_env(env, self.shield_spec)
             self._sims[key] = env
         return self._sims[key]
 

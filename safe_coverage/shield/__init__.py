@@ -1,6 +1,8 @@
 """The discrete-time CBF shield (paper Section IV-C) as a TorchRL transform.
 
 - `CBFShield` (`transform`) -- the transform: keys, specs, the inverse pass, the penalty.
+- `ShieldSpec` (`spec`) -- the shield's options for the coverage env, validated;
+  `shielded_env(env, spec)` -- the env behind that shield (`CBFShield.from_spec`).
 - its stages, in order: `build` (nominal check and QP rows), `solve` (the backend's
   strategy, else constraint generation), `certify` (exact check, outputs);
   `presets` -- the paper's barriers from an env's config (`CBFShield.for_env`).
@@ -27,11 +29,14 @@ from safe_coverage.shield.constraints import (
 from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.qp import NoSolutionFound, QPProblem, QPSolution, QPStatus
+from safe_coverage.shield.spec import ShieldSpec, shielded_env
 from safe_coverage.shield.transform import MODES, CBFShield, ShieldOutput
 
 __all__ = [
     "CBFShield",
     "ShieldOutput",
+    "ShieldSpec",
+    "shielded_env",
     "MODES",
     "DoubleIntegrator",
     "Disturbance",

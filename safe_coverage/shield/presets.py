@@ -1,8 +1,8 @@
 """The paper's shield for an env with a coverage-style config (`CBFShield.for_env`).
 
 The transform knows nothing about a task; this preset reads the radii and bounds from
-`env.config` (duck-typed: any object with the fields in `CONFIG_FIELDS`) and builds the
-paper's barriers:
+`env.config` or a config given directly (duck-typed: any object with the fields in
+`CONFIG_FIELDS`) and builds the paper's barriers with the options of a `ShieldSpec`:
 
 - collision, eq. (19): $\\|\\xi_i - \\xi_j\\|^2 \\ge (2 R_m)^2$, neighbours within $R_c$;
 - connectivity, eq. (18), on the critical edges of Definition 1 with Remark 2's
@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tensordict.utils import unravel_key
 
@@ -32,8 +31,10 @@ from safe_coverage.shield.constraints import (
     ObstacleBuilder,
     VelocityLimit,
 )
-from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
+
+if TYPE_CHECKING:
+    from safe_coverage.shield.spec import ShieldSpec
 
 __all__ = [
     "CONFIG_FIELDS",
@@ -41,7 +42,7 @@ __all__ = [
     "env_config",
     "coverage_builders",
     "check_start",
-    "shield_for_env",
+    "shield_from_spec",
 ]
 
 #: What the preset reads from `env.config`.
@@ -61,9 +62,24 @@ CONFIG_FIELDS = (
 #: The builders whose rate `eta` the preset sets by name.
 BARRIER_NAMES = ("collision", "connectivity", "obstacle", "boundary")
 
+#: The `ShieldSpec` fields that shape the barriers (`coverage_builders`); the others are
+#: keywords of the shield's constructor.
+_BUILDER_OPTIONS = (
+    "eta",
+    "boundary",
+    "boundary_margin",
+    "sides",
+    "connectivity_edges",
+    "triangle_rule",
+    "connectivity_linearization",
+    "connectivity_chords",
+    "safety_margin",
+)
+
 
 def env_config(env: Any) -> Any:
-    """`env.config`, unwrapping `TransformedEnv`s; checks the fields in `CONFIG_FIELDS`.
+    """`env.config`, unwrapping `TransformedEnv`s, or `env` itself where it is a config
+    (it has every field in `CONFIG_FIELDS` and no `config`); checks the fields.
 
     Raises:
         AttributeError: if there is no config, or it lacks a field (both named).
@@ -73,10 +89,12 @@ def env_config(env: Any) -> Any:
     while cfg is None and hasattr(probe, "base_env"):
         probe = probe.base_env
         cfg = getattr(probe, "config", None)
+    if cfg is None and all(hasattr(env, f) for f in CONFIG_FIELDS):
+        cfg = env
     if cfg is None:
         raise AttributeError(
             f"CBFShield.for_env: {type(env).__name__} has no `config`; it must expose "
-            f"the fields {list(CONFIG_FIELDS)} (or build the shield with the constructor)"
+            f"the fields {list(CONFIG_FIELDS)} (or pass the config itself, or build the shield with the constructor)"
         )
     missing = [f for f in CONFIG_FIELDS if not hasattr(cfg, f)]
     if missing:
@@ -84,52 +102,24 @@ def env_config(env: Any) -> Any:
     return cfg
 
 
-def _rates(eta: float | Mapping[str, float]) -> dict[str, float]:
-    if not isinstance(eta, Mapping):
-        return dict.fromkeys(BARRIER_NAMES, eta)
-    unknown = sorted(set(eta) - set(BARRIER_NAMES))
-    if unknown:
-        raise ValueError(
-            f"CBFShield.for_env(eta=...) unknown builder name(s) {unknown}; accepted: {list(BARRIER_NAMES)}"
-        )
-    return {n: float(eta.get(n, 0.5)) for n in BARRIER_NAMES}
+def coverage_builders(cfg: Any, spec: ShieldSpec, *, obstacles: bool) -> list[ConstraintBuilder]:
+    """The paper's builders for a config, with the options of `spec` (a `ShieldSpec`).
 
-
-def coverage_builders(
-    cfg: Any,
-    *,
-    obstacles: bool,
-    eta: float | Mapping[str, float] = 0.5,
-    boundary: bool = False,
-    boundary_margin: float = 0.0,
-    sides: int = 8,
-    connectivity_edges: str = "critical",
-    triangle_rule: bool = True,
-    connectivity_linearization: str = "conservative",
-    connectivity_chords: int = 1,
-    safety_margin: float = 1e-3,
-    disturbance: Disturbance | None = None,
-) -> list[ConstraintBuilder]:
-    """The paper's builders for a config (the arguments are `CBFShield.for_env`'s).
-
-    `safety_margin` [m] keeps the barriers that far inside the config's limits
+    `spec.safety_margin` [m] keeps the barriers that far inside the config's limits
     (collision at $2 R_m$ + margin, obstacles at $R_o$ + margin, connectivity at
-    $R_c$ - margin with neighbours still counted up to $R_c$). With a `disturbance`
-    the barriers on $\\xi_k$ also keep the position error $\\delta_p$ of the true
-    position $x_{k+1} = \\xi_k + w^x_k$ (pairs $2\\delta_p$, obstacles and walls
-    $\\delta_p$); the shield itself adds the robust margins of the prediction.
+    $R_c$ - margin with neighbours still counted up to $R_c$). With a
+    `spec.disturbance` the barriers on $\\xi_k$ also keep the position error
+    $\\delta_p$ of the true position $x_{k+1} = \\xi_k + w^x_k$ (pairs $2\\delta_p$,
+    obstacles and walls $\\delta_p$); the shield itself adds the robust margins of the
+    prediction.
 
     Raises:
         ValueError: naming `Disturbance.position`, where the env's start state would not
             clear the tightened barriers (`check_start`).
     """
-    etas = _rates(eta)
-    if disturbance is not None and not isinstance(disturbance, Disturbance):
-        raise TypeError(
-            f"CBFShield.for_env(disturbance=...) must be a Disturbance or None, got "
-            f"{type(disturbance).__name__}"
-        )
-    dp = 0.0 if disturbance is None else disturbance.position
+    etas = spec.rates()
+    safety_margin = spec.safety_margin
+    dp = 0.0 if spec.disturbance is None else spec.disturbance.position
     margin = safety_margin + 2.0 * dp  # pair distances: 2 R_m + margin, R_c - margin
     if dp:
         check_start(cfg, safety_margin, dp)
@@ -143,10 +133,10 @@ def coverage_builders(
             cfg.comm_radius - margin,
             cfg.near_radius,
             neighbour_radius=cfg.comm_radius,
-            edges=connectivity_edges,
-            triangle_rule=triangle_rule,
-            linearization=connectivity_linearization,
-            chords=connectivity_chords,
+            edges=spec.connectivity_edges,
+            triangle_rule=spec.triangle_rule,
+            linearization=spec.connectivity_linearization,
+            chords=spec.connectivity_chords,
             eta=etas["connectivity"],
         ),
     ]
@@ -158,13 +148,16 @@ def coverage_builders(
                 eta=etas["obstacle"],
             )
         )
-    builders += [VelocityLimit(cfg.v_max, sides=sides), InputBound(cfg.u_max, sides=sides)]
-    if boundary:
+    builders += [
+        VelocityLimit(cfg.v_max, sides=spec.sides),
+        InputBound(cfg.u_max, sides=spec.sides),
+    ]
+    if spec.boundary:
         builders.append(
             BoundaryBuilder(
                 (0.0, 0.0),
                 (cfg.area_size, cfg.area_size),
-                margin=boundary_margin + dp,
+                margin=spec.boundary_margin + dp,
                 eta=etas["boundary"],
             )
         )
@@ -207,34 +200,31 @@ def _has_key(env: Any, key: Any, cfg: Any) -> bool:
         return getattr(cfg, "n_obstacles", 0) > 0
 
 
-def shield_for_env(
-    cls: type, env: Any, mode: str, backend: Any, builders: Mapping[str, Any], **options: Any
-):
-    """`CBFShield.for_env`: the paper's shield of class `cls` for `env`.
+def shield_from_spec(cls: type, env: Any, spec: ShieldSpec, **options: Any):
+    """`CBFShield.for_env` / `CBFShield.from_spec`: the paper's shield of class `cls`.
 
     Args:
         cls: the shield class.
-        env: an env with a `config` (see `env_config`).
-        mode: `"joint"` or `"decentralized"`.
-        backend: a backend name or object.
-        builders: keyword arguments of `coverage_builders`.
-        **options: any other keyword of the shield's constructor.
+        env: an env with a `config`, or the config itself (see `env_config`).
+        spec: the shield's options (a `ShieldSpec`).
+        **options: the shield's TensorDict keys and tolerances (any other keyword of
+            its constructor); `n_agents` sets the team size (default: the config's),
+            e.g. one UAV's local team.
     """
     cfg = env_config(env)
     obstacle_key = options.pop("obstacle_key", "obstacle_position")
+    n_agents = options.pop("n_agents", None) or cfg.n_agents
     obstacles = obstacle_key is not None and _has_key(env, obstacle_key, cfg)
-    barriers = coverage_builders(
-        cfg, obstacles=obstacles, disturbance=options.get("disturbance"), **builders
-    )
+    barriers = coverage_builders(cfg, spec, obstacles=obstacles)
+    shield_options = {k: v for k, v in spec.kwargs().items() if k not in _BUILDER_OPTIONS}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the config already warned about Lemma 2
         shield = cls(
             barriers,
             dynamics=DoubleIntegrator(cfg.dt, cfg.v_max, cfg.u_max),
-            n_agents=cfg.n_agents,
-            mode=mode,
-            backend=backend,
+            n_agents=n_agents,
             obstacle_key=obstacle_key if obstacles else None,
+            **shield_options,
             **options,
         )
     device = getattr(env, "device", None)

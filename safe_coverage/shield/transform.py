@@ -60,7 +60,7 @@ from safe_coverage.shield.certify import CertifyStage, Outcome, delivered_dtype
 from safe_coverage.shield.constraints import ConstraintBuilder, PairIndex, ShieldState
 from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
-from safe_coverage.shield.presets import shield_for_env
+from safe_coverage.shield.presets import shield_from_spec
 from safe_coverage.shield.qp import QPProblem
 from safe_coverage.shield.solve import ConstraintGeneration, SolveStrategy
 
@@ -427,21 +427,7 @@ class CBFShield(Transform):
 
     @classmethod
     def for_env(
-        cls,
-        env,
-        mode: str = "joint",
-        backend: str | Any = "torch",
-        *,
-        eta: float | Mapping[str, float] = 0.5,
-        boundary: bool = False,
-        boundary_margin: float = 0.0,
-        sides: int = 8,
-        connectivity_edges: str = "critical",
-        triangle_rule: bool = True,
-        connectivity_linearization: str = "conservative",
-        connectivity_chords: int = 1,
-        safety_margin: float = 1e-3,
-        **kwargs: Any,
+        cls, env, mode: str = "joint", backend: str | Any = "torch", **kwargs: Any
     ) -> CBFShield:
         """The paper's shield built from `env.config` (duck-typed; `safe_coverage.shield.presets`).
 
@@ -457,8 +443,12 @@ class CBFShield(Transform):
         `R_c - margin` with neighbours still counted up to `R_c`), so rounding of a
         float32 env state can never carry a pair across the env's own threshold.
 
+        The keywords that are `ShieldSpec` fields make a spec (validated there), so
+        `for_env(env, **kw)` is `from_spec(env, ShieldSpec(**kw))`.
+
         Args:
-            env: an env with a `config` attribute (a `TransformedEnv` is unwrapped).
+            env: an env with a `config` attribute (a `TransformedEnv` is unwrapped), or
+                the config itself (a `CoverageConfig`).
             mode: `"joint"` or `"decentralized"`.
             backend: QP backend name or object.
 
@@ -474,27 +464,59 @@ class CBFShield(Transform):
             connectivity_linearization: `"conservative"` (chord fan, default) or
                 `"tangent"` (the paper's); see `ConnectivityBuilder`.
             connectivity_chords: chords per side of the conservative fan.
-            **kwargs: any other `CBFShield` keyword (keys, penalty, dtype, ...). With
-                `disturbance=Disturbance(...)` the barriers also keep the position error
-                of the true positions (`presets.coverage_builders`) and a position bound
-                the env's start state cannot clear is refused (`presets.check_start`).
+            safety_margin: see above.
+            **kwargs: the other `ShieldSpec` fields (`intervention_penalty`,
+                `disturbance`, `time_limit_s`, `compile`, `backend_settings`) and any
+                other `CBFShield` keyword (keys, tolerances); `n_agents` sets the team
+                size (default: the config's). With `disturbance=Disturbance(...)` the
+                barriers also keep the position error of the true positions
+                (`presets.coverage_builders`) and a position bound the env's start state
+                cannot clear is refused (`presets.check_start`).
 
         Examples:
             >>> shield = CBFShield.for_env(env, mode="decentralized")  # doctest: +SKIP
             >>> env = TransformedEnv(env, shield)  # doctest: +SKIP
         """
-        builders = dict(
-            eta=eta,
-            boundary=boundary,
-            boundary_margin=boundary_margin,
-            sides=sides,
-            connectivity_edges=connectivity_edges,
-            triangle_rule=triangle_rule,
-            connectivity_linearization=connectivity_linearization,
-            connectivity_chords=connectivity_chords,
-            safety_margin=safety_margin,
+        from safe_coverage.shield.spec import ShieldSpec
+
+        fields = set(ShieldSpec.option_names())
+        spec = ShieldSpec(
+            mode=mode, backend=backend, **{k: v for k, v in kwargs.items() if k in fields}
         )
-        return shield_for_env(cls, env, mode, backend, builders, **kwargs)
+        options = {k: v for k, v in kwargs.items() if k not in fields}
+        return shield_from_spec(cls, env, spec, **options)
+
+    @classmethod
+    def from_spec(cls, env, spec, **kwargs: Any) -> CBFShield:
+        """The paper's shield for `env` (or a config) with the options of a `ShieldSpec`.
+
+        Args:
+            env: an env with a `config`, or the config itself (`for_env`).
+            spec: a `ShieldSpec`.
+            **kwargs: the shield's TensorDict keys and tolerances (`CBFShield`'s other
+                keywords), and `n_agents` (the team size, default: the config's).
+
+        Raises:
+            TypeError: `spec` is not a `ShieldSpec`, or `kwargs` sets one of its fields.
+
+        Examples:
+            >>> from safe_coverage.envs import CoverageConfig
+            >>> from safe_coverage.shield import ShieldSpec
+            >>> CBFShield.from_spec(CoverageConfig(), ShieldSpec(mode="decentralized")).mode
+            'decentralized'
+        """
+        from safe_coverage.shield.spec import ShieldSpec
+
+        if not isinstance(spec, ShieldSpec):
+            raise TypeError(
+                f"CBFShield.from_spec(spec=...) must be a ShieldSpec, got {type(spec).__name__}"
+            )
+        clash = sorted(set(kwargs) & set(ShieldSpec.option_names()))
+        if clash:
+            raise TypeError(
+                f"CBFShield.from_spec: {clash} are ShieldSpec fields; set them on the spec"
+            )
+        return cls.for_env(env, **spec.kwargs(), **kwargs)
 
     # ------------------------------------------------------------------------------------
     # the tensor-level API

@@ -14,9 +14,15 @@ from ..algorithms import algorithm_names, get_algorithm
 from ..algorithms.encoders import validate_actor_encoder
 from ..envs.config import CoverageConfig
 from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
+from ..shield.spec import ShieldSpec
 from .distributed import COLLECTORS
 
 __all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError"]
+
+
+#: The `ShieldSpec` fields that are `TrainConfig` fields of their own (`shield_mode`,
+#: `shield_backend`, `intervention_penalty`), so `shield_options` may not set them.
+SHIELD_FIELDS = ("mode", "backend", "intervention_penalty")
 
 
 class TrainConfigError(ValueError):
@@ -215,9 +221,10 @@ class TrainConfig:
     intervention_penalty: float = 0.0
     """Shield intervention penalty added to the reward (per unit correction norm)."""
     shield_options: dict[str, Any] = field(default_factory=dict)
-    """Other keyword arguments of `CBFShield.for_env` (`connectivity_edges`, `eta`,
-    `boundary`, ...; `--set shield.KEY=VALUE`). Evaluation and the UAV controller
-    build the run's shield with them."""
+    """The other `ShieldSpec` fields (`connectivity_edges`, `eta`, `boundary`,
+    `compile`, ...; `--set shield.KEY=VALUE`), checked when the config is made.
+    Training, evaluation and the UAV controller build the run's shield from
+    `shield_spec()`."""
 
     # --- evaluation, logging, checkpoints ------------------------------------------------------
     eval_every_frames: int = 100_000
@@ -306,10 +313,13 @@ class TrainConfig:
         if not isinstance(self.env_overrides, dict):
             fail("env_overrides", "must be a mapping of CoverageConfig fields")
         if not isinstance(self.shield_options, dict):
-            fail("shield_options", "must be a mapping of CBFShield.for_env keyword arguments")
-        unknown = sorted(set(self.shield_options) - set(shield_option_names()))
-        if unknown:
-            fail("shield_options", f"unknown key(s) {unknown}; accepted: {shield_option_names()}")
+            fail("shield_options", "must be a mapping of ShieldSpec fields")
+        if not self.intervention_penalty >= 0:
+            fail("intervention_penalty", "must be >= 0")
+        try:
+            self.shield_spec()
+        except ValueError as exc:
+            raise TrainConfigError(str(exc)) from None
         if self.env_overrides.get("reward_distance_form") == "potential":
             shaping = self.env_overrides.get("reward_shaping_gamma",
                                              CoverageConfig.reward_shaping_gamma)
@@ -323,16 +333,20 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def shield_spec(self) -> ShieldSpec:
+        """The run's shield: `shield_mode`, `shield_backend`, `intervention_penalty` and
+        `shield_options` as one `ShieldSpec` (what training, evaluation and the UAV
+        controller build the shield from).
 
-def shield_option_names() -> list[str]:
-    """The `CBFShield.for_env` keywords `shield_options` may set, and `compile`
-    (a `CBFShield` keyword that `for_env` passes on)."""
-    import inspect
-
-    from ..shield import CBFShield
-
-    fixed = {"self", "env", "mode", "backend", "kwargs", "intervention_penalty"}
-    return sorted((set(inspect.signature(CBFShield.for_env).parameters) - fixed) | {"compile"})
+        Raises:
+            ValueError: an unknown key in `shield_options` (the message lists the
+                accepted ones) or a bad value, naming `TrainConfig.shield_options`.
+        """
+        spec = ShieldSpec.from_options(
+            self.shield_options, where="TrainConfig.shield_options", exclude=SHIELD_FIELDS
+        )
+        return spec.replace(mode=self.shield_mode, backend=self.shield_backend,
+                            intervention_penalty=self.intervention_penalty)
 
 
 def _valid_keys() -> list[str]:
@@ -408,7 +422,7 @@ def parse_override_items(items: list[str], *, scope: Literal["train", "env"] = "
         items: `["batch_size=256", "env.observation_frame=relative", ...]`.
         scope: `"train"`: a key is a `TrainConfig` field, `env.FIELD` a
             `CoverageConfig` field (into `env_overrides`), `shield.KEY` a
-            `CBFShield.for_env` keyword (into `shield_options`). `"env"` (rollout,
+            `ShieldSpec` field (into `shield_options`). `"env"` (rollout,
             evaluate): a key is a `CoverageConfig` field, with or without `env.`; the
             result is a flat dict of `CoverageConfig` overrides.
 
@@ -427,9 +441,12 @@ def parse_override_items(items: list[str], *, scope: Literal["train", "env"] = "
                     coerce_fields(CoverageConfig, {name: value}, "--set"))
             elif dot:
                 field_name = _mapping_field(prefix)
-                if prefix == "shield" and name not in shield_option_names():
-                    raise OverrideError(f"unknown shield option {name!r} in --set {item}; "
-                                        f"accepted: {shield_option_names()}")
+                if prefix == "shield":
+                    try:
+                        ShieldSpec.check_keys([name], exclude=SHIELD_FIELDS,
+                                              where=f"unknown shield option {name!r} in --set {item}")
+                    except ValueError as exc:
+                        raise OverrideError(str(exc)) from None
                 out.setdefault(field_name, {})[name] = value
             else:
                 if field_types(TrainConfig).get(key) == dict[str, Any]:

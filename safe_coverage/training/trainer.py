@@ -60,7 +60,7 @@ def is_run_folder(path: str | Path) -> bool:
 
 def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None = None) -> EnvBase:
     """The training (or evaluation) env of `cfg`: the coverage env, behind the CBF shield
-    when the algorithm acts through it (`Algorithm.shielded(cfg)`)."""
+    of `cfg.shield_spec()` when the algorithm acts through it (`Algorithm.shielded(cfg)`)."""
     algo = get_algorithm(cfg.algo)
     overrides = dict(cfg.env_overrides)
     discrete = algo.supports_discrete_actions() and not algo.supports_continuous_actions()
@@ -72,12 +72,9 @@ def make_env(cfg: TrainConfig, *, num_envs: int | None = None, seed: int | None 
                        seed=cfg.seed if seed is None else seed)
     if not shielded:
         return base
-    from ..shield import CBFShield
+    from ..shield import shielded_env
 
-    env = TransformedEnv(base, CBFShield.for_env(
-        base, mode=cfg.shield_mode, backend=cfg.shield_backend,
-        intervention_penalty=cfg.intervention_penalty, **cfg.shield_options,
-    ))
+    env = shielded_env(base, cfg.shield_spec())
     if discrete:  # indices -> accelerations, which the shield then filters
         from ..envs import DiscreteActions
 
