@@ -336,6 +336,21 @@ def _split_names(text: str) -> list[str]:
     return [n.strip() for n in text.split(",") if n.strip()]
 
 
+def _evaluation_seeds(args: argparse.Namespace) -> list[int]:
+    """`--seeds 777,5555,9001` or `--seed N` (default 0) as a list; both is an error."""
+    if args.seeds is None:
+        return [0 if args.seed is None else args.seed]
+    if args.seed is not None:
+        raise CLIError("pass --seed or --seeds, not both")
+    try:
+        seeds = [int(s) for s in _split_names(args.seeds)]
+    except ValueError:
+        raise CLIError(f"--seeds {args.seeds!r}: comma-separated integers, e.g. 777,5555,9001") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise CLIError(f"--seeds {args.seeds!r}: distinct integers, e.g. 777,5555,9001")
+    return seeds
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Table I: every algorithm on every scenario, next to the paper's values."""
     from .experiments import check_names, evaluate_cell, find_checkpoints, write_table
@@ -348,6 +363,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     overrides = _env_overrides(args)
     options = _controller_options(args.controller_options, algos, scenarios)
     _check_device(args.device)
+    seeds = _evaluation_seeds(args)
     checkpoints = find_checkpoints(algos, scenarios, args.checkpoint_dir)
     out = Path(args.out)
     figures = ([out / f"trajectory_{a}_{sc}.png" for sc in scenarios for a in algos]
@@ -360,7 +376,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         panels = []
         for a in algos:
             _say(args, f"evaluating {a} on ({sc}) ...")
-            cell = evaluate_cell(a, sc, episodes=args.episodes, seed=args.seed,
+            by_seed = {"seeds": seeds} if len(seeds) > 1 else {"seed": seeds[0]}
+            cell = evaluate_cell(a, sc, episodes=args.episodes, **by_seed,
                                  checkpoint=checkpoints.get((a, sc)), device=args.device,
                                  gradient_max_steps=args.gradient_max_steps,
                                  env_overrides=overrides, keep_rollout=args.figures,
@@ -377,9 +394,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
             what = ", ".join(f"{k}={v}" for k, v in overrides.items())
             plot_comparison(panels, out / f"compare_{sc}.png",
-                            suptitle=f"scenario ({sc}){' - ' + what if what else ''}, episode 0, seed {args.seed}")
+                            suptitle=f"scenario ({sc}){' - ' + what if what else ''}, episode 0, seed {seeds[0]}")
     md = write_table(cells, out, meta={
-        "command": args.command_line, "episodes": args.episodes, "seed": args.seed,
+        "command": args.command_line, "episodes": args.episodes, "seed": seeds[0],
+        "seeds": seeds,
         "checkpoint_dir": args.checkpoint_dir, "env_overrides": overrides,
         "controller_options": options, "wall_time_s": time.perf_counter() - t0},
         paper=not overrides)  # the paper's values are for its own environments only
@@ -566,7 +584,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--algos", default="marlsp,maddpg,iql,gradient",
                    help="comma-separated algorithms (learned ones and controllers)")
     e.add_argument("--episodes", type=_positive_int, default=100, help="episodes per cell")
-    e.add_argument("--seed", type=int, default=0, help="seed of the PoI layouts (same for every cell)")
+    e.add_argument("--seed", type=int, default=None,
+                   help="seed of the PoI layouts (same for every cell; default 0)")
+    e.add_argument("--seeds", default=None,
+                   help="comma-separated evaluation seeds instead of --seed (e.g. 777,5555,9001): "
+                        "--episodes on each, cells report the pooled mean and 95%% CI, the data "
+                        "files each seed's values")
     e.add_argument("--checkpoint-dir", default=None,
                    help="folder holding ALGO_SCENARIO.pt for every learned cell "
                         "(default: the shipped checkpoints)")

@@ -623,3 +623,26 @@ def test_each_commands_set_example_is_one_it_accepts():
 
     for name in ("rollout", "evaluate", "demo"):
         make_config("a", **parse_override_items(examples[name], scope="env"))
+
+
+def test_evaluate_over_several_seeds_pools_the_episodes(tmp_path, capsys):
+    """--seeds: every cell runs --episodes on each seed; the table shows the pooled mean
+    and CI, the data files each seed's values, equal to single-seed runs."""
+    args = ("--scenarios", "a", "--algos", "greedy+shield", "--episodes", "3")
+    data = _evaluated(tmp_path / "pooled", *args, "--seeds", "11,12")
+    one = [_evaluated(tmp_path / f"s{s}", *args, "--seed", str(s)) for s in (11, 12)]
+    row, cell = data["rows"][0], data["cells"][0]
+    assert data["meta"]["seeds"] == [11, 12]
+    cov = [o["rows"][0]["coverage"] for o in one]
+    assert row["coverage_seed11"] == pytest.approx(cov[0])
+    assert row["coverage_seed12"] == pytest.approx(cov[1])
+    assert row["coverage"] == pytest.approx(sum(cov) / 2)  # equal episodes per seed
+    assert cell["metrics"]["coverage_rate"]["n"] == 6
+    assert set(cell["per_seed"]) == {"11", "12"}
+    assert cell["per_seed"]["12"]["coverage_rate"] == one[1]["cells"][0]["metrics"]["coverage_rate"]
+    assert "coverage_seed11" in (tmp_path / "pooled" / "table1.csv").read_text().splitlines()[0]
+    for bad, what in ((["--seeds", "1,x"], "comma-separated integers"),
+                      (["--seeds", "1,1"], "distinct"),
+                      (["--seed", "3", "--seeds", "1,2"], "--seed or --seeds")):
+        line = _error(capsys, ["evaluate", *args, *bad, "--out", str(tmp_path / "bad")])
+        assert what in line

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -201,6 +202,9 @@ class Cell:
     beside a cell only then."""
     config: Any = None
     """The env's CoverageConfig (with the rollout)."""
+    per_seed: dict[int, dict[str, dict[str, float]]] | None = None
+    """`aggregate` of each evaluation seed's episodes (`evaluate_cell(..., seeds=...)`);
+    `metrics` then pools the episodes of every seed."""
 
 
 def _wall_per_episode(t0: float, episodes: int) -> torch.Tensor:
@@ -287,12 +291,15 @@ def rollout_cell(
 
 
 def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = None,
-                  keep_rollout: bool = False, **kwargs: Any) -> Cell:
+                  keep_rollout: bool = False, seeds: Sequence[int] | None = None,
+                  **kwargs: Any) -> Cell:
     """`rollout_cell` aggregated to a Table I cell (means and 95% CIs).
 
     A learned algorithm without `checkpoint` uses the shipped one; where none is
     shipped the cell is empty and its note says so. With `keep_rollout` the cell also
-    holds the rollout and env config (for pictures).
+    holds the rollout and env config (for pictures; the first seed's). With `seeds`
+    (instead of `seed`) the cell runs `episodes` episodes on each seed: `metrics` is the
+    pooled mean and 95 % half-width over all of them, `per_seed` each seed's.
 
     Raises:
         CheckpointError: `checkpoint` is given but missing, unreadable, or made for
@@ -303,7 +310,19 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
         checkpoint = shipped_checkpoint(algo, scenario)
         if checkpoint is None:
             return Cell(algo, scenario, None, note=f"no checkpoint shipped for {algo} on ({scenario})")
-    metrics, rollout, config = rollout_cell(algo, scenario, checkpoint=checkpoint, **kwargs)
+    per_seed = None
+    if seeds is None:
+        metrics, rollout, config = rollout_cell(algo, scenario, checkpoint=checkpoint, **kwargs)
+    else:
+        if "seed" in kwargs:
+            raise TypeError("evaluate_cell: pass seed or seeds, not both")
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds: distinct evaluation seeds, at least one; got {list(seeds)}")
+        runs = [rollout_cell(algo, scenario, checkpoint=checkpoint, seed=int(sd), **kwargs)
+                for sd in seeds]
+        rollout, config = runs[0][1], runs[0][2]
+        metrics = {k: torch.cat([m[k] for m, _, _ in runs]) for k in runs[0][0]}
+        per_seed = {int(sd): aggregate(m) for sd, (m, _, _) in zip(seeds, runs)}
     path = str(Path(checkpoint)) if checkpoint is not None else None
     name = algo.removesuffix(SHIELD_SUFFIX)
     options = (kwargs.get("controller_options") or {}).get(name, {}) if path is None else {}
@@ -323,7 +342,8 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
             note += ", behind the shield" if shielded else ", without the shield"
     return Cell(algo, scenario, aggregate(metrics), note=note,
                 checkpoint=path, rollout=rollout if keep_rollout else None,
-                config=config if keep_rollout else None, paper_setting=paper_setting)
+                config=config if keep_rollout else None, paper_setting=paper_setting,
+                per_seed=per_seed)
 
 
 def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | None = None,
@@ -360,6 +380,9 @@ def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | No
                           "wall_s_per_episode"):
                 if extra in c.metrics:
                     row[extra] = c.metrics[extra]["mean"]
+        for seed, m in (c.per_seed or {}).items():
+            for k, metric in TABLE_COLUMNS.items():
+                row[f"{k}_seed{seed}"] = m[metric]["mean"]
         rows.append(row)
     md = "\n".join(lines)
     (out / "table1.md").write_text(md + "\n")
@@ -371,6 +394,8 @@ def write_table(cells: list[Cell], out: str | Path, *, meta: dict[str, Any] | No
     (out / "table1.json").write_text(json.dumps(
         {"meta": meta or {}, "rows": rows,
          "cells": [{"algo": c.algo, "scenario": c.scenario, "checkpoint": c.checkpoint,
-                    "metrics": c.metrics, "note": c.note}
+                    "metrics": c.metrics, "note": c.note,
+                    **({"per_seed": {str(k): v for k, v in c.per_seed.items()}}
+                       if c.per_seed else {})}
                    for c in cells]}, indent=2))
     return md
