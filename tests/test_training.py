@@ -563,3 +563,20 @@ def test_marlsp_predicted_nominal_tuple_carries_the_nominal_step(tmp_path):
     assert torch.equal(safe_tuple["agents", "action"], flat[SAFE_KEY])
     with pytest.raises(TrainConfigError, match="nominal_outcome"):
         tiny("marlsp", tmp_path, nominal_outcome="guessed")
+
+
+def test_progress_bar_counts_the_budget_that_ends_the_run(tmp_path, capsys):
+    """With time_budget_s the bar runs over seconds of that budget (frames in its text),
+    not over total_frames, which the budget may never reach; without, over frames."""
+    budget = Trainer(tiny("maddpg", tmp_path, time_budget_s=60, progress_bar=True))
+    bar = budget._progress_bar()
+    assert bar.unit == "s" and bar.total == 60
+    bar.close()
+    frames = Trainer(tiny("maddpg", tmp_path / "f", progress_bar=True, time_budget_s=None))
+    bar = frames._progress_bar()
+    assert bar.unit == "it" and bar.total == frames.cfg.total_frames
+    bar.close()
+    out = Trainer(tiny("maddpg", tmp_path / "run", time_budget_s=60, progress_bar=True)).train()
+    assert out["counters"]["frames"] == 256
+    err = capsys.readouterr().err
+    assert "/60 s" in err and "frames=256/256" in err

@@ -342,6 +342,19 @@ class Trainer:
         self._collector = collector
         return collector
 
+    def _progress_bar(self):
+        """The bar of the budget that ends the run: seconds of `time_budget_s` when it is
+        set (frames then show in the bar's text), else frames up to `total_frames`."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        if cfg.time_budget_s is not None:
+            return tqdm(total=float(cfg.time_budget_s), unit="s", desc=f"{cfg.algo} (time budget)",
+                        dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s "
+                        "[{elapsed}<{remaining}{postfix}]")
+        return tqdm(total=cfg.total_frames, initial=self.counters["frames"], desc=cfg.algo,
+                    dynamic_ncols=True)
+
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Train into `cfg.logdir` until `total_frames` (or `time_budget_s`).
 
@@ -372,12 +385,7 @@ class Trainer:
         collector = self.make_collector(remaining)
         what = f"TrainConfig.collector={cfg.collector!r}"
         tracker = EpisodeTracker(self.env_config.coverage_target)
-        bar = None
-        if cfg.progress_bar:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.total_frames, initial=self.counters["frames"], desc=cfg.algo,
-                       dynamic_ncols=True)
+        bar = self._progress_bar() if cfg.progress_bar else None
         next_eval = (self.counters["frames"] // cfg.eval_every_frames + 1) * cfg.eval_every_frames
         next_ckpt = (self.counters["frames"] // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
         t_start, last = time.perf_counter(), {}
@@ -413,11 +421,14 @@ class Trainer:
                     last.update(row)
                     self.history.append({"frames": step, **row})
                 if bar is not None:
-                    bar.update(frames)
+                    bar.update(time.perf_counter() - t_begin - bar.n if bar.unit == "s"
+                               else frames)
                     show = {k.split("/")[-1]: f"{v:.3g}" for k, v in last.items()
                             if k in ("train/coverage_rate", "train/collision_episode",
                                      "eval/coverage_rate", "loss/loss_value", "loss/loss",
                                      "loss/loss_critic")}
+                    if bar.unit == "s":  # the time budget's bar: the frames in its text
+                        show["frames"] = f"{step:.3g}/{cfg.total_frames:.3g}"
                     bar.set_postfix(show)
                 if step >= next_ckpt:
                     self.save("last.pt")
