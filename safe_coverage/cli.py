@@ -216,11 +216,18 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     _claim_outputs(args, out / "metrics.json", out / "trajectory.png",
                    *([out / "trajectory.gif"] if args.gif else []))
     _check_device(args.device)
-    if args.shield != "none":
-        _check_backend(args.backend)
+    if args.shield == "none":
+        given = [f for f, v in (("--backend", args.backend),
+                                ("--connectivity-edges", args.connectivity_edges)) if v is not None]
+        if given:
+            raise CLIError(f"{' and '.join(given)} set the shield, which runs only with "
+                           "--shield joint or --shield decentralized")
+        shield = None
+    else:
+        shield = {"mode": args.shield, "backend": args.backend or "torch",
+                  "connectivity_edges": args.connectivity_edges or "critical"}
+        _check_backend(shield["backend"])
     _quiet_torchrl(args)
-    shield = None if args.shield == "none" else {
-        "mode": args.shield, "backend": args.backend, "connectivity_edges": args.connectivity_edges}
     spec = None if shield is None else ShieldSpec.from_options(shield, where="rollout")
     env = CoverageEnv(config, num_envs=args.episodes, device=args.device, seed=args.seed)
     if spec is not None:
@@ -535,10 +542,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", default="cpu", help="device of the env (and the shield)")
     r.add_argument("--shield", default="none", choices=["none", "joint", "decentralized"],
                    help="CBF shield mode (none: unshielded)")
-    r.add_argument("--backend", default="torch", help="QP backend of the shield")
-    r.add_argument("--connectivity-edges", default="critical", choices=list(EDGE_RULES),
-                   help="the shield's connectivity edges: critical (the paper's), all, or mst "
-                        "(a spanning tree: evaluate's NAME+shield rows)")
+    r.add_argument("--backend", default=None, help="QP backend of the shield (default torch; "
+                                                   "needs --shield)")
+    r.add_argument("--connectivity-edges", default=None, choices=list(EDGE_RULES),
+                   help="the shield's connectivity edges (needs --shield): critical (the paper's, "
+                        "the default), all, or mst (a spanning tree: evaluate's NAME+shield rows)")
     _add_controller_options(r, " (the --policy)")
     _add_set(r, "CoverageConfig fields (FIELD or env.FIELD)")
     r.add_argument("--out", default="out/rollout", help="output folder")

@@ -313,6 +313,18 @@ def test_unknown_backend_is_a_user_error(capsys, tmp_path):
     assert "unknown QP backend 'gurobi'" in line and "torch" in line
 
 
+def test_rollout_refuses_shield_settings_without_a_shield(capsys, tmp_path):
+    """--backend / --connectivity-edges without --shield would be ignored (and the run
+    recorded as unshielded): refused in one line naming them."""
+    for extra, named in ((["--backend", "daqp"], "--backend"),
+                         (["--connectivity-edges", "mst"], "--connectivity-edges"),
+                         (["--backend", "daqp", "--connectivity-edges", "all"],
+                          "--backend and --connectivity-edges")):
+        line = _error(capsys, ["rollout", *extra, "--episodes", "2", "--out", str(tmp_path)])
+        assert named in line and "--shield joint" in line
+    assert not (tmp_path / "metrics.json").exists()
+
+
 # --- 6. demo says what it runs --------------------------------------------------------------------
 def test_demo_names_the_checkpoints_algorithm_and_scenario(capsys, tmp_path):
     short = ["--set", "max_steps=8"]  # a short GIF
