@@ -27,7 +27,7 @@ from torchrl.envs import TransformedEnv
 from safe_coverage import CBFShield, CoverageEnv
 from safe_coverage.envs import make_config
 from safe_coverage.experiments import shipped_checkpoint
-from safe_coverage.experiments.table import controller_for, controller_shield
+from safe_coverage.policies.factory import controller_for, controller_shield
 from safe_coverage.training import load_trained
 
 PLANNER_OVER_CEM = {"horizon": "episode", "replan_every": 20,

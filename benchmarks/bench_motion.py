@@ -27,8 +27,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.evaluation.metrics import aggregate, episode_metrics
 from safe_coverage.experiments import shipped_checkpoint
-from safe_coverage.experiments.table import controller_shield
 from safe_coverage.policies import make_controller
+from safe_coverage.policies.factory import controller_shield
 from safe_coverage.shield import CBFShield
 from safe_coverage.training import load_trained
 

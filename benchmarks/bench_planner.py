@@ -27,8 +27,9 @@ from _results import write_results
 from safe_coverage.envs import make_config
 from safe_coverage.evaluation.metrics import aggregate
 from safe_coverage.experiments import learned_algos, rollout_cell, shipped_checkpoint
-from safe_coverage.experiments.table import controller_options_for, controller_shield
-from safe_coverage.policies.lookahead import EPISODE, default_candidates, make_candidates
+from safe_coverage.policies.candidates import default_candidates, make_candidates
+from safe_coverage.policies.factory import controller_options_for, controller_shield
+from safe_coverage.policies.lookahead import EPISODE
 
 CEM_AND_SPREAD = ["cem", {"hungarian": {"cohesion": 0.0}}]
 """Two candidates: the shipped learned rule and the Hungarian rule without cohesion (the

@@ -31,8 +31,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_coverage.envs import CoverageEnv, make_config
 from safe_coverage.evaluation.metrics import episode_metrics
-from safe_coverage.experiments.table import controller_shield
-from safe_coverage.policies.lookahead import default_candidates
+from safe_coverage.policies.candidates import default_candidates
+from safe_coverage.policies.factory import controller_shield
 from safe_coverage.shield import CBFShield
 
 

@@ -101,9 +101,9 @@ def _controller_options(items: list[str], algos: list[str], scenarios: list[str]
     checked against the controller's keywords at once, for every scenario the command
     runs."""
     from .envs import make_config
-    from .experiments.table import controller_for
     from .overrides import OverrideError, split_item
     from .policies import controller_names
+    from .policies.factory import controller_for
 
     out: dict[str, dict] = {}
     for item in items:
@@ -146,8 +146,8 @@ def _quiet_torchrl(args: argparse.Namespace) -> None:
 
 def _make_policy(name: str, env, scenario: str, shield_options: ShieldSpec | None = None,
                  options: dict | None = None):
-    from .experiments.table import controller_for
     from .policies import controller_names
+    from .policies.factory import controller_for
 
     if name in controller_names():
         base = env.base_env if hasattr(env, "base_env") else env

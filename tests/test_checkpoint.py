@@ -11,7 +11,6 @@ resume (a killed and resumed run continues bit for bit) is
 from __future__ import annotations
 
 import functools
-
 import io
 import os
 import random

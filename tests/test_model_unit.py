@@ -248,8 +248,10 @@ def test_connectivity_radius_buffer_fires_inside_the_safe_set():
     """R^con with delta > 0 pays while a link of the team's spanning tree is longer than
     R_c - delta, though the team is connected at R_c; delta = 0 pays only when it is not."""
     cfg = CoverageConfig()  # R_c = 6
-    line = lambda gap: torch.tensor([[0.0, 0.0], [gap, 0.0], [2 * gap, 0.0], [3 * gap, 0.0]],
-                                    dtype=torch.float64)  # noqa: E731
+    def line(gap):
+        return torch.tensor([[0.0, 0.0], [gap, 0.0], [2 * gap, 0.0], [3 * gap, 0.0]],
+                            dtype=torch.float64)
+
     xs = torch.stack([line(5.4), line(5.6), line(6.1)])
     assert model.connectivity_penalty(cfg, xs)[1].tolist() == [False, False, True]
     buffered = cfg.replace(connectivity_radius_buffer=0.5)  # the graph at 5.5 m

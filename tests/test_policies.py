@@ -284,7 +284,7 @@ def test_first_plan_runs_the_first_candidate_until_the_first_re_plan():
 
 def test_candidate_specs_build_the_rules_they_name():
     from safe_coverage.experiments import shipped_checkpoint
-    from safe_coverage.policies.lookahead import default_candidates, make_candidates
+    from safe_coverage.policies.candidates import default_candidates, make_candidates
     from safe_coverage.training import load_trained
 
     cfg = make_config("b")
@@ -348,13 +348,13 @@ def test_a_candidate_checkpoint_must_hold_an_assignment_rule():
 
 
 def test_a_planner_shield_option_replaces_the_rows_shield_and_is_checked_when_built():
-    from safe_coverage.experiments.table import _controller, controller_shield
+    from safe_coverage.policies.factory import controller_for_name, controller_shield
 
     cfg = make_config("a")
-    assert _controller("lookahead+shield", cfg, "a").shield_options == controller_shield()
-    assert _controller("lookahead", cfg, "a").shield_options is None
+    assert controller_for_name("lookahead+shield", cfg, "a").shield_options == controller_shield()
+    assert controller_for_name("lookahead", cfg, "a").shield_options is None
     own = {"mode": "decentralized", "backend": "torch"}
-    assert _controller("lookahead+shield", cfg, "a", {"lookahead": {"shield_options": own}}).shield_options == own
+    assert controller_for_name("lookahead+shield", cfg, "a", {"lookahead": {"shield_options": own}}).shield_options == own
     with pytest.raises(ValueError, match=r"shield_options: unknown key\(s\) \['bogus'\]"):
         LookaheadPlanner(cfg, shield_options={"bogus": 1})
     with pytest.raises(ValueError, match="shield_options=.*backend.*nope"):
@@ -363,7 +363,7 @@ def test_a_planner_shield_option_replaces_the_rows_shield_and_is_checked_when_bu
 
 def test_learned_candidates_resolve_to_each_scenarios_checkpoint():
     from safe_coverage.experiments import shipped_checkpoint
-    from safe_coverage.experiments.table import controller_options_for
+    from safe_coverage.policies.factory import controller_options_for
 
     opts = {"candidates": ["cem", "runs/cem_{scenario}.pt", "default", {"greedy": {"cohesion": 0}}],
             "replan_every": 20}
@@ -380,8 +380,8 @@ def test_learned_candidates_resolve_to_each_scenarios_checkpoint():
 
 
 def test_shielded_controller_rows_are_safe_and_timed():
-    from safe_coverage.experiments.table import controller_names as rows
     from safe_coverage.experiments.table import rollout_cell
+    from safe_coverage.policies.factory import controller_variants as rows
 
     assert "greedy+shield" in rows() and "greedy" in rows()
     metrics, rollout, _ = rollout_cell("greedy+shield", "a", episodes=4, seed=3)

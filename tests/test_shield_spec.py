@@ -163,6 +163,8 @@ def spies(monkeypatch):
         return real_spec(cls, env, spec, **kwargs)
 
     monkeypatch.setattr(shield_pkg, "shielded_env", env_spy)
+    for module in ("safe_coverage.experiments.table", "safe_coverage.policies.lookahead"):
+        monkeypatch.setattr(f"{module}.shielded_env", env_spy)  # imported by name there
     monkeypatch.setattr(CBFShield, "from_spec", classmethod(spec_spy))
     return seen
 
@@ -216,10 +218,11 @@ def test_training_builds_its_shielded_env_from_the_configs_spec(spies):
 
 def test_the_table_builds_its_shielded_rows_with_the_builder(spies, monkeypatch):
     from safe_coverage.experiments import table
+    from safe_coverage.policies.factory import controller_shield
 
     monkeypatch.setattr(table, "run_episodes", lambda env, policy: ({}, None))
     table.rollout_cell("greedy+shield", "a", episodes=1)
-    assert spies["env"] == [ShieldSpec(**table.controller_shield())]
+    assert spies["env"] == [ShieldSpec(**controller_shield())]
     table.rollout_cell("greedy", "a", episodes=1)
     assert len(spies["env"]) == 1  # unshielded: no shield
 

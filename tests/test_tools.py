@@ -23,7 +23,7 @@ def test_planner_choices_counts_every_env_at_every_replan_and_leaves_the_planner
     from safe_coverage import CBFShield, CoverageEnv
     from safe_coverage.envs import make_config
     from safe_coverage.evaluation import run_episodes
-    from safe_coverage.experiments.table import controller_shield
+    from safe_coverage.policies.factory import controller_shield
     from safe_coverage.policies.lookahead import LookaheadPlanner
 
     tool = _tool("planner_choices")

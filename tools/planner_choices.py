@@ -42,7 +42,7 @@ def planner_choices(scenario: str = "a", *, episodes: int = 32, seed: int = 777,
     from safe_coverage import CBFShield, CoverageEnv
     from safe_coverage.envs import make_config
     from safe_coverage.evaluation import aggregate, run_episodes
-    from safe_coverage.experiments.table import controller_shield
+    from safe_coverage.policies.factory import controller_shield
     from safe_coverage.policies.lookahead import LookaheadPlanner
 
     cfg = make_config(scenario, **(env_overrides or {}))

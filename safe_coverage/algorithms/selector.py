@@ -288,7 +288,7 @@ class SelectorDAgger(DAgger):
     @classmethod
     def build(cls, env: EnvBase, cfg) -> AlgorithmParts:
         from ..policies import make_controller
-        from ..policies.lookahead import default_candidates
+        from ..policies.candidates import default_candidates
 
         base = env.base_env if hasattr(env, "base_env") else env
         obs_spec = env.full_observation_spec_unbatched[OBS]

@@ -6,7 +6,8 @@ This floor imports `safe_coverage.training` (it loads checkpoints) and
 
 from __future__ import annotations
 
-from .shipped import reevaluate_shipped, ship_run, shipped_checkpoint, shipped_dir
+from ..checkpoints import shipped_checkpoint, shipped_dir
+from .shipped import reevaluate_shipped, ship_run
 from .table import (
     PAPER_TABLE_I,
     TABLE_COLUMNS,

@@ -1,35 +1,26 @@
-"""The policies shipped in the package, and `ship`: a run's checkpoint made shippable.
+"""`ship`: a run's checkpoint made shippable, and the shipped policies re-evaluated.
 
 A shipped policy is a slim checkpoint (config + policy weights, see
 `safe_coverage.training.checkpoint.slim_checkpoint`) named `ALGO_SCENARIO.pt`, with a
 JSON file beside it that records how it was made: the command, seed, commit, frames,
 wall time and an evaluation. Paths in that record are relative to the run folder, so
-a shipped file says nothing about the machine that trained it.
+a shipped file says nothing about the machine that trained it. Where the shipped
+policies are is `safe_coverage.checkpoints`' (`shipped_dir`, `shipped_checkpoint`,
+re-exported by `safe_coverage.experiments`).
 """
 
 from __future__ import annotations
 
 import json
 import re
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from ..training import load_checkpoint, save_checkpoint
 from ..training.checkpoint import CheckpointError, slim_checkpoint
+from .table import TABLE_COLUMNS, evaluate_cell
 
-__all__ = ["reevaluate_shipped", "shipped_checkpoint", "shipped_dir", "ship_run"]
-
-
-def shipped_dir() -> Path:
-    """The package's folder of shipped policies (`ALGO_SCENARIO.pt` with its JSON)."""
-    return Path(str(resources.files("safe_coverage") / "checkpoints"))
-
-
-def shipped_checkpoint(algo: str, scenario: str) -> Path | None:
-    """The checkpoint shipped in the package for `algo` on `scenario`, if any."""
-    f = shipped_dir() / f"{algo}_{scenario}.pt"
-    return f if f.is_file() else None
+__all__ = ["reevaluate_shipped", "ship_run"]
 
 
 def ship_run(
@@ -116,8 +107,6 @@ _EVAL_KEY = re.compile(r"^eval_(\d+)_episodes_seed(\d+)$")
 
 def _evaluation(checkpoint: Path, cfg: dict[str, Any], episodes: int, seed: int) -> Any:
     """The Table I columns of `episodes` episodes of `seed` (`evaluate_cell`)."""
-    from .table import TABLE_COLUMNS, evaluate_cell
-
     cell = evaluate_cell(cfg["algo"], cfg["scenario"], episodes=episodes, seed=seed,
                          checkpoint=checkpoint)
     return {k: cell.metrics[m] for k, m in TABLE_COLUMNS.items()} if cell.metrics else cell.note

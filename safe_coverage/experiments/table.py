@@ -22,11 +22,17 @@ from tensordict import TensorDictBase
 
 from ..algorithms import ALGORITHMS
 from ..algorithms.encoders import fit_policy_to_env
+from ..checkpoints import CheckpointError, shipped_checkpoint
 from ..envs import CoverageEnv, make_config, scenario_names
 from ..evaluation.metrics import aggregate, format_mean_ci, run_episodes
+from ..policies.factory import (
+    SHIELD_SUFFIX,
+    controller_for_name,
+    controller_shield,
+    controller_variants,
+)
+from ..shield import ShieldSpec, shielded_env
 from ..training import load_trained
-from ..training.checkpoint import CheckpointError
-from .shipped import shipped_checkpoint
 
 __all__ = ["PAPER_TABLE_I", "TABLE_COLUMNS", "Cell", "check_names", "evaluable_algos",
            "evaluate_cell", "find_checkpoints", "learned_algos", "rollout_cell", "write_table"]
@@ -57,86 +63,9 @@ def learned_algos() -> list[str]:
     return sorted(ALGORITHMS)
 
 
-SHIELD_SUFFIX = "+shield"
-"""`NAME+shield` evaluates the controller `NAME` behind `CONTROLLER_SHIELD`."""
-
-
-def controller_shield() -> dict[str, Any]:
-    """The shield of the `NAME+shield` controller rows: the shipped learners' training
-    shield (joint QP, spanning-tree connectivity edges), on the `native` backend where
-    a C compiler is available, else `torch` (every backend gives the same certified
-    actions to the solver's tolerance)."""
-    from ..shield.backends import available_backends
-
-    backend = "native" if "native" in available_backends() else "torch"
-    return {"mode": "joint", "backend": backend, "connectivity_edges": "mst"}
-
-
-def controller_options_for(name: str, scenario: str, options: dict[str, Any]) -> dict[str, Any]:
-    """Controller `name`'s keyword `options` for `scenario`: the lookahead planner's
-    `candidates` may name a learned algorithm (`"cem"`: its shipped checkpoint for
-    `scenario`) and checkpoint paths with `{scenario}` in them (`out/ckpt/cem_{scenario}.pt`);
-    both become that scenario's path. Everything else is passed on unchanged.
-
-    Raises:
-        ValueError: a learned algorithm without a checkpoint shipped for `scenario`.
-    """
-    from ..policies.lookahead import DEFAULT, assignment_rules
-
-    specs = options.get("candidates")
-    if name != "lookahead" or specs is None:
-        return dict(options)
-    if not isinstance(specs, (list, tuple)):
-        raise ValueError(f"candidates: a list such as [cem, {{hungarian: {{cohesion: 0}}}}], "
-                         f"got {specs!r}")
-    resolved = []
-    for spec in specs:
-        if isinstance(spec, str) and spec in learned_algos():
-            path = shipped_checkpoint(spec, scenario)
-            if path is None:
-                raise ValueError(f"candidates: no {spec} checkpoint is shipped for ({scenario}); "
-                                 "give a checkpoint path instead")
-            spec = path
-        elif isinstance(spec, str) and spec.endswith(".pt"):
-            spec = spec.replace("{scenario}", scenario)
-        elif isinstance(spec, str) and spec not in (DEFAULT, *assignment_rules()):
-            raise ValueError(f"candidates: {spec!r} is not a candidate; accepted: {DEFAULT!r}, a rule "
-                             f"name {list(assignment_rules())} or {{RULE: {{OPTION: VALUE}}}}, a learned "
-                             "algorithm whose policy is an assignment rule (its shipped checkpoint: "
-                             "cem), or a checkpoint path ending in .pt")
-        resolved.append(spec)
-    return {**options, "candidates": resolved}
-
-
-def controller_for(name: str, cfg: Any, scenario: str, shield_options: dict[str, Any] | None = None,
-                   options: dict[str, dict[str, Any]] | None = None):
-    """The registered controller `name` for an env config, with `options[name]` (its
-    keyword arguments, `controller_options_for` `scenario`) and, for the lookahead
-    planner's simulation, `shield_options` unless `options[name]` gives its own."""
-    from ..policies import make_controller
-
-    return make_controller(name, cfg, **{"shield_options": shield_options, **controller_options_for(
-        name, scenario, (options or {}).get(name, {}))})
-
-
-def _controller(algo: str, cfg: Any, scenario: str, options: dict[str, dict[str, Any]] | None = None):
-    """The non-learned controller named `algo` (`NAME` or `NAME+shield`, whose planner
-    simulates behind `controller_shield`) for an env config (`controller_for`)."""
-    shield = controller_shield() if algo.endswith(SHIELD_SUFFIX) else None
-    return controller_for(algo.removesuffix(SHIELD_SUFFIX), cfg, scenario, shield, options)
-
-
-def controller_names() -> list[str]:
-    """The non-learned controllers that Table I evaluates without a checkpoint: every
-    registered controller, unshielded (`NAME`) and behind the shield (`NAME+shield`)."""
-    from ..policies import controller_names as registered
-
-    return [n + suffix for n in registered() for suffix in ("", SHIELD_SUFFIX)]
-
-
 def evaluable_algos() -> list[str]:
     """Every name `evaluate_cell` accepts: learned algorithms, then controllers."""
-    return learned_algos() + controller_names()
+    return learned_algos() + controller_variants()
 
 
 def check_names(algos: list[str], scenarios: list[str]) -> None:
@@ -227,9 +156,9 @@ def rollout_cell(
 ) -> tuple[dict[str, torch.Tensor], TensorDictBase, Any]:
     """Run one algorithm on one scenario, all episodes as one batched env.
 
-    A controller (`controller_names`: `NAME` unshielded, `NAME+shield` behind
-    `controller_shield`) runs with the scenario's horizon T, except the paper's
-    unshielded gradient row, which runs `gradient_max_steps` (the paper ran it until
+    A controller (`controller_variants` of `safe_coverage.policies.factory`: `NAME`
+    unshielded, `NAME+shield` behind `controller_shield`) runs with the scenario's
+    horizon T, except the paper's unshielded gradient row, which runs `gradient_max_steps` (the paper ran it until
     complete); a learned policy runs from `checkpoint` with its training env
     (shielded for MARLSP) and horizon T. Every cell also reports
     `wall_s_per_episode`, the rollout's wall-clock time divided by `episodes`. Seeds are fixed, so the same
@@ -258,12 +187,10 @@ def rollout_cell(
         cfg = make_config(scenario, **overrides)
         env = CoverageEnv(cfg, num_envs=episodes, seed=seed, device=device)
         if algo.endswith(SHIELD_SUFFIX):
-            from ..shield import ShieldSpec, shielded_env
-
             env = shielded_env(env, ShieldSpec.from_options(controller_shield(),
                                                             where="controller_shield()"))
         t0 = time.perf_counter()
-        metrics, rollout = run_episodes(env, _controller(algo, cfg, scenario, controller_options))
+        metrics, rollout = run_episodes(env, controller_for_name(algo, cfg, scenario, controller_options))
         metrics["wall_s_per_episode"] = _wall_per_episode(t0, episodes)
         return metrics, rollout, cfg
     if checkpoint is None:

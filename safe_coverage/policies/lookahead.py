@@ -17,7 +17,8 @@ step at which rule `r` covered every PoI) and the remaining coverage error
 $e = \\sum_j \\max(0, C^* - \\Gamma_N(p_j))$ as a tie-break. Ties go to the first
 candidate. Between re-plans the chosen rule runs as a reactive controller, and before the
 first one the first candidate does. The candidates are hand-made rules or learned ones
-(a checkpoint of the `cem` algorithm's learned cost; `make_candidates`). With
+(a checkpoint of the `cem` algorithm's learned cost; `make_candidates` in
+`safe_coverage.policies.candidates`). With
 `horizon="episode"` each env's horizon is what is left of its episode,
 $H_b = T - \\text{step\\_count}_b$, so the score is the episode's own outcome.
 
@@ -27,9 +28,7 @@ envs per real env for `horizon` steps at every re-plan.
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -37,123 +36,23 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
+from ..envs import CoverageEnv
 from ..envs.config import CoverageConfig
+from ..shield import CBFShield, shielded_env
 from ..shield.spec import ShieldSpec
-from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
+from .candidates import CandidateSpec, default_candidates, make_candidates
 
-__all__ = ["DEFAULT", "EPISODE", "CandidateSpec", "LookaheadPlanner", "assignment_rules",
-           "default_candidates", "make_candidates"]
+__all__ = ["EPISODE", "LookaheadPlanner"]
 
 EPISODE = "episode"
 """`LookaheadPlanner(horizon=EPISODE)`: simulate every env to the end of its episode
 (`max_steps - step_count` steps), so that the score is the episode's own outcome."""
 
 
-DEFAULT = "default"
-"""The candidate spec that stands for the nine rules of `default_candidates`."""
-
-def assignment_rules() -> dict[str, type[AssignmentPolicy]]:
-    """The registered controllers (`CONTROLLERS`) that are assignment rules, by name: the
-    rules a candidate spec can name (`greedy`, `hungarian`, and any registered since)."""
-    from . import CONTROLLERS
-
-    return {n: c for n, c in sorted(CONTROLLERS.items())
-            if isinstance(c, type) and issubclass(c, AssignmentPolicy)}
-
-CandidateSpec = AssignmentPolicy | str | Path | Mapping[str, Mapping[str, Any]]
-"""One item of `make_candidates`' list (see there)."""
-
-
-def default_candidates(config: CoverageConfig) -> list[AssignmentPolicy]:
-    """Nine rules: greedy matching with cohesion 0, 5, 10, 20 and the Hungarian assignment
-    with cohesion 0, 5, 10, 20, 40."""
-    return ([GreedyAssignmentPolicy(config, cohesion=w) for w in (0.0, 5.0, 10.0, 20.0)]
-            + [HungarianAssignmentPolicy(config, cohesion=w) for w in (0.0, 5.0, 10.0, 20.0, 40.0)])
-
-
-def _is_checkpoint(spec: Any) -> bool:
-    return isinstance(spec, Path) or (isinstance(spec, str) and spec.endswith(".pt"))
-
-
-def make_candidates(specs: Sequence[CandidateSpec], config: CoverageConfig) -> list[AssignmentPolicy]:
-    """The planner's rules from a list of specs, each item one of:
-
-    - an `AssignmentPolicy`, used as it is;
-    - `"default"` (`DEFAULT`): the nine rules of `default_candidates`;
-    - `"greedy"` or `"hungarian"`: that rule at its default weights, or a one-key mapping
-      such as `{"hungarian": {"cohesion": 0}}`: that rule with these keyword arguments;
-    - a checkpoint (a `Path`, or a `str` ending in `.pt`): its trained policy, which must
-      be an assignment rule (the `cem` algorithm's learned cost); it runs with `config`,
-      like the hand-made candidates.
-
-    Raises:
-        ValueError: an empty list, an unknown rule name or option, a missing checkpoint,
-            or a checkpoint whose policy is not an assignment rule; each message names
-            the item and what is accepted.
-    """
-    rules = assignment_rules()
-    accepted = (f"accepted: an AssignmentPolicy, {DEFAULT!r}, a rule name {list(rules)}, "
-                "{RULE: {OPTION: VALUE}}, or a checkpoint path ending in .pt")
-    if isinstance(specs, (str, Path, Mapping)) or not isinstance(specs, Sequence):
-        raise ValueError(f"candidates: a list of candidate specs such as "
-                         f"['default'] or [{{'hungarian': {{'cohesion': 0}}}}, 'cem_a.pt'], "
-                         f"got {specs!r}")
-    out: list[AssignmentPolicy] = []
-    for spec in specs:
-        if isinstance(spec, AssignmentPolicy):
-            out.append(spec)
-        elif spec == DEFAULT:
-            out.extend(default_candidates(config))
-        elif isinstance(spec, str) and spec in rules:
-            out.append(rules[spec](config))
-        elif isinstance(spec, Mapping) and len(spec) == 1 and next(iter(spec)) in rules:
-            (name, options), = spec.items()
-            if not isinstance(options, Mapping):
-                raise ValueError(f"candidates: {spec!r}: the options of {name!r} must be a "
-                                 "mapping of keyword arguments")
-            known = [k for k in inspect.signature(rules[name].__init__).parameters
-                     if k not in ("self", "config", "action_key")]
-            unknown = sorted(set(options) - set(known))
-            if unknown:
-                raise ValueError(f"candidates: {spec!r}: unknown option(s) {unknown} of {name!r}; "
-                                 f"accepted: {known}")
-            try:
-                out.append(rules[name](config, **options))
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"candidates: {spec!r}: {exc}") from None
-        elif _is_checkpoint(spec):
-            out.append(_learned_rule(Path(spec), config))
-        else:
-            raise ValueError(f"candidates: {spec!r} is not a candidate spec; {accepted}")
-    if not out:
-        raise ValueError("candidates: give at least one assignment rule")
-    return out
-
-
-def _learned_rule(path: Path, config: CoverageConfig) -> AssignmentPolicy:
-    """The trained assignment rule in checkpoint `path`, bound to `config`."""
-    from ..training import load_trained
-    from ..training.checkpoint import CheckpointError
-
-    if not path.is_file():
-        raise ValueError(f"candidates: checkpoint {path} does not exist")
-    try:
-        policy = load_trained(path).policy
-    except CheckpointError as exc:
-        raise ValueError(f"candidates: {exc}") from None
-    if not isinstance(policy, AssignmentPolicy):
-        raise ValueError(f"candidates: checkpoint {path} holds a {type(policy).__name__}, not an "
-                         "assignment rule (train one with --algo cem)")
-    policy.config = config
-    return policy
-
-
 def _simulation_spec(config: CoverageConfig, options: Any) -> ShieldSpec:
     """The simulation's `ShieldSpec` from `shield_options` (a spec or a mapping of its
     fields), its shield built once for `config`, so that a bad key or value is refused
     when the planner is built, not at its first re-plan."""
-    from ..shield import CBFShield
-
     if not isinstance(options, (ShieldSpec, Mapping)):
         raise TypeError("shield_options must be a ShieldSpec, a dict of its fields or None")
     spec = options if isinstance(options, ShieldSpec) else ShieldSpec.from_options(
@@ -248,21 +147,15 @@ class LookaheadPlanner(TensorDictModuleBase):
         """The simulation env of `n` envs (cached per size)."""
         key = (n, str(device), dtype)
         if key not in self._sims:
-            from ..envs import CoverageEnv
-
             env = CoverageEnv(self.config.replace(max_steps=2**62), num_envs=n, device=device,
                               dtype=dtype, seed=0)
             if self.shield_spec is not None:
-                from ..shield import shielded_env
-
                 env = shielded_env(env, self.shield_spec)
             self._sims[key] = env
         return self._sims[key]
 
     def scores(self, tensordict: TensorDictBase) -> Tensor:
         """The score `J_r` `[B, R]` of every candidate from the state in `tensordict`."""
-        from ..envs import CoverageEnv
-
         state = CoverageEnv.state_from_tensordict(tensordict)
         B, R = state.batch_size[0], len(self.candidates)
         x0 = state["position"]

@@ -12,15 +12,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..checkpoints import CheckpointError
+
 __all__ = ["save_checkpoint", "load_checkpoint", "slim_checkpoint", "CheckpointError", "rng_state",
            "set_rng_state", "git_commit", "FORMAT"]
 
 FORMAT = "safe-coverage-checkpoint"
 VERSION = 1
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used: corrupt, not ours, or for another run."""
 
 
 def _git(cwd: Path, *args: str) -> str | None:

@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from ..algorithms import get_algorithm
+from ..policies.candidates import register_checkpoint_reader
 from .checkpoint import CheckpointError, load_checkpoint
 from .config import TrainConfig
 from .trainer import make_env
@@ -58,3 +59,11 @@ def load_trained(path: str | Path, *, device: str = "cpu", **train_overrides: An
         raise CheckpointError(f"checkpoint {path}: policy weights do not fit: {exc}") from exc
     parts.policy.eval()
     return TrainedPolicy(policy=parts.policy, config=cfg, checkpoint=data, path=Path(path))
+
+
+def _trained_policy(path: Path) -> TensorDictModule:
+    """The policy of checkpoint `path` (the lookahead planner's learned candidates)."""
+    return load_trained(path).policy
+
+
+register_checkpoint_reader(_trained_policy)
