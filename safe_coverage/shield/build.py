@@ -28,6 +28,7 @@ $\min_d \|d - \tilde d\|^2$ s.t. the rows: stage 2 (`solve`) solves it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -36,6 +37,7 @@ from torch import Tensor
 
 from safe_coverage.shield import certificate as cert
 from safe_coverage.shield.constraints.base import ConstraintBuilder
+from safe_coverage.shield.constraints.neighbours import Neighbours, check_pairs
 from safe_coverage.shield.constraints.rows import Rows, dot, sqnorm, unit_rows
 from safe_coverage.shield.constraints.state import PairIndex, ShieldState
 from safe_coverage.shield.dynamics import DoubleIntegrator
@@ -169,6 +171,11 @@ class BuildStage:
         robust: the builders carry robust margins (`CBFShield(disturbance=...)`): a row's
             slack may be negative (the stop action does not meet the robust condition in
             the band next to a barrier) and is kept so, and such a problem keeps every row.
+        pairs: the pair structure (`constraints.neighbours.PAIR_RULES`): `"dense"` (every
+            pair, the `PairIndex` handed to `state`), `"exact"` / `"one_step"` (the sparse
+            `Neighbours` of each step, decentralized mode), `"auto"` (`resolve_pairs`).
+        n_agents: the team size `"auto"` resolves with, and the options are checked
+            against (`check_pairs`); `None`: `"auto"` means `"dense"`.
     """
 
     def __init__(
@@ -180,6 +187,8 @@ class BuildStage:
         qp_tightening: float,
         dtype: torch.dtype,
         robust: bool = False,
+        pairs: str = "dense",
+        n_agents: int | None = None,
     ) -> None:
         self.builders = builders
         self.dynamics = dynamics
@@ -187,22 +196,60 @@ class BuildStage:
         self.qp_tightening = qp_tightening
         self.dtype = dtype
         self.robust = robust
+        mode = "decentralized" if local else "joint"
+        if n_agents is None:
+            rule = "dense" if pairs == "auto" else pairs
+            if rule != "dense":
+                rule = check_pairs(rule, list(builders), 0, mode)
+        else:
+            rule = check_pairs(pairs, list(builders), n_agents, mode)
+        #: The resolved pair rule: `"dense"`, `"exact"` or `"one_step"`.
+        self.pairs = rule
         self._layouts: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
 
     # --- the state -----------------------------------------------------------------------
     def state(
-        self, x: Tensor, v: Tensor, obs: Tensor, pairs: PairIndex, nominal: Tensor | None = None
+        self,
+        x: Tensor,
+        v: Tensor,
+        obs: Tensor,
+        pairs: PairIndex | None,
+        nominal: Tensor | None = None,
     ) -> ShieldState:
-        """The `ShieldState` of flat inputs `[B, N, 2]` (non-finite envs zeroed and flagged
-        in `cache["finite_state"]`), with the builders' tightest `reach`."""
+        r"""The `ShieldState` of flat inputs `[B, N, 2]` (non-finite envs zeroed and flagged
+        in `cache["finite_state"]`), with the builders' tightest `reach`. With sparse pairs
+        `pairs` is not read (`None` will do): the step's `Neighbours` come from a radius
+        search on $\xi$ with the builders' cut radii for the reach bound
+        $\rho = \max_i \text{reach}_i$."""
         B = x.shape[0]
         finite = torch.isfinite(x.reshape(B, -1).sum(-1) + v.reshape(B, -1).sum(-1))
         if torch.compiler.is_compiling() or not bool(finite.all()):
             x = torch.where(finite.view(B, 1, 1), x, torch.zeros_like(x))
             v = torch.where(finite.view(B, 1, 1), v, torch.zeros_like(v))
-        state = ShieldState(x, v, obs, self.dynamics, nominal=nominal, pairs=pairs)
+        sparse = self.pairs != "dense"
+        state = ShieldState(
+            x,
+            v,
+            obs,
+            self.dynamics,
+            nominal=nominal,
+            pairs=None if sparse else pairs,
+            sparse=sparse,
+        )
         state.cache["finite_state"] = finite
         state.reach = self.reach(state)
+        if sparse:
+            reach = state.reach
+            rho = float(reach.amax()) if isinstance(reach, Tensor) and reach.numel() else reach
+            rho = float(rho) if rho is not None and math.isfinite(float(rho)) else math.inf
+            if not math.isfinite(rho):
+                raise ValueError(
+                    f"BuildStage(pairs={self.pairs!r}): the builders' reach bound is not finite "
+                    "(a VelocityLimit or InputBound is needed for the cut radii)"
+                )
+            state.neighbours = Neighbours.search(
+                state.xi, obs, self.builders, self.pairs, rho, self.dynamics.dt
+            )
         return state
 
     def reach(self, state: ShieldState) -> Tensor | float | None:

@@ -29,12 +29,19 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_coverage.shield.constraints.base import ConstraintBuilder, ShieldState, first_crossing
+from safe_coverage.shield.constraints.base import (
+    ConstraintBuilder,
+    ShieldState,
+    first_crossing,
+    sqnorm,
+)
+from safe_coverage.shield.constraints.neighbours import CUT_MARGIN
 
 __all__ = [
     "Certified",
     "stack_quadratics",
     "stack_tightenings",
+    "cut_proof",
     "robust_constants",
     "largest_alpha",
     "joint_requirement",
@@ -90,12 +97,29 @@ def stack_quadratics(
         parts_a.append(a.reshape(shape))
         parts_b.append(b.reshape(shape))
         parts_c.append(c.reshape(shape))
+    if local and state.neighbours is not None:
+        a, b, c = cut_proof(state, direction)
+        parts_a.append(a)
+        parts_b.append(b)
+        parts_c.append(c)
     if not parts_a:
         z = state.xi.new_zeros(
             (state.batch_size, state.n_agents, 0) if local else (state.batch_size, 0)
         )
         return z, z, z
     return torch.cat(parts_a, -1), torch.cat(parts_b, -1), torch.cat(parts_c, -1)
+
+
+def cut_proof(state: ShieldState, direction: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The condition that proves the pairs the sparse structure left out (docs/shield.md,
+    "Which pairs the shield keeps"): $\rho'^2 - \|u_i - u_{stop,i}\|^2 \ge 0$ with
+    $\rho' = (1 + \epsilon_{cut})\, \rho$ (`CUT_MARGIN`), the reach the cut radii were
+    derived for, along `u_stop + alpha * direction`: `(a, b, c)`, each `[B, N, 1]`. Every
+    action that meets the speed and acceleration conditions meets it, so it never changes
+    the verdict; it makes the proof's premise part of what is checked."""
+    rho = state.neighbours.reach * (1 + CUT_MARGIN)
+    a = -sqnorm(direction).unsqueeze(-1)
+    return a, torch.zeros_like(a), torch.full_like(a, rho * rho)
 
 
 def stack_tightenings(
@@ -113,6 +137,8 @@ def stack_tightenings(
             quad = builder.local_quadratic if local else builder.quadratic
             t = torch.zeros_like(quad(state, torch.zeros_like(state.u_stop))[2])
         parts.append(t.reshape(shape))
+    if local and state.neighbours is not None:  # the cut's proof is not tightened
+        parts.append(state.xi.new_zeros(state.batch_size, state.n_agents, 1))
     return torch.cat(parts, -1)
 
 

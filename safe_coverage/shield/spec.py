@@ -38,6 +38,7 @@ from safe_coverage.shield.constraints import (
 )
 from safe_coverage.shield.constraints.base import check_eta
 from safe_coverage.shield.constraints.connectivity import EDGE_RULES, LINEARIZATIONS
+from safe_coverage.shield.constraints.neighbours import PAIR_RULES
 from safe_coverage.shield.constraints.velocity import check_sides
 from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.presets import BARRIER_NAMES
@@ -98,6 +99,13 @@ class ShieldSpec:
         disturbance: a `Disturbance` the shield is robust to, or `None`.
         time_limit_s: the wall-clock budget [s] of one call's QP stage, or `None`.
         compile: run the shield's pure stages through `torch.compile`.
+        pairs: the pair structure (docs/shield.md, "Which pairs the shield keeps"):
+            `"auto"` (default: `"dense"` up to `DENSE_MAX_AGENTS` = 64 agents and in joint
+            mode, `"exact"` above it in decentralized mode), `"dense"` (every pair, the
+            paper's teams), `"exact"` (only pairs whose rows an admissible action can make
+            active: the same safe action) or `"one_step"` (only pairs one step can bring
+            into contact: safe, the action may change). `"auto"` is the shield's behaviour
+            before the option existed for every team the coverage env accepts.
 
     Raises:
         ValueError: a bad value, naming the field and what it accepts.
@@ -129,10 +137,12 @@ class ShieldSpec:
     disturbance: Disturbance | None = None
     time_limit_s: float | None = None
     compile: bool = False
+    pairs: str = "auto"
 
     def __post_init__(self) -> None:
         for name, accepted in (
             ("mode", MODES),
+            ("pairs", PAIR_RULES),
             ("connectivity_edges", EDGE_RULES),
             ("connectivity_linearization", LINEARIZATIONS),
         ):
@@ -227,8 +237,12 @@ class ShieldSpec:
         return _rates(self.eta)
 
     def kwargs(self) -> dict[str, Any]:
-        """The `CBFShield.for_env` keywords of this spec (every field)."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The `CBFShield.for_env` keywords of this spec (every field; `pairs` only where it
+        is not `"auto"`, the behaviour of a shield without the keyword)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if out["pairs"] == "auto":
+            del out["pairs"]
+        return out
 
 
 def shielded_env(env: Any, spec: ShieldSpec, **keys: Any):

@@ -311,6 +311,29 @@ class ConstraintBuilder(nn.Module):
         """
         return None
 
+    def bounds_reach(self) -> bool:
+        """Whether the builder bounds `||u_i - u_stop_i||` (`reach`), which the sparse pair
+        structure's cut radii need (`VelocityLimit`, `InputBound`)."""
+        return type(self).reach is not ConstraintBuilder.reach
+
+    def cut_radius(self, reach: float, dt: float, rule: str) -> float | None:
+        r"""The sparse pair structure's radius for this builder (docs/shield.md, "Which pairs
+        the shield keeps"): its rows for pairs (agent-obstacle pairs) farther apart on
+        $\xi$ are left out this step.
+
+        Args:
+            reach: $\rho$, a bound on `||u_i - u_stop_i||` over the admissible actions.
+            dt: the control period [s].
+            rule: `"exact"` (no admissible action can make the row active: the same QP
+                answer and certificate verdict) or `"one_step"` (one step cannot bring the
+                pair into contact).
+
+        Returns:
+            The radius [m] (`inf`: every pair), or `None`: the builder has no sparse form
+            (pairwise builders: refused with sparse pairs; agent builders: not cut).
+        """
+        return None
+
     def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
         """Decentralized certificate of agent `i`, `[B, N, c]` (depends on `u_i` only).
 

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, clamp_tiny, dot, sqnorm
+from .neighbours import CUT_MARGIN
 
 __all__ = ["CollisionBuilder"]
 
@@ -95,9 +96,39 @@ class CollisionBuilder(ConstraintBuilder):
         return state.memo(f"collision_tightening/{id(self)}", build, owner=self)
 
     def local_tightening(self, state: ShieldState) -> Tensor | None:
-        r"""Half of the pair's `tightening` per agent slot, `[B, N, N-1]`."""
+        r"""Half of the pair's `tightening` per agent slot, `[B, N, N-1]` (sparse: per
+        neighbour slot)."""
+        if state.sparse and self.error:
+            _, c, act = self._local_geometry(state)
+            E, r2 = self.error, (2 * self.uav_radius) ** 2
+            s = (r2 + (1 - self.eta) * (state.slot_dist2 - r2)).clamp_min(0.0)
+            t = (2.0 * E) * s.sqrt() + E * E
+            return torch.where(act, 0.5 * t, torch.zeros_like(t))
         t = self.tightening(state)
         return None if t is None else 0.5 * state.to_slots(t.squeeze(-1))
+
+    def cut_radius(self, reach: float, dt: float, rule: str) -> float:
+        r"""The pair's half row $\tfrac12 \eta h - \tfrac12 t + 2 \Delta t^2 \xi_{ij} \cdot \delta_i
+        \ge 0$ holds for every $\|\delta_i\| \le \rho$ beyond
+
+        $$
+        d_{exact} = \frac{b + \sqrt{b^2 + \eta (\eta r^2 + E^2)}}{\eta}, \qquad
+        b = 2 \Delta t^2 \rho + E, \quad r = 2 R_m ,
+        $$
+
+        (`"exact"`; `E` the robust pair error, `t <= 2 E d + E^2`); one step closes a pair
+        by at most $2 \Delta t^2 \rho$, so beyond $d_{one} = r + 2 \Delta t^2 \rho + E$ it
+        cannot touch (`"one_step"`). Both at most `neighbour_radius`."""
+        r, E = 2 * self.uav_radius, self.error
+        a = dt * dt * reach * (1 + CUT_MARGIN)
+        if rule == "one_step":
+            cut = r + 2 * a + E
+        else:
+            b = 2 * a + E
+            cut = (b + math.sqrt(b * b + self.eta * (self.eta * r * r + E * E))) / self.eta
+        if self.neighbour_radius is not None:
+            cut = min(cut, self.neighbour_radius)
+        return cut
 
     def stop_rows(self, state: ShieldState) -> Rows:
         def build() -> Rows:
@@ -142,6 +173,11 @@ class CollisionBuilder(ConstraintBuilder):
         """`(d = xi_i - xi_o [B, N, N-1, 2], eta h / 2 [B, N, N-1], active)` per agent slot."""
 
         def build():
+            if state.sparse:  # the neighbour slots within this builder's cut radius
+                d2 = state.slot_dist2
+                c = (0.5 * self.eta) * (d2 - (2 * self.uav_radius) ** 2)
+                act = state.slot_valid & (d2 <= state.neighbours.cut(self) ** 2)
+                return state.slot_diff, c, act
             c = (0.5 * self.eta) * state.to_slots(self.barrier(state))
             return state.slot_diff, c, state.to_slots(self.active(state))
 
@@ -171,7 +207,8 @@ class CollisionBuilder(ConstraintBuilder):
             if self.error:
                 c = c - self.local_tightening(state)
             B, N = state.batch_size, state.n_agents
-            inv = 1.0 / clamp_tiny(state.to_slots(state.pair_dist))
+            dist = state.slot_dist2.sqrt() if state.sparse else state.to_slots(state.pair_dist)
+            inv = 1.0 / clamp_tiny(dist)
             g = d * (-inv).unsqueeze(-1)
             h = c * (inv * (1.0 / (2.0 * state.dt2)))
             return Rows(

@@ -59,6 +59,7 @@ from torch import Tensor
 from .._checks import check_int
 from ._polygon import POLYGON_SHRINK, chord_fan
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, first_crossing, sqnorm
+from .neighbours import spanning_forest_slots
 
 __all__ = [
     "ConnectivityBuilder",
@@ -389,7 +390,13 @@ class ConnectivityBuilder(ConstraintBuilder):
 
     def local_tightening(self, state: ShieldState) -> Tensor | None:
         r"""The midpoint disc's radius shrinks by `E / 2`: a quarter of the pair's
-        `tightening` per agent slot, `[B, N, N-1]`."""
+        `tightening` per agent slot, `[B, N, N-1]` (sparse: per neighbour slot)."""
+        if state.sparse and self.error:
+            d, c, act = self._local_geometry(state)
+            E = self.error
+            t = (sqnorm(d) + 4.0 * c).sqrt()  # the disc radius sqrt(d^2 + eta h^+)
+            t = 0.25 * ((2.0 * E) * t - E * E)
+            return torch.where(act, t, torch.zeros_like(t))
         t = self.tightening(state)
         return None if t is None else 0.25 * state.to_slots(t.squeeze(-1))
 
@@ -456,7 +463,7 @@ class ConnectivityBuilder(ConstraintBuilder):
                 self.chords,
             )
             k = n.shape[-2]  # unit rows n . delta_i <= slack / dt^2
-            mask = act.unsqueeze(-1).expand(B, N, N - 1, k).reshape(B, N, -1)
+            mask = act.unsqueeze(-1).expand(B, N, act.shape[-1], k).reshape(B, N, -1)
             h = slack.reshape(B, N, -1) * (1.0 / state.dt2)
             return Rows(n.reshape(B, N, -1, 2), h, mask, "agent", 1.0)
 
@@ -480,8 +487,38 @@ class ConnectivityBuilder(ConstraintBuilder):
             torch.where(act, c, math.inf).unsqueeze(-1),
         )
 
+    def cut_radius(self, reach: float, dt: float, rule: str) -> float | None:
+        """No edge can be cut (the barrier is concave, and every maintained edge is within
+        `neighbour_radius`): the sparse structure must hold every pair within it. `None`
+        (no sparse form) for the critical-edge rule (every triangle) and the tangent rows."""
+        if self.edges == "critical" or self.linearization == "tangent":
+            return None
+        return self.neighbour_radius
+
+    def local_active(self, state: ShieldState) -> Tensor:
+        """Sparse: `[B, N, k]` bool, the slot's edge is maintained this step (the spanning
+        forest of the slots within `neighbour_radius`, or all of them with `edges="all"`)."""
+
+        def build() -> Tensor:
+            nb = state.neighbours
+            present = nb.valid & (nb.dist2 <= self.neighbour_radius**2)
+            if self.edges == "all":
+                return present
+            if self.edges == "mst":
+                return spanning_forest_slots(nb.other, present, nb.dist2)
+            raise RuntimeError(
+                "ConnectivityBuilder(edges='critical') needs the dense pair index "
+                "(pairs='dense'); use edges='mst'"
+            )
+
+        return state.memo(f"connectivity_local_active/{id(self)}", build, owner=self)
+
     def _local_geometry(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
         def build():
+            if state.sparse:
+                h = self.comm_radius**2 - state.slot_dist2
+                c = 0.25 * (self.eta * h.clamp_min(0.0))
+                return state.slot_diff, c, self.local_active(state)
             d = state.slot_diff  # xi_i - xi_other, [B, N, N-1, 2]
             c = 0.25 * state.to_slots(self.allowed_decrease(state))
             act = state.to_slots(self.active(state))

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, sqnorm
+from .neighbours import CUT_MARGIN
 
 __all__ = ["ObstacleBuilder"]
 
@@ -60,7 +61,20 @@ class ObstacleBuilder(ConstraintBuilder):
         self.sensing_radius = sensing_radius
 
     def _geometry(self, state: ShieldState) -> tuple[Tensor, Tensor, Tensor]:
+        """`(p, e, act)`: the obstacle centres broadcastable to `e` (`[B, 1, K, 2]`; sparse:
+        `[B, N, k_o, 2]`, the near obstacles of each agent), `e = xi_i - p_l` and the
+        active mask, `[B, N, K | k_o]`."""
+
         def build():
+            if state.sparse:
+                nb = state.neighbours
+                B, N, k = nb.obstacle.shape
+                obs = torch.nan_to_num(state.obstacles, nan=0.0, posinf=0.0, neginf=0.0)
+                p = obs.gather(1, nb.obstacle.reshape(B, -1, 1).expand(-1, -1, 2))
+                p = p.reshape(B, N, k, 2)
+                e = state.xi.unsqueeze(-2) - p
+                act = nb.obstacle_valid & (sqnorm(e) <= nb.cut(self) ** 2)
+                return p, e, act
             p = state.obstacles
             valid = torch.isfinite(p).all(-1)  # [B, K]
             p = torch.where(valid.unsqueeze(-1), p, torch.zeros_like(p))
@@ -69,14 +83,16 @@ class ObstacleBuilder(ConstraintBuilder):
             act = valid.unsqueeze(-2).expand_as(d2)
             if self.sensing_radius is not None:
                 act = act & (d2 <= self.sensing_radius**2)
-            return p, e, act
+            return p.unsqueeze(-3), e, act
 
         return state.memo(f"obstacle_geometry/{id(self)}", build, owner=self)
 
     def barrier(self, state: ShieldState) -> Tensor:
         """$h^o_{il}(\\xi_k)$, `[B, N, K]` (absent obstacles: `+inf`)."""
-        _, e, _ = self._geometry(state)
+        _, e, act = self._geometry(state)
         h = sqnorm(e) - self.safe_distance**2
+        if state.sparse:
+            return torch.where(state.neighbours.obstacle_valid, h, math.inf)
         valid = torch.isfinite(state.obstacles).all(-1).unsqueeze(-2)
         return torch.where(valid, h, math.inf)
 
@@ -122,7 +138,7 @@ class ObstacleBuilder(ConstraintBuilder):
 
     def margin(self, state: ShieldState, u: Tensor) -> Tensor:
         p, e, act = self._geometry(state)
-        e1 = state.predict(u).unsqueeze(-2) - p.unsqueeze(-3)
+        e1 = state.predict(u).unsqueeze(-2) - p
         r2 = self.safe_distance**2
         m = sqnorm(e1) - r2 - (1 - self.eta) * (sqnorm(e) - r2)
         return torch.where(act, m, math.inf)
@@ -138,6 +154,29 @@ class ObstacleBuilder(ConstraintBuilder):
         c = self.eta * (sqnorm(e) - self.safe_distance**2)
         zero = torch.zeros_like(b)
         return torch.where(act, a, zero), torch.where(act, b, zero), torch.where(act, c, math.inf)
+
+    def cut_radius(self, reach: float, dt: float, rule: str) -> float:
+        r"""The row $\eta h + 2 \Delta t^2 e \cdot \delta - t \ge 0$ ($e = \xi_i - p_l$)
+        holds for every $\|\delta\| \le \rho$ beyond
+
+        $$
+        d_{exact} = \frac{b + \sqrt{b^2 + \eta (\eta R_o^2 + E^2)}}{\eta}, \qquad
+        b = \Delta t^2 \rho + E ,
+        $$
+
+        (`"exact"`; the exact condition adds $\Delta t^4 \|\delta\|^2 \ge 0$); one step
+        moves $\xi_i$ by at most $\Delta t^2 \rho$: $d_{one} = R_o + \Delta t^2 \rho + E$
+        (`"one_step"`). Both at most `sensing_radius`."""
+        R, E = self.safe_distance, self.error
+        a = dt * dt * reach * (1 + CUT_MARGIN)
+        if rule == "one_step":
+            cut = R + a + E
+        else:
+            b = a + E
+            cut = (b + math.sqrt(b * b + self.eta * (self.eta * R * R + E * E))) / self.eta
+        if self.sensing_radius is not None:
+            cut = min(cut, self.sensing_radius)
+        return cut
 
     def extra_repr(self) -> str:
         return f"safe_distance={self.safe_distance}, sensing_radius={self.sensing_radius}, eta={self.eta}"

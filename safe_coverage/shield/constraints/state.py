@@ -17,6 +17,7 @@ from torch import Tensor
 
 from safe_coverage.shield.dynamics import DoubleIntegrator
 
+from .neighbours import Neighbours
 from .rows import sqnorm
 
 __all__ = ["PairIndex", "ShieldState"]
@@ -117,6 +118,9 @@ class ShieldState:
             reach: `[B, N]` (or a float) bound on `||u_i - u_stop_i||` that every point
                 satisfying the QP rows obeys (the shield sets it from the builders'
                 `ConstraintBuilder.reach`); `None`: unbounded.
+            sparse: the pairs come from the sparse `Neighbours` structure (set as
+                `neighbours` by the build stage, `pairs="exact"` / `"one_step"`): no dense
+                `PairIndex` is built, and the per-agent slots are the neighbour slots.
 
         Attributes:
             xi: `[B, N, 2]` velocity-compensated positions (eq. 13).
@@ -141,6 +145,7 @@ class ShieldState:
     pairs: PairIndex | None = None
     reach: Tensor | float | None = None
     cache: dict[str, Any] = field(default_factory=dict)
+    sparse: bool = False
 
     def __post_init__(self) -> None:
         if self.position.dim() != 3 or self.position.shape[-1] != 2:
@@ -161,7 +166,8 @@ class ShieldState:
                 f"ShieldState.obstacles must be [B, K, 2] with B={self.position.shape[0]}, "
                 f"got {tuple(self.obstacles.shape)}"
             )
-        if self.pairs is None:
+        self.neighbours: Neighbours | None = None
+        if self.pairs is None and not self.sparse:
             self.pairs = _pair_index(self.n_agents, self.position.device, self.position.dtype)
         self.dt = self.dynamics.dt
         self.dt2 = self.dynamics.dt * self.dynamics.dt
@@ -194,8 +200,17 @@ class ShieldState:
         """$\\xi_{k+1}(u)$, `[B, N, 2]`."""
         return self.dynamics.predict(self.xi, self.velocity, u)
 
+    def _dense(self) -> PairIndex:
+        if self.pairs is None:
+            raise RuntimeError(
+                "ShieldState: this step's pairs are the sparse neighbour slots (pairs='exact' "
+                "or 'one_step'); the dense pair layout [B, P] exists with pairs='dense' only"
+            )
+        return self.pairs
+
     def pairwise(self, z: Tensor) -> Tensor:
         """`z_i - z_j` for every pair `i < j`: `[B, N, 2] -> [B, P, 2]`."""
+        self._dense()
         return z.index_select(1, self.pairs.i) - z.index_select(1, self.pairs.j)
 
     def to_slots(self, values: Tensor) -> Tensor:
@@ -205,12 +220,15 @@ class ShieldState:
         (`PairIndex.slot_pair`); signs are not applied.
         """
         N = self.n_agents
-        out = values.index_select(1, self.pairs.slot_pair.reshape(-1))
+        out = values.index_select(1, self._dense().slot_pair.reshape(-1))
         return out.reshape(values.shape[0], N, N - 1, *values.shape[2:])
 
     @property
     def slot_diff(self) -> Tensor:
-        """$\\xi_a - \\xi_o$ for every agent `a` and other agent `o`, `[B, N, N-1, 2]`."""
+        """$\\xi_a - \\xi_o$ for every agent `a` and other agent `o`, `[B, N, N-1, 2]`
+        (sparse: per neighbour slot, `[B, N, k, 2]`)."""
+        if self.neighbours is not None:
+            return self.neighbours.diff
 
         def build() -> Tensor:
             B, N = self.batch_size, self.n_agents
@@ -218,6 +236,16 @@ class ShieldState:
             return self.xi.unsqueeze(2) - other.reshape(B, N, N - 1, 2)
 
         return self.memo("slot_diff", build)
+
+    @property
+    def slot_dist2(self) -> Tensor:
+        """Sparse: $\\|\\xi_a - \\xi_o\\|^2$ per neighbour slot, `[B, N, k]`."""
+        return self.neighbours.dist2
+
+    @property
+    def slot_valid(self) -> Tensor:
+        """Sparse: `[B, N, k]` bool, the slot holds a pair within the search radius."""
+        return self.neighbours.valid
 
     def reach_bound(self) -> Tensor | float:
         """`reach` as `[B, N]` tensor or `math.inf` when unbounded."""
