@@ -10,8 +10,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .config import CoverageConfig, check_precision, make_config
-from .graph import adjacency, algebraic_connectivity, reachability, squared_distance
+from .config import CoverageConfig, check_precision, default_dtype, make_config
+from .graph import adjacency, algebraic_connectivity, is_connected, reachability, squared_distance
 from .layout import (
     obstacle_clearance,
     sample_obstacles,
@@ -32,7 +32,12 @@ from .model import (
     double_integrator_step,
     sensing_quality,
 )
-from .observation import ObservationLayout, build_observation, others_index
+from .observation import (
+    build_local_observation,
+    build_observation,
+    observation_layout,
+    others_index,
+)
 
 __all__ = ["CoverageEnv"]
 
@@ -55,11 +60,14 @@ class CoverageEnv(EnvBase):
         config: a `CoverageConfig`; default: scenario `"a"`.
 
     Keyword Args:
-        scenario: a preset name (`"a"`, `"b"`, `"c"`, `"d"`, `"lab"`) used when
-            `config` is `None`.
+        scenario: a preset name (`"a"`, `"b"`, `"c"`, `"d"`, `"lab"`, or the swarm
+            family's `"swarm16"` ... `"swarm1024"`, `"swarm<N>"`) used when `config` is
+            `None`.
         num_envs: batch size `B` of independent episodes.
         device: torch device of every tensor.
-        dtype: floating dtype of the state (default `torch.float32`).
+        dtype: floating dtype of the state; default: the config's `state_dtype`
+            (`torch.float32`; `torch.float64` for `swarm256` and `swarm1024`, whose areas
+            are wider than `FLOAT32_MAX_AREA`, where float32 is refused).
         seed: optional seed of the env's generator.
         **overrides: config fields to override (unknown names fail).
 
@@ -89,7 +97,7 @@ class CoverageEnv(EnvBase):
         scenario: str | None = None,
         num_envs: int = 1,
         device: torch.device | str = "cpu",
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype | None = None,
         seed: int | None = None,
         **overrides: Any,
     ) -> None:
@@ -103,15 +111,18 @@ class CoverageEnv(EnvBase):
             raise TypeError(f"config must be a CoverageConfig, got {type(config).__name__}")
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs={num_envs!r}: must be a positive integer")
+        if dtype is None:
+            dtype = default_dtype(config)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype={dtype}: accepted values: torch.float32, torch.float64")
         check_precision(config, dtype)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config
         self.dtype = dtype
-        self.layout = ObservationLayout.from_config(config)
+        self.layout = observation_layout(config)
         self._check_fixed_obstacles()
-        self.register_buffer("_others", others_index(config.n_agents, self.device), persistent=False)
+        others = others_index(config.n_agents, self.device) if config.observation == "full" else None
+        self.register_buffer("_others", others, persistent=False)
         n_dir = config.n_action_directions
         ang = torch.arange(n_dir, dtype=torch.float64) * (2 * math.pi / n_dir)
         table = torch.cat([torch.zeros(1, 2, dtype=torch.float64),
@@ -136,12 +147,21 @@ class CoverageEnv(EnvBase):
             {AGENTS: Composite(action=action, shape=(N,), device=dev)}, device=dev
         )
         scalar_bool = Categorical(2, shape=(1,), dtype=torch.bool, device=dev)
+        local = {}
+        if cfg.observation == "local":
+            k = self.layout.neighbours
+            local = {
+                "observation_mask": Categorical(2, shape=(N, self.layout.mask_dim), dtype=torch.bool,
+                                                device=dev),
+                "neighbour_index": Bounded(-1, N - 1, shape=(N, k), dtype=torch.int64, device=dev),
+            }
         self.full_observation_spec_unbatched = Composite(
             {
                 AGENTS: Composite(
                     observation=Unbounded(shape=(N, self.layout.dim), device=dev, dtype=dt),
                     position=Unbounded(shape=(N, 2), device=dev, dtype=dt),
                     velocity=Unbounded(shape=(N, 2), device=dev, dtype=dt),
+                    **local,
                     shape=(N,),
                     device=dev,
                 ),
@@ -170,13 +190,14 @@ class CoverageEnv(EnvBase):
         if cfg.obstacle_positions is None:
             return
         cx, cy = spawn_center(cfg)
+        what = "start square" if cfg.spawn_layout == "square" else "start lattice's bounding square"
         for p in cfg.obstacle_positions:
-            qx = max(abs(p[0] - cx) - cfg.spawn_size / 2, 0.0)
-            qy = max(abs(p[1] - cy) - cfg.spawn_size / 2, 0.0)
+            qx = max(abs(p[0] - cx) - cfg.spawn_extent / 2, 0.0)
+            qy = max(abs(p[1] - cy) - cfg.spawn_extent / 2, 0.0)
             if math.hypot(qx, qy) < obstacle_clearance(cfg):
                 raise ValueError(
                     f"CoverageConfig.obstacle_positions: obstacle {tuple(p)} is closer than "
-                    f"R_o + spawn_margin = {obstacle_clearance(cfg):g} to the start square"
+                    f"R_o + spawn_margin = {obstacle_clearance(cfg):g} to the {what}"
                 )
 
     # ------------------------------------------------------------------ seeding
@@ -191,7 +212,7 @@ class CoverageEnv(EnvBase):
         gen, dev, dt = self._generator, self.device, self.dtype
         center = sample_spawn_centers(cfg, B, gen, dev, dt)
         pos = sample_uavs(cfg, B, gen, dev, dt, center=center)
-        obst = sample_obstacles(cfg, B, gen, dev, dt, center=center)
+        obst = sample_obstacles(cfg, B, gen, dev, dt, center=center, uavs=pos)
         poi = sample_pois(cfg, B, gen, dev, dt)
         vel = torch.zeros_like(pos)
         cov = sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius).sum(-2)  # eq. (6), t0
@@ -316,18 +337,25 @@ class CoverageEnv(EnvBase):
         d2 = squared_distance(pos)
         adj = adjacency(pos, cfg.comm_radius, cfg.laplacian_weights, sqdist=d2)
         lam2 = algebraic_connectivity(adj)
-        reach = reachability(adj)
-        connected = reach[:, 0, :].all(-1, keepdim=True)
+        if cfg.observation == "local":
+            connected = is_connected(adj).unsqueeze(-1)
+        else:
+            reach = reachability(adj)
+            connected = reach[:, 0, :].all(-1, keepdim=True)
         d2_ob = squared_distance(pos, s["obstacles"])
-        obs = build_observation(
-            cfg, self._others, pos, vel, s["obstacles"], s["poi"], s["coverage"], reach, d2_ob
-        )
+        if cfg.observation == "local":
+            obs, mask, nbr = build_local_observation(
+                cfg, pos, vel, s["obstacles"], s["poi"], s["coverage"], d2, d2_ob
+            )
+            agents = {"observation": obs, "position": pos, "velocity": vel,
+                      "observation_mask": mask, "neighbour_index": nbr}
+        else:
+            obs = build_observation(
+                cfg, self._others, pos, vel, s["obstacles"], s["poi"], s["coverage"], reach, d2_ob
+            )
+            agents = {"observation": obs, "position": pos, "velocity": vel}
         return {
-            AGENTS: TensorDict(
-                {"observation": obs, "position": pos, "velocity": vel},
-                batch_size=pos.shape[:2],
-                device=self.device,
-            ),
+            AGENTS: TensorDict(agents, batch_size=pos.shape[:2], device=self.device),
             "obstacle_position": s["obstacles"],
             "poi_position": s["poi"],
             "poi_coverage": s["coverage"],

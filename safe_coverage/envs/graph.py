@@ -18,7 +18,9 @@ __all__ = [
     "laplacian",
     "algebraic_connectivity",
     "reachability",
+    "component_labels",
     "is_connected",
+    "DENSE_REACHABILITY_MAX",
     "min_connected_lambda2",
 ]
 
@@ -77,12 +79,42 @@ def algebraic_connectivity(adj: Tensor) -> Tensor:
     return eig[..., 1].clamp_min(0.0)
 
 
+DENSE_REACHABILITY_MAX = 64
+"""Up to this many nodes `reachability` squares the adjacency (O(N^3) flops, no loop that
+waits for the data); above it, it compares `component_labels` (O(N^2) per round)."""
+
+
+def component_labels(adj: Tensor) -> Tensor:
+    """The smallest node index of every node's connected component, int64 `[..., N]`.
+
+    Min-label propagation over the edges `A > 0` with pointer jumping
+    (`l_i <- l_{l_i}`), repeated until no label changes: exact, O(N^2) memory and work per
+    round, rounds at most the graph's diameter.
+    """
+    n = adj.shape[-1]
+    edge = adj > 0
+    lead = adj.shape[:-2]
+    labels = torch.arange(n, device=adj.device).expand(*lead, n).contiguous()
+    big = torch.full((), n, dtype=labels.dtype, device=adj.device)
+    while True:
+        nbr = torch.where(edge, labels.unsqueeze(-2), big).amin(-1)
+        new = torch.minimum(labels, nbr)
+        new = torch.gather(new, -1, new)  # pointer jumping: a label's own label
+        if torch.equal(new, labels):
+            return labels
+        labels = new
+
+
 def reachability(adj: Tensor) -> Tensor:
     """Bool `[..., N, N]`: `True` where j is in i's connected component (i included).
 
-    Computed by repeated squaring of `(A > 0) | I` — exact, no eigenvalues.
+    Computed by repeated squaring of `(A > 0) | I` — exact, no eigenvalues — or, above
+    `DENSE_REACHABILITY_MAX` nodes, from `component_labels` (the same answer).
     """
     n = adj.shape[-1]
+    if n > DENSE_REACHABILITY_MAX:
+        labels = component_labels(adj)
+        return labels.unsqueeze(-1) == labels.unsqueeze(-2)
     eye = torch.eye(n, dtype=torch.bool, device=adj.device)
     r = (adj > 0) | eye
     steps = 1
@@ -95,6 +127,8 @@ def reachability(adj: Tensor) -> Tensor:
 
 def is_connected(adj: Tensor) -> Tensor:
     """Bool `[...]`: the graph is connected (every node reaches node 0)."""
+    if adj.shape[-1] > DENSE_REACHABILITY_MAX:
+        return (component_labels(adj) == 0).all(-1)
     return reachability(adj)[..., 0, :].all(-1)
 
 

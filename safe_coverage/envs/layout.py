@@ -1,17 +1,31 @@
 """Batched sampling of episode layouts: UAV start states, obstacles and PoIs.
 
-The initial state always satisfies constraints (9)-(11): UAVs start at rest in a square
-of side `spawn_size` (`spawn_size * sqrt(2) < R_c` makes every pair a neighbour, so
-the graph is complete and connected), at least `2 R_m + spawn_margin` apart, and every
-obstacle lies at least `R_o + spawn_margin` outside that square. Rejection sampling
-is vectorised over the batch; envs that still fail after `max_tries` rounds fall back
-to a deterministic grid, which satisfies the spacing by construction (its capacity is
-checked by `CoverageConfig`).
+The initial state always satisfies constraints (9)-(11): UAVs start at rest, at least
+`2 R_m + spawn_margin` apart, connected with `spawn_margin` to spare below R_c, and
+every obstacle at least `R_o + spawn_margin` from every UAV. `spawn_layout` picks how:
 
-With `spawn_region="random"` the start square's centre is drawn per episode, uniformly
-among the centres that keep every UAV's disc (radius R_m) inside the area; with fixed
-`obstacle_positions` a centre is redrawn until the square clears every obstacle by
-`R_o + spawn_margin`, falling back to the area's centre (checked at construction).
+* `square` (the paper's scenarios): uniformly in a square of side `spawn_size`
+  (`spawn_size * sqrt(2) < R_c` makes every pair a neighbour, so the graph is complete);
+  every obstacle lies at least `R_o + spawn_margin` outside that square. Rejection
+  sampling is vectorised over the batch; envs that still fail after `max_tries` rounds
+  fall back to a deterministic grid, which satisfies the spacing by construction (its
+  capacity is checked by `CoverageConfig`).
+* `lattice`: a grid of `ceil(sqrt(N))` columns at step `lattice_spacing`, filled row by
+  row, every coordinate jittered uniformly by up to `lattice_jitter`: connected through
+  its grid links and separated by construction (`CoverageConfig` checks both bounds).
+  Obstacles are kept out of the lattice's bounding square, as for `square`.
+* `random_connected`: grown one UAV at a time: a new UAV lies at a uniform distance in
+  `[2 R_m + spawn_margin, growth_radius]` and a uniform bearing from a uniformly chosen
+  UAV already placed, inside the area and at least `2 R_m + spawn_margin` from every
+  other (`GROWTH_CANDIDATES` draws per UAV and env at once, up to `max_tries` rounds of
+  them); an env where no draw fits falls back to the lattice of `CoverageConfig.effective_lattice_spacing` around its
+  root. Obstacles are drawn clear of every UAV.
+
+With `spawn_region="random"` the layout's centre (the root UAV of `random_connected`) is
+drawn per episode, uniformly among the centres that keep every UAV's disc (radius R_m)
+inside the area; with fixed `obstacle_positions` a centre is redrawn until the layout's
+bounding square clears every obstacle by `R_o + spawn_margin`, falling back to the
+area's centre (checked at construction).
 """
 
 from __future__ import annotations
@@ -23,8 +37,11 @@ from torch import Tensor
 
 from .config import CoverageConfig
 
-__all__ = ["POI_LAYOUTS", "spawn_center", "sample_spawn_centers", "sample_uavs", "sample_obstacles",
-           "sample_pois"]
+__all__ = ["POI_LAYOUTS", "GROWTH_CANDIDATES", "spawn_center", "sample_spawn_centers", "sample_uavs",
+           "sample_obstacles", "sample_pois", "lattice_offsets"]
+
+GROWTH_CANDIDATES = 16
+"""Candidate positions drawn at once per new UAV and env by `spawn_layout="random_connected"`."""
 
 POI_LAYOUTS = ("uniform", "clustered", "scattered", "boundary")
 """The PoI layouts `poi_layout="mixed"` draws from, one per env and episode."""
@@ -56,25 +73,37 @@ def _grid(cfg: CoverageConfig, center: Tensor) -> Tensor:
 
 
 def _square_clearance(p: Tensor, cfg: CoverageConfig, center: Tensor) -> Tensor:
-    """Euclidean distance from points `[batch, n, 2]` to the start squares (centres `[batch, 2]`)."""
-    q = ((p - center.unsqueeze(1)).abs() - cfg.spawn_size / 2).clamp_min(0.0)
+    """Euclidean distance from points `[batch, n, 2]` to the start layouts' bounding squares
+    (side `spawn_extent`, centres `[batch, 2]`)."""
+    q = ((p - center.unsqueeze(1)).abs() - cfg.spawn_extent / 2).clamp_min(0.0)
     return q.norm(dim=-1)
+
+
+def lattice_offsets(cfg: CoverageConfig, spacing: float | None = None) -> list[tuple[float, float]]:
+    """The N lattice points (no jitter) relative to the lattice's centre [m]: `ceil(sqrt(N))`
+    columns at step `spacing` (default `effective_lattice_spacing`), filled row by row, so
+    every point but the first links to its left or upper neighbour at one step."""
+    s = cfg.effective_lattice_spacing if spacing is None else spacing
+    cols, rows = cfg.lattice_shape
+    x0, y0 = (cols - 1) * s / 2, (rows - 1) * s / 2
+    return [((i % cols) * s - x0, (i // cols) * s - y0) for i in range(cfg.n_agents)]
 
 
 def sample_spawn_centers(
     cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64
 ) -> Tensor:
-    """Centres `[batch, 2]` of the start squares.
+    """Centres `[batch, 2]` of the start layouts (the root UAV of `random_connected`).
 
     `spawn_region="fixed"`: `spawn_center` (draws no random numbers). `"random"`: uniform
-    in $[s/2 + R_m, W - s/2 - R_m]^2$ (side $s$ = `spawn_size`, area side $W$), so every
-    UAV's disc lies inside the area; with fixed `obstacle_positions`, centres whose square
-    comes closer than `R_o + spawn_margin` to an obstacle are redrawn (`max_tries`
-    rounds), then fall back to `spawn_center`.
+    in $[s/2 + R_m, W - s/2 - R_m]^2$ (side $s$ = `spawn_extent`, 0 for
+    `random_connected`; area side $W$), so every UAV's disc lies inside the area; with
+    fixed `obstacle_positions`, centres whose bounding square comes closer than
+    `R_o + spawn_margin` to an obstacle are redrawn (`max_tries` rounds), then fall back
+    to `spawn_center`.
     """
     if cfg.spawn_region == "fixed":
         return _fixed_center(cfg, batch, device, dtype).clone()
-    lo = cfg.spawn_size / 2 + cfg.uav_radius
+    lo = (0.0 if cfg.spawn_layout == "random_connected" else cfg.spawn_extent / 2) + cfg.uav_radius
     center = _uniform((batch, 2), lo, cfg.area_size - lo, gen, device, dtype)
     if cfg.obstacle_positions is None or cfg.n_obstacles == 0:
         return center
@@ -97,11 +126,15 @@ def sample_uavs(
     cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64,
     center: Tensor | None = None,
 ) -> Tensor:
-    """UAV start positions `[batch, N, 2]`, pairwise at least `spawn_spacing` apart, in the
-    start squares around `center [batch, 2]` (default: `spawn_center`)."""
-    n = cfg.n_agents
+    """UAV start positions `[batch, N, 2]` of `cfg.spawn_layout` around `center [batch, 2]`
+    (default: `spawn_center`): pairwise at least `spawn_spacing` apart, connected."""
     if center is None:
         center = _fixed_center(cfg, batch, device, dtype)
+    if cfg.spawn_layout == "lattice":
+        return _lattice(cfg, center, gen)
+    if cfg.spawn_layout == "random_connected":
+        return _grow(cfg, center, gen)
+    n = cfg.n_agents
     center = center.unsqueeze(1)  # [batch, 1, 2]
     half = cfg.spawn_size / 2
     eye = torch.eye(n, dtype=torch.bool, device=device)
@@ -121,16 +154,67 @@ def sample_uavs(
     return torch.where(failed.view(-1, 1, 1), _grid(cfg, center.squeeze(1)), pos)
 
 
+def _lattice(cfg: CoverageConfig, center: Tensor, gen: torch.Generator | None,
+             spacing: float | None = None) -> Tensor:
+    """The jittered lattice `[batch, N, 2]` around every centre `[batch, 2]` (no jitter and
+    no random draws with `gen=None`)."""
+    grid = torch.tensor(lattice_offsets(cfg, spacing), device=center.device, dtype=center.dtype)
+    pos = center.unsqueeze(1) + grid
+    j = cfg.effective_lattice_jitter
+    if gen is None or j == 0:
+        return pos
+    return pos + _uniform(pos.shape, -j, j, gen, center.device, center.dtype)
+
+
+def _grow(cfg: CoverageConfig, root: Tensor, gen: torch.Generator, max_tries: int = 64) -> Tensor:
+    """`random_connected`: the teams `[batch, N, 2]` grown from the roots `[batch, 2]`."""
+    B, n, T = root.shape[0], cfg.n_agents, GROWTH_CANDIDATES
+    dev, dt = root.device, root.dtype
+    d_min, d_max, r_m = cfg.spawn_spacing, cfg.effective_growth_radius, cfg.uav_radius
+    lo, hi = r_m, cfg.area_size - r_m
+    pos = root.new_zeros(B, n, 2)
+    pos[:, 0] = root
+    stuck = torch.zeros(B, dtype=torch.bool, device=dev)
+    rows = torch.arange(B, device=dev)
+    for i in range(1, n):
+        todo = ~stuck
+        for _ in range(max_tries):
+            u = torch.rand((B, T, 3), generator=gen, device=dev, dtype=dt)
+            parent = (u[..., 0] * i).long().clamp_max(i - 1)  # uniform over the i placed UAVs
+            r = d_min + (d_max - d_min) * u[..., 1]
+            ang = (2 * math.pi) * u[..., 2]
+            step = r.unsqueeze(-1) * torch.stack([ang.cos(), ang.sin()], -1)
+            cand = pos[rows.unsqueeze(1), parent] + step  # [B, T, 2]
+            inside = ((cand >= lo) & (cand <= hi)).all(-1)  # [B, T]
+            dx = cand[..., 0].unsqueeze(-1) - pos[:, :i, 0].unsqueeze(1)
+            dy = cand[..., 1].unsqueeze(-1) - pos[:, :i, 1].unsqueeze(1)
+            ok = inside & ((dx * dx + dy * dy).amin(-1) >= d_min * d_min)  # [B, T]
+            first = ok.to(torch.int8).argmax(-1)  # the first fitting draw (0 where none fits)
+            fits = todo & ok.any(-1)
+            pos[:, i] = torch.where(fits.unsqueeze(-1), cand[rows, first], pos[:, i])
+            todo &= ~fits
+            if not bool(todo.any()):
+                break
+        stuck |= todo
+    if not bool(stuck.any()):
+        return pos
+    # the fallback: the lattice without jitter, moved inside the area around the root
+    half = cfg.spawn_extent / 2
+    c = root.clamp(half + r_m, cfg.area_size - half - r_m)
+    return torch.where(stuck.view(B, 1, 1), _lattice(cfg, c, None), pos)
+
+
 def obstacle_clearance(cfg: CoverageConfig) -> float:
     return cfg.obstacle_safe_distance + cfg.spawn_margin
 
 
 def sample_obstacles(
     cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype, max_tries: int = 64,
-    center: Tensor | None = None,
+    center: Tensor | None = None, uavs: Tensor | None = None,
 ) -> Tensor:
-    """Obstacle centres `[batch, K, 2]` outside the start squares around `center [batch, 2]`
-    (default: `spawn_center`), clearance R_o + margin."""
+    """Obstacle centres `[batch, K, 2]` with clearance R_o + margin: outside the start
+    layouts' bounding squares around `center [batch, 2]` (default: `spawn_center`), or,
+    for `random_connected`, away from every UAV of `uavs [batch, N, 2]`."""
     k = cfg.n_obstacles
     if cfg.obstacle_positions is not None:
         fixed = torch.tensor(cfg.obstacle_positions, device=device, dtype=dtype).view(k, 2)
@@ -139,6 +223,11 @@ def sample_obstacles(
         return torch.zeros(batch, 0, 2, device=device, dtype=dtype)
     if center is None:
         center = _fixed_center(cfg, batch, device, dtype)
+    if cfg.spawn_layout == "random_connected":
+        if uavs is None:
+            raise ValueError("sample_obstacles: spawn_layout='random_connected' needs the UAV "
+                             "start positions (uavs=[batch, N, 2])")
+        return _obstacles_clear_of(cfg, uavs, gen, max_tries)
     need = obstacle_clearance(cfg)
     pos = _uniform((batch, k, 2), 0.0, cfg.area_size, gen, device, dtype)
     for _ in range(max_tries):
@@ -151,8 +240,36 @@ def sample_obstacles(
     c = center.unsqueeze(1)
     bad = _square_clearance(pos, cfg, center) < need
     rel = pos - c
-    scale = (cfg.spawn_size / 2 + need + 1e-3) / rel.abs().amax(-1, keepdim=True).clamp_min(1e-6)
+    scale = (cfg.spawn_extent / 2 + need + 1e-3) / rel.abs().amax(-1, keepdim=True).clamp_min(1e-6)
     return torch.where(bad.unsqueeze(-1), c + rel * scale.clamp_min(1.0), pos)
+
+
+def _obstacles_clear_of(cfg: CoverageConfig, uavs: Tensor, gen: torch.Generator,
+                        max_tries: int) -> Tensor:
+    """Obstacles `[batch, K, 2]` uniform in the area, each `R_o + spawn_margin` from every
+    UAV of `uavs [batch, N, 2]` (redrawn while not; `CoverageConfig` keeps the UAVs' discs
+    under half the area, so a draw fails with probability < 1/2)."""
+    B, k = uavs.shape[0], cfg.n_obstacles
+    need = obstacle_clearance(cfg)
+
+    def bad(p: Tensor) -> Tensor:
+        dx = p[..., 0].unsqueeze(-1) - uavs[..., 0].unsqueeze(-2)
+        dy = p[..., 1].unsqueeze(-1) - uavs[..., 1].unsqueeze(-2)
+        return (dx * dx + dy * dy).amin(-1) < need * need  # [B, K]
+
+    pos = _uniform((B, k, 2), 0.0, cfg.area_size, gen, uavs.device, uavs.dtype)
+    for _ in range(max_tries):
+        redo = bad(pos)
+        if not bool(redo.any()):
+            return pos
+        fresh = _uniform((B, k, 2), 0.0, cfg.area_size, gen, uavs.device, uavs.dtype)
+        pos = torch.where(redo.unsqueeze(-1), fresh, pos)
+    # the last offenders go radially out of the team's enclosing disc around its centroid
+    c = uavs.mean(1, keepdim=True)
+    reach = (uavs - c).norm(dim=-1).amax(-1, keepdim=True).unsqueeze(-1)  # [B, 1, 1]
+    rel = pos - c
+    out = c + rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-6) * (reach + need + 1e-3)
+    return torch.where(bad(pos).unsqueeze(-1), out, pos)
 
 
 def sample_pois(cfg: CoverageConfig, batch: int, gen: torch.Generator, device, dtype,

@@ -29,6 +29,35 @@ the paper) appends the observer's one-hot index, so that actors with shared para
 can take different roles. With
 `normalize_observations` positions are divided by `area_size`, velocities by
 `v_max` and remaining coverage by `C*`.
+
+**The local observation** (`observation="local"`, `LocalObservationLayout`): a size
+independent of N, M and K, with `k_a = local_neighbours`, `k_p = local_pois`,
+`k_o = local_obstacles` slots:
+
+==========================  =========  ===============================================
+part                        dims       content
+==========================  =========  ===============================================
+`own_position`            2          x_i
+`own_velocity`            2          v_i
+`neighbour_position`      2 k_a      x_j - x_i of the k_a nearest UAVs within R_c
+`neighbour_velocity`      2 k_a      v_j, same UAVs
+`poi`                     3 k_p      (p_m - x_i, C* - Gamma_N(p_m)) of the k_p nearest
+                                       uncovered PoIs
+`obstacle_position`       2 k_o      p_l - x_i of the k_o nearest obstacles within R_s
+`neighbour_mask`          k_a        1 on a filled UAV slot
+`poi_mask`                k_p        1 on a filled PoI slot
+`obstacle_mask`           k_o        1 on a filled obstacle slot
+==========================  =========  ===============================================
+
+Slots are nearest first; an empty slot (fewer UAVs in range, fewer uncovered PoIs, ...)
+is zero with mask 0. The env also returns the masks as the bool key
+`("agents", "observation_mask") [B, N, k_a + k_p + k_o]` and the neighbours' indices as
+`("agents", "neighbour_index") [B, N, k_a]` (-1 on an empty slot). With
+`normalize_observations` the own position is divided by `area_size`, UAV offsets by R_c,
+obstacle offsets by R_s, PoI offsets by `area_size`, velocities by `v_max` and remaining
+coverage by `C*`. Cost per step: one `topk` over the `[B, N, N]` squared distances the
+env computes anyway (8 MB per env at N = 1024 in float64), one over `[B, N, M]` and one
+over `[B, N, K]`.
 """
 
 from __future__ import annotations
@@ -38,9 +67,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import CoverageConfig
+from .config import ConfigError, CoverageConfig
+from .graph import squared_distance
 
-__all__ = ["ObservationLayout"]
+__all__ = ["ObservationLayout", "LocalObservationLayout", "observation_layout"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +84,17 @@ class ObservationLayout:
 
     @classmethod
     def from_config(cls, config: CoverageConfig) -> ObservationLayout:
+        """The paper's layout for `config` (`observation="full"`; a `local` config's is
+        `LocalObservationLayout`, `observation_layout` picks either).
+
+        Raises:
+            ConfigError: `config.observation` is `"local"`.
+        """
+        if config.observation != "full":
+            raise ConfigError(
+                f"ObservationLayout.from_config: CoverageConfig.observation={config.observation!r}; "
+                "this layout is the 'full' observation's (use LocalObservationLayout or "
+                "observation_layout(config))")
         return cls(config.n_agents, config.n_pois, config.n_obstacles, config.observe_agent_id)
 
     @classmethod
@@ -143,6 +184,171 @@ class ObservationLayout:
             "obstacle_visible": obs[..., s["obstacle_visible"]],
             "agent_id": obs[..., s["agent_id"]],
         }
+
+
+@dataclass(frozen=True)
+class LocalObservationLayout:
+    """Offsets of every part of the `local` observation (module docstring): `k_a` UAV,
+    `k_p` PoI and `k_o` obstacle slots.
+
+    Examples:
+        >>> layout = LocalObservationLayout(neighbours=8, pois=8, obstacles=4)
+        >>> layout.dim, layout.mask_dim
+        (88, 20)
+        >>> layout.split(torch.zeros(2, 1024, layout.dim))["neighbour_position"].shape
+        torch.Size([2, 1024, 8, 2])
+    """
+
+    neighbours: int
+    pois: int
+    obstacles: int
+
+    @classmethod
+    def from_config(cls, config: CoverageConfig) -> LocalObservationLayout:
+        return cls(config.local_neighbours, config.local_pois, config.local_obstacles)
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        a, p, o = self.neighbours, self.pois, self.obstacles
+        return {
+            "own_position": 2, "own_velocity": 2,
+            "neighbour_position": 2 * a, "neighbour_velocity": 2 * a,
+            "poi": 3 * p, "obstacle_position": 2 * o,
+            "neighbour_mask": a, "poi_mask": p, "obstacle_mask": o,
+        }
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, size in self.sizes.items():
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    @property
+    def dim(self) -> int:
+        return sum(self.sizes.values())
+
+    @property
+    def mask_dim(self) -> int:
+        """Length of `("agents", "observation_mask")`: `k_a + k_p + k_o`."""
+        return self.neighbours + self.pois + self.obstacles
+
+    def split(self, obs: Tensor) -> dict[str, Tensor]:
+        """Split `obs [..., dim]` into named, shaped parts (views): `own_position [...,2]`,
+        `own_velocity [...,2]`, `neighbour_position`/`neighbour_velocity [...,k_a,2]`,
+        `poi_position [...,k_p,2]`, `poi_remaining [...,k_p]`,
+        `obstacle_position [...,k_o,2]` and the masks `neighbour_mask [...,k_a]`,
+        `poi_mask [...,k_p]`, `obstacle_mask [...,k_o]`."""
+        if obs.shape[-1] != self.dim:
+            raise ValueError(f"observation has {obs.shape[-1]} dims, layout expects {self.dim}")
+        s, lead = self.slices, obs.shape[:-1]
+        poi = obs[..., s["poi"]].reshape(*lead, self.pois, 3)
+        return {
+            "own_position": obs[..., s["own_position"]],
+            "own_velocity": obs[..., s["own_velocity"]],
+            "neighbour_position": obs[..., s["neighbour_position"]].reshape(*lead, self.neighbours, 2),
+            "neighbour_velocity": obs[..., s["neighbour_velocity"]].reshape(*lead, self.neighbours, 2),
+            "poi_position": poi[..., :2],
+            "poi_remaining": poi[..., 2],
+            "obstacle_position": obs[..., s["obstacle_position"]].reshape(*lead, self.obstacles, 2),
+            "neighbour_mask": obs[..., s["neighbour_mask"]],
+            "poi_mask": obs[..., s["poi_mask"]],
+            "obstacle_mask": obs[..., s["obstacle_mask"]],
+        }
+
+
+def observation_layout(config: CoverageConfig) -> ObservationLayout | LocalObservationLayout:
+    """The layout of `config`'s observation: `ObservationLayout` (`full`) or
+    `LocalObservationLayout` (`local`)."""
+    if config.observation == "local":
+        return LocalObservationLayout.from_config(config)
+    return ObservationLayout.from_config(config)
+
+
+def _nearest(sqdist: Tensor, k: int, within: float | None = None,
+             exclude: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Indices `[..., k]` of the `k` smallest entries of `sqdist [..., n]` (nearest first)
+    and a bool mask of the filled slots: entries beyond `within**2` or under `exclude`
+    do not count; slots past `n` or past the entries that count are empty (index -1)."""
+    lead, n = sqdist.shape[:-1], sqdist.shape[-1]
+    kk = min(k, n)
+    key = sqdist
+    if within is not None:
+        key = key.masked_fill(key > within * within, torch.inf)
+    if exclude is not None:
+        key = key.masked_fill(exclude, torch.inf)
+    if kk:
+        val, idx = key.topk(kk, dim=-1, largest=False, sorted=True)
+        ok = torch.isfinite(val)
+    else:
+        idx = torch.zeros(*lead, 0, dtype=torch.int64, device=sqdist.device)
+        ok = torch.zeros(*lead, 0, dtype=torch.bool, device=sqdist.device)
+    if kk < k:
+        pad = k - kk
+        idx = torch.cat([idx, idx.new_zeros(*lead, pad)], -1)
+        ok = torch.cat([ok, ok.new_zeros(*lead, pad)], -1)
+    return idx.masked_fill(~ok, -1), ok
+
+
+def _take(values: Tensor, idx: Tensor, ok: Tensor) -> Tensor:
+    """`values [B, n, d]` at `idx [B, N, k]` (-1: empty, zero) -> `[B, N, k, d]`."""
+    B, N, k = idx.shape
+    if values.shape[1] == 0:
+        return values.new_zeros(B, N, k, values.shape[-1])
+    flat = idx.clamp_min(0).reshape(B, N * k, 1).expand(B, N * k, values.shape[-1])
+    out = torch.gather(values, 1, flat).reshape(B, N, k, values.shape[-1])
+    return out.masked_fill(~ok.unsqueeze(-1), 0.0)
+
+
+def build_local_observation(
+    config: CoverageConfig,
+    position: Tensor,
+    velocity: Tensor,
+    obstacles: Tensor,
+    poi_position: Tensor,
+    poi_coverage: Tensor,
+    sqdist: Tensor,
+    obstacle_sqdist: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The `local` observation `[B, N, dim]`, its mask `[B, N, k_a + k_p + k_o]` (bool) and
+    the neighbours' indices `[B, N, k_a]` (-1: empty), from the true state.
+
+    Args:
+        sqdist: `[B, N, N]` squared UAV-UAV distances.
+        obstacle_sqdist: `[B, N, K]` squared UAV-obstacle distances.
+    """
+    cfg = config
+    B, N, _ = position.shape
+    layout = LocalObservationLayout.from_config(cfg)
+    if cfg.normalize_observations:
+        ps, rs, os_, vs, cs = (1.0 / cfg.area_size, 1.0 / cfg.comm_radius, 1.0 / cfg.sensing_radius,
+                               1.0 / cfg.v_max, 1.0 / cfg.coverage_target)
+    else:
+        ps = rs = os_ = vs = cs = 1.0
+    eye = torch.eye(N, dtype=torch.bool, device=position.device)
+    a_idx, a_ok = _nearest(sqdist, layout.neighbours, cfg.comm_radius, eye)
+    remaining = (cfg.coverage_target - poi_coverage).clamp_min(0.0)  # [B, M]
+    d2_poi = squared_distance(position, poi_position)  # [B, N, M]
+    p_idx, p_ok = _nearest(d2_poi, layout.pois, None, (remaining <= 0).unsqueeze(1))
+    o_idx, o_ok = _nearest(obstacle_sqdist, layout.obstacles, cfg.sensing_radius)
+    here = position.unsqueeze(2)  # [B, N, 1, 2]
+    nbr = _take(torch.cat([position, velocity], -1), a_idx, a_ok)  # [B, N, k_a, 4]
+    nbr_pos = (nbr[..., :2] - here).masked_fill_(~a_ok.unsqueeze(-1), 0.0) * rs
+    nbr_vel = nbr[..., 2:] * vs
+    poi = _take(torch.cat([poi_position, remaining.unsqueeze(-1)], -1), p_idx, p_ok)
+    poi_rel = (poi[..., :2] - here).masked_fill_(~p_ok.unsqueeze(-1), 0.0) * ps
+    ob = _take(obstacles, o_idx, o_ok)
+    ob_rel = (ob - here).masked_fill_(~o_ok.unsqueeze(-1), 0.0) * os_
+    mask = torch.cat([a_ok, p_ok, o_ok], -1)
+    obs = torch.cat([
+        position * ps, velocity * vs,
+        nbr_pos.reshape(B, N, -1), nbr_vel.reshape(B, N, -1),
+        torch.cat([poi_rel, poi[..., 2:] * cs], -1).reshape(B, N, -1),
+        ob_rel.reshape(B, N, -1),
+        mask.to(position.dtype),
+    ], -1)
+    return obs, mask, a_idx
 
 
 def others_index(n: int, device: torch.device | str = "cpu") -> Tensor:
