@@ -296,7 +296,7 @@ class CoverageEnv(EnvBase):
 
         terminated = covered.all(-1, keepdim=True)
         truncated = (new["step"] >= cfg.max_steps).unsqueeze(-1) & ~terminated
-        out = self._observe(pos, vel, new)
+        out = self._observe(pos, vel, new, poi_sqdist=d2_poi)
         out[AGENTS].set("reward", reward.unsqueeze(-1))
         out.update(done=terminated | truncated, terminated=terminated, truncated=truncated)
         return new, out
@@ -331,7 +331,8 @@ class CoverageEnv(EnvBase):
         with another motion model overrides it (`PerturbedCoverageEnv`)."""
         return double_integrator_step(pos, vel, u, self.config.dt, self.config.v_max)
 
-    def _observe(self, pos: torch.Tensor, vel: torch.Tensor, s: dict | None = None) -> dict:
+    def _observe(self, pos: torch.Tensor, vel: torch.Tensor, s: dict | None = None,
+                 poi_sqdist: torch.Tensor | None = None) -> dict:
         cfg = self.config
         s = self._state if s is None else s
         d2 = squared_distance(pos)
@@ -345,7 +346,7 @@ class CoverageEnv(EnvBase):
         d2_ob = squared_distance(pos, s["obstacles"])
         if cfg.observation == "local":
             obs, mask, nbr = build_local_observation(
-                cfg, pos, vel, s["obstacles"], s["poi"], s["coverage"], d2, d2_ob
+                cfg, pos, vel, s["obstacles"], s["poi"], s["coverage"], d2, d2_ob, poi_sqdist
             )
             agents = {"observation": obs, "position": pos, "velocity": vel,
                       "observation_mask": mask, "neighbour_index": nbr}

@@ -310,6 +310,7 @@ def build_local_observation(
     poi_coverage: Tensor,
     sqdist: Tensor,
     obstacle_sqdist: Tensor,
+    poi_sqdist: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The `local` observation `[B, N, dim]`, its mask `[B, N, k_a + k_p + k_o]` (bool) and
     the neighbours' indices `[B, N, k_a]` (-1: empty), from the true state.
@@ -317,6 +318,7 @@ def build_local_observation(
     Args:
         sqdist: `[B, N, N]` squared UAV-UAV distances.
         obstacle_sqdist: `[B, N, K]` squared UAV-obstacle distances.
+        poi_sqdist: `[B, N, M]` squared UAV-PoI distances, if already computed.
     """
     cfg = config
     B, N, _ = position.shape
@@ -329,7 +331,7 @@ def build_local_observation(
     eye = torch.eye(N, dtype=torch.bool, device=position.device)
     a_idx, a_ok = _nearest(sqdist, layout.neighbours, cfg.comm_radius, eye)
     remaining = (cfg.coverage_target - poi_coverage).clamp_min(0.0)  # [B, M]
-    d2_poi = squared_distance(position, poi_position)  # [B, N, M]
+    d2_poi = squared_distance(position, poi_position) if poi_sqdist is None else poi_sqdist
     p_idx, p_ok = _nearest(d2_poi, layout.pois, None, (remaining <= 0).unsqueeze(1))
     o_idx, o_ok = _nearest(obstacle_sqdist, layout.obstacles, cfg.sensing_radius)
     here = position.unsqueeze(2)  # [B, N, 1, 2]

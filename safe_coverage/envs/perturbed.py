@@ -162,8 +162,9 @@ class PerturbedCoverageEnv(CoverageEnv):
             new_vel = new_vel + disc_noise(self.velocity_noise, lead, gen, vel)
         return new_pos, clip_norm(new_vel, cfg.v_max)
 
-    def _observe(self, pos: torch.Tensor, vel: torch.Tensor, s: dict | None = None) -> dict:
-        out = super()._observe(pos, vel, s)
+    def _observe(self, pos: torch.Tensor, vel: torch.Tensor, s: dict | None = None,
+                 poi_sqdist: torch.Tensor | None = None) -> dict:
+        out = super()._observe(pos, vel, s, poi_sqdist)
         if self.actuation_delay:
             pending = self._pending
             if pending is None:
