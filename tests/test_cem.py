@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_coverage.algorithms import get_algorithm
@@ -326,6 +327,25 @@ def test_the_update_moves_the_mean_to_the_elites_and_floors_the_std():
     assert logs["fitness_of_mean"] == pytest.approx(0.1)
     assert (logs["w_cohesion"], logs["w_need"]) == pytest.approx((2.0, 2.0))
     assert torch.equal(pop.members[0], pi.weights) and int(pop.generation) == 1
+
+
+def test_each_member_is_scored_by_the_mean_fitness_of_its_own_block_of_envs():
+    """Env `b` acts with member `b // (B / P)`: the update ranks member `m` by the mean
+    over envs `m * B/P ... (m + 1) * B/P - 1`, not over every P-th env."""
+    cfg = _cfg()  # 8 envs, 4 members: blocks of 2
+    algo = get_algorithm("cem")(make_env(cfg), cfg)
+    seen = {}
+
+    def spy(fitness, *args):
+        seen["f"] = fitness
+        return {}
+
+    algo.parts.exploration_module.update = spy
+    buffer = algo.make_buffer()
+    per_env = torch.tensor([1.0, 3.0, 10.0, 20.0, 0.0, 0.0, 5.0, 7.0])
+    algo.store(buffer, TensorDict({"fitness": per_env}, batch_size=[8]))
+    algo.update(buffer, {"updates": 0})
+    assert seen["f"].tolist() == [2.0, 15.0, 0.0, 6.0]
 
 
 def test_the_search_finds_the_optimum_of_a_known_fitness():

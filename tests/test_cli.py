@@ -257,6 +257,14 @@ def test_overrides_are_coerced_to_the_field_types():
                                                                              "dt": 0.25}
 
 
+def test_none_words_are_none_before_a_unions_string_member():
+    """`str | None` fields: "none" / "null" / "~" are None, not the string (the union's
+    members are tried None first, not in declared order)."""
+    over = parse_override_items(["ray_address=none", "init_policy_from=null", "time_budget_s=~"])
+    assert over == {"ray_address": None, "init_policy_from": None, "time_budget_s": None}
+    assert parse_override_items(["init_policy_from=runs/x.pt"]) == {"init_policy_from": "runs/x.pt"}
+
+
 @pytest.mark.parametrize("item,match", [
     ("gamma=high", r"TrainConfig.gamma='high': expected a number"),
     ("exploration_frames=2.5", r"exploration_frames=2.5: expected an integer"),

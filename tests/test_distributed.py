@@ -83,6 +83,16 @@ def test_worker_seeds_are_distinct_across_workers_and_resumes():
     assert worker_seeds(3, 5, 2) == [8, 8 + WORKER_SEED_STRIDE]
 
 
+def test_each_workers_env_starts_from_its_own_layout(tmp_path):
+    """The workers' envs are seeded apart: no two start from the same PoI layout (the
+    multi-worker tests build their expected layouts with `first_layouts`, which would
+    also agree with workers that all share the run's seed)."""
+    cfg = tiny(tmp_path, "multi_sync", num_workers=4)
+    starts = first_layouts(cfg)
+    assert all(not torch.equal(starts[a], starts[b]) for a in range(4) for b in range(a + 1, 4))
+    assert torch.equal(starts[0], make_worker_env(cfg, seed=cfg.seed).reset()["poi_position"])
+
+
 @pytest.mark.parametrize(("over", "field"), [
     ({"collector": "threads"}, "collector"),
     ({"collector": "multi_async", "num_workers": 0}, "num_workers"),

@@ -239,6 +239,44 @@ def test_lookahead_scores_are_the_candidates_simulated_one_by_one():
         assert torch.allclose(u[b], cands[int(best[b])].command(td)[1][b])
 
 
+class _Idle(GreedyAssignmentPolicy):
+    """A rule that holds still: it covers only the PoIs within sensing range, slowly."""
+
+    def velocity_command(self, x, poi, coverage):
+        return torch.zeros_like(x)
+
+
+def test_a_rule_that_finishes_earlier_scores_the_early_finish_bonus():
+    """Both rules cover every PoI inside the horizon; the one that finishes at k_r scores
+    M + (H - k_r) / H, so the faster one wins though it is not the first candidate."""
+    cfg, H = make_config("a"), 10
+    env = CoverageEnv(cfg, num_envs=1, seed=0)
+    x = env.reset()["agents", "position"]
+    M, N = cfg.n_pois, x.shape[1]
+    poi = torch.stack([x[0, j % N] + torch.tensor([2.3, 0.1 * (j // N)], dtype=x.dtype)
+                       for j in range(M)])[None]  # every PoI just inside a UAV's sensing range
+    state = {"position": x, "velocity": torch.zeros_like(x), "poi": poi,
+             "coverage": torch.zeros(1, M, dtype=x.dtype)}
+    cands = [_Idle(cfg), GreedyAssignmentPolicy(cfg, cohesion=0.0)]
+    finished = []
+    for c in cands:
+        one = CoverageEnv(cfg, num_envs=1, seed=0)
+        one.reset()
+        td = one.set_state(**state)
+        for k in range(1, H + 1):
+            td = one.step(c(td))["next"]
+            if bool((td["poi_coverage"] >= cfg.coverage_target).all()):
+                finished.append(k)
+                break
+    assert len(finished) == 2 and finished[1] < finished[0] < H  # greedy is faster
+    planner = LookaheadPlanner(cfg, candidates=cands, horizon=H)
+    td = env.set_state(**state)
+    scores = planner.scores(td)
+    want = torch.tensor([[M + (H - k) / H for k in finished]], dtype=scores.dtype)
+    torch.testing.assert_close(scores, want)
+    assert torch.equal(planner.command(td)[1], cands[1].command(td)[1])
+
+
 def test_an_episode_horizon_scores_each_env_to_the_end_of_its_own_episode():
     """horizon='episode': env b is simulated max_steps - step_count_b steps, so its scores
     equal a fixed horizon of that length; at step 0 they equal horizon = max_steps."""

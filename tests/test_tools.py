@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import torch
@@ -54,3 +55,19 @@ def test_planner_choices_refuses_bad_input_in_one_line(capsys, tmp_path):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and words in err
     assert taken.read_text() == "{}"
+
+
+def test_signal_stats_counts_the_probes_firing_steps_and_the_shields_corrections(tmp_path):
+    from safe_coverage.experiments import shipped_checkpoint
+
+    tool = _tool("signal_stats")
+    ckpt = shipped_checkpoint("marlsp", "a")
+    wide = tool.signal_stats(ckpt, episodes=3, seed=5, delta=5.9)  # fires on any link > 0.1 m
+    none = tool.signal_stats(ckpt, episodes=3, seed=5, delta=0.0)  # only on disconnection
+    assert wide["rcon_fire_rate"] == 1.0 and none["rcon_fire_rate"] == 0.0  # the shield keeps it connected
+    assert wide["coverage"] == none["coverage"] and 0 < wide["steps"] <= 3 * 80
+    assert 0.0 < wide["intervention_rate"] <= 1.0 and wide["mean_correction"] > 0.0
+    out = tmp_path / "s.json"
+    assert tool.main([str(ckpt), "--episodes", "2", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["rows"][0]["checkpoint"] == str(ckpt)
+    assert tool.main([str(ckpt), "--episodes", "2", "--out", str(out)]) == 2  # never overwritten
