@@ -300,7 +300,8 @@ def spanning_forest_slots(other: Tensor, edge: Tensor, dist2: Tensor) -> Tensor:
     Ties are broken by the pair `(min(a, o), max(a, o))`, so the forest is unique, and it
     equals `spanning_tree_edges` of the dense graph wherever the distances are distinct.
     Every round joins each component to its cheapest outgoing edge (the number of
-    components with an outgoing edge at least halves), `ceil(log2 N) + 1` rounds.
+    components with an outgoing edge at least halves): at most `ceil(log2 N) + 1` rounds,
+    eager ones stop when no component has an outgoing edge left.
     """
     B, N, k = other.shape
     dev = other.device
@@ -330,6 +331,8 @@ def spanning_forest_slots(other: Tensor, edge: Tensor, dist2: Tensor) -> Tensor:
         best = torch.full((B, N), big, dtype=torch.long, device=dev)
         best.scatter_reduce_(1, ca.reshape(B, -1), r.reshape(B, -1), "amin")
         chosen = out & (r == best.gather(1, ca.reshape(B, -1)).reshape(B, N, k))
+        if not torch.compiler.is_compiling() and not bool(chosen.any()):
+            break  # every component is closed: the forest is complete
         chosen_rank.scatter_(1, torch.where(chosen, rank, big // 2).reshape(B, -1), True)
         parent = torch.full((B, N), -1, dtype=torch.long, device=dev)
         parent.scatter_reduce_(
@@ -340,7 +343,10 @@ def spanning_forest_slots(other: Tensor, edge: Tensor, dist2: Tensor) -> Tensor:
         mutual = (parent.gather(1, parent) == ids) & (ids < parent)
         parent = torch.where(mutual, ids, parent)
         for _ in range(rounds):
-            parent = parent.gather(1, parent)
+            nxt = parent.gather(1, parent)
+            if not torch.compiler.is_compiling() and torch.equal(nxt, parent):
+                break
+            parent = nxt
         comp = parent.gather(1, comp)
     chosen_rank[:, big // 2] = False
     return chosen_rank.gather(1, rank.reshape(B, -1)).reshape(B, N, k) & edge
