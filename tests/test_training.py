@@ -13,6 +13,7 @@ from safe_coverage.training import (
     Trainer,
     load_checkpoint,
     load_config,
+    make_env,
     parse_override_items,
 )
 from safe_coverage.training.trainer import SAFE_KEY
@@ -383,6 +384,18 @@ def test_paper_preset_matches_the_paper():
     cfg = load_config("paper")
     assert (cfg.hidden, cfg.depth, cfg.batch_size, cfg.gamma) == (512, 2, 1024, 0.95)
     assert (cfg.buffer_size, cfg.tau, cfg.target_update_interval) == (1024 * 60, 0.75, 100)
+
+
+@pytest.mark.parametrize("preset", ["fast", "paper"])
+def test_marlsp_presets_train_with_a_connectivity_reward_inside_the_safe_set(preset):
+    """The paper's buffer eta reads as acting inside the safe set: the MARLSP presets take
+    R^con on the graph of radius R_c - 0.5 (on R_c itself it never fires behind the shield),
+    and the nominal tuple carries the executed outcome."""
+    cfg = load_config(preset)
+    env = make_env(cfg, num_envs=1)
+    base = env.base_env if hasattr(env, "base_env") else env
+    assert base.config.connectivity_radius_buffer == 0.5
+    assert cfg.nominal_outcome == "executed"
 
 
 def test_cli_train_and_resume(tmp_path):

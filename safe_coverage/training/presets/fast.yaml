@@ -3,7 +3,10 @@
 # frames, exploration decayed over 2e6 frames, a one-hour time budget. The shield keeps the
 # minimum spanning tree's connectivity edges (the paper's critical edges lock a team that
 # spreads out, see docs/shield.md "Which edges are kept") and every UAV sees its one-hot
-# index; `--set shield.connectivity_edges=critical` restores the paper's rule.
+# index; `--set shield.connectivity_edges=critical` restores the paper's rule. R^con fires
+# while the team's longest spanning-tree link is longer than R_c - 0.5 m, inside the safe
+# set, as the paper's buffer eta reads (`env.connectivity_radius_buffer=0` pays only on a
+# disconnection, which the shield prevents: docs/results.md "The paper's training signal").
 # `--set collector=async` collects in a second process while this one updates; a Python
 # script that starts it needs the `if __name__ == "__main__":` guard (spawned worker).
 # Checkpoints trained with earlier versions of this preset record their commit; the
@@ -42,3 +45,4 @@ env_overrides:
   observation_frame: relative
   poi_order: nearest
   observe_agent_id: true
+  connectivity_radius_buffer: 0.5

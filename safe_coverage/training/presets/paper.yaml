@@ -18,3 +18,5 @@ critic_actions: both          # Algorithm 1 stores both tuples
 eval_every_frames: 500000
 checkpoint_every_frames: 500000
 exploration_frames: 6000000
+env_overrides:
+  connectivity_radius_buffer: 0.5   # R^con fires inside the safe set (the paper's buffer eta)
