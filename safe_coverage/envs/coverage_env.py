@@ -83,7 +83,7 @@ class CoverageEnv(EnvBase):
         >>> env = CoverageEnv(scenario="a", num_envs=8, seed=0)
         >>> td = env.rollout(5)
         >>> td["agents", "observation"].shape
-        torch.Size([8, 5, 4, 76])
+        torch.Size([8, 5, 4, 79])
         >>> td["next", "agents", "reward"].shape
         torch.Size([8, 5, 4, 1])
     """

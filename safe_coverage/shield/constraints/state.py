@@ -129,8 +129,7 @@ class ShieldState:
 
         Examples:
             >>> import torch
-            >>> from safe_coverage.shield._checks import check_positive
-    from safe_coverage.shield.dynamics import DoubleIntegrator
+            >>> from safe_coverage.shield.dynamics import DoubleIntegrator
             >>> s = ShieldState(torch.rand(8, 4, 2), torch.zeros(8, 4, 2), torch.zeros(8, 0, 2),
             ...                 DoubleIntegrator(0.5, 1.0, 2.0))
             >>> s.pair_diff.shape  # xi_i - xi_j for the 6 pairs i < j
