@@ -12,13 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from safe_coverage.shield.certify import Stages
+from safe_coverage.shield import CBFShield
 from safe_coverage.shield.constraints import (
     CollisionBuilder,
     ConnectivityBuilder,
     InputBound,
     ObstacleBuilder,
-    PairIndex,
     VelocityLimit,
     spanning_tree_edges,
 )
@@ -56,8 +55,17 @@ def _builders(edges: str = "mst", obstacles: bool = True):
         return coverage_builders(CFG, spec, obstacles=obstacles)
 
 
-def _stages(pairs: str, n: int, builders=None) -> Stages:
-    return Stages.make(builders or _builders(), DYN, n_agents=n, pairs=pairs)
+def _shield(pairs: str, n: int, builders=None) -> CBFShield:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Lemma 2's bound, by 3e-4 m/s
+        return CBFShield(
+            builders or _builders(), dynamics=DYN, n_agents=n, mode="decentralized", pairs=pairs
+        )
+
+
+def _step(shield: CBFShield, u, x, v, obs):
+    """One shield step on plain tensors: the output and the step's `ShieldState`."""
+    return shield.filter(u, x, v, obs), shield.make_state(x, v, obs)
 
 
 def _lattice(B: int, N: int, spacing: float, jitter: float, seed: int) -> torch.Tensor:
@@ -98,8 +106,8 @@ def _random(B: int, N: int, seed: int, scale: float = 4.0) -> torch.Tensor:
 def _dense_and(pairs: str, u, x, v, obs):
     N = x.shape[1]
     builders = _builders()
-    dense, _ = _stages("dense", N, builders).step(u, x, v, obs, pairs=PairIndex(N))
-    sparse, state = _stages(pairs, N, builders).step(u, x, v, obs)
+    dense, _ = _step(_shield("dense", N, builders), u, x, v, obs)
+    sparse, state = _step(_shield(pairs, N, builders), u, x, v, obs)
     return dense, sparse, state
 
 
@@ -162,10 +170,10 @@ def test_exact_cut_radii_from_the_builders_rows() -> None:
 # --- the one-step cut -------------------------------------------------------------------------
 def _rollout(pairs: str, u_fn, x, v, obs, steps: int):
     N = x.shape[1]
-    stages = _stages(pairs, N)
+    shield = _shield(pairs, N)
     worst_pair, worst_obs, worst_speed, fallbacks = math.inf, math.inf, 0.0, 0
     for k in range(steps):
-        out, _ = stages.step(u_fn(x, v, k), x, v, obs)
+        out = shield.filter(u_fn(x, v, k), x, v, obs)
         assert torch.isfinite(out.action).all()
         fallbacks += int(out.fallback.sum())
         x, v = x + CFG.dt * v, v + CFG.dt * out.action.to(F64)
@@ -195,11 +203,11 @@ def test_one_step_cut_keeps_fewer_collision_rows() -> None:
     u = _converging(x, v)
     rows = {}
     for pairs in ("exact", "one_step"):
-        stages = _stages(pairs, 64)
-        state = stages.build.state(x, v, obs, None)
-        collision = next(b for b in stages.build.builders if isinstance(b, CollisionBuilder))
+        shield = _shield(pairs, 64)
+        state = shield.make_state(x, v, obs)
+        collision = next(b for b in shield.constraints if isinstance(b, CollisionBuilder))
         rows[pairs] = int(collision.local_rows(state).mask.sum())
-        stages.step(u, x, v, obs)
+        shield.filter(u, x, v, obs)
     assert 0 < rows["one_step"] < rows["exact"]
 
 
@@ -218,8 +226,7 @@ def test_structure_is_o_nk_without_the_dense_index() -> None:
     N, B = 256, 2
     before = set(state_module._PAIR_CACHE)
     x, v, obs = _state(B, N, seed=7, spacing=2.0)
-    stages = _stages("exact", N)
-    out, state = stages.step(_random(B, N, 7), x, v, obs)
+    out, state = _step(_shield("exact", N), _random(B, N, 7), x, v, obs)
     assert set(state_module._PAIR_CACHE) == before  # no dense PairIndex was built
     assert state.pairs is None
     nb = state.neighbours
@@ -279,7 +286,8 @@ def test_refusals_name_the_alternative() -> None:
         check_pairs("exact", tangent, 32, "decentralized")
     with pytest.raises(ValueError, match="accepted values"):
         ShieldSpec(pairs="sparse")
-    assert "pairs" not in ShieldSpec().kwargs() and ShieldSpec(pairs="exact").kwargs()["pairs"]
+    assert ShieldSpec().kwargs()["pairs"] == "auto"
+    assert ShieldSpec(pairs="exact").kwargs()["pairs"] == "exact"
 
 
 def test_non_finite_and_unsafe_inputs_fall_back_without_nan() -> None:
@@ -292,7 +300,7 @@ def test_non_finite_and_unsafe_inputs_fall_back_without_nan() -> None:
     x[1, 7] = math.nan  # env 1's state is not finite
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out, _ = _stages("exact", N).step(u, x, v, obs)
+        out = _shield("exact", N).filter(u, x, v, obs)
     assert torch.isfinite(out.action).all() and torch.isfinite(out.correction).all()
     assert bool(out.fallback.all())
     stop = -v / CFG.dt  # decentralized: the agents of the unsafe pair stop
@@ -303,10 +311,8 @@ def test_builders_without_the_velocity_limit_use_the_input_bound() -> None:
     builders = [CollisionBuilder(0.2, neighbour_radius=6.0), InputBound(2.0), VelocityLimit(1.0)]
     x, v, obs = _state(2, 24, seed=17, spacing=1.0, n_obs=0)
     u = _converging(x, v)
-    dense, _ = Stages.make(builders, DYN, n_agents=24, pairs="dense").step(
-        u, x, v, obs, pairs=PairIndex(24)
-    )
+    dense = _shield("dense", 24, builders).filter(u, x, v, obs)
     for only in ([builders[0], builders[1]], builders):
-        sparse, _ = Stages.make(only, DYN, n_agents=24, pairs="exact").step(u, x, v, obs)
+        sparse = _shield("exact", 24, only).filter(u, x, v, obs)
         assert torch.isfinite(sparse.action).all()
     torch.testing.assert_close(sparse.action, dense.action, rtol=0, atol=1e-9)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -29,7 +28,7 @@ from safe_coverage.shield.build import Screen
 from safe_coverage.shield.constraints.base import ConstraintBuilder
 from safe_coverage.shield.constraints.state import ShieldState
 
-__all__ = ["Outcome", "CertifyStage", "Stages", "delivered_dtype"]
+__all__ = ["Outcome", "CertifyStage", "delivered_dtype"]
 
 
 def delivered_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -151,93 +150,3 @@ class CertifyStage:
             fallback_agent=fallback_agent,
             pending=pending,
         )
-
-
-@dataclass
-class Stages:
-    """The three stages of one shield, run on flat tensors by `Stages.step` (the eager
-    path of `CBFShield.filter` without its TensorDict and compile plumbing). This is how a
-    shield with the sparse pair structure runs (`pairs="exact"` / `"one_step"`): no dense
-    `PairIndex` is ever built.
-
-    Attributes:
-        build: the `BuildStage` (its `pairs` rule decides the pair structure).
-        strategy: the backend's solve strategy for the step (`SolveStrategy`).
-        generic: the constraint generation, where `strategy` does not apply.
-        certify: the `CertifyStage`.
-    """
-
-    build: Any
-    strategy: Any
-    generic: Any
-    certify: CertifyStage
-
-    @classmethod
-    def make(
-        cls,
-        builders: Sequence[ConstraintBuilder],
-        dynamics: Any,
-        *,
-        n_agents: int,
-        mode: str = "decentralized",
-        pairs: str = "auto",
-        backend: str = "torch",
-        qp_tightening: float = 1e-9,
-        intervention_tol: float = 1e-9,
-        generation_rounds: int = 1,
-    ) -> Stages:
-        """The stages as `CBFShield` builds them (same defaults), with the `pairs` rule
-        (`constraints.neighbours.check_pairs`: refused options name the alternative)."""
-        from safe_coverage.shield.backends import get_backend
-        from safe_coverage.shield.build import BuildStage
-        from safe_coverage.shield.solve import ConstraintGeneration
-
-        local = mode == "decentralized"
-        dtype = torch.float64
-        qp = get_backend(backend)
-        robust = any(b.error > 0 for b in builders)
-        build = BuildStage(
-            builders,
-            dynamics,
-            local=local,
-            qp_tightening=qp_tightening,
-            dtype=dtype,
-            robust=robust,
-            pairs=pairs,
-            n_agents=n_agents,
-        )
-        generic = ConstraintGeneration(
-            qp, backend, rounds=generation_rounds, tightening=qp_tightening, time_limit_s=None
-        )
-        own = getattr(qp, "solve_strategy", None)
-        strategy = (own(mode, n_agents=n_agents, compile=False) if own else None) or generic
-        certify = CertifyStage(
-            builders, local=local, intervention_tol=intervention_tol, dtype=dtype
-        )
-        return cls(build, strategy, generic, certify)
-
-    def step(
-        self,
-        u_raw: Tensor,
-        x: Tensor,
-        v: Tensor,
-        obstacles: Tensor,
-        *,
-        pairs: Any = None,
-        unsafe_tol: float | None = None,
-    ) -> tuple[Outcome, ShieldState]:
-        """Shield `u_raw [B, N, 2]` at `x, v [B, N, 2]`, `obstacles [B, K, 2]`: build ->
-        solve -> certify. `pairs`: the dense `PairIndex` (read with `pairs="dense"` only).
-        Returns the `Outcome` and the step's `ShieldState`."""
-        from safe_coverage.shield.build import unsafe_tolerance
-
-        tol = unsafe_tolerance(unsafe_tol, x.dtype, v.dtype)
-        dt = self.build.dtype
-        state = self.build.state(x.to(dt), v.to(dt), obstacles.to(dt), pairs)
-        built = self.build(state, u_raw, tol)
-        n = built.problems.nominal.shape[0]
-        strategy = self.strategy if self.strategy.applies(n) else self.generic
-        start = strategy.start(built.problems, in_graph=False)
-        solved = strategy.solve(start, lambda kind, message: None)
-        out = self.certify(state, u_raw, built.screen, solved.action, solved.solved)
-        return out, state

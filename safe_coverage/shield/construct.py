@@ -33,6 +33,7 @@ from tensordict.utils import NestedKey, unravel_key
 
 from safe_coverage.shield._checks import check_int, check_positive
 from safe_coverage.shield.constraints import ConstraintBuilder
+from safe_coverage.shield.constraints.neighbours import check_pairs
 from safe_coverage.shield.disturbance import Disturbance
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.solve import SolveStrategy
@@ -95,6 +96,9 @@ class ShieldOptions:
         delay: the disturbance has an actuation delay (the pending action is read).
         needs_obstacles: an obstacle key is set and a builder `reads_obstacles`.
         compute_dtype: the internal dtype (`torch.float64`).
+        pairs: the resolved pair rule (`"dense"`, `"exact"` or `"one_step"`;
+            `constraints.neighbours.check_pairs`): with `"dense"` the transform holds the
+            `PairIndex` of every pair, otherwise no dense index exists.
     """
 
     constraints: torch.nn.ModuleList
@@ -116,6 +120,7 @@ class ShieldOptions:
     delay: bool
     keys: ShieldKeys
     needs_obstacles: bool
+    pairs: str = "dense"
 
 
 def resolve(
@@ -145,6 +150,7 @@ def resolve(
     disturbance: Disturbance | None = None,
     pending_key: NestedKey = ("agents", "action_pending"),
     time_limit_s: float | None = None,
+    pairs: str = "auto",
 ) -> ShieldOptions:
     """`CBFShield`'s keywords (the same names and defaults), checked and resolved.
 
@@ -225,6 +231,15 @@ def resolve(
             bounded by its iteration caps alone (`QPBackend.iteration_caps`) and the
             results do not depend on the machine's speed; a budget makes them depend on
             it in every step that reaches it.
+        pairs: the pair structure (docs/shield.md, "Which pairs the shield keeps"):
+            `"auto"` (default: `"dense"` up to `DENSE_MAX_AGENTS` = 64 agents and in joint
+            mode, `"exact"` above it in decentralized mode), `"dense"` (every pair, a
+            `PairIndex`; refused above 256 agents), `"exact"` (only the pairs whose rows an
+            admissible action can make active: the same safe action as `"dense"`) or
+            `"one_step"` (only the pairs one step can bring into contact: safe, the action
+            may change). Sparse pairs are decentralized only, refuse `compile=True` (the
+            slot count changes from step to step, so would the graph) and the joint check
+            `CBFShield.violations`.
 
     Returns:
         `ShieldOptions`.
@@ -295,6 +310,16 @@ def resolve(
             f"CBFShield output keys must be distinct from each other and from action_key, got {outs}"
         )
     generation_rounds = check_int("CBFShield", "generation_rounds", generation_rounds, minimum=0)
+    try:
+        rule = check_pairs(pairs, constraints, n_agents, mode)
+    except ValueError as err:
+        raise ValueError(f"CBFShield: {err}") from None
+    if compile and rule != "dense":
+        raise ValueError(
+            f"CBFShield(compile=True) runs the dense pair structure only, got pairs={pairs!r} "
+            f"(resolved to {rule!r} for n_agents={n_agents}, mode={mode!r}); use compile=False "
+            "(the sparse slots change size every step)"
+        )
     backend_name, solver = resolve_backend(backend, backend_settings, bool(compile))
     own = getattr(solver, "solve_strategy", None)  # may refuse the shield (ValueError)
     strategy = own(mode, n_agents=n_agents, compile=bool(compile)) if own else None
@@ -318,6 +343,7 @@ def resolve(
         delay=disturbance is not None and disturbance.delay,
         keys=keys,
         needs_obstacles=keys.obstacle is not None and any(c.reads_obstacles for c in constraints),
+        pairs=rule,
     )
     for c in constraints:
         problem = c.check_dynamics(dynamics)

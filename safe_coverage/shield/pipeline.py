@@ -25,7 +25,8 @@ Per step, for every environment of the batch, three stages, each its own module:
 it checks and flattens the inputs, applies an actuation delay, runs the stages (the pure
 ones through `torch.compile` with `compile=True`), times them and reports unsafe states
 (one warning per shield). It reads no TensorDict and owns no tensor: the agent-pair index
-is the transform's buffers, handed in per call as `pairs(device)`.
+is the transform's buffers, handed in per call as `pairs(device)` (`None` with the sparse
+pair structure, `pairs="exact"` / `"one_step"`, whose neighbours are searched per step).
 """
 
 from __future__ import annotations
@@ -51,8 +52,9 @@ from safe_coverage.shield.solve import ConstraintGeneration, SolveStrategy
 
 __all__ = ["ShieldPipeline", "ShieldOutput", "PairsOn"]
 
-#: `pairs(device) -> PairIndex`: the agent-pair index on the inputs' device.
-PairsOn = Callable[[torch.device], PairIndex]
+#: `pairs(device) -> PairIndex | None`: the agent-pair index on the inputs' device (`None`
+#: with sparse pairs).
+PairsOn = Callable[[torch.device], PairIndex | None]
 
 
 @dataclass
@@ -121,6 +123,8 @@ class ShieldPipeline:
             qp_tightening=o.qp_tightening,
             dtype=o.compute_dtype,
             robust=any(c.error > 0 for c in o.constraints),
+            pairs=o.pairs,
+            n_agents=o.n_agents,
         )
         self._generic = ConstraintGeneration(
             o.backend,
@@ -168,7 +172,7 @@ class ShieldPipeline:
         u_raw = action.reshape(B, N, 2)
         local = o.mode == "decentralized"
         strategy = self.strategy_for(B * N if local else B)
-        cpu = index.i.device.type == "cpu"
+        cpu = x.device.type == "cpu"
         t1 = time.perf_counter()
         state = None
         if o.compile:  # build (and the strategy's start) in one graph
@@ -252,6 +256,13 @@ class ShieldPipeline:
     ) -> tuple[Tensor, Tensor]:
         """`CBFShield.violations`: `(max violation [B], graph broken [B])`, jointly."""
         o = self.options
+        if o.pairs != "dense":
+            raise ValueError(
+                f"CBFShield.violations checks every pair jointly and needs pairs='dense' (up to "
+                f"256 agents), this shield has pairs={o.pairs!r}; its own decentralized "
+                "certificate is filter()'s fallback and info['alpha'], build_qp() and "
+                "make_state() work with sparse pairs"
+            )
         state = self.make_state(position, velocity, obstacles, None, pending, pairs=pairs)
         u = action.reshape(state.batch_size, o.n_agents, 2).to(o.compute_dtype)
         state.nominal = u
@@ -262,9 +273,9 @@ class ShieldPipeline:
     # ------------------------------------------------------------------------------------
     def _flatten(
         self, position: Tensor, velocity: Tensor, obstacles: Tensor | None, pairs: PairsOn
-    ) -> tuple[Tensor, Tensor, Tensor, PairIndex]:
+    ) -> tuple[Tensor, Tensor, Tensor, PairIndex | None]:
         """Validate the state, flatten the leading dims: `x, v [B, N, 2]`, `obs [B, K, 2]`,
-        and the pair index on their device."""
+        and the pair index on their device (`None`: sparse pairs)."""
         o, keys = self.options, self.options.keys
         N = o.n_agents
         if position.shape[-2:] != (N, 2):
@@ -317,7 +328,12 @@ class ShieldPipeline:
         return x + dt * v, v + dt * p
 
     def _state(
-        self, x: Tensor, v: Tensor, obs: Tensor, pairs: PairIndex, nominal: Tensor | None = None
+        self,
+        x: Tensor,
+        v: Tensor,
+        obs: Tensor,
+        pairs: PairIndex | None,
+        nominal: Tensor | None = None,
     ) -> ShieldState:
         return self._build.state(x, v, obs, pairs, nominal)
 

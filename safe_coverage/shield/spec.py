@@ -237,12 +237,8 @@ class ShieldSpec:
         return _rates(self.eta)
 
     def kwargs(self) -> dict[str, Any]:
-        """The `CBFShield.for_env` keywords of this spec (every field; `pairs` only where it
-        is not `"auto"`, the behaviour of a shield without the keyword)."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if out["pairs"] == "auto":
-            del out["pairs"]
-        return out
+        """The `CBFShield.for_env` keywords of this spec (every field)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 def shielded_env(env: Any, spec: ShieldSpec, **keys: Any):

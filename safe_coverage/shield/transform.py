@@ -73,7 +73,7 @@ class CBFShield(Transform):
     `obstacle_key`, the outputs' `safe_action_key`, `correction_key`, `intervened_key`,
     `fallback_key`, `reward_key`, `pending_key`), `intervention_penalty`,
     `qp_tightening`, `unsafe_tol`, `intervention_tol`, `generation_rounds`, `dtype`,
-    `compile`, `disturbance` and `time_limit_s` -- are those of
+    `compile`, `disturbance`, `time_limit_s` and `pairs` -- are those of
     `safe_coverage.shield.construct.resolve`, which documents and checks each (same
     names, same defaults, same errors).
 
@@ -123,6 +123,7 @@ class CBFShield(Transform):
         disturbance: Disturbance | None = None,
         pending_key: NestedKey = ("agents", "action_pending"),
         time_limit_s: float | None = None,
+        pairs: str = "auto",
     ) -> None:
         options = resolve(
             constraints,
@@ -150,6 +151,7 @@ class CBFShield(Transform):
             disturbance=disturbance,
             pending_key=pending_key,
             time_limit_s=time_limit_s,
+            pairs=pairs,
         )
         keys = options.keys
         super().__init__(
@@ -161,10 +163,14 @@ class CBFShield(Transform):
             if f.name not in ("keys", "needs_obstacles", "strategy"):
                 setattr(self, f.name, getattr(options, f.name))
         self._needs_obstacles = options.needs_obstacles
-        pairs = PairIndex(options.n_agents, dtype=options.compute_dtype)
-        self._pair_names = tuple(pairs.tensors())
-        for k, v in pairs.tensors().items():
-            self.register_buffer(f"_pairs_{k}", v)
+        # where the transform's tensors live (not saved): the device check of `_pairs_on`
+        self.register_buffer("_device_probe", torch.zeros(0), persistent=False)
+        self._pair_names: tuple[str, ...] = ()
+        if options.pairs == "dense":  # sparse pairs: no dense index, neighbours per step
+            index = PairIndex(options.n_agents, dtype=options.compute_dtype)
+            self._pair_names = tuple(index.tensors())
+            for k, v in index.tensors().items():
+                self.register_buffer(f"_pairs_{k}", v)
         self._action_dtype: torch.dtype | None = None
         self._pipeline = ShieldPipeline(options)
 
@@ -303,7 +309,8 @@ class CBFShield(Transform):
         Joint mode: `B` problems over `2N` inputs; decentralized: `B * N` problems
         over 2 inputs (agent-major within an env). Non-finite nominals are replaced by
         the stop action, as in `filter`. Rows are unit-norm and tightened (`pending`:
-        as in `filter`).
+        as in `filter`). With sparse pairs (decentralized) the rows are those of the
+        step's kept pairs (padding slots inactive).
         """
         return self._pipeline.build_qp(
             action, position, velocity, obstacles, pending, pairs=self._pairs_on
@@ -321,17 +328,20 @@ class CBFShield(Transform):
 
         Evaluates every builder's exact condition jointly (whatever the mode; robust
         margins included) and the joint requirement (connected predicted graph); for
-        measuring decentralized mode.
+        measuring decentralized mode. Needs `pairs="dense"` (every pair is read): a
+        shield with sparse pairs raises `ValueError` naming what works there.
         """
         return self._pipeline.violations(
             action, position, velocity, obstacles, pending, pairs=self._pairs_on
         )
 
-    def _pairs_on(self, device: torch.device) -> PairIndex:
-        """The agent-pair index (this transform's buffers) on `device`; the transform is
-        moved there first if it is elsewhere."""
-        if self._pairs_i.device != device:
+    def _pairs_on(self, device: torch.device) -> PairIndex | None:
+        """The agent-pair index (this transform's buffers) on `device` (`None` with sparse
+        pairs); the transform is moved there first if it is elsewhere."""
+        if self._device_probe.device != device:
             self.to(device)
+        if not self._pair_names:
+            return None
         tensors = {k: getattr(self, f"_pairs_{k}") for k in self._pair_names}
         return PairIndex.from_tensors(self.n_agents, tensors)
 
@@ -510,5 +520,5 @@ class CBFShield(Transform):
         names = ", ".join(c.name for c in self.constraints)
         return (
             f"{type(self).__name__}(mode={self.mode!r}, backend={self.backend_name!r}, n_agents={self.n_agents}, "
-            f"constraints=[{names}], action_key={self.action_key!r})"
+            f"pairs={self.pairs!r}, constraints=[{names}], action_key={self.action_key!r})"
         )
