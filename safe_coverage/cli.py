@@ -427,14 +427,21 @@ def cmd_ship(args: argparse.Namespace) -> int:
     except FileExistsError as exc:
         raise CLIError(str(exc)) from None
     name = Path(provenance["checkpoint"]).stem
-    _say(args, json.dumps({k: v for k, v in provenance.items() if k != "config"}, indent=2),
-         f"wrote {out / (name + '.pt')} and {out / (name + '.json')}")
+    key = f"eval_{args.episodes}_episodes_seed{args.seed}"
+    result = provenance.get(key)
+    if isinstance(result, dict):
+        result = ", ".join(f"{k} {v['mean']:.3g} ± {v['ci95']:.2g}" for k, v in result.items())
+    _say(args, f"{name}: {provenance.get('frames')} frames; {args.episodes} episodes of seed "
+               f"{args.seed}: {result}",
+         f"wrote {out / (name + '.pt')} and {out / (name + '.json')} (the run's command, "
+         "config, commit and this evaluation)")
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """A trained policy on its scenario: metrics, a picture and an animation."""
     from .algorithms.encoders import fit_policy_to_env
+    from .checkpoints import checkpoint_label
     from .evaluation import aggregate, run_episodes
     from .experiments import shipped_checkpoint
     from .training import load_trained
@@ -488,7 +495,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                title=f"{algo.upper()}, scenario ({scenario}), episode 0"),
                animate_trajectory(rollout, cfg, out / "trajectory.gif")]
     (out / "metrics.json").write_text(json.dumps(
-        {"command": args.command_line, "checkpoint": str(path), "algo": algo,
+        {"command": args.command_line, "checkpoint": checkpoint_label(path), "algo": algo,
          "scenario": scenario, "episodes": args.episodes, "seed": args.seed,
          "env_overrides": overrides, "metrics": agg}, indent=2))
     _say(args, "wrote " + ", ".join(str(p) for p in [*written, out / "metrics.json"]),

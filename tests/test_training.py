@@ -398,7 +398,7 @@ def test_marlsp_presets_train_with_a_connectivity_reward_inside_the_safe_set(pre
     assert cfg.nominal_outcome == "executed"
 
 
-def test_cli_train_and_resume(tmp_path):
+def test_cli_train_and_resume(tmp_path, capsys):
     logdir = tmp_path / "cli"
     args = ["train", "--algo", "maddpg", "--scenario", "d", "--logdir", str(logdir), "--quiet",
             "--set"] + [f"{k}={v}" for k, v in TINY.items() if k != "env_overrides"] + [
@@ -414,6 +414,8 @@ def test_cli_train_and_resume(tmp_path):
     # ship: the slim policy and its provenance, evaluated on the run's own scenario
     ship = tmp_path / "ship"
     assert main(["ship", str(logdir), "--out", str(ship), "--episodes", "2", "--note", "tiny"]) == 0
+    said = capsys.readouterr().out.strip().splitlines()
+    assert len(said) == 2 and said[0].startswith("maddpg_d: 192 frames; 2 episodes of seed 0: coverage")
     prov = json.loads((ship / "maddpg_d.json").read_text())
     # the command as it ran, with this machine's path of the run folder replaced by its name
     assert prov["command"] == summary["command"].replace(str(logdir), logdir.name)
@@ -490,6 +492,7 @@ def test_demo_runs_the_shipped_marlsp_policy(tmp_path):
     res = json.loads((out / "metrics.json").read_text())
     assert res["metrics"]["collision_episode"]["mean"] == 0.0
     assert res["metrics"]["connectivity_episode"]["mean"] == 1.0
+    assert res["checkpoint"] == "safe_coverage/checkpoints/marlsp_a.pt"  # no machine path
     assert (out / "trajectory.gif").stat().st_size > 0
 
 

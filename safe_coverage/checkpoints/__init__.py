@@ -12,7 +12,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["CheckpointError", "shipped_algos", "shipped_checkpoint", "shipped_dir"]
+__all__ = ["CheckpointError", "checkpoint_label", "shipped_algos", "shipped_checkpoint", "shipped_dir"]
 
 
 class CheckpointError(RuntimeError):
@@ -33,3 +33,13 @@ def shipped_checkpoint(algo: str, scenario: str) -> Path | None:
 def shipped_algos() -> list[str]:
     """The algorithms with a checkpoint shipped for at least one scenario, sorted."""
     return sorted({p.stem.rsplit("_", 1)[0] for p in shipped_dir().glob("*_*.pt")})
+
+
+def checkpoint_label(path: str | Path) -> str:
+    """How outputs name a checkpoint file: a shipped one as
+    `safe_coverage/checkpoints/NAME.pt` (the same on every machine and install), any
+    other as given (the user's path, as typed)."""
+    p = Path(path)
+    if p.is_file() and p.resolve().parent == shipped_dir().resolve():
+        return f"safe_coverage/checkpoints/{p.name}"
+    return str(path)

@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 
 from ..algorithms import ALGORITHMS
 from ..algorithms.encoders import fit_policy_to_env
-from ..checkpoints import CheckpointError, shipped_checkpoint
+from ..checkpoints import CheckpointError, checkpoint_label, shipped_checkpoint
 from ..envs import CoverageEnv, make_config, scenario_names
 from ..evaluation.metrics import aggregate, format_mean_ci, run_episodes
 from ..policies.factory import (
@@ -258,8 +258,7 @@ def evaluate_cell(algo: str, scenario: str, *, checkpoint: str | Path | None = N
     if path is not None:
         shipped = shipped_checkpoint(algo, scenario)
         if shipped and Path(path).resolve() == shipped.resolve():
-            # named inside the package, the same on every machine and install
-            path = f"safe_coverage/checkpoints/{shipped.name}"
+            path = checkpoint_label(shipped)  # named inside the package, on every machine
             note = f"shipped {shipped.name}"
         else:
             note = path
