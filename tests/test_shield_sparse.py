@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from safe_coverage.envs import CoverageConfig, make_config
 from safe_coverage.shield import CBFShield
 from safe_coverage.shield.constraints import (
     CollisionBuilder,
@@ -25,6 +26,7 @@ from safe_coverage.shield.constraints import state as state_module
 from safe_coverage.shield.constraints.neighbours import (
     CRITICAL_MAX_AGENTS,
     check_pairs,
+    near_obstacles,
     radius_search,
     spanning_forest_slots,
 )
@@ -252,6 +254,22 @@ def test_grid_search_matches_brute_force() -> None:
     assert torch.isfinite(diff).all() and bool((dist2[valid] <= 9.0).all())
 
 
+def test_obstacle_grid_matches_brute_force() -> None:
+    """Many agents and obstacles (the grid), some absent, some far outside the team's cells:
+    the near obstacles of every agent, in index order, as the brute-force distances give."""
+    g = torch.Generator().manual_seed(2)
+    xi = torch.rand(2, 400, 2, generator=g, dtype=F64) * 60.0
+    obs = torch.rand(2, 500, 2, generator=g, dtype=F64) * 120.0 - 30.0
+    obs[0, :20] = math.nan
+    obs[1, 3] = torch.tensor([1e9, -1e9], dtype=F64)
+    index, valid = near_obstacles(xi, obs, 2.5)
+    d2 = (xi.unsqueeze(2) - obs.nan_to_num(1e12).unsqueeze(1)).square().sum(-1)
+    within = d2 <= 2.5**2
+    assert torch.equal(valid.sum(-1), within.sum(-1))
+    assert bool(within.gather(2, index)[valid].all())
+    assert bool((index[..., 1:] > index[..., :-1])[valid[..., 1:]].all())  # increasing
+
+
 def test_spanning_forest_on_slots_equals_the_dense_tree() -> None:
     g = torch.Generator().manual_seed(1)
     xi = torch.rand(6, 60, 2, generator=g, dtype=F64) * 25.0  # several components
@@ -288,6 +306,48 @@ def test_refusals_name_the_alternative() -> None:
         ShieldSpec(pairs="sparse")
     assert ShieldSpec().kwargs()["pairs"] == "auto"
     assert ShieldSpec(pairs="exact").kwargs()["pairs"] == "exact"
+
+
+def test_cbfshield_takes_the_pairs_keyword() -> None:
+    """`CBFShield(pairs=...)`, `for_env` and `from_spec` resolve the rule; a sparse shield
+    holds no dense index, refuses `compile=True` and the joint `violations()` in one line,
+    and its `build_qp` holds the kept pairs' rows."""
+    before = set(state_module._PAIR_CACHE)
+    sparse = _shield("exact", 80)
+    assert sparse.pairs == "exact" and not any(
+        n.startswith("_pairs_") for n, _ in sparse.named_buffers()
+    )
+    assert _shield("auto", 80).pairs == "exact" and _shield("auto", 64).pairs == "dense"
+    assert set(state_module._PAIR_CACHE) == before
+    paper, swarm = CoverageConfig(), make_config("swarm256")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert (
+            CBFShield.for_env(
+                paper, mode="decentralized", pairs="one_step", connectivity_edges="mst"
+            ).pairs
+            == "one_step"
+        )
+        assert CBFShield.for_env(paper, mode="decentralized").pairs == "dense"
+        assert (
+            CBFShield.for_env(swarm, mode="decentralized", connectivity_edges="mst").pairs
+            == "exact"
+        )
+        spec = ShieldSpec(mode="decentralized", pairs="exact", connectivity_edges="mst")
+        assert CBFShield.from_spec(paper, spec).pairs == "exact"
+        with pytest.raises(ValueError, match="compile=False"):
+            CBFShield.for_env(
+                paper, mode="decentralized", pairs="exact", compile=True, connectivity_edges="mst"
+            )
+        with pytest.raises(ValueError, match="mode='joint' needs pairs='dense'"):
+            CBFShield.for_env(paper, mode="joint", pairs="exact", connectivity_edges="mst")
+    x, v, obs = _state(2, 80, seed=19, spacing=1.5)
+    u = _converging(x, v)
+    with pytest.raises(ValueError, match="pairs='dense'"):
+        sparse.violations(u, x, v, obs)
+    qp = sparse.build_qp(u, x, v, obs)
+    assert qp.G.shape[:2] == (2 * 80, qp.h.shape[1]) and qp.G.shape[-1] == 2
+    assert torch.isfinite(qp.G).all()
 
 
 def test_non_finite_and_unsafe_inputs_fall_back_without_nan() -> None:

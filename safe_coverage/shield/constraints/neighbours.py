@@ -271,10 +271,12 @@ def _grid_candidates(xi: Tensor, lo: Tensor, radius: float) -> tuple[Tensor, Ten
 
 
 def near_obstacles(xi: Tensor, obstacles: Tensor, radius: float) -> tuple[Tensor, Tensor]:
-    """`(index [B, N, k_o], valid)`: the finite obstacles within `radius` of each agent.
+    """`(index [B, N, k_o], valid)`: the finite obstacles within `radius` of each agent,
+    in increasing index order, padded to the largest count.
 
-    The distances are `[B, N, K]` (obstacles are few against agents); the result is
-    padded to the largest count.
+    Few agents or obstacles: the distances `[B, N, K]`. Otherwise a cell grid of the
+    radius, as `radius_search` (obstacles sorted by cell, the nine cells around each agent
+    read with `searchsorted`): no `[N, K]` tensor, the same result.
     """
     B, N = xi.shape[:2]
     K = obstacles.shape[1]
@@ -283,14 +285,49 @@ def near_obstacles(xi: Tensor, obstacles: Tensor, radius: float) -> tuple[Tensor
         return e, e.bool()
     fin = torch.isfinite(obstacles).all(-1)  # [B, K]
     p = torch.where(fin.unsqueeze(-1), obstacles, torch.zeros_like(obstacles))
-    d2 = sqnorm(xi.unsqueeze(2) - p.unsqueeze(1))
-    ok = fin.unsqueeze(1) & (d2 <= radius * radius)
-    cand = torch.arange(K, device=xi.device).view(1, 1, K).expand(B, N, K)
-    key = torch.where(ok, cand, K)
-    k = int(ok.sum(-1).amax())
-    key = key.sort(-1).values[..., :k]
-    valid = key < K
-    return torch.where(valid, key, 0), valid
+    r2 = radius * radius
+    lo = xi.amin(1, keepdim=True)
+    span = float((xi - lo).amax()) / radius
+    if N <= GRID_MIN_AGENTS or K <= GRID_MIN_AGENTS or not math.isfinite(span) or span > 2**20:
+        d2 = sqnorm(xi.unsqueeze(2) - p.unsqueeze(1))
+        ok = fin.unsqueeze(1) & (d2 <= r2)
+        cand = torch.arange(K, device=xi.device).view(1, 1, K).expand(B, N, K)
+    else:
+        cand, ok = _grid_obstacles(xi, p, fin, lo, radius)
+        q = p.gather(1, cand.reshape(B, -1, 1).expand(-1, -1, 2)).reshape(*cand.shape, 2)
+        ok = ok & (sqnorm(xi.unsqueeze(2) - q) <= r2)
+    index, valid = _compact(cand, ok, K)
+    return torch.where(valid, index, 0), valid
+
+
+def _grid_obstacles(
+    xi: Tensor, p: Tensor, fin: Tensor, lo: Tensor, radius: float
+) -> tuple[Tensor, Tensor]:
+    """Obstacle candidates `[B, N, 9 c]` (and their mask) from the nine cells around each
+    agent; obstacles outside the agents' cells and their ring, or absent, are in none."""
+    B, N, _ = xi.shape
+    dev = xi.device
+    cell = ((xi - lo) * (1.0 / radius)).floor().long() + 1  # >= 1: the -1 neighbour is >= 0
+    width = int(cell[..., 0].amax()) + 2
+    height = int(cell[..., 1].amax()) + 2
+    key = cell[..., 1] * width + cell[..., 0]  # [B, N]
+    oc = ((p - lo) * (1.0 / radius)).clamp(-2.0, float(max(width, height) + 1)).floor().long() + 1
+    inside = fin & (oc[..., 0] >= 0) & (oc[..., 0] < width) & (oc[..., 1] >= 0)
+    inside = inside & (oc[..., 1] < height)
+    okey = torch.where(inside, oc[..., 1] * width + oc[..., 0], -1)  # -1: never queried
+    skey, order = okey.sort(-1)
+    offsets = torch.tensor(
+        [dy * width + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=torch.long, device=dev
+    )
+    query = (key.unsqueeze(-1) + offsets).reshape(B, -1)  # [B, 9N], all >= 0
+    start = torch.searchsorted(skey, query, side="left")
+    count = torch.searchsorted(skey, query, side="right") - start
+    c = max(int(count.amax()), 1)
+    pos = start.unsqueeze(-1) + torch.arange(c, device=dev)  # [B, 9N, c]
+    ok = torch.arange(c, device=dev) < count.unsqueeze(-1)
+    K = p.shape[1]
+    cand = order.gather(1, pos.clamp_max(K - 1).reshape(B, -1)).reshape(B, N, 9 * c)
+    return cand, ok.reshape(B, N, 9 * c)
 
 
 def spanning_forest_slots(other: Tensor, edge: Tensor, dist2: Tensor) -> Tensor:
