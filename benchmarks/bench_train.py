@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from _results import write_results
 
+from safe_coverage.algorithms import get_algorithm
 from safe_coverage.training import Trainer, load_config, parse_override_items
 
 DEFAULT_CELLS = ["marlsp:fast", "mappo:ppo"]
@@ -55,7 +56,9 @@ def run_cell(cell: str, seconds: float, scenario: str, seed: int) -> dict[str, A
         **overrides, "algo": algo, "scenario": scenario, "seed": seed, "logdir": logdir,
         "time_budget_s": seconds, "total_frames": 10**9, "eval_every_frames": 10**9,
         "checkpoint_every_frames": 10**9, "eval_episodes": 2, "progress_bar": False,
-        "num_threads": 1, "init_random_frames": 0,
+        "num_threads": 1,
+        # no random warm-up in a cell (an on-policy algorithm has none to switch off)
+        **({} if get_algorithm(algo).on_policy() else {"init_random_frames": 0}),
     })
     trainer = Trainer(cfg)
     marks: list[dict[str, float]] = []

@@ -9,6 +9,7 @@ from safe_coverage import CoverageEnv
 from safe_coverage.cli import main
 from safe_coverage.training import (
     CheckpointError,
+    TrainConfig,
     TrainConfigError,
     Trainer,
     load_checkpoint,
@@ -374,7 +375,7 @@ def test_shield_options_reach_the_training_and_evaluation_shield():
     conn = [c for c in make_env(cfg).transform.constraints if isinstance(c, ConnectivityBuilder)]
     assert conn[0].edges == "mst" and conn[0].eta == 0.8
     # the resolved config (what evaluation and the UAV controller rebuild) keeps them
-    assert load_config("fast", cfg.to_dict()).shield_options == cfg.shield_options
+    assert TrainConfig(**cfg.to_dict()).shield_options == cfg.shield_options
     # compile: a CBFShield keyword that for_env passes on
     comp = load_config("fast", {**parse_override_items(["shield.compile=true"]), "num_envs": 2})
     assert make_env(comp).transform.compile

@@ -36,6 +36,7 @@ __all__ = [
     "AlgorithmParts",
     "ALGORITHMS",
     "GROUP",
+    "SHIELD_CONFIG_FIELDS",
     "algorithm_names",
     "expand_done_to_agents",
     "get_algorithm",
@@ -44,6 +45,11 @@ __all__ = [
 
 GROUP = "agents"
 """The agent group of the coverage env's TensorDicts."""
+
+SHIELD_CONFIG_FIELDS = frozenset({"shield_mode", "shield_backend", "intervention_penalty",
+                                  "shield_options"})
+"""The `TrainConfig` fields of the run's shield (`TrainConfig.shield_spec()`), read by every
+run that acts through the shield (`Algorithm.shielded`)."""
 
 
 @dataclass
@@ -95,6 +101,15 @@ class Algorithm(ABC):
     """Registry key (`TrainConfig.algo`)."""
     uses_shield: ClassVar[bool] = False
     """The training and evaluation env act through the CBF shield (see `shielded`)."""
+    config_fields: ClassVar[frozenset[str]] = frozenset()
+    """The algorithm-specific `TrainConfig` fields this algorithm reads (a subclass extends
+    its parent's set). With the run-level fields that the trainer reads for every run
+    (`safe_coverage.training.config.RUN_FIELDS`) they are all a run reads; `load_config`
+    refuses any other field that is set. `tests/test_config_fields.py` checks the set
+    against the fields the algorithm's code reads."""
+    shield_switch: ClassVar[str | None] = None
+    """The `TrainConfig` field that turns the shield off for this algorithm (`iql_shield`,
+    `ppo_shield`); `None`: it always or never acts through the shield (`uses_shield`)."""
 
     def __init__(self, env: EnvBase, cfg: Any) -> None:
         self.env, self.cfg = env, cfg
@@ -131,6 +146,12 @@ class Algorithm(ABC):
     def shielded(cls, cfg: Any) -> bool:
         """Whether a run of `cfg` acts through the shield (default: `uses_shield`)."""
         return cls.uses_shield
+
+    @classmethod
+    def fields_read(cls, cfg: Any) -> frozenset[str]:
+        """The algorithm-specific fields a run of `cfg` reads: `config_fields`, less the
+        shield's (`SHIELD_CONFIG_FIELDS`) when the run acts without the shield."""
+        return cls.config_fields if cls.shielded(cfg) else cls.config_fields - SHIELD_CONFIG_FIELDS
 
     @classmethod  # noqa: B027 (an optional hook: nothing to check by default)
     def validate_config(cls, cfg: Any, fail) -> None:

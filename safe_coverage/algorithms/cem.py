@@ -71,7 +71,7 @@ from ..policies.assignment import (
     hungarian_assignment,
     tour_term,
 )
-from .base import Algorithm, AlgorithmParts, register_algorithm
+from .base import SHIELD_CONFIG_FIELDS, Algorithm, AlgorithmParts, register_algorithm
 
 __all__ = [
     "FEATURES",
@@ -449,6 +449,9 @@ class CEM(Algorithm):
 
     name = "cem"
     uses_shield = True
+    config_fields = Algorithm.config_fields | SHIELD_CONFIG_FIELDS | {
+        "cem_elite_frac", "cem_features", "cem_init", "cem_matching", "cem_population",
+        "cem_smoothing", "cem_std_init", "cem_std_min", "cem_steps_weight"}
 
     @classmethod
     def supports_continuous_actions(cls) -> bool:

@@ -34,7 +34,7 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from .base import GROUP, Algorithm, AlgorithmParts, register_algorithm
+from .base import GROUP, SHIELD_CONFIG_FIELDS, Algorithm, AlgorithmParts, register_algorithm
 from .maddpg import make_actor, make_actor_net
 
 __all__ = ["DAgger", "ExpertMixture", "ImitationLoss"]
@@ -124,6 +124,10 @@ class DAgger(Algorithm):
 
     name = "dagger"
     uses_shield = True
+    config_fields = Algorithm.config_fields | SHIELD_CONFIG_FIELDS | {
+        "actor_encoder", "actor_output", "batch_size", "buffer_size", "depth", "expert",
+        "expert_mix_end", "expert_mix_init", "expert_options", "exploration_frames", "hidden",
+        "init_random_frames", "lr_actor", "max_grad_norm", "share_params", "updates_per_batch"}
 
     @classmethod
     def supports_continuous_actions(cls) -> bool:

@@ -17,7 +17,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import EGreedyModule, MultiAgentMLP, QValueModule
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
-from .base import GROUP, AlgorithmParts, register_algorithm
+from .base import GROUP, SHIELD_CONFIG_FIELDS, AlgorithmParts, register_algorithm
 from .off_policy import OffPolicyAlgorithm
 
 __all__ = ["IQL"]
@@ -29,6 +29,10 @@ class IQL(OffPolicyAlgorithm):
 
     name = "iql"
     uses_shield = False
+    config_fields = OffPolicyAlgorithm.config_fields | SHIELD_CONFIG_FIELDS | {
+        "depth", "eps_end", "eps_init", "exploration_frames", "hidden", "iql_shield",
+        "lr_critic", "share_params", "tau"}
+    shield_switch = "iql_shield"
 
     @classmethod
     def supports_continuous_actions(cls) -> bool:

@@ -180,6 +180,9 @@ class MADDPG(OffPolicyAlgorithm):
 
     name = "maddpg"
     uses_shield = False
+    config_fields = OffPolicyAlgorithm.config_fields | {
+        "actor_encoder", "actor_output", "critic_input", "depth", "exploration_frames", "hidden",
+        "lr_actor", "lr_critic", "share_params", "sigma_end", "sigma_init", "tau"}
 
     @classmethod
     def supports_continuous_actions(cls) -> bool:

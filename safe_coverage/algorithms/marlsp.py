@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ..envs import CoverageEnv
-from .base import GROUP, expand_done_to_agents, register_algorithm
+from .base import GROUP, SHIELD_CONFIG_FIELDS, expand_done_to_agents, register_algorithm
 from .maddpg import MADDPG
 from .off_policy import STEPS_KEY
 
@@ -32,6 +32,8 @@ SAFE_KEY = ("next", GROUP, "action_safe")
 class MARLSP(MADDPG):
     name = "marlsp"
     uses_shield = True
+    config_fields = MADDPG.config_fields | SHIELD_CONFIG_FIELDS | {"critic_actions",
+                                                                   "nominal_outcome"}
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """MADDPG's transitions with the critic's action(s) of `critic_actions`: the

@@ -37,6 +37,10 @@ def _as_tuple(key) -> tuple:
 class OffPolicyAlgorithm(Algorithm):
     """An algorithm that learns from a replay buffer of (n-step) transitions."""
 
+    config_fields = Algorithm.config_fields | {
+        "batch_size", "buffer_size", "gamma", "init_random_frames", "max_grad_norm", "n_steps",
+        "reward_scale", "target_update_interval", "updates_per_batch"}
+
     def __init__(self, env, cfg) -> None:
         super().__init__(env, cfg)
         self.multi_step = (MultiStep(gamma=cfg.gamma, n_steps=cfg.n_steps)

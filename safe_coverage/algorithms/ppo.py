@@ -48,7 +48,14 @@ from torchrl.envs import EnvBase
 from torchrl.modules import IndependentNormal, MultiAgentMLP, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
-from .base import GROUP, Algorithm, AlgorithmParts, expand_done_to_agents, register_algorithm
+from .base import (
+    GROUP,
+    SHIELD_CONFIG_FIELDS,
+    Algorithm,
+    AlgorithmParts,
+    expand_done_to_agents,
+    register_algorithm,
+)
 from .maddpg import (
     STATE_KEYS,
     StateActionFeatures,
@@ -82,6 +89,12 @@ class _PPO(Algorithm):
     """Clipped PPO behind the shield; MAPPO and IPPO differ in the critic's input."""
 
     uses_shield = True
+    config_fields = Algorithm.config_fields | SHIELD_CONFIG_FIELDS | {
+        "actor_encoder", "actor_output", "clip_epsilon", "critic_coef", "critic_input", "depth",
+        "entropy_coef", "gae_lambda", "gamma", "hidden", "lr_actor", "lr_critic",
+        "max_grad_norm", "minibatch_size", "ppo_epochs", "ppo_shield", "reward_scale",
+        "share_params", "sigma_init"}
+    shield_switch = "ppo_shield"
 
     @classmethod
     def supports_continuous_actions(cls) -> bool:

@@ -271,6 +271,8 @@ class SelectorDAgger(DAgger):
     DAgger's capability flags, buffer and readiness; its own modules, samples and loss."""
 
     name = "selector"
+    config_fields = (DAgger.config_fields - {"actor_encoder", "actor_output", "share_params"}
+                     | {"selector_features", "selector_margin"})  # its own network
 
     @classmethod
     def validate_config(cls, cfg, fail) -> None:

@@ -1,8 +1,16 @@
-"""Training configuration: one dataclass, YAML presets, strict overrides."""
+"""Training configuration: one dataclass, YAML presets, strict overrides.
+
+A field that the run does not read is not accepted silently: `load_config` refuses
+a field set in the overrides (`--set`) or in a user's YAML file that neither the trainer
+(`RUN_FIELDS`) nor the chosen algorithm (`Algorithm.config_fields`) reads, and a shipped
+preset made for another algorithm unless the preset is shared with it
+(`SHARED_PRESETS`), where the preset's fields that the algorithm does not read are
+named in one warning."""
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -10,19 +18,39 @@ from typing import Any, Literal
 
 import yaml
 
-from ..algorithms import algorithm_names, get_algorithm
+from ..algorithms import ALGORITHMS, algorithm_names, get_algorithm
 from ..algorithms.encoders import validate_actor_encoder
 from ..envs.config import CoverageConfig
 from ..overrides import OverrideError, coerce, coerce_fields, field_types, split_item
 from ..shield.spec import ShieldSpec
 from .distributed import COLLECTORS
 
-__all__ = ["TrainConfig", "load_config", "preset_names", "TrainConfigError"]
+__all__ = ["RUN_FIELDS", "SHARED_PRESETS", "TrainConfig", "TrainConfigError", "fields_read",
+           "load_config", "preset_algo", "preset_names"]
 
 
 #: The `ShieldSpec` fields that are `TrainConfig` fields of their own (`shield_mode`,
 #: `shield_backend`, `intervention_penalty`), so `shield_options` may not set them.
 SHIELD_FIELDS = ("mode", "backend", "intervention_penalty")
+
+
+#: The `TrainConfig` fields the trainer reads for every run, whatever the algorithm: the
+#: run's identity and env, the collector, the budgets, evaluation, checkpoints and logging.
+#: An algorithm's own fields are its class's `config_fields` (with the shield's,
+#: `SHIELD_CONFIG_FIELDS`, for a run that acts through the shield).
+RUN_FIELDS = frozenset({
+    "algo", "scenario", "env_overrides", "seed", "device", "num_threads",
+    "num_envs", "total_frames", "frames_per_batch", "collector", "num_workers", "ray_address",
+    "init_policy_from", "eval_every_frames", "eval_episodes", "eval_seed",
+    "checkpoint_every_frames", "save_replay_buffer", "logdir", "progress_bar", "time_budget_s",
+})
+
+#: Shipped presets that other algorithms use too (preset -> algorithms): `fast` trains
+#: Table I's baselines MADDPG and IQL with MARLSP's settings, `ppo` trains IPPO with
+#: MAPPO's. With them `load_config` warns once, naming the preset's fields the algorithm
+#: does not read (they stay in the config, unused); any other preset is refused for an
+#: algorithm it was not made for.
+SHARED_PRESETS: dict[str, tuple[str, ...]] = {"fast": ("iql", "maddpg"), "ppo": ("ippo",)}
 
 
 class TrainConfigError(ValueError):
@@ -364,9 +392,12 @@ def preset_names() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
 
 
-def _read_yaml(path_or_preset: str) -> tuple[dict[str, Any], str]:
+def _read_yaml(path_or_preset: str) -> tuple[dict[str, Any], str, bool]:
+    """The mapping of a YAML file or shipped preset, where it came from, and whether it is
+    a shipped preset."""
     p = Path(path_or_preset)
-    if p.suffix in (".yaml", ".yml") and p.exists():
+    shipped = not (p.suffix in (".yaml", ".yml") and p.exists())
+    if not shipped:
         text, where = p.read_text(), str(p)
     else:
         root = resources.files("safe_coverage.training") / "presets"
@@ -380,7 +411,64 @@ def _read_yaml(path_or_preset: str) -> tuple[dict[str, Any], str]:
     if not isinstance(data, dict):
         raise TrainConfigError(f"{where} must hold a mapping of TrainConfig keys")
     _check_keys(data, where)
-    return data, where
+    return data, where, shipped
+
+
+def preset_algo(preset: str) -> str:
+    """The algorithm a preset (name or YAML path) was written for: its `algo:`."""
+    data, _, _ = _read_yaml(preset)
+    return data.get("algo", TrainConfig.algo)
+
+
+def presets_for(algo: str) -> list[str]:
+    """The shipped presets made for `algo` or shared with it (`SHARED_PRESETS`)."""
+    return [p for p in preset_names()
+            if preset_algo(p) == algo or algo in SHARED_PRESETS.get(p, ())]
+
+
+def fields_read(cfg: TrainConfig) -> frozenset[str]:
+    """The `TrainConfig` fields a run of `cfg` reads: `RUN_FIELDS` and its algorithm's
+    (`Algorithm.fields_read`: its `config_fields`, the shield's only when it acts through
+    the shield)."""
+    return RUN_FIELDS | get_algorithm(cfg.algo).fields_read(cfg)
+
+
+def _unread(name: str, cfg: TrainConfig) -> str:
+    """Why `name` is not read by a run of `cfg`, and who reads it."""
+    algo = get_algorithm(cfg.algo)
+    if name in algo.config_fields:  # the shield's field, with the shield switched off
+        return (f"not read by --algo {cfg.algo} with {algo.shield_switch}=false (it acts "
+                f"without the shield)")
+    readers = sorted(n for n, c in ALGORITHMS.items() if name in c.config_fields)
+    return f"not read by --algo {cfg.algo} (read by: {', '.join(readers) or 'none'})"
+
+
+def _check_preset_algo(preset: str, data: dict[str, Any], algo: str) -> None:
+    """A shipped preset is for its own algorithm, or for those it is shared with."""
+    made_for = data.get("algo", TrainConfig.algo)
+    if algo == made_for or algo in SHARED_PRESETS.get(preset, ()) or algo not in ALGORITHMS:
+        return
+    raise TrainConfigError(
+        f"preset {preset!r} is made for --algo {made_for}, not --algo {algo}; presets for "
+        f"{algo}: {', '.join(presets_for(algo)) or 'none'}")
+
+
+def _check_fields_read(cfg: TrainConfig, *, preset: str, preset_keys: set[str],
+                       shipped: bool, override_keys: set[str]) -> None:
+    """Every field set in the overrides or in a user's YAML file is read by the run; the
+    fields of a shipped preset that the run does not read are named in one warning."""
+    read = fields_read(cfg)
+    if override_keys - read:
+        raise TrainConfigError("; ".join(f"TrainConfig.{name}: {_unread(name, cfg)}"
+                                         for name in sorted(override_keys - read)))
+    unread = sorted(preset_keys - override_keys - read)
+    if unread and not shipped:
+        raise TrainConfigError(f"TrainConfig.{unread[0]}: {_unread(unread[0], cfg)}; set in "
+                               f"{preset}")
+    if unread:
+        warnings.warn(f"preset {preset!r}: --algo {cfg.algo} does not read "
+                      f"{', '.join(unread)} (kept in the config, unused)", UserWarning,
+                      stacklevel=3)
 
 
 def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -> TrainConfig:
@@ -388,16 +476,33 @@ def load_config(preset: str = "fast", overrides: dict[str, Any] | None = None) -
 
     The mapping fields (`env_overrides`, `shield_options`, `expert_options`) merge
     key by key (an override adds to the preset's).
+
+    Nothing is accepted silently: a field set in `overrides` or in a user's YAML file
+    that the run does not read (`fields_read`: neither `RUN_FIELDS` nor the algorithm's
+    `config_fields`) is an error naming the algorithms that read it. A shipped preset
+    written for another algorithm (its `algo:`) is an error naming the presets for the
+    chosen one, unless it is shared with it (`SHARED_PRESETS`): then its fields that the
+    algorithm does not read are named in one `UserWarning` and stay in the config, unused.
+
+    Raises:
+        TrainConfigError: an unknown or unread key, a preset made for another algorithm,
+            or an invalid value (the message names the field).
     """
-    data, _ = _read_yaml(preset)
+    data, where, shipped = _read_yaml(preset)
     overrides = dict(overrides or {})
     _check_keys(overrides, "overrides")
+    preset_keys, override_keys = set(data), set(overrides)
+    if shipped:
+        _check_preset_algo(preset, data, overrides.get("algo", data.get("algo", TrainConfig.algo)))
     for name in (n for n, t in field_types(TrainConfig).items() if t == dict[str, Any]):
         merged = dict(data.get(name) or {})
         merged.update(overrides.pop(name, None) or {})
         data[name] = merged
     data.update(overrides)
-    return TrainConfig(**data)
+    cfg = TrainConfig(**data)
+    _check_fields_read(cfg, preset=preset if shipped else where, preset_keys=preset_keys,
+                       shipped=shipped, override_keys=override_keys)
+    return cfg
 
 
 def _mapping_field(prefix: str) -> str:

@@ -16,8 +16,6 @@ cem_std_min: 0.5
 cem_steps_weight: 0.01
 num_envs: 256
 frames_per_batch: 20480
-init_random_frames: 0
-buffer_size: 256
 total_frames: 102400000
 time_budget_s: 3600
 num_threads: 1
