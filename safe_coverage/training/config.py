@@ -26,7 +26,7 @@ from ..shield.spec import ShieldSpec
 from .distributed import COLLECTORS
 
 __all__ = ["RUN_FIELDS", "SHARED_PRESETS", "TrainConfig", "TrainConfigError", "fields_read",
-           "load_config", "preset_algo", "preset_names"]
+           "load_config", "preset_algo", "preset_names", "presets_for"]
 
 
 #: The `ShieldSpec` fields that are `TrainConfig` fields of their own (`shield_mode`,
