@@ -346,36 +346,33 @@ def spanning_forest_slots(other: Tensor, edge: Tensor, dist2: Tensor) -> Tensor:
         return torch.zeros_like(edge)
     me = torch.arange(N, device=dev).view(1, N, 1).expand(B, N, k)
     lo, hi = torch.minimum(me, other), torch.maximum(me, other)
-    # rank of every undirected edge in the order (dist2, lo, hi); both directions share it
-    w = torch.where(edge, dist2, math.inf).reshape(B, -1)
-    tie = (lo * N + hi).reshape(B, -1)
-    o1 = tie.argsort(dim=-1, stable=True)
-    o2 = w.gather(1, o1).argsort(dim=-1, stable=True)
-    order = o1.gather(1, o2)
-    rank = torch.empty_like(order)
-    rank.scatter_(1, order, torch.arange(N * k, device=dev).expand(B, -1))
-    rank = (rank // 2).reshape(B, N, k)  # the two directions are adjacent in the order
-    big = N * k
+    # every undirected edge in the order (dist2, lo, hi), both directions alike: a
+    # component's cheapest edge is the smallest dist2, then the smallest tie id
+    w = torch.where(edge, dist2, math.inf)
+    tie = lo * N + hi
+    big = N * N
     comp = torch.arange(N, device=dev).expand(B, N).contiguous()
-    chosen_rank = torch.zeros(B, big // 2 + 1, dtype=torch.bool, device=dev)
+    chosen_slot = torch.zeros_like(edge)
     rounds = max(1, math.ceil(math.log2(N))) + 1
     flat_o = other.reshape(B, -1)
+    ids = torch.arange(N, device=dev).expand(B, N)
     for _ in range(rounds):
-        ca = comp.unsqueeze(-1).expand(B, N, k)
+        ca = comp.unsqueeze(-1).expand(B, N, k).reshape(B, -1)
         co = comp.gather(1, flat_o).reshape(B, N, k)
-        out = edge & (ca != co)
-        r = torch.where(out, rank, big)
-        best = torch.full((B, N), big, dtype=torch.long, device=dev)
-        best.scatter_reduce_(1, ca.reshape(B, -1), r.reshape(B, -1), "amin")
-        chosen = out & (r == best.gather(1, ca.reshape(B, -1)).reshape(B, N, k))
+        out = edge & (ca.view(B, N, k) != co)
+        rw = torch.where(out, w, math.inf).reshape(B, -1)
+        best_w = torch.full((B, N), math.inf, dtype=w.dtype, device=dev)
+        best_w.scatter_reduce_(1, ca, rw, "amin")
+        cand = out & (rw == best_w.gather(1, ca)).view(B, N, k)
+        rt = torch.where(cand, tie, big).reshape(B, -1)
+        best_t = torch.full((B, N), big, dtype=torch.long, device=dev)
+        best_t.scatter_reduce_(1, ca, rt, "amin")
+        chosen = cand & (rt == best_t.gather(1, ca)).view(B, N, k)
         if not torch.compiler.is_compiling() and not bool(chosen.any()):
             break  # every component is closed: the forest is complete
-        chosen_rank.scatter_(1, torch.where(chosen, rank, big // 2).reshape(B, -1), True)
+        chosen_slot = chosen_slot | chosen
         parent = torch.full((B, N), -1, dtype=torch.long, device=dev)
-        parent.scatter_reduce_(
-            1, ca.reshape(B, -1), torch.where(chosen, co, -1).reshape(B, -1), "amax"
-        )
-        ids = torch.arange(N, device=dev).expand(B, N)
+        parent.scatter_reduce_(1, ca, torch.where(chosen, co, -1).reshape(B, -1), "amax")
         parent = torch.where(parent < 0, ids, parent)
         mutual = (parent.gather(1, parent) == ids) & (ids < parent)
         parent = torch.where(mutual, ids, parent)
@@ -385,5 +382,10 @@ def spanning_forest_slots(other: Tensor, edge: Tensor, dist2: Tensor) -> Tensor:
                 break
             parent = nxt
         comp = parent.gather(1, comp)
-    chosen_rank[:, big // 2] = False
-    return chosen_rank.gather(1, rank.reshape(B, -1)).reshape(B, N, k) & edge
+    # both directions of every chosen edge: the slot of `a` in the row of its other end
+    b, a, slot = chosen_slot.nonzero(as_tuple=True)
+    o = other[b, a, slot]
+    back = (other[b, o] == a.unsqueeze(-1)) & edge[b, o]  # [M, k]: one slot each
+    out = chosen_slot.clone()
+    out[b, o, back.to(torch.int8).argmax(-1)] = True
+    return out & edge
