@@ -22,6 +22,7 @@ import json
 import shutil
 import sys
 import time
+import warnings
 from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -415,6 +416,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_ship(args: argparse.Namespace) -> int:
     """Slim a run's checkpoint into a shippable policy with its provenance (JSON beside it)."""
+    from .evaluation.metrics import format_mean_ci
     from .experiments import ship_run
 
     run = Path(args.run)
@@ -430,7 +432,7 @@ def cmd_ship(args: argparse.Namespace) -> int:
     key = f"eval_{args.episodes}_episodes_seed{args.seed}"
     result = provenance.get(key)
     if isinstance(result, dict):
-        result = ", ".join(f"{k} {v['mean']:.3g} ± {v['ci95']:.2g}" for k, v in result.items())
+        result = ", ".join(f"{k} {format_mean_ci(v)}" for k, v in result.items())
     _say(args, f"{name}: {provenance.get('frames')} frames; {args.episodes} episodes of seed "
                f"{args.seed}: {result}",
          f"wrote {out / (name + '.pt')} and {out / (name + '.json')} (the run's command, "
@@ -663,6 +665,11 @@ def _one_line(exc: BaseException) -> str:
     return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip()) or repr(exc)
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning on the command line: one line naming what it is about, no source line."""
+    print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (2 for a user error)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -673,7 +680,12 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     args.command_line = " ".join([PROG, *argv])  # recorded with the outputs
     try:
-        return args.func(args)
+        with warnings.catch_warnings():
+            if getattr(args, "quiet", False):
+                warnings.simplefilter("ignore")  # --quiet prints nothing but errors
+            elif not debug:
+                warnings.showwarning = _one_line_warning
+            return args.func(args)
     except _user_errors() as exc:
         if debug:
             raise

@@ -666,3 +666,13 @@ def test_evaluate_over_several_seeds_pools_the_episodes(tmp_path, capsys):
                       (["--seed", "3", "--seeds", "1,2"], "--seed or --seeds")):
         line = _error(capsys, ["evaluate", *args, *bad, "--out", str(tmp_path / "bad")])
         assert what in line
+
+
+def test_a_warning_on_the_command_line_is_one_line_and_quiet_silences_it(capsys, tmp_path):
+    argv = ["rollout", "--policy", "greedy", "--episodes", "1", "--max-steps", "2",
+            "--set", "v_max=1.3", "u_max=3.0"]  # breaks Lemma 2's bound: a config warning
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("safe-coverage: warning: "), err
+    assert main([*argv, "--out", str(tmp_path / "b"), "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
