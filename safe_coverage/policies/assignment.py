@@ -50,10 +50,13 @@ from torch import Tensor
 
 from ..envs.config import CoverageConfig
 from ..envs.model import velocity_tracking_acceleration
+from .matching import greedy_assignment
 
 __all__ = [
+    "HUNGARIAN_MAX_AGENTS",
     "MOTION_SCALE",
     "MOTION_TERMS",
+    "TOUR_MAX_POIS",
     "AssignmentPolicy",
     "GreedyAssignmentPolicy",
     "HungarianAssignmentPolicy",
@@ -63,6 +66,14 @@ __all__ = [
 ]
 
 _INF = float("inf")
+
+HUNGARIAN_MAX_AGENTS = 256
+"""The largest team `HungarianAssignmentPolicy` takes (`linear_sum_assignment` is
+`O(N^2 M)`; see docs/controllers.md for its cost against `N`)."""
+
+TOUR_MAX_POIS = 320
+"""The most PoIs the tour term (`tour > 0`) takes (its 2-opt rounds are `O(M^2)` each,
+up to `2 M` of them)."""
 
 MOTION_TERMS: dict[str, str] = {
     "centroid_pull": r"$(\bar x - x_i) / R_c$, towards the team centroid",
@@ -117,6 +128,9 @@ class AssignmentPolicy(TensorDictModuleBase):
             if isinstance(w, bool) or not isinstance(w, (int, float)) or not (0 <= w < _INF):
                 raise ValueError(f"{name}={w!r}: must be a finite number >= 0")
         cohesion, tour = float(cohesion), float(tour)
+        if tour and config.n_pois > TOUR_MAX_POIS:
+            raise ValueError(f"tour={tour!r}: the tour term takes at most {TOUR_MAX_POIS} PoIs "
+                             f"(n_pois={config.n_pois}); use tour=0")
         motion = {"centroid_pull": centroid_pull, "consensus": consensus}
         for name, w in motion.items():
             if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
@@ -144,7 +158,7 @@ class AssignmentPolicy(TensorDictModuleBase):
         uncovered = coverage < self.config.coverage_target
         if self.tour:
             c = c + self.tour * tour_term(x, poi, uncovered)
-        return torch.where(uncovered.unsqueeze(1), c, torch.full_like(c, _INF))
+        return c.masked_fill_(~uncovered.unsqueeze(1), _INF)
 
     def assign(self, cost: Tensor) -> Tensor:
         """PoI index `[B, N]` per UAV (`-1`: no PoI left for it)."""
@@ -239,7 +253,18 @@ class AssignmentPolicy(TensorDictModuleBase):
 class GreedyAssignmentPolicy(AssignmentPolicy):
     """Sequential greedy matching: the cheapest (UAV, PoI) pair first, batched over envs.
 
-    `N` rounds of one `argmin` over `[B, N * M]`; no Python loop over envs.
+    `greedy_assignment`: rounds of locally dominant pairs, the same matching as `N`
+    rounds of one `argmin` over `[B, N * M]`; no Python loop over envs.
+
+    Args:
+        config: the env's `CoverageConfig`.
+
+    Keyword Args:
+        candidates: `None` (default): every UAV may take every uncovered PoI (the exact
+            rule). An integer `k >= 1`: UAV `i` may take only its `k` nearest uncovered
+            PoIs (an approximation for large teams; a UAV left unmatched heads for its
+            nearest uncovered PoI, as in the exact rule).
+        **kwargs: the weights and keys of `AssignmentPolicy`.
 
     Examples:
         >>> from safe_coverage.envs import CoverageEnv
@@ -247,6 +272,29 @@ class GreedyAssignmentPolicy(AssignmentPolicy):
         >>> GreedyAssignmentPolicy(env.config)(env.reset())["agents", "action"].shape
         torch.Size([4, 4, 2])
     """
+
+    def __init__(self, config: CoverageConfig, *, candidates: int | None = None,
+                 cohesion: float = 10.0, tour: float = 0.0, centroid_pull: float = 0.0,
+                 consensus: float = 0.0,
+                 action_key: tuple[str, ...] = ("agents", "action")) -> None:
+        super().__init__(config, cohesion=cohesion, tour=tour, centroid_pull=centroid_pull,
+                         consensus=consensus, action_key=action_key)
+        if candidates is not None and (isinstance(candidates, bool) or not isinstance(
+                candidates, int) or candidates < 1):
+            raise ValueError(f"candidates={candidates!r}: must be None or an integer >= 1")
+        self.candidates = candidates
+
+    def cost(self, x: Tensor, poi: Tensor, coverage: Tensor, dist: Tensor | None = None) -> Tensor:
+        """`AssignmentPolicy.cost`, and with `candidates = k` also `inf` beyond each UAV's
+        `k` nearest uncovered PoIs."""
+        c = super().cost(x, poi, coverage, dist)
+        k = self.candidates
+        if k is None or k >= c.shape[-1]:
+            return c
+        dist = torch.cdist(x, poi) if dist is None else dist
+        near = dist.masked_fill(torch.isinf(c), _INF).topk(k, dim=-1, largest=False).indices
+        out = torch.full_like(c, _INF)
+        return out.scatter_(-1, near, c.gather(-1, near))
 
     def assign(self, cost: Tensor) -> Tensor:
         return greedy_assignment(cost)
@@ -256,7 +304,8 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
     """The optimal assignment of UAVs to uncovered PoIs (Kuhn-Munkres), per env.
 
     Uses `scipy.optimize.linear_sum_assignment` on each env's `N x M_uncovered` cost
-    (a Python loop over envs, on the CPU).
+    (a Python loop over envs, on the CPU). Teams above `HUNGARIAN_MAX_AGENTS` UAVs are
+    refused (use `GreedyAssignmentPolicy`).
 
     Examples:
         >>> from safe_coverage.envs import CoverageEnv
@@ -265,27 +314,17 @@ class HungarianAssignmentPolicy(AssignmentPolicy):
         torch.Size([4, 4, 2])
     """
 
+    def __init__(self, config: CoverageConfig, *, cohesion: float = 10.0, tour: float = 0.0,
+                 centroid_pull: float = 0.0, consensus: float = 0.0,
+                 action_key: tuple[str, ...] = ("agents", "action")) -> None:
+        if isinstance(config, CoverageConfig) and config.n_agents > HUNGARIAN_MAX_AGENTS:
+            raise ValueError(f"hungarian takes at most {HUNGARIAN_MAX_AGENTS} UAVs "
+                             f"(n_agents={config.n_agents}); use greedy")
+        super().__init__(config, cohesion=cohesion, tour=tour, centroid_pull=centroid_pull,
+                         consensus=consensus, action_key=action_key)
+
     def assign(self, cost: Tensor) -> Tensor:
         return hungarian_assignment(cost)
-
-
-def greedy_assignment(cost: Tensor) -> Tensor:
-    """Sequential greedy matching of a cost `[B, N, M]` (`inf`: not allowed): the
-    cheapest (UAV, PoI) pair first, both removed, `N` rounds; PoI index `[B, N]`
-    (`-1`: none left)."""
-    B, N, M = cost.shape
-    c = cost.clone()
-    idx = torch.full((B, N), -1, dtype=torch.long, device=cost.device)
-    rows = torch.arange(B, device=cost.device)
-    for _ in range(N):
-        flat = c.reshape(B, N * M)
-        best = flat.argmin(-1)
-        ok = torch.isfinite(flat[rows, best])
-        i, j = best // M, best % M
-        idx[rows[ok], i[ok]] = j[ok]
-        c[rows[ok], i[ok], :] = _INF  # the UAV is taken
-        c[rows[ok], :, j[ok]] = _INF  # the PoI is claimed
-    return idx
 
 
 def hungarian_assignment(cost: Tensor) -> Tensor:
