@@ -174,10 +174,18 @@ class AssignmentPolicy(TensorDictModuleBase):
                      ) -> tuple[Tensor, Tensor]:
         """`targets` from an assignment `idx [B, N]` of the cost `[B, N, M]`: a UAV
         without a PoI (`-1`) heads for its nearest uncovered PoI, claimed or not."""
-        d = torch.where(torch.isinf(cost), torch.full_like(cost, _INF), dist)
-        nearest = d.argmin(-1)
-        has_any = torch.isfinite(d).any(-1)
-        idx = torch.where(idx >= 0, idx, nearest)
+        # a UAV whose assigned entry is finite has a PoI; only the others need their row
+        safe = idx.clamp_min(0).unsqueeze(-1)
+        done = (idx >= 0) & ~torch.isinf(cost.gather(-1, safe).squeeze(-1)) \
+            & torch.isfinite(dist.gather(-1, safe).squeeze(-1))
+        has_any = done.clone()
+        rest = (~done).nonzero(as_tuple=True)
+        if rest[0].numel():
+            d = cost[rest].isinf().logical_not().logical_and(dist[rest].isfinite())
+            d = torch.where(d, dist[rest], torch.full_like(dist[rest], _INF))
+            has_any[rest] = torch.isfinite(d).any(-1)
+            idx = idx.clone()
+            idx[rest] = torch.where(idx[rest] >= 0, idx[rest], d.argmin(-1))
         target = torch.gather(poi, 1, idx.unsqueeze(-1).expand(*idx.shape, 2))
         return target, has_any
 
@@ -287,14 +295,19 @@ class GreedyAssignmentPolicy(AssignmentPolicy):
     def cost(self, x: Tensor, poi: Tensor, coverage: Tensor, dist: Tensor | None = None) -> Tensor:
         """`AssignmentPolicy.cost`, and with `candidates = k` also `inf` beyond each UAV's
         `k` nearest uncovered PoIs."""
-        c = super().cost(x, poi, coverage, dist)
         k = self.candidates
-        if k is None or k >= c.shape[-1]:
-            return c
+        if k is None or k >= poi.shape[-2]:
+            return super().cost(x, poi, coverage, dist)
         dist = torch.cdist(x, poi) if dist is None else dist
-        near = dist.masked_fill(torch.isinf(c), _INF).topk(k, dim=-1, largest=False).indices
-        out = torch.full_like(c, _INF)
-        return out.scatter_(-1, near, c.gather(-1, near))
+        uncovered = (coverage < self.config.coverage_target).unsqueeze(1)  # [B,1,M]
+        near = dist.masked_fill(~uncovered, _INF).topk(k, dim=-1, largest=False).indices
+        c = dist.gather(-1, near) + self.cohesion * torch.cdist(
+            x.mean(-2, keepdim=True), poi).expand_as(dist).gather(-1, near)
+        if self.tour:
+            c = c + self.tour * tour_term(x, poi, uncovered.squeeze(1)).expand_as(
+                dist).gather(-1, near)
+        c = c.masked_fill_(~uncovered.expand_as(dist).gather(-1, near), _INF)
+        return torch.full_like(dist, _INF).scatter_(-1, near, c)
 
     def assign(self, cost: Tensor) -> Tensor:
         return greedy_assignment(cost)
