@@ -35,7 +35,7 @@ __all__ = ["LIST_LENGTH", "SEQUENTIAL_UP_TO", "greedy_assignment"]
 LIST_LENGTH = 64
 """`K`: how many of its cheapest columns a row lists at a time."""
 
-SEQUENTIAL_UP_TO = 32
+SEQUENTIAL_UP_TO = 64
 """Teams of at most this many rows run the `N` global `argmin` rounds themselves (fewer
 tensor operations at the paper's sizes); larger ones the locally dominant rounds."""
 
