@@ -423,7 +423,7 @@ def preset_algo(preset: str) -> str:
 def presets_for(algo: str) -> list[str]:
     """The shipped presets made for `algo` or shared with it (`SHARED_PRESETS`)."""
     return [p for p in preset_names()
-            if preset_algo(p) == algo or algo in SHARED_PRESETS.get(p, ())]
+            if _made_for(algo, preset_algo(p)) or algo in SHARED_PRESETS.get(p, ())]
 
 
 def fields_read(cfg: TrainConfig) -> frozenset[str]:
@@ -443,10 +443,18 @@ def _unread(name: str, cfg: TrainConfig) -> str:
     return f"not read by --algo {cfg.algo} (read by: {', '.join(readers) or 'none'})"
 
 
+def _made_for(algo: str, made_for: str) -> bool:
+    """`algo` is the preset's algorithm or a subclass of it (an extension of MARLSP reads
+    what MARLSP reads, so MARLSP's presets fit it)."""
+    return algo == made_for or (algo in ALGORITHMS and made_for in ALGORITHMS
+                                and issubclass(ALGORITHMS[algo], ALGORITHMS[made_for]))
+
+
 def _check_preset_algo(preset: str, data: dict[str, Any], algo: str) -> None:
-    """A shipped preset is for its own algorithm, or for those it is shared with."""
+    """A shipped preset is for its own algorithm (and its subclasses), or for those it is
+    shared with."""
     made_for = data.get("algo", TrainConfig.algo)
-    if algo == made_for or algo in SHARED_PRESETS.get(preset, ()) or algo not in ALGORITHMS:
+    if _made_for(algo, made_for) or algo in SHARED_PRESETS.get(preset, ()) or algo not in ALGORITHMS:
         return
     raise TrainConfigError(
         f"preset {preset!r} is made for --algo {made_for}, not --algo {algo}; presets for "
