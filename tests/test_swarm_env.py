@@ -325,3 +325,76 @@ def test_component_labels_agree_with_the_dense_reachability():
         assert torch.equal(reachability(adj), dense)
         assert torch.equal(is_connected(adj), dense[:, 0].all(-1))
     assert DENSE_REACHABILITY_MAX < 100
+
+
+def _assert_same_output(sparse_td, dense_td, cov_tol: float) -> None:
+    """Every key equal bit for bit, the coverage to `cov_tol` (another summation order)."""
+    assert set(sparse_td.keys(True, True)) == set(dense_td.keys(True, True))
+    for key in dense_td.keys(True, True):
+        a, b = sparse_td[key], dense_td[key]
+        if key == "poi_coverage":
+            assert float((a - b).abs().max()) <= cov_tol * max(1.0, float(b.abs().max()))
+        else:
+            assert torch.equal(a, b), key
+
+
+@pytest.mark.parametrize("overrides", [
+    dict(),
+    dict(reward_distance_form="potential", connectivity_radius_buffer=0.5, n_obstacles=150),
+    dict(observation="full", n_pois=200, n_obstacles=0),
+])
+def test_large_teams_step_on_neighbour_structures_with_the_dense_step_s_answer(overrides):
+    """Above 64 UAVs the env reads radius searches and k-d trees: the same keys, flags,
+    rewards and observations as the dense step; the coverage to 1e-12 (float64)."""
+    from safe_coverage.envs.sparse import DENSE_MAX_AGENTS
+
+    cfg = make_config("swarm144", **overrides)
+    assert cfg.n_agents > DENSE_MAX_AGENTS
+    sparse = CoverageEnv(cfg, num_envs=2, seed=5, dtype=F64)
+    dense = CoverageEnv(cfg, num_envs=2, seed=5, dtype=F64)
+    dense._sparse = False  # the dense step: the reference
+    assert sparse._sparse
+    ts, td = sparse.reset(), dense.reset()
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(12):
+        _assert_same_output(ts, td, 1e-12)
+        act = 4.0 * (torch.rand(2, cfg.n_agents, 2, generator=gen, dtype=F64) - 0.5)
+        ts["agents", "action"], td["agents", "action"] = act, act.clone()
+        ts, td = sparse.step(ts)["next"], dense.step(td)["next"]
+    _assert_same_output(ts, td, 1e-12)
+    # a split team, colliding pairs and an obstacle hit: the flags and R^con agree
+    pos = sparse.get_state()["position"].clone()
+    pos[:, cfg.n_agents // 2:, 0] += 40.0
+    pos[:, 1] = pos[:, 0] + 0.1
+    for env in (sparse, dense):
+        env.set_state(position=pos, velocity=torch.zeros_like(pos))
+    zero = torch.zeros(2, cfg.n_agents, 2, dtype=F64)
+    ts = sparse.step(sparse.set_state(position=pos).set(("agents", "action"), zero))["next"]
+    td = dense.step(dense.set_state(position=pos).set(("agents", "action"), zero.clone()))["next"]
+    _assert_same_output(ts, td, 1e-12)
+    assert not ts["connected"].any() and ts["collision"].all()
+
+
+def test_lambda2_is_computed_up_to_64_uavs_and_on_request_above():
+    """`lambda2="auto"`: the key up to 64 UAVs, none above (specs and outputs);
+    `"exact"` computes it at any size, `"none"` drops it at any size."""
+    from safe_coverage.envs.config import LAMBDA2_MAX_AGENTS
+    from safe_coverage.envs.graph import algebraic_connectivity
+
+    assert LAMBDA2_MAX_AGENTS == 64
+    for name, want in (("a", True), ("swarm64", True), ("swarm100", False)):
+        env = CoverageEnv(scenario=name, num_envs=1, seed=0)
+        assert env.config.reports_lambda2 is want
+        assert ("lambda2" in env.observation_spec.keys()) is want
+        assert ("lambda2" in env.reset().keys()) is want
+    env = CoverageEnv(scenario="swarm100", num_envs=2, seed=0, lambda2="exact")
+    td = env.reset()
+    pos = td["agents", "position"]
+    want = algebraic_connectivity(adjacency(pos, env.config.comm_radius)).unsqueeze(-1)
+    assert torch.allclose(td["lambda2"], want) and bool((td["lambda2"] > 0).all())
+    check_env_specs(env)
+    env = CoverageEnv(scenario="a", num_envs=2, seed=0, lambda2="none")
+    assert "lambda2" not in env.rollout(3).keys(True)
+    check_env_specs(env)
+    with pytest.raises(ConfigError, match="lambda2"):
+        make_config("a", lambda2="sometimes")

@@ -18,7 +18,7 @@ from .._warnings import warn_at_caller
 
 __all__ = ["CoverageConfig", "SCENARIOS", "SWARM_SCENARIOS", "SPAWN_LAYOUTS", "make_config",
            "scenario_names", "swarm_scenario_names", "swarm_config", "ConfigError",
-           "MIN_SPAWN_MARGIN", "FLOAT32_MAX_AREA", "check_precision", "default_dtype"]
+           "MIN_SPAWN_MARGIN", "FLOAT32_MAX_AREA", "LAMBDA2_MAX_AGENTS", "check_precision", "default_dtype"]
 
 SPAWN_LAYOUTS = ("square", "lattice", "random_connected")
 """The accepted `CoverageConfig.spawn_layout` values."""
@@ -28,6 +28,9 @@ MIN_SPAWN_MARGIN = 0.01
 `safety_margin` (1e-3 m), so the start state clears every barrier of `CBFShield.for_env`
 after the env's float rounding (a start state inside the shield's margins is unsafe for
 the shield, which then executes the stop action forever)."""
+
+LAMBDA2_MAX_AGENTS = 64
+"""`CoverageConfig.lambda2="auto"` computes the `lambda2` key up to this many UAVs."""
 
 FLOAT32_MAX_AREA = 128.0
 r"""The largest `area_size` [m] a float32 `CoverageEnv` accepts: below 128 m the float32
@@ -106,6 +109,11 @@ class CoverageConfig:
     """epsilon, desired algebraic connectivity (reward threshold epsilon + buffer)."""
     laplacian_weights: Literal["binary", "linear"] = "binary"
     """Edge weights a_ij of the Laplacian: `binary` (1 within R_c) or `linear` (1 - d/R_c)."""
+    lambda2: Literal["auto", "exact", "none"] = "auto"
+    """The `lambda2` output key: `exact`, the Laplacian's second eigenvalue every step (an
+    `O(N^3)` eigen-solve); `none`, no `lambda2` key (`connected` stays exact, and R^con needs
+    no eigenvalues when its threshold is below every connected graph's); `auto`: `exact` up
+    to `LAMBDA2_MAX_AGENTS` (64) UAVs, `none` above."""
 
     # --- rewards (eq. 24-25) -------------------------------------------------------
     reward_complete: float = 1500.0
@@ -264,6 +272,8 @@ class CoverageConfig:
             )
         if self.laplacian_weights not in ("binary", "linear"):
             fail("laplacian_weights", "accepted values: 'binary', 'linear'")
+        if self.lambda2 not in ("auto", "exact", "none"):
+            fail("lambda2", "accepted values: 'auto', 'exact', 'none'")
         if self.poi_layout not in ("uniform", "clustered", "scattered", "boundary", "mixed"):
             fail("poi_layout",
                  "accepted values: 'uniform', 'clustered', 'scattered', 'boundary', 'mixed'")
@@ -429,6 +439,14 @@ class CoverageConfig:
                              "area_size^2 / 2")
 
     # --- derived quantities ---------------------------------------------------------------
+    @property
+    def reports_lambda2(self) -> bool:
+        """The env computes the `lambda2` key: `lambda2="exact"`, or `"auto"` with at most
+        `LAMBDA2_MAX_AGENTS` UAVs."""
+        if self.lambda2 == "auto":
+            return self.n_agents <= LAMBDA2_MAX_AGENTS
+        return self.lambda2 == "exact"
+
     @property
     def effective_lattice_spacing(self) -> float:
         """The lattice step [m]: `lattice_spacing`, or R_c / 3 (`None`); for

@@ -11,7 +11,14 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from .config import CoverageConfig, check_precision, default_dtype, make_config
-from .graph import adjacency, algebraic_connectivity, is_connected, reachability, squared_distance
+from .graph import (
+    adjacency,
+    algebraic_connectivity,
+    is_connected,
+    min_connected_lambda2,
+    reachability,
+    squared_distance,
+)
 from .layout import (
     obstacle_clearance,
     sample_obstacles,
@@ -33,10 +40,21 @@ from .model import (
     sensing_quality,
 )
 from .observation import (
+    assemble_local_observation,
     build_local_observation,
     build_observation,
     observation_layout,
     others_index,
+)
+from .sparse import (
+    nearest_distance,
+    nearest_slots,
+    nearest_uncovered,
+    points_within,
+    sensing_gain,
+    slot_components,
+    uav_slots,
+    use_sparse,
 )
 
 __all__ = ["CoverageEnv"]
@@ -77,7 +95,12 @@ class CoverageEnv(EnvBase):
         `("agents", "position"|"velocity") [B, N, 2]`, `obstacle_position [B, K, 2]`,
         `poi_position [B, M, 2]`, `poi_coverage [B, M]`, `lambda2`, `connected`,
         `collision`, `coverage_error`, `step_count` (all `[B, 1]`) and
-        `done`/`terminated`/`truncated [B, 1]`.
+        `done`/`terminated`/`truncated [B, 1]`. `lambda2` only where
+        `config.reports_lambda2` (`lambda2="auto"`: up to 64 UAVs).
+
+    Above `DENSE_MAX_AGENTS` (64) UAVs the step reads radius searches and k-d trees
+    instead of the `[N, N]` and `[N, M]` distances (`safe_coverage.envs.sparse`): the
+    same flags, rewards and slots, the coverage equal to rounding.
 
     Examples:
         >>> env = CoverageEnv(scenario="a", num_envs=8, seed=0)
@@ -132,6 +155,7 @@ class CoverageEnv(EnvBase):
         self._generator.manual_seed(
             int(torch.empty((), dtype=torch.int64).random_().item()) if seed is None else seed
         )
+        self._sparse = use_sparse(config.n_agents)
         self._make_specs()
         self._state: dict[str, torch.Tensor] = {}
 
@@ -168,7 +192,8 @@ class CoverageEnv(EnvBase):
                 "obstacle_position": Unbounded(shape=(K, 2), device=dev, dtype=dt),
                 "poi_position": Unbounded(shape=(M, 2), device=dev, dtype=dt),
                 "poi_coverage": Unbounded(shape=(M,), device=dev, dtype=dt),
-                "lambda2": Unbounded(shape=(1,), device=dev, dtype=dt),
+                **({"lambda2": Unbounded(shape=(1,), device=dev, dtype=dt)}
+                   if cfg.reports_lambda2 else {}),
                 "coverage_error": Unbounded(shape=(1,), device=dev, dtype=dt),
                 "connected": scalar_bool.clone(),
                 "collision": scalar_bool.clone(),
@@ -215,7 +240,7 @@ class CoverageEnv(EnvBase):
         obst = sample_obstacles(cfg, B, gen, dev, dt, center=center, uavs=pos)
         poi = sample_pois(cfg, B, gen, dev, dt)
         vel = torch.zeros_like(pos)
-        cov = sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius).sum(-2)  # eq. (6), t0
+        cov = self._sensing_total(pos, poi)  # eq. (6), t0
         fresh = {
             "position": pos, "velocity": vel, "obstacles": obst, "poi": poi, "coverage": cov,
             "step": torch.zeros(B, dtype=torch.int64, device=dev),
@@ -274,6 +299,8 @@ class CoverageEnv(EnvBase):
         rewards eq. (24)-(25), episode end. Pure: returns the new state and the step's
         output (observation, reward, done flags) and changes nothing."""
         cfg = self.config
+        if self._sparse:
+            return self._transition_sparse(s, pos, vel)
         poi, obst = s["poi"], s["obstacles"]
         d2_poi = squared_distance(pos, poi)  # [B,N,M]
         covered_before = s["coverage"] >= cfg.coverage_target
@@ -292,6 +319,13 @@ class CoverageEnv(EnvBase):
         r_cov = coverage_reward(cfg, d2_poi, covered, newly, phi_before)  # [B]
         r_con, _ = connectivity_penalty(cfg, xi, sqdist=d2_xi)  # [B]
         r_col = collision_penalty(cfg, d2_xi, squared_distance(xi, obst))  # [B,N]
+        return new, self._finish(new, covered, pos, vel, r_cov, r_con, r_col, d2_poi)
+
+    def _finish(self, new: dict, covered: torch.Tensor, pos: torch.Tensor, vel: torch.Tensor,
+                r_cov: torch.Tensor, r_con: torch.Tensor, r_col: torch.Tensor,
+                d2_poi: torch.Tensor | None) -> dict:
+        """The step's output from its reward terms: eq. (24), the done flags, the observation."""
+        cfg = self.config
         reward = (r_cov + r_con).unsqueeze(-1) + r_col  # [B,N]
 
         terminated = covered.all(-1, keepdim=True)
@@ -299,7 +333,95 @@ class CoverageEnv(EnvBase):
         out = self._observe(pos, vel, new, poi_sqdist=d2_poi)
         out[AGENTS].set("reward", reward.unsqueeze(-1))
         out.update(done=terminated | truncated, terminated=terminated, truncated=truncated)
-        return new, out
+        return out
+
+    # ------------------------------------------------------------------ large teams
+    def _sensing_total(self, pos: torch.Tensor, poi: torch.Tensor) -> torch.Tensor:
+        """`sum_i P(x_i, p_j)`, eq. (5)-(6), `[B, M]`: dense up to 64 UAVs, else over the
+        UAVs within R_s of each PoI (`sparse.sensing_gain`, equal to rounding)."""
+        cfg = self.config
+        if self._sparse:
+            return sensing_gain(pos, poi, cfg.peak_sensing, cfg.sensing_radius)
+        return sensing_quality(pos, poi, cfg.peak_sensing, cfg.sensing_radius).sum(-2)
+
+    def _transition_sparse(self, s: dict, pos: torch.Tensor, vel: torch.Tensor) -> tuple[dict, dict]:
+        """`_transition` above 64 UAVs: the same terms from radius searches and k-d trees."""
+        cfg = self.config
+        poi, obst = s["poi"], s["obstacles"]
+        covered_before = s["coverage"] >= cfg.coverage_target
+        phi_before = None
+        if cfg.reward_distance_form == "potential":
+            phi_before = distance_potential(cfg, None, covered_before,
+                                            nearest_distance(poi, s["position"]))
+        cov = s["coverage"] + self._sensing_total(pos, poi)  # eq. (6)
+        covered = cov >= cfg.coverage_target
+        newly = (covered & ~covered_before).sum(-1)
+        new = dict(s, position=pos, velocity=vel, coverage=cov, step=s["step"] + 1)
+        r_cov = coverage_reward(cfg, None, covered, newly, phi_before,
+                                nearest=nearest_distance(poi, pos))  # [B]
+
+        xi = compensated_position(pos, vel, cfg.dt)
+        con_radius = cfg.comm_radius - cfg.connectivity_radius_buffer
+        col_radius = 2 * cfg.uav_radius + cfg.collision_buffer
+        other, valid, d2 = uav_slots(xi, max(con_radius, col_radius))
+        threshold = cfg.connectivity_threshold + cfg.connectivity_buffer
+        if cfg.laplacian_weights == "binary" and threshold <= min_connected_lambda2(cfg.n_agents):
+            labels = slot_components(other, valid & (d2 <= con_radius * con_radius))
+            low = (labels != 0).any(-1)  # disconnected, as connectivity_penalty decides it
+            r_con = -cfg.penalty_connectivity * low.to(xi.dtype)
+        else:  # the threshold needs lambda_2 itself: the dense eigen-solve
+            r_con, _ = connectivity_penalty(cfg, xi)
+        count = (valid & (d2 < col_radius**2)).sum(-1)
+        if obst.shape[1]:
+            ob_radius = cfg.obstacle_safe_distance + cfg.collision_buffer
+            _, ob_ok, ob_d2 = points_within(xi, obst, ob_radius)
+            count = count + (ob_ok & (ob_d2 < ob_radius**2)).sum(-1)
+        r_col = -cfg.penalty_collision * count.to(xi.dtype)  # as collision_penalty
+        return new, self._finish(new, covered, pos, vel, r_cov, r_con, r_col, None)
+
+    def _observe_sparse(self, pos: torch.Tensor, vel: torch.Tensor, s: dict) -> dict:
+        """`_observe` above 64 UAVs: connectivity, flags and the local observation's slots
+        from radius searches (`R_c`, `R_s`) and a k-d tree of the uncovered PoIs."""
+        cfg = self.config
+        obst = s["obstacles"]
+        rc2 = cfg.comm_radius**2
+        other, valid, d2 = uav_slots(pos, max(cfg.comm_radius, 2 * cfg.uav_radius))
+        labels = slot_components(other, valid & (d2 <= rc2))
+        connected = (labels == 0).all(-1, keepdim=True)
+        ob_idx, ob_ok, ob_d2 = points_within(
+            pos, obst, max(cfg.sensing_radius, cfg.obstacle_safe_distance))
+        hit = (valid & (d2 < (2 * cfg.uav_radius) ** 2)).flatten(-2).any(-1)
+        if obst.shape[1]:
+            hit = hit | (ob_ok & (ob_d2 < cfg.obstacle_safe_distance**2)).flatten(-2).any(-1)
+        if cfg.observation == "local":
+            layout = self.layout
+            nbrs = nearest_slots(other, valid, d2, layout.neighbours, cfg.comm_radius)
+            pois = nearest_uncovered(pos, s["poi"], s["coverage"] < cfg.coverage_target,
+                                     layout.pois)
+            obs_slots = nearest_slots(ob_idx, ob_ok, ob_d2, layout.obstacles, cfg.sensing_radius)
+            obs, mask, nbr = assemble_local_observation(
+                cfg, pos, vel, obst, s["poi"], s["coverage"], nbrs, pois, obs_slots)
+            agents = {"observation": obs, "position": pos, "velocity": vel,
+                      "observation_mask": mask, "neighbour_index": nbr}
+        else:  # the full observation is [N, N] itself
+            reach = labels.unsqueeze(-1) == labels.unsqueeze(-2)
+            obs = build_observation(cfg, self._others, pos, vel, obst, s["poi"], s["coverage"],
+                                    reach, squared_distance(pos, obst))
+            agents = {"observation": obs, "position": pos, "velocity": vel}
+        out = {
+            AGENTS: TensorDict(agents, batch_size=pos.shape[:2], device=self.device),
+            "obstacle_position": obst,
+            "poi_position": s["poi"],
+            "poi_coverage": s["coverage"],
+            "coverage_error": coverage_error(s["coverage"], cfg.coverage_target).unsqueeze(-1),
+            "connected": connected,
+            "collision": hit.unsqueeze(-1),
+            "step_count": s["step"].unsqueeze(-1),
+        }
+        if cfg.reports_lambda2:
+            adj = adjacency(pos, cfg.comm_radius, cfg.laplacian_weights)
+            out["lambda2"] = algebraic_connectivity(adj).unsqueeze(-1)
+        return out
 
     def predict_step(self, state: TensorDictBase, action: torch.Tensor) -> TensorDictBase:
         """The outcome of applying `action` in `state`, predicted by the model eq. (4)
@@ -335,9 +457,10 @@ class CoverageEnv(EnvBase):
                  poi_sqdist: torch.Tensor | None = None) -> dict:
         cfg = self.config
         s = self._state if s is None else s
+        if self._sparse:
+            return self._observe_sparse(pos, vel, s)
         d2 = squared_distance(pos)
         adj = adjacency(pos, cfg.comm_radius, cfg.laplacian_weights, sqdist=d2)
-        lam2 = algebraic_connectivity(adj)
         if cfg.observation == "local":
             connected = is_connected(adj).unsqueeze(-1)
         else:
@@ -355,17 +478,19 @@ class CoverageEnv(EnvBase):
                 cfg, self._others, pos, vel, s["obstacles"], s["poi"], s["coverage"], reach, d2_ob
             )
             agents = {"observation": obs, "position": pos, "velocity": vel}
-        return {
+        out = {
             AGENTS: TensorDict(agents, batch_size=pos.shape[:2], device=self.device),
             "obstacle_position": s["obstacles"],
             "poi_position": s["poi"],
             "poi_coverage": s["coverage"],
-            "lambda2": lam2.unsqueeze(-1),
+            **({"lambda2": algebraic_connectivity(adj).unsqueeze(-1)}
+               if cfg.reports_lambda2 else {}),
             "coverage_error": coverage_error(s["coverage"], cfg.coverage_target).unsqueeze(-1),
             "connected": connected,
             "collision": collision_flags(cfg, d2, d2_ob).unsqueeze(-1),
             "step_count": s["step"].unsqueeze(-1),
         }
+        return out
 
     # ------------------------------------------------------------------ helpers
     @property

@@ -96,15 +96,20 @@ def coverage_error(coverage: Tensor, target: float) -> Tensor:
     return (target - coverage).clamp_min(0.0).sum(-1)
 
 
-def distance_potential(cfg: CoverageConfig, uav_poi_sqdist: Tensor, covered: Tensor) -> Tensor:
-    """`Phi = -R^d sum_{j uncovered} min_i ||x_i - p_j||`, `[B]` (eq. 25's distance term)."""
-    nearest = uav_poi_sqdist.amin(-2).sqrt()  # [B, M]
+def distance_potential(cfg: CoverageConfig, uav_poi_sqdist: Tensor | None, covered: Tensor,
+                       nearest: Tensor | None = None) -> Tensor:
+    """`Phi = -R^d sum_{j uncovered} min_i ||x_i - p_j||`, `[B]` (eq. 25's distance term).
+
+    `nearest [B, M]`: the distances `min_i ||x_i - p_j||` if already known (then
+    `uav_poi_sqdist` is not read)."""
+    if nearest is None:
+        nearest = uav_poi_sqdist.amin(-2).sqrt()  # [B, M]
     return -cfg.reward_distance * torch.where(covered, torch.zeros_like(nearest), nearest).sum(-1)
 
 
 def coverage_reward(
-    cfg: CoverageConfig, uav_poi_sqdist: Tensor, covered: Tensor, newly_covered: Tensor,
-    potential_before: Tensor | None = None,
+    cfg: CoverageConfig, uav_poi_sqdist: Tensor | None, covered: Tensor, newly_covered: Tensor,
+    potential_before: Tensor | None = None, nearest: Tensor | None = None,
 ) -> Tensor:
     """Eq. (25), the team's coverage reward R^cov (the same for every UAV), `[B]`.
 
@@ -119,8 +124,10 @@ def coverage_reward(
         covered: `[B, M]` bool, Gamma_N(p_j, t_k) >= C*.
         newly_covered: `[B]` number of PoIs covered during this step.
         potential_before: `[B]` `Phi(s_{k-1})` (needed by the potential form).
+        nearest: `[B, M]` each PoI's distance to its nearest UAV, if already known (then
+            `uav_poi_sqdist` is not read).
     """
-    phi = distance_potential(cfg, uav_poi_sqdist, covered)
+    phi = distance_potential(cfg, uav_poi_sqdist, covered, nearest)
     complete = covered.all(-1).to(phi.dtype)
     if cfg.reward_distance_form == "potential":
         if potential_before is None:

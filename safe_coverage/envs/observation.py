@@ -321,19 +321,40 @@ def build_local_observation(
         poi_sqdist: `[B, N, M]` squared UAV-PoI distances, if already computed.
     """
     cfg = config
-    B, N, _ = position.shape
+    N = position.shape[1]
     layout = LocalObservationLayout.from_config(cfg)
-    if cfg.normalize_observations:
-        ps, rs, os_, vs, cs = (1.0 / cfg.area_size, 1.0 / cfg.comm_radius, 1.0 / cfg.sensing_radius,
-                               1.0 / cfg.v_max, 1.0 / cfg.coverage_target)
-    else:
-        ps = rs = os_ = vs = cs = 1.0
     eye = torch.eye(N, dtype=torch.bool, device=position.device)
     a_idx, a_ok = _nearest(sqdist, layout.neighbours, cfg.comm_radius, eye)
     remaining = (cfg.coverage_target - poi_coverage).clamp_min(0.0)  # [B, M]
     d2_poi = squared_distance(position, poi_position) if poi_sqdist is None else poi_sqdist
     p_idx, p_ok = _nearest(d2_poi, layout.pois, None, (remaining <= 0).unsqueeze(1))
     o_idx, o_ok = _nearest(obstacle_sqdist, layout.obstacles, cfg.sensing_radius)
+    return assemble_local_observation(cfg, position, velocity, obstacles, poi_position,
+                                      poi_coverage, (a_idx, a_ok), (p_idx, p_ok), (o_idx, o_ok))
+
+
+def assemble_local_observation(
+    config: CoverageConfig,
+    position: Tensor,
+    velocity: Tensor,
+    obstacles: Tensor,
+    poi_position: Tensor,
+    poi_coverage: Tensor,
+    neighbours: tuple[Tensor, Tensor],
+    pois: tuple[Tensor, Tensor],
+    near_obstacles: tuple[Tensor, Tensor],
+) -> tuple[Tensor, Tensor, Tensor]:
+    """`build_local_observation` from the slots already chosen: `(index [B, N, k], ok)` of
+    the UAVs, the uncovered PoIs and the obstacles, nearest first (-1: empty)."""
+    cfg = config
+    B, N, _ = position.shape
+    (a_idx, a_ok), (p_idx, p_ok), (o_idx, o_ok) = neighbours, pois, near_obstacles
+    if cfg.normalize_observations:
+        ps, rs, os_, vs, cs = (1.0 / cfg.area_size, 1.0 / cfg.comm_radius, 1.0 / cfg.sensing_radius,
+                               1.0 / cfg.v_max, 1.0 / cfg.coverage_target)
+    else:
+        ps = rs = os_ = vs = cs = 1.0
+    remaining = (cfg.coverage_target - poi_coverage).clamp_min(0.0)  # [B, M]
     here = position.unsqueeze(2)  # [B, N, 1, 2]
     nbr = _take(torch.cat([position, velocity], -1), a_idx, a_ok)  # [B, N, k_a, 4]
     nbr_pos = (nbr[..., :2] - here).masked_fill_(~a_ok.unsqueeze(-1), 0.0) * rs
