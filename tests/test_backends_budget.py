@@ -258,3 +258,31 @@ def test_a_duck_typed_backend_without_the_keyword_is_still_bounded_between_calls
     assert bool(torch.isfinite(out.action).all())
     worst, _ = sh.violations(out.action, x, v)
     assert float(worst.max()) <= 1e-9
+
+
+@pytest.mark.parametrize(("mode", "settings", "interrupted"), [
+    ("joint", {}, True),  # eager joint: constraint generation over `solve`
+    ("decentralized", {}, True),  # 128 eager problems: enumeration through constraint generation
+    ("decentralized", {"method": "planar"}, False),  # the planar steps: fixed caps, not interrupted
+])
+def test_which_torch_shield_paths_the_budget_interrupts(mode, settings, interrupted):
+    """docs/backends.md and docs/shield.md: the torch backend's fixed-step strategies are
+    not interrupted by `time_limit_s`; its other paths stop at the budget and fall back
+    to the certified stop action, safe."""
+    from torchrl.envs import TransformedEnv
+
+    from safe_coverage.envs import make_config
+
+    torch.manual_seed(0)
+    env = CoverageEnv(make_config("a"), num_envs=32, seed=0)
+    shield = CBFShield.for_env(env, mode=mode, backend="torch", backend_settings=settings,
+                               time_limit_s=1e-9, connectivity_edges="mst")
+    tenv = TransformedEnv(env, shield)
+    td, fallback = tenv.reset(), []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the spent budget's warning
+        for _ in range(3):
+            td = tenv.step(td.set(("agents", "action"), 2 * torch.randn(32, 4, 2)))["next"]
+            fallback.append(td["shield_fallback"].float().mean())
+            assert not bool(td["collision"].any()) and bool(td["connected"].all())
+    assert (min(fallback) > 0.9) if interrupted else (max(fallback) == 0.0)
