@@ -156,6 +156,7 @@ class CoverageEnv(EnvBase):
             int(torch.empty((), dtype=torch.int64).random_().item()) if seed is None else seed
         )
         self._sparse = use_sparse(config.n_agents)
+        self._slot_cache: tuple | None = None  # the step's neighbour slots, for its observation
         self._make_specs()
         self._state: dict[str, torch.Tensor] = {}
 
@@ -363,7 +364,17 @@ class CoverageEnv(EnvBase):
         xi = compensated_position(pos, vel, cfg.dt)
         con_radius = cfg.comm_radius - cfg.connectivity_radius_buffer
         col_radius = 2 * cfg.uav_radius + cfg.collision_buffer
-        other, valid, d2 = uav_slots(xi, max(con_radius, col_radius))
+        ob_radius = cfg.obstacle_safe_distance + cfg.collision_buffer
+        # one search on the positions serves both the observation and the xi terms:
+        # ||xi_a - xi_o|| <= ||x_a - x_o|| + 2 dt max ||v||, ||xi_a - p|| <= ||x_a - p|| + dt max ||v||
+        shift = cfg.dt * float(vel.norm(dim=-1).amax()) if vel.numel() else 0.0
+        slots = self._slots(pos, obst, max(con_radius, col_radius) + 2 * shift,
+                            ob_radius + shift)
+        self._slot_cache = (pos, slots)
+        other, valid, ob_idx, ob_ok = slots[0], slots[1], slots[3], slots[4]
+        B = pos.shape[0]
+        xo = xi.gather(1, other.reshape(B, -1, 1).expand(-1, -1, 2)).view(*other.shape, 2)
+        d2 = squared_distance(xi.unsqueeze(2), xo).squeeze(2)
         threshold = cfg.connectivity_threshold + cfg.connectivity_buffer
         if cfg.laplacian_weights == "binary" and threshold <= min_connected_lambda2(cfg.n_agents):
             labels = slot_components(other, valid & (d2 <= con_radius * con_radius))
@@ -373,11 +384,24 @@ class CoverageEnv(EnvBase):
             r_con, _ = connectivity_penalty(cfg, xi)
         count = (valid & (d2 < col_radius**2)).sum(-1)
         if obst.shape[1]:
-            ob_radius = cfg.obstacle_safe_distance + cfg.collision_buffer
-            _, ob_ok, ob_d2 = points_within(xi, obst, ob_radius)
+            po = obst.gather(1, ob_idx.reshape(B, -1, 1).expand(-1, -1, 2)).view(*ob_idx.shape, 2)
+            ob_d2 = squared_distance(xi.unsqueeze(2), po).squeeze(2)
             count = count + (ob_ok & (ob_d2 < ob_radius**2)).sum(-1)
         r_col = -cfg.penalty_collision * count.to(xi.dtype)  # as collision_penalty
         return new, self._finish(new, covered, pos, vel, r_cov, r_con, r_col, None)
+
+    def _slots(self, pos: torch.Tensor, obstacles: torch.Tensor, uav_radius: float,
+               obstacle_radius: float) -> tuple:
+        """`(other, valid, dist2, ob_index, ob_valid, ob_dist2)`: the UAVs and obstacles near
+        each UAV, within at least what the observation and the flags read (`R_c`, `R_s`)."""
+        cfg = self.config
+        grow = 1.0 + 1e-9  # the rounding of the bounds: a superset, the comparisons decide
+        other, valid, d2 = uav_slots(pos, max(cfg.comm_radius, 2 * cfg.uav_radius,
+                                              uav_radius) * grow)
+        ob_idx, ob_ok, ob_d2 = points_within(
+            pos, obstacles, max(cfg.sensing_radius, cfg.obstacle_safe_distance,
+                                            obstacle_radius) * grow)
+        return other, valid, d2, ob_idx, ob_ok, ob_d2
 
     def _observe_sparse(self, pos: torch.Tensor, vel: torch.Tensor, s: dict) -> dict:
         """`_observe` above 64 UAVs: connectivity, flags and the local observation's slots
@@ -385,11 +409,14 @@ class CoverageEnv(EnvBase):
         cfg = self.config
         obst = s["obstacles"]
         rc2 = cfg.comm_radius**2
-        other, valid, d2 = uav_slots(pos, max(cfg.comm_radius, 2 * cfg.uav_radius))
+        cache, self._slot_cache = self._slot_cache, None
+        if cache is not None and cache[0] is pos:
+            slots = cache[1]
+        else:
+            slots = self._slots(pos, obst, 0.0, 0.0)
+        other, valid, d2, ob_idx, ob_ok, ob_d2 = slots
         labels = slot_components(other, valid & (d2 <= rc2))
         connected = (labels == 0).all(-1, keepdim=True)
-        ob_idx, ob_ok, ob_d2 = points_within(
-            pos, obst, max(cfg.sensing_radius, cfg.obstacle_safe_distance))
         hit = (valid & (d2 < (2 * cfg.uav_radius) ** 2)).flatten(-2).any(-1)
         if obst.shape[1]:
             hit = hit | (ob_ok & (ob_d2 < cfg.obstacle_safe_distance**2)).flatten(-2).any(-1)
