@@ -55,9 +55,10 @@ is zero with mask 0. The env also returns the masks as the bool key
 `("agents", "neighbour_index") [B, N, k_a]` (-1 on an empty slot). With
 `normalize_observations` the own position is divided by `area_size`, UAV offsets by R_c,
 obstacle offsets by R_s, PoI offsets by `area_size`, velocities by `v_max` and remaining
-coverage by `C*`. Cost per step: one `topk` over the `[B, N, N]` squared distances the
-env computes anyway (8 MB per env at N = 1024 in float64), one over `[B, N, M]` and one
-over `[B, N, K]`.
+coverage by `C*`. Cost per step up to 64 UAVs: one `topk` over the `[B, N, N]` squared
+distances the env computes anyway, one over `[B, N, M]` and one over `[B, N, K]`; above,
+the env picks the slots from its radius search and a k-d tree (`safe_coverage.envs.sparse`)
+and calls `assemble_local_observation`.
 """
 
 from __future__ import annotations
