@@ -232,7 +232,10 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     spec = None if shield is None else ShieldSpec.from_options(shield, where="rollout")
     env = CoverageEnv(config, num_envs=args.episodes, device=args.device, seed=args.seed)
     if spec is not None:
-        env = shielded_env(env, spec)
+        try:
+            env = shielded_env(env, spec)
+        except ValueError as exc:  # a setting the shield refuses for this team, named
+            raise CLIError(str(exc)) from None
     policy = _make_policy(args.policy, env, args.scenario, spec, options)
     t0 = time.perf_counter()
     # disable=None: a bar on a terminal only, none in a captured log
@@ -522,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The parser of every subcommand (the CLI reference page is generated from it)."""
     from . import __version__
     from .algorithms import ALGORITHMS
-    from .envs import scenario_names
+    from .envs import scenario_names, swarm_scenario_names
     from .policies import controller_names
     from .shield.constraints.connectivity import EDGE_RULES
     from .training import preset_names
@@ -540,7 +543,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a controller on a scenario (all episodes as one batched "
                                    "env); print the metrics, write metrics.json and a trajectory "
                                    "picture.", formatter_class=fmt, parents=common)
-    r.add_argument("--scenario", default="a", choices=scenario_names(), help="scenario preset")
+    r.add_argument("--scenario", default="a", choices=[*scenario_names(), *swarm_scenario_names()],
+                   help="scenario preset: the paper's, or a team of the swarm family "
+                        "(docs/coverage.md, 'Teams of any size'; beyond 64 UAVs "
+                        "--shield decentralized --connectivity-edges mst)")
     r.add_argument("--policy", default="gradient", choices=[*controller_names(), "random", "zero"],
                    help="a registered controller (safe_coverage.policies), or random / zero "
                         "accelerations")

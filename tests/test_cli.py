@@ -676,3 +676,16 @@ def test_a_warning_on_the_command_line_is_one_line_and_quiet_silences_it(capsys,
     assert len(err) == 1 and err[0].startswith("safe-coverage: warning: "), err
     assert main([*argv, "--out", str(tmp_path / "b"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""
+
+
+def test_rollout_runs_a_swarm_team_and_names_the_edges_a_large_team_needs(capsys, tmp_path):
+    argv = ["rollout", "--scenario", "swarm16", "--policy", "greedy", "--shield", "decentralized",
+            "--episodes", "2", "--max-steps", "3", "--quiet", "--out", str(tmp_path / "s16")]
+    assert main(argv) == 0
+    res = json.loads((tmp_path / "s16" / "metrics.json").read_text())
+    assert res["scenario"] == "swarm16" and res["metrics"]["connectivity_episode"]["mean"] == 1.0
+    assert res["metrics"]["collision_episode"]["mean"] == 0.0
+    line = _error(capsys, ["rollout", "--scenario", "swarm256", "--policy", "zero", "--shield",
+                           "decentralized", "--episodes", "1", "--max-steps", "1",
+                           "--out", str(tmp_path / "s256")])
+    assert "connectivity_edges='mst'" in line and "n_agents=256" in line
