@@ -293,8 +293,7 @@ def test_refusals_name_the_alternative() -> None:
     assert check_pairs("auto", critical, CRITICAL_MAX_AGENTS, "decentralized") == "dense"
     assert check_pairs("auto", _builders(), 65, "decentralized") == "exact"
     assert check_pairs("auto", _builders(), 65, "joint") == "dense"
-    with pytest.raises(ValueError, match="mode='decentralized'"):
-        check_pairs("exact", _builders(), 32, "joint")
+    assert check_pairs("exact", _builders(), 32, "joint") == "exact"  # joint: the kept pairs
     with pytest.raises(ValueError, match="pairs='exact'"):
         check_pairs("dense", _builders(), 1024, "decentralized")
     with pytest.raises(ValueError, match="VelocityLimit or InputBound"):
@@ -339,8 +338,10 @@ def test_cbfshield_takes_the_pairs_keyword() -> None:
             CBFShield.for_env(
                 paper, mode="decentralized", pairs="exact", compile=True, connectivity_edges="mst"
             )
-        with pytest.raises(ValueError, match="mode='joint' needs pairs='dense'"):
-            CBFShield.for_env(paper, mode="joint", pairs="exact", connectivity_edges="mst")
+        assert (
+            CBFShield.for_env(paper, mode="joint", pairs="exact", connectivity_edges="mst").pairs
+            == "exact"
+        )
     x, v, obs = _state(2, 80, seed=19, spacing=1.5)
     u = _converging(x, v)
     with pytest.raises(ValueError, match="pairs='dense'"):

@@ -39,7 +39,7 @@ from safe_coverage.shield import certificate as cert
 from safe_coverage.shield.constraints.base import ConstraintBuilder
 from safe_coverage.shield.constraints.neighbours import Neighbours, check_pairs
 from safe_coverage.shield.constraints.rows import Rows, dot, sqnorm, unit_rows
-from safe_coverage.shield.constraints.state import PairIndex, ShieldState
+from safe_coverage.shield.constraints.state import PairIndex, PairList, ShieldState
 from safe_coverage.shield.dynamics import DoubleIntegrator
 from safe_coverage.shield.qp import QPProblem
 
@@ -173,7 +173,8 @@ class BuildStage:
             the band next to a barrier) and is kept so, and such a problem keeps every row.
         pairs: the pair structure (`constraints.neighbours.PAIR_RULES`): `"dense"` (every
             pair, the `PairIndex` handed to `state`), `"exact"` / `"one_step"` (the sparse
-            `Neighbours` of each step, decentralized mode), `"auto"` (`resolve_pairs`).
+            `Neighbours` of each step: the slots in decentralized mode, the `PairList` of
+            the slots in joint mode), `"auto"` (`resolve_pairs`).
         n_agents: the team size `"auto"` resolves with, and the options are checked
             against (`check_pairs`); `None`: `"auto"` means `"dense"`.
     """
@@ -248,8 +249,10 @@ class BuildStage:
                     "(a VelocityLimit or InputBound is needed for the cut radii)"
                 )
             state.neighbours = Neighbours.search(
-                state.xi, obs, self.builders, self.pairs, rho, self.dynamics.dt
+                state.xi, obs, self.builders, self.pairs, rho, self.dynamics.dt, joint=not self.local
             )
+            if not self.local:  # joint rows on the pairs of the slots (docs/shield.md)
+                state.pairs = PairList.from_neighbours(state.neighbours)
         return state
 
     def reach(self, state: ShieldState) -> Tensor | float | None:
@@ -440,8 +443,10 @@ class BuildStage:
         `parts`: per builder `(coupling, n_entities, rows_per_entity)`.
         """
         key = (tuple(parts), str(state.device), state.dtype)
-        # compiled: constants of the graph (no cache, whose mutation would force a recompile)
-        lay = None if torch.compiler.is_compiling() else self._layouts.get(key)
+        # compiled: constants of the graph (no cache, whose mutation would force a recompile);
+        # sparse pairs: the pair list changes every step (no cache)
+        cache = not torch.compiler.is_compiling() and not state.sparse
+        lay = self._layouts.get(key) if cache else None
         if lay is None:
             dev, dt = state.device, state.dtype
             ia, ib, sb = [], [], []
@@ -460,7 +465,7 @@ class BuildStage:
             else:
                 e = torch.zeros(0, dtype=torch.long, device=dev)
                 lay = (e, e, torch.zeros(0, dtype=dt, device=dev))
-            if not torch.compiler.is_compiling():
+            if cache:
                 self._layouts[key] = lay
         return lay
 

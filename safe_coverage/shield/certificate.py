@@ -97,11 +97,12 @@ def stack_quadratics(
         parts_a.append(a.reshape(shape))
         parts_b.append(b.reshape(shape))
         parts_c.append(c.reshape(shape))
-    if local and state.neighbours is not None:
+    if state.neighbours is not None:  # joint: [B, N] more conditions, decentralized: [B, N, 1]
         a, b, c = cut_proof(state, direction)
-        parts_a.append(a)
-        parts_b.append(b)
-        parts_c.append(c)
+        shape = (state.batch_size, state.n_agents, -1) if local else (state.batch_size, -1)
+        parts_a.append(a.reshape(shape))
+        parts_b.append(b.reshape(shape))
+        parts_c.append(c.reshape(shape))
     if not parts_a:
         z = state.xi.new_zeros(
             (state.batch_size, state.n_agents, 0) if local else (state.batch_size, 0)
@@ -137,8 +138,8 @@ def stack_tightenings(
             quad = builder.local_quadratic if local else builder.quadratic
             t = torch.zeros_like(quad(state, torch.zeros_like(state.u_stop))[2])
         parts.append(t.reshape(shape))
-    if local and state.neighbours is not None:  # the cut's proof is not tightened
-        parts.append(state.xi.new_zeros(state.batch_size, state.n_agents, 1))
+    if state.neighbours is not None:  # the cut's proof is not tightened
+        parts.append(state.xi.new_zeros(state.batch_size, state.n_agents, 1).reshape(shape))
     return torch.cat(parts, -1)
 
 

@@ -40,6 +40,10 @@ from safe_coverage.shield.solve import SolveStrategy
 
 __all__ = ["MODES", "ShieldKeys", "ShieldOptions", "resolve", "resolve_backend", "robust_builders"]
 
+#: `generation_rounds=None` in joint mode with sparse pairs: rounds of constraint generation
+#: before every kept row (docs/backends.md, "Large teams, joint mode").
+SPARSE_JOINT_ROUNDS = 4
+
 MODES = ("joint", "decentralized")
 
 
@@ -144,7 +148,7 @@ def resolve(
     qp_tightening: float = 1e-9,
     unsafe_tol: float | None = None,
     intervention_tol: float = 1e-9,
-    generation_rounds: int = 1,
+    generation_rounds: int | None = None,
     dtype: torch.dtype = torch.float64,
     compile: bool = False,
     disturbance: Disturbance | None = None,
@@ -191,7 +195,10 @@ def resolve(
         intervention_tol: `shield_intervened` is `correction > intervention_tol`.
         generation_rounds: rounds of constraint generation before the QP is solved with
             every (non-redundant) row: first only the rows the nominal violates, then
-            those the answer violates. Exact; `0` solves with every row at once. (A
+            those the answer violates. Exact; `0` solves with every row at once. `None`:
+            1, and `SPARSE_JOINT_ROUNDS` in joint mode with sparse pairs (there the last
+            round's every kept row is thousands of rows, most of them the agents' input
+            and speed polygons; the rows that matter are found in one or two rounds). (A
             backend's own strategy may not need it: the torch backend's decentralized
             planar method only ever looks at the most violated row.)
         dtype: the internal computing dtype; only `torch.float64` is accepted (see
@@ -309,11 +316,13 @@ def resolve(
         raise ValueError(
             f"CBFShield output keys must be distinct from each other and from action_key, got {outs}"
         )
-    generation_rounds = check_int("CBFShield", "generation_rounds", generation_rounds, minimum=0)
     try:
         rule = check_pairs(pairs, constraints, n_agents, mode)
     except ValueError as err:
         raise ValueError(f"CBFShield: {err}") from None
+    if generation_rounds is None:
+        generation_rounds = SPARSE_JOINT_ROUNDS if mode == "joint" and rule != "dense" else 1
+    generation_rounds = check_int("CBFShield", "generation_rounds", generation_rounds, minimum=0)
     if compile and rule != "dense":
         raise ValueError(
             f"CBFShield(compile=True) runs the dense pair structure only, got pairs={pairs!r} "

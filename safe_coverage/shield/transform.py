@@ -117,7 +117,7 @@ class CBFShield(Transform):
         qp_tightening: float = 1e-9,
         unsafe_tol: float | None = None,
         intervention_tol: float = 1e-9,
-        generation_rounds: int = 1,
+        generation_rounds: int | None = None,
         dtype: torch.dtype = torch.float64,
         compile: bool = False,
         disturbance: Disturbance | None = None,

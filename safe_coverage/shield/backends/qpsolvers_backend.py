@@ -59,6 +59,12 @@ __all__ = [
 ]
 
 
+#: Problems with at least this many variables (joint mode from 32 agents) go to the solvers
+#: that take sparse input as `scipy.sparse.csc_matrix` (`QPSolversBackend.sparse_min_vars`);
+#: smaller ones as dense arrays, as before (the paper's teams: the same numbers).
+SPARSE_MIN_VARS = 64
+
+
 class QPSolversBackend(QPBackend):
     """Loop over the batch, one `qpsolvers.solve_problem` call per QP.
 
@@ -75,6 +81,11 @@ class QPSolversBackend(QPBackend):
     batched: ClassVar[bool] = False
     #: The native solver's time-limit setting (seconds), given the rest of the budget.
     native_time_limit: ClassVar[str | None] = None
+    #: The solver takes `scipy.sparse.csc_matrix` data (qpsolvers' `sparse_solvers`).
+    sparse_input: ClassVar[bool] = False
+    #: From this many variables a problem goes in sparse (`sparse_input` backends only);
+    #: an instance may set its own (`math.inf`: always dense, `0`: always sparse).
+    sparse_min_vars: float = SPARSE_MIN_VARS
     #: Exceptions from a solver that mean "this problem failed", not "the code is wrong".
     _problem_errors: ClassVar[tuple[type[BaseException], ...]] = (
         ArithmeticError,
@@ -111,6 +122,14 @@ class QPSolversBackend(QPBackend):
         """Keyword arguments forwarded to `qpsolvers.solve_problem`."""
         return dict(self.settings)
 
+    def goes_sparse(self, n_vars: int) -> bool:
+        """Whether a problem of `n_vars` variables is handed over as sparse matrices."""
+        return self.sparse_input and n_vars >= self.sparse_min_vars
+
+    def sparse_kwargs(self) -> dict[str, Any]:
+        """`solver_kwargs` for sparse input (default: the same)."""
+        return self.solver_kwargs()
+
     def _status(self, solution: Any) -> QPStatus:
         """Map a `qpsolvers.Solution` to a `QPStatus`."""
         if solution.found:
@@ -123,7 +142,8 @@ class QPSolversBackend(QPBackend):
         """Solve one QP (active rows only, `G` has at least one row).
 
         Args:
-            P, q, G, h: the problem (float64).
+            P, q, G, h: the problem (float64, dense; from `sparse_min_vars` variables a
+                `sparse_input` solver gets `P` and `G` as `scipy.sparse.csc_matrix`).
             time_left: seconds left of the call's budget (`inf`: none).
 
         Returns:
@@ -131,7 +151,10 @@ class QPSolversBackend(QPBackend):
         """
         from qpsolvers import Problem, solve_problem
 
-        kwargs = self.solver_kwargs()
+        sparse = self.goes_sparse(q.shape[0])
+        kwargs = self.sparse_kwargs() if sparse else self.solver_kwargs()
+        if sparse:
+            P, G = _csc(P), _csc(G)
         key = self.native_time_limit
         if key is not None and math.isfinite(time_left):
             own = kwargs.get(key) or math.inf  # OSQP: 0 disables its limit
@@ -190,6 +213,13 @@ class QPSolversBackend(QPBackend):
             z=torch.from_numpy(z).to(dev, problem.dtype),
             info=info,
         )
+
+
+def _csc(A: np.ndarray) -> Any:
+    """`A` as a `scipy.sparse.csc_matrix` (its zeros dropped)."""
+    import scipy.sparse
+
+    return scipy.sparse.csc_matrix(A)
 
 
 def _count(status: np.ndarray, code: QPStatus) -> int:
@@ -346,6 +376,22 @@ def proxqp_dense_qp(
     return qp
 
 
+def proxqp_sparse_qp(
+    P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, settings: dict[str, Any]
+) -> Any:
+    """`proxqp_dense_qp` on ProxQP's sparse solver (`proxqp.sparse.QP`), `P` and `G` as
+    `scipy.sparse.csc_matrix`: the same settings, the same problem."""
+    import proxsuite
+
+    qp = proxsuite.proxqp.sparse.QP(q.shape[0], 0, G.shape[0])
+    for key, value in settings.items():
+        if key == "initial_guess" and isinstance(value, str):
+            value = getattr(proxsuite.proxqp.InitialGuess, value)
+        setattr(qp.settings, key, value)
+    qp.init(_csc(P), q, None, None, _csc(G), np.full(h.shape, -np.inf), h)
+    return qp
+
+
 def proxqp_status(results: Any) -> QPStatus:
     """Map `proxqp` results to a `QPStatus`."""
     import proxsuite
@@ -379,6 +425,7 @@ class ProxQPBackend(QPSolversBackend):
     name = "proxqp"
     solver = "proxqp"
     native_module = "proxsuite"
+    sparse_input = True
     default_settings: ClassVar[dict[str, Any]] = dict(PROXQP_SETTINGS)
     iteration_caps: ClassVar[dict[str, bool]] = PROXQP_CAPS
 
@@ -391,7 +438,10 @@ class ProxQPBackend(QPSolversBackend):
     def _solve_one(
         self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, time_left: float
     ) -> tuple[np.ndarray | None, np.ndarray | None, QPStatus, float]:
-        qp = proxqp_dense_qp(P, q, G, h, self.settings)
+        if self.goes_sparse(q.shape[0]):
+            qp = proxqp_sparse_qp(P, q, G, h, self.settings)
+        else:
+            qp = proxqp_dense_qp(P, q, G, h, self.settings)
         t0 = time.perf_counter()
         qp.solve()
         elapsed = time.perf_counter() - t0
@@ -414,6 +464,7 @@ class PIQPBackend(QPSolversBackend):
     name = "piqp"
     solver = "piqp"
     native_module = "piqp"
+    sparse_input = True
     default_settings: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-12,
         "eps_rel": 0.0,
@@ -423,6 +474,13 @@ class PIQPBackend(QPSolversBackend):
         "backend": "dense",
     }
     iteration_caps: ClassVar[dict[str, bool]] = {"max_iter": False}
+
+    def sparse_kwargs(self) -> dict[str, Any]:
+        """Sparse input runs PIQP's sparse backend (the dense one refuses csc matrices)."""
+        kwargs = self.solver_kwargs()
+        if kwargs.get("backend", "dense") == "dense":
+            kwargs["backend"] = "sparse"
+        return kwargs
 
     @classmethod
     def native_settings(cls) -> frozenset[str]:
@@ -453,6 +511,7 @@ class OSQPBackend(QPSolversBackend):
     name = "osqp"
     solver = "osqp"
     native_module = "osqp"
+    sparse_input = True
     default_settings: ClassVar[dict[str, Any]] = {
         "eps_abs": 1e-9,
         "eps_rel": 1e-9,
@@ -491,6 +550,7 @@ class ClarabelBackend(QPSolversBackend):
     name = "clarabel"
     solver = "clarabel"
     native_module = "clarabel"
+    sparse_input = True
     default_settings: ClassVar[dict[str, Any]] = {
         "tol_feas": 1e-11,
         "tol_gap_abs": 1e-11,

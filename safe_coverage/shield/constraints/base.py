@@ -334,6 +334,12 @@ class ConstraintBuilder(nn.Module):
         """
         return None
 
+    def joint_search_radius(self, reach: float, dt: float) -> float | None:
+        r"""Joint mode with sparse pairs: the radius within which the builder's
+        `joint_requirement` reads pairs (beyond `cut_radius`, which covers its rows), or
+        `None` (default: no requirement beyond the rows)."""
+        return None
+
     def local_margin(self, state: ShieldState, u: Tensor) -> Tensor:
         """Decentralized certificate of agent `i`, `[B, N, c]` (depends on `u_i` only).
 

@@ -71,9 +71,12 @@ class CollisionBuilder(ConstraintBuilder):
         return state.pair_dist2 - (2 * self.uav_radius) ** 2
 
     def active(self, state: ShieldState) -> Tensor:
-        """`[B, P]` bool: the pair is constrained this step."""
+        """`[B, P]` bool: the pair is constrained this step (sparse pairs in joint mode: the
+        pairs within `cut_radius`, which is at most `neighbour_radius`)."""
 
         def build() -> Tensor:
+            if state.neighbours is not None:  # sparse pairs (joint mode): within the cut
+                return state.pair_dist2 <= state.neighbours.cut(self) ** 2
             if self.neighbour_radius is None:
                 return torch.ones_like(state.pair_dist2, dtype=torch.bool)
             return state.pair_dist2 <= self.neighbour_radius**2

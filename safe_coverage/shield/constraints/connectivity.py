@@ -59,7 +59,7 @@ from torch import Tensor
 from .._checks import check_int
 from ._polygon import POLYGON_SHRINK, chord_fan
 from .base import ConstraintBuilder, Rows, ShieldState, check_positive, dot, first_crossing, sqnorm
-from .neighbours import spanning_forest_slots
+from .neighbours import CUT_MARGIN, spanning_forest_slots
 
 __all__ = [
     "ConnectivityBuilder",
@@ -494,6 +494,16 @@ class ConnectivityBuilder(ConstraintBuilder):
         if self.edges == "critical" or self.linearization == "tangent":
             return None
         return self.neighbour_radius
+
+    def joint_search_radius(self, reach: float, dt: float) -> float | None:
+        r"""Joint mode: the predicted graph (`joint_requirement`, radius at most `comm_radius`)
+        gains an edge only between agents within $R_c + 2 \Delta t^2 \rho$ now (one step
+        closes a pair by at most $\Delta t^2 \|\delta_i - \delta_j\| \le 2 \Delta t^2 \rho$), so
+        the sparse pairs hold every pair within that radius: the requirement then reads
+        the same graph as with every pair."""
+        if not self.check_graph:
+            return None
+        return self.comm_radius + 2.0 * dt * dt * reach * (1 + CUT_MARGIN)
 
     def local_active(self, state: ShieldState) -> Tensor:
         """Sparse: `[B, N, k]` bool, the slot's edge is maintained this step (the spanning

@@ -57,7 +57,8 @@ __all__ = [
 PAIR_RULES = ("auto", "dense", "exact", "one_step")
 
 #: `pairs="auto"`: the dense `PairIndex` up to this many agents (the paper's teams, bit-for-bit
-#: as before), the exact cut above it (decentralized mode).
+#: as before), the exact cut above it (decentralized mode; joint mode takes `"exact"` when
+#: asked for it).
 DENSE_MAX_AGENTS = 64
 
 #: `pairs="dense"` is refused above this many agents: its triangles `[P, N-2]` alone take
@@ -109,13 +110,13 @@ def check_pairs(pairs: str, builders: Sequence, n_agents: int, mode: str) -> str
             raise ValueError(
                 f"pairs='dense' with n_agents={n_agents}: the dense pair index takes O(N^3) "
                 f"memory (refused above {DENSE_REFUSE_AGENTS} agents); use pairs='exact' "
-                "(decentralized mode)"
+                "(either mode)"
             )
         return rule
-    if mode != "decentralized":
+    if mode not in ("decentralized", "joint"):
         raise ValueError(
             f"pairs={pairs!r} (the sparse pair structure) is implemented for "
-            f"mode='decentralized'; mode={mode!r} needs pairs='dense'"
+            f"mode='decentralized' and mode='joint'; mode={mode!r} needs pairs='dense'"
         )
     if not any(b.bounds_reach() for b in builders):
         raise ValueError(
@@ -173,10 +174,20 @@ class Neighbours:
 
     @classmethod
     def search(
-        cls, xi: Tensor, obstacles: Tensor, builders: Sequence, rule: str, reach: float, dt: float
+        cls,
+        xi: Tensor,
+        obstacles: Tensor,
+        builders: Sequence,
+        rule: str,
+        reach: float,
+        dt: float,
+        *,
+        joint: bool = False,
     ) -> Neighbours:
         """The structure for `xi [B, N, 2]`, `obstacles [B, K, 2]` and the builders' cut radii
-        (`ConstraintBuilder.cut_radius(reach, dt, rule)`)."""
+        (`ConstraintBuilder.cut_radius(reach, dt, rule)`). `joint`: the search radius also
+        covers every builder's `joint_search_radius` (the pairs a joint requirement reads,
+        e.g. the predicted communication graph)."""
         cuts: dict[int, float] = {}
         radius, obstacle_radius = 0.0, 0.0
         for b in builders:
@@ -186,6 +197,8 @@ class Neighbours:
             cuts[id(b)] = r
             if b.coupling == "pair":
                 radius = max(radius, r)
+                if joint:
+                    radius = max(radius, b.joint_search_radius(reach, dt) or 0.0)
             elif b.reads_obstacles:
                 obstacle_radius = max(obstacle_radius, r)
         other, valid, diff, dist2 = radius_search(xi, radius)

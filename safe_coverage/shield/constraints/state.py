@@ -20,7 +20,7 @@ from safe_coverage.shield.dynamics import DoubleIntegrator
 from .neighbours import Neighbours
 from .rows import sqnorm
 
-__all__ = ["PairIndex", "ShieldState"]
+__all__ = ["PairIndex", "PairList", "ShieldState"]
 
 
 class PairIndex:
@@ -91,6 +91,39 @@ class PairIndex:
         for k, v in tensors.items():
             setattr(self, k, v)
         return self
+
+
+class PairList:
+    """The pairs `i < j` of a sparse step in joint mode: the union over the batch of the
+    neighbour slots (`Neighbours`), in row-major order like `PairIndex`.
+
+    Joint-mode builders read pairs through `ShieldState.pairwise`, `pair_diff`, `dist2`
+    and `pairs_to_matrix`, which need `i` and `j` only; a pair of the list that is not a
+    slot of some environment is a true pair there too (its rows are the dense ones).
+    The per-agent slot tensors of `PairIndex` do not exist here (decentralized mode reads
+    the slots themselves).
+
+    Attributes:
+        n: the number of agents.
+        i, j: `[P]` int64, `i < j`.
+    """
+
+    def __init__(self, n: int, i: Tensor, j: Tensor) -> None:
+        self.n, self.i, self.j = int(n), i, j
+
+    @property
+    def n_pairs(self) -> int:
+        return self.i.numel()
+
+    @classmethod
+    def from_neighbours(cls, nb: Neighbours) -> PairList:
+        """The slots `(a, other)` with `a < other` of any environment."""
+        B, N, k = nb.other.shape
+        me = torch.arange(N, device=nb.other.device).view(1, N, 1)
+        key = torch.where(nb.valid & (me < nb.other), me * N + nb.other, -1)
+        key = torch.unique(key.reshape(-1))  # sorted
+        key = key[key >= 0]
+        return cls(N, key // N, key % N)
 
 
 _PAIR_CACHE: dict[tuple[int, str, torch.dtype], PairIndex] = {}
@@ -280,11 +313,16 @@ class ShieldState:
 
     @property
     def dist2(self) -> Tensor:
-        """$\\|\\xi_i - \\xi_j\\|^2$ as a full `[B, N, N]` matrix (diagonal 0)."""
+        """$\\|\\xi_i - \\xi_j\\|^2$ as a full `[B, N, N]` matrix (diagonal 0; sparse pairs:
+        `inf` for the pairs outside the list)."""
 
         def full() -> Tensor:
             B, N = self.batch_size, self.n_agents
-            out = self.xi.new_zeros(B, N, N)
+            if self.sparse:  # pairs outside the list: no edge (their distance exceeds it)
+                out = self.xi.new_full((B, N, N), math.inf)
+                out.diagonal(dim1=1, dim2=2).zero_()
+            else:
+                out = self.xi.new_zeros(B, N, N)
             out[:, self.pairs.i, self.pairs.j] = self.pair_dist2
             out[:, self.pairs.j, self.pairs.i] = self.pair_dist2
             return out
