@@ -14,11 +14,21 @@ the batch time is extrapolated linearly (marked ``*`` in the table and
 ``"extrapolated_from"`` in the JSON); their disagreement and failure rate are measured
 on that subset.
 
+``--joint-scale`` is the sparse, large-team section: whole joint shield steps (one QP over
+the 2N inputs of one env of ``make_config("swarmN")``, spanning-tree connectivity edges) on
+states of a shielded rollout, for every backend that runs, with the dense pairs
+(``pairs="dense"``, up to ``--joint-dense-max`` agents) and the sparse ones
+(``pairs="exact"``), the sparse-input backends both with ``scipy.sparse.csc_matrix`` input
+(their default from 64 variables) and with dense arrays. It reports the median ms per step,
+the QP stage's share, the rows of the largest QP call and the largest difference from the
+reference action (DAQP with the dense pairs where they run, else with the sparse ones).
+
 Usage::
 
     python benchmarks/bench_qp.py                       # default sweep
     python benchmarks/bench_qp.py --batch-sizes 1 64 --repeats 3 --backends torch daqp
     python benchmarks/bench_qp.py --native-defaults     # loop backends at solver defaults
+    OMP_NUM_THREADS=1 python benchmarks/bench_qp.py --joint-scale --threads 1 --markdown
 """
 
 from __future__ import annotations
@@ -224,6 +234,146 @@ def _shape(text: str) -> tuple[int, int]:
     return int(n), int(m)
 
 
+# --- the sparse, large-team section: whole joint shield steps ----------------------------------
+def _joint_states(n: int, seed: int):
+    """`(x, v, obstacles, cfg, env)` of one env of `swarmN` after six steps of a
+    decentralized-shielded random rollout (a safe state, in motion)."""
+    from torchrl.envs import TransformedEnv
+
+    from safe_coverage.envs import CoverageEnv, make_config
+    from safe_coverage.shield import CBFShield
+
+    cfg = make_config(f"swarm{n}")
+    env = CoverageEnv(cfg, num_envs=1, seed=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sh = CBFShield.for_env(env, mode="decentralized", connectivity_edges="mst")
+    tenv = TransformedEnv(env, sh)
+    gen = torch.Generator().manual_seed(seed)
+    td = tenv.reset()
+    for _ in range(6):
+        x = td["agents", "position"]
+        td["agents", "action"] = cfg.u_max * (2 * torch.rand(x.shape, generator=gen) - 1).to(
+            x.dtype
+        )
+        td = tenv.step(td)["next"]
+    x, v = td["agents", "position"], td["agents", "velocity"]
+    return x, v, td["obstacle_position"], cfg, env
+
+
+def _joint_nominal(name: str, x, v, cfg, seed: int) -> torch.Tensor:
+    if name == "random":
+        gen = torch.Generator().manual_seed(seed + 7)
+        return 2 * cfg.u_max * (torch.rand(x.shape, generator=gen, dtype=torch.float64) - 0.5)
+    to_c = x.mean(1, keepdim=True) - x  # converging: full acceleration to the centre
+    return 2 * cfg.u_max * to_c / to_c.norm(dim=-1, keepdim=True).clamp_min(1e-9) - v / cfg.dt
+
+
+def run_joint_scale(args: argparse.Namespace) -> dict[str, Any]:
+    from safe_coverage.shield import CBFShield
+
+    names = args.backends or [
+        b for b in available_backends() if b not in ("native", "proxqp-batch")
+    ]
+    rows: list[dict[str, Any]] = []
+    for n in args.joint_sizes:
+        x, v, obs, cfg, env = _joint_states(n, args.seed)
+        variants: list[tuple[str, str, str]] = []  # (backend, pairs, matrices)
+        for name in names:
+            sparse_in = bool(getattr(get_backend(name), "sparse_input", False))
+            pair_rules = ["exact"] + (["dense"] if n <= args.joint_dense_max else [])
+            for pairs in pair_rules:
+                variants.append((name, pairs, "csc" if sparse_in else "dense"))
+                if sparse_in:
+                    variants.append((name, pairs, "dense"))
+        ref_pairs = "dense" if n <= args.joint_dense_max else "exact"
+        for nominal in args.joint_nominals:
+            u = _joint_nominal(nominal, x, v, cfg, args.seed)
+            ref = None
+            for name, pairs, matrices in [("daqp", ref_pairs, "dense"), *variants]:
+                backend = get_backend(name)
+                if matrices == "dense" and hasattr(backend, "sparse_min_vars"):
+                    backend.sparse_min_vars = float("inf")
+                try:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        sh = CBFShield.for_env(
+                            env,
+                            mode="joint",
+                            backend=backend,
+                            pairs=pairs,
+                            connectivity_edges="mst",
+                        )
+                except (ValueError, ImportError) as err:
+                    print(f"  skip {name} pairs={pairs} at N={n}: {err}")
+                    continue
+                times, qp_times = [], []
+                out = sh.filter(u, x, v, obs)  # warm-up (and the dense pair index, built once)
+                for _ in range(args.repeats):
+                    t0 = time.perf_counter()
+                    out = sh.filter(u, x, v, obs)
+                    times.append(time.perf_counter() - t0)
+                    qp_times.append(out.info["time_qp"])
+                if ref is None:
+                    ref = out.action
+                    continue
+                row = {
+                    "n_agents": n,
+                    "nominal": nominal,
+                    "backend": name,
+                    "pairs": pairs,
+                    "matrices": matrices,
+                    "median_ms": 1e3 * statistics.median(times),
+                    "median_qp_ms": 1e3 * statistics.median(qp_times),
+                    "qp_rows": int(out.info["qp_rows"]),
+                    "qp_calls": int(out.info["qp_calls"]),
+                    "intervened": int(out.intervened.sum()),
+                    "fallback": bool(out.fallback.any()),
+                    "max_abs_diff_vs_ref": float((out.action - ref).abs().max()),
+                    "repeats": args.repeats,
+                }
+                rows.append(row)
+                print(
+                    f"N={n:<4} {nominal:<10} {name:<9} pairs={pairs:<5} {matrices:<5} "
+                    f"{row['median_ms']:9.1f} ms  qp {row['median_qp_ms']:8.1f} ms  "
+                    f"rows {row['qp_rows']:>5}  fallback {row['fallback']!s:<5} "
+                    f"|a-ref| {row['max_abs_diff_vs_ref']:.1e}",
+                    flush=True,
+                )
+    return {
+        "meta": {
+            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+            "load_average_at_end": os.getloadavg() if hasattr(os, "getloadavg") else None,
+            "reference": f"daqp, pairs='dense' up to {args.joint_dense_max} agents, else 'exact'",
+            "unavailable_backends": unavailable_backends(),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        },
+        "results": rows,
+    }
+
+
+def joint_markdown_table(result: dict[str, Any]) -> str:
+    """The `--joint-scale` results as a Markdown table (what ``docs/backends.md`` quotes)."""
+    lines = [
+        "| N | nominal | backend | pairs | matrices | ms / step | of which QP | rows | "
+        "max abs diff vs ref | fallback |",
+        "|---:|---|---|---|---|---:|---:|---:|---:|---|",
+    ]
+    for r in result["results"]:
+        lines.append(
+            f"| {r['n_agents']} | {r['nominal']} | {r['backend']} | {r['pairs']} | "
+            f"{r['matrices']} | {r['median_ms']:.1f} | {r['median_qp_ms']:.1f} | {r['qp_rows']} | "
+            f"{r['max_abs_diff_vs_ref']:.1e} | {'yes' if r['fallback'] else 'no'} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -248,9 +398,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)"
     )
+    parser.add_argument(
+        "--joint-scale",
+        action="store_true",
+        help="the sparse, large-team section (joint shield steps)",
+    )
+    parser.add_argument("--joint-sizes", type=int, nargs="+", default=[64, 256])
+    parser.add_argument(
+        "--joint-dense-max", type=int, default=64, help="pairs='dense' up to this many agents"
+    )
+    parser.add_argument(
+        "--joint-nominals",
+        nargs="+",
+        default=["random", "converging"],
+        choices=["random", "converging"],
+    )
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.joint_scale:
+        out = args.out
+        if out == parser.get_default("out"):
+            out = out.with_name("bench_qp_joint_scale.json")
+        result = run_joint_scale(args)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        if args.markdown:
+            print(joint_markdown_table(result))
+        print(f"# wrote {out}")
+        return
     print(HEADER)
     result = run(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
