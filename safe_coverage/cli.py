@@ -200,11 +200,8 @@ def _claim_outputs(args: argparse.Namespace, *paths: Path) -> None:
 
 def cmd_rollout(args: argparse.Namespace) -> int:
     """Run a controller on a scenario; print and write its metrics and a picture."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-    from tqdm import tqdm
-
     from .envs import CoverageEnv, make_config
-    from .evaluation import aggregate, episode_metrics
+    from .evaluation import aggregate, run_episodes
     from .shield import ShieldSpec, shielded_env
     from .viz import animate_trajectory, plot_trajectory
 
@@ -238,14 +235,10 @@ def cmd_rollout(args: argparse.Namespace) -> int:
             raise CLIError(str(exc)) from None
     policy = _make_policy(args.policy, env, args.scenario, spec, options)
     t0 = time.perf_counter()
-    # disable=None: a bar on a terminal only, none in a captured log
-    with tqdm(total=config.max_steps, desc=f"rollout {args.policy} on ({args.scenario})",
-              disable=True if args.quiet else None) as bar:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(config.max_steps, policy, break_when_any_done=False,
-                                  callback=lambda env_, td: bar.update(1))
-        bar.update(rollout.shape[1] - bar.n)  # the callback runs between steps, not after the last
-    per_episode = episode_metrics(rollout, config.coverage_target)
+    per_episode, rollout = run_episodes(
+        env, policy, max_steps=config.max_steps, coverage_target=config.coverage_target,
+        deterministic=True,
+        progress=None if args.quiet else f"rollout {args.policy} on ({args.scenario})")
     agg = aggregate(per_episode)
     elapsed = time.perf_counter() - t0
     names = list(per_episode)

@@ -302,6 +302,27 @@ def test_rollout_sets_a_tuple_field(tmp_path, capsys, monkeypatch):
     assert "20/20" in err  # the progress bar reaches the horizon
 
 
+def test_rollout_runs_its_episodes_through_run_episodes(tmp_path, capsys, monkeypatch):
+    """`rollout` evaluates with `run_episodes` (the one rollout routine); --quiet draws no
+    bar even on a terminal."""
+    import safe_coverage.evaluation as evaluation
+
+    calls = []
+    real = evaluation.run_episodes
+
+    def spy(env, policy, **kw):
+        calls.append(kw)
+        return real(env, policy, **kw)
+
+    monkeypatch.setattr(evaluation, "run_episodes", spy)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert main(["rollout", "--episodes", "2", "--max-steps", "5", "--quiet",
+                 "--out", str(tmp_path / "r")]) == 0
+    assert calls == [{"max_steps": 5, "coverage_target": calls[0]["coverage_target"],
+                      "deterministic": True, "progress": None}]
+    assert "5/5" not in capsys.readouterr().err
+
+
 # --- 5. errors ---------------------------------------------------------------------------------
 def test_argparse_errors_are_one_line_with_status_2(capsys):
     line = _error(capsys, ["rollout", "--scenario", "q"])

@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
 
 __all__ = ["episode_metrics", "aggregate", "format_mean_ci", "run_episodes", "METRIC_NAMES",
            "first_episode_end"]
@@ -152,15 +153,21 @@ def run_episodes(
     max_steps: int | None = None,
     coverage_target: float | None = None,
     deterministic: bool = True,
+    progress: str | None = None,
 ) -> tuple[dict[str, torch.Tensor], TensorDictBase]:
     """Roll out one episode per batch entry of `env` and compute `episode_metrics`.
+
+    Every rollout of a batch of evaluation episodes (the command line's `rollout` and
+    `demo`, the Table I cells, the trainer's evaluation) runs through this function.
 
     Args:
         env: a (possibly transformed) coverage env with `config`.
         policy: a TensorDict policy (`None`: random actions).
         max_steps: rollout length (default: the env's `max_steps`).
         coverage_target: C* (default: from the env's config).
-        deterministic: evaluate with `ExplorationType.DETERMINISTIC`.
+        deterministic: evaluate with `ExplorationType.DETERMINISTIC` (else `RANDOM`).
+        progress: a label: show a progress bar of the steps under it, on a terminal
+            only (none in a captured log); `None`: no bar.
 
     Returns:
         `(metrics, rollout)`.
@@ -171,6 +178,10 @@ def run_episodes(
     steps = max_steps or cfg.max_steps
     target = coverage_target if coverage_target is not None else cfg.coverage_target
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    with torch.no_grad(), set_exploration_type(mode):
-        rollout = env.rollout(steps, policy, break_when_any_done=False)
+    # disable=None: a bar on a terminal only; disable=True: none at all
+    with tqdm(total=steps, desc=progress, disable=True if progress is None else None) as bar:
+        with torch.no_grad(), set_exploration_type(mode):
+            rollout = env.rollout(steps, policy, break_when_any_done=False,
+                                  callback=lambda env_, td: bar.update(1))
+        bar.update(rollout.shape[1] - bar.n)  # the callback runs between steps, not after the last
     return episode_metrics(rollout, target), rollout
