@@ -6,12 +6,15 @@ keyword arguments; the names are what `safe-coverage rollout --policy` and
 `safe-coverage evaluate --algos` accept (`NAME+shield` runs it behind the shield;
 `safe_coverage.policies.factory` builds both for a scenario). The lookahead planner's
 candidate rules are named by the grammar of `safe_coverage.policies.candidates`.
+`CostAssignmentPolicy` is the assignment rule with a weighted cost, whose weights the `cem`
+algorithm learns (`safe_coverage.algorithms.cem`); it is not in the registry.
 """
 
 from __future__ import annotations
 
 from .assignment import AssignmentPolicy, GreedyAssignmentPolicy, HungarianAssignmentPolicy
 from .candidates import default_candidates, make_candidates
+from .cost_assignment import CostAssignmentPolicy
 from .gradient import GradientCoveragePolicy
 from .lookahead import LookaheadPlanner
 from .registry import CONTROLLERS, controller_names, make_controller
@@ -19,6 +22,7 @@ from .registry import CONTROLLERS, controller_names, make_controller
 __all__ = [
     "CONTROLLERS",
     "AssignmentPolicy",
+    "CostAssignmentPolicy",
     "GradientCoveragePolicy",
     "GreedyAssignmentPolicy",
     "HungarianAssignmentPolicy",
