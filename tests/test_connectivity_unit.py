@@ -587,3 +587,23 @@ def test_conservative_pair_rows_are_the_chord_fan_of_the_disc(error):
         assert torch.allclose(rows.g[0, p], 0.25 * n, atol=1e-12, rtol=0), p
         assert torch.allclose(rows.h[0, p], slack, atol=1e-12, rtol=0), p
         assert rows.mask[0, p].tolist() == [p != 1] * 2
+
+
+def test_one_reachability_routine_for_the_env_and_the_shield():
+    from safe_coverage.envs.graph import DENSE_REACHABILITY_MAX, is_connected, reachability
+    from safe_coverage.shield.constraints.connectivity import graph_reachability
+
+    g = torch.Generator().manual_seed(3)
+    for n in (*range(1, 12), 17, 33, DENSE_REACHABILITY_MAX, DENSE_REACHABILITY_MAX + 3):
+        p = torch.linspace(0.02, 0.6, 4).view(4, 1, 1, 1)  # sparse graphs split, dense ones don't
+        w = torch.rand(4, 2, n, n, generator=g, dtype=D) * (torch.rand(4, 2, n, n, generator=g) < p)
+        adj = w.triu(1) + w.triu(1).transpose(-1, -2)  # weighted, batched [4, 2]
+        reach = reachability(adj)
+        if n <= DENSE_REACHABILITY_MAX:
+            assert torch.equal(reach, graph_reachability(adj > 0))
+        assert torch.equal(is_connected(adj), graph_connected(adj > 0))
+        assert torch.equal(graph_connected(adj > 0), reach[..., 0, :].all(-1))
+        for a, b in itertools.product(range(4), range(2)):
+            comp = components(n, edge_set(adj[a, b] > 0))
+            want = torch.tensor([[comp[i] == comp[j] for j in range(n)] for i in range(n)])
+            assert torch.equal(reach[a, b], want), (n, a, b)

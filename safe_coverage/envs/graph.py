@@ -11,6 +11,8 @@ import math
 import torch
 from torch import Tensor
 
+from ..shield.constraints.connectivity import graph_reachability
+
 __all__ = [
     "squared_distance",
     "pairwise_distance",
@@ -108,21 +110,15 @@ def component_labels(adj: Tensor) -> Tensor:
 def reachability(adj: Tensor) -> Tensor:
     """Bool `[..., N, N]`: `True` where j is in i's connected component (i included).
 
-    Computed by repeated squaring of `(A > 0) | I` — exact, no eigenvalues — or, above
-    `DENSE_REACHABILITY_MAX` nodes, from `component_labels` (the same answer).
+    Computed by repeated squaring of `(A > 0) | I` (the shield's
+    `safe_coverage.shield.constraints.connectivity.graph_reachability`) — exact, no
+    eigenvalues — or, above `DENSE_REACHABILITY_MAX` nodes, from `component_labels` (the
+    same answer).
     """
-    n = adj.shape[-1]
-    if n > DENSE_REACHABILITY_MAX:
+    if adj.shape[-1] > DENSE_REACHABILITY_MAX:
         labels = component_labels(adj)
         return labels.unsqueeze(-1) == labels.unsqueeze(-2)
-    eye = torch.eye(n, dtype=torch.bool, device=adj.device)
-    r = (adj > 0) | eye
-    steps = 1
-    rf = r.to(torch.float32)
-    while steps < n - 1:
-        rf = (rf @ rf).clamp_max(1.0)
-        steps *= 2
-    return rf > 0
+    return graph_reachability(adj > 0)
 
 
 def is_connected(adj: Tensor) -> Tensor:

@@ -68,6 +68,7 @@ __all__ = [
     "critical_edges",
     "critical_pairs",
     "graph_connected",
+    "graph_reachability",
     "LINEARIZATIONS",
 ]
 
@@ -78,18 +79,32 @@ LINEARIZATIONS = ("conservative", "tangent")
 EDGE_RULES = ("critical", "all", "mst")
 
 
-def graph_connected(adj: Tensor) -> Tensor:
-    """`[B]` bool: the undirected graph with bool adjacency `[B, N, N]` is connected."""
+def graph_reachability(adj: Tensor) -> Tensor:
+    """Bool `[..., N, N]`: `True` where j is in i's connected component (i included), for
+    the undirected graph with bool adjacency `adj [..., N, N]`.
+
+    Repeated squaring of `A | I` (exact, no eigenvalues, no loop that waits for the data):
+    after `s` squarings an entry counts the paths of up to `2^s` edges, and
+    `ceil(log2(N - 1))` squarings span the longest path. The communication graph's
+    `safe_coverage.envs.graph.reachability` is this routine.
+    """
     n = adj.shape[-1]
-    if n <= 1:
-        return torch.ones(adj.shape[:-2], dtype=torch.bool, device=adj.device)
     eye = torch.eye(n, dtype=torch.bool, device=adj.device)
     r = (adj | eye).to(torch.float32)
     steps = 1
     while steps < n - 1:
         r = (r @ r).clamp_max_(1.0)
         steps *= 2
-    return (r[..., 0, :] > 0).all(-1)
+    return r > 0
+
+
+def graph_connected(adj: Tensor) -> Tensor:
+    """`[B]` bool: the undirected graph with bool adjacency `[B, N, N]` is connected
+    (every agent reaches agent 0, `graph_reachability`)."""
+    n = adj.shape[-1]
+    if n <= 1:
+        return torch.ones(adj.shape[:-2], dtype=torch.bool, device=adj.device)
+    return graph_reachability(adj)[..., 0, :].all(-1)
 
 
 def spanning_tree_edges(dist2: Tensor, radius: float) -> Tensor:
