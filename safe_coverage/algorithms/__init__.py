@@ -1,8 +1,10 @@
 """Learning algorithms composed from TorchRL's multi-agent modules and losses.
 
 One module per algorithm; each registers its class with
-[`register_algorithm`][safe_coverage.algorithms.register_algorithm]. Every module of this
-package is imported here, so a new algorithm is one new file.
+[`register_algorithm`][safe_coverage.algorithms.register_algorithm] into `ALGORITHMS`, the
+package's one registry pattern (`safe_coverage._registry`, shared with the QP backends and
+the controllers). Every module of this package is imported here, so a new algorithm is one
+new file.
 """
 
 from __future__ import annotations

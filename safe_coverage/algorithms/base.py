@@ -31,6 +31,8 @@ from torch import nn
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
+from .. import _registry
+
 __all__ = [
     "Algorithm",
     "AlgorithmParts",
@@ -196,7 +198,7 @@ class Algorithm(ABC):
 
 
 ALGORITHMS: dict[str, type[Algorithm]] = {}
-"""Registered algorithms by name."""
+"""Registered algorithms by name (the package's one registry pattern, `safe_coverage._registry`)."""
 
 
 def register_algorithm(cls: type[Algorithm]) -> type[Algorithm]:
@@ -208,16 +210,12 @@ def register_algorithm(cls: type[Algorithm]) -> type[Algorithm]:
     """
     if not (isinstance(cls, type) and issubclass(cls, Algorithm)) or not cls.name:
         raise ValueError(f"register_algorithm: {cls!r} must be an Algorithm subclass with a name")
-    old = ALGORITHMS.get(cls.name)
-    if old is not None and old.__qualname__ != cls.__qualname__:
-        raise ValueError(f"register_algorithm: {cls.name!r} is already {old.__qualname__}")
-    ALGORITHMS[cls.name] = cls
-    return cls
+    return _registry.register(ALGORITHMS, cls.name, cls, kind="algorithm")
 
 
 def algorithm_names() -> list[str]:
     """The registered algorithm names, sorted."""
-    return sorted(ALGORITHMS)
+    return _registry.names(ALGORITHMS)
 
 
 def get_algorithm(name: str) -> type[Algorithm]:
@@ -226,6 +224,4 @@ def get_algorithm(name: str) -> type[Algorithm]:
     Raises:
         ValueError: an unknown name; the message lists the registered ones.
     """
-    if name not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {name!r}; available: {algorithm_names()}")
-    return ALGORITHMS[name]
+    return _registry.lookup(ALGORITHMS, name, kind="algorithm")

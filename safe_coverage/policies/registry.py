@@ -1,6 +1,9 @@
 """The registry of non-learned controllers by name, and `make_controller`, which builds
 one with its keyword options checked.
 
+`CONTROLLERS` is the package's one registry pattern (`safe_coverage._registry`: a dict of
+name -> class, one `register` / `lookup` / `names`, as for algorithms and QP backends).
+
 `safe_coverage.policies` fills `CONTROLLERS` with the shipped controllers when it is
 imported; this module imports none of them, so that a controller's own module (the
 lookahead planner's candidate rules) can read the registry without an import circle.
@@ -9,21 +12,36 @@ lookahead planner's candidate rules) can read the registry without an import cir
 from __future__ import annotations
 
 import inspect
+from collections.abc import Callable
 from typing import Any
 
 from tensordict.nn import TensorDictModuleBase
 
+from .. import _registry
 from ..envs.config import CoverageConfig
 
-__all__ = ["CONTROLLERS", "controller_names", "make_controller"]
+__all__ = ["CONTROLLERS", "controller_names", "make_controller", "register_controller"]
 
 CONTROLLERS: dict[str, type[TensorDictModuleBase]] = {}
-"""Registered controllers by name (add one with `CONTROLLERS[name] = cls`)."""
+"""Registered controllers by name (add one with `register_controller`, which refuses a
+taken name, or `CONTROLLERS[name] = cls`)."""
+
+
+def register_controller(
+    name: str, cls: type[TensorDictModuleBase] | None = None, *, overwrite: bool = False
+) -> type[TensorDictModuleBase] | Callable[[type[TensorDictModuleBase]], type[TensorDictModuleBase]]:
+    """Register the controller class `cls` (built as `cls(config, **options)`) as `name`; without
+    `cls`, a class decorator that does.
+
+    Raises:
+        ValueError: `name` is taken by another class and `overwrite` is false.
+    """
+    return _registry.register(CONTROLLERS, name, cls, kind="controller", overwrite=overwrite)
 
 
 def controller_names() -> list[str]:
     """The registered controller names, sorted."""
-    return sorted(CONTROLLERS)
+    return _registry.names(CONTROLLERS)
 
 
 def make_controller(name: str, config: CoverageConfig, **options: Any) -> TensorDictModuleBase:
@@ -36,9 +54,7 @@ def make_controller(name: str, config: CoverageConfig, **options: Any) -> Tensor
     Raises:
         ValueError: an unknown name (the message lists the registered ones) or option.
     """
-    if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r}; available: {controller_names()}")
-    cls = CONTROLLERS[name]
+    cls = _registry.lookup(CONTROLLERS, name, kind="controller")
     accepted = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "config")]
     opts = dict(options)
     if "shield_options" not in accepted:

@@ -1,8 +1,10 @@
 """Registry of batched QP backends.
 
-Every backend is a `QPBackend` subclass in its own module. The built-in ones are
+Every backend is a `QPBackend` subclass in its own module. The registry is the package's
+one registry pattern (`safe_coverage._registry`: a dict of name -> class, one
+`register` / `lookup` / `names`, as for algorithms and controllers). The built-in ones are
 listed once in `_BUILTIN` (`name -> "module:Class"`) and registered by one loop
-the first time the registry is consulted. A backend whose module or native solver fails
+the first time the registry is consulted, because their native solvers are optional. A backend whose module or native solver fails
 to import is *not* an error: it is recorded in `unavailable_backends` with the
 import error's text, and `get_backend` reports that text if you ask for it.
 
@@ -18,8 +20,10 @@ Examples:
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from typing import Any
 
+from safe_coverage import _registry
 from safe_coverage.shield.backends.base import QPBackend, RawSolution
 
 __all__ = [
@@ -65,13 +69,19 @@ def _load_builtins() -> None:
         _REGISTRY.setdefault(name, cls)
 
 
-def register_backend(name: str, cls: type[QPBackend], *, overwrite: bool = False) -> None:
-    """Add a backend class to the registry.
+def register_backend(
+    name: str, cls: type[QPBackend] | None = None, *, overwrite: bool = False
+) -> type[QPBackend] | Callable[[type[QPBackend]], type[QPBackend]]:
+    """Add a backend class to the registry (a call, or without `cls` a class decorator).
 
     Args:
         name: registry name (what `get_backend` takes).
-        cls: a `QPBackend` subclass; its `name` is set to `name` if empty.
+        cls: a `QPBackend` subclass; its `name` is set to `name` if empty. `None`:
+            return a decorator that registers the class it decorates.
         overwrite: replace an existing entry of that name instead of raising.
+
+    Returns:
+        `cls` (or the decorator).
 
     Raises:
         TypeError: if `cls` is not a `QPBackend` subclass.
@@ -82,22 +92,20 @@ def register_backend(name: str, cls: type[QPBackend], *, overwrite: bool = False
         >>> from safe_coverage.shield.backends.torch_backend import TorchBackend
         >>> class MyTorch(TorchBackend):
         ...     name = "my-torch"
-        >>> register_backend("my-torch", MyTorch)
+        >>> _ = register_backend("my-torch", MyTorch)
         >>> get_backend("my-torch").name
         'my-torch'
     """
+    if cls is None:
+        return lambda c: register_backend(name, c, overwrite=overwrite)
     _load_builtins()
     if not (isinstance(cls, type) and issubclass(cls, QPBackend)):
         raise TypeError(f"register_backend({name!r}, ...) needs a QPBackend subclass, got {cls!r}")
-    if name in _REGISTRY and _REGISTRY[name] is not cls and not overwrite:
-        raise ValueError(
-            f"QP backend {name!r} is already registered ({_REGISTRY[name].__qualname__}); "
-            "pass overwrite=True to replace it"
-        )
+    _registry.register(_REGISTRY, name, cls, kind="QP backend", overwrite=overwrite)
     if not getattr(cls, "name", ""):
         cls.name = name
-    _REGISTRY[name] = cls
     _UNAVAILABLE.pop(name, None)
+    return cls
 
 
 def available_backends() -> list[str]:
@@ -141,15 +149,5 @@ def get_backend(name: str, **settings: Any) -> QPBackend:
         False
     """
     _load_builtins()
-    cls = _REGISTRY.get(name)
-    if cls is None:
-        msg = f"unknown QP backend {name!r}; available backends: {', '.join(_REGISTRY) or '(none)'}"
-        if name in _UNAVAILABLE:
-            msg = f"QP backend {name!r} is not available here: {_UNAVAILABLE[name]}; available backends: {', '.join(_REGISTRY)}"
-        elif _UNAVAILABLE:
-            why = "; ".join(f"{k}: {v}" for k, v in _UNAVAILABLE.items())
-            msg += f"; not importable here: {why}"
-        else:
-            msg += " (every built-in backend imported)"
-        raise ValueError(msg)
+    cls = _registry.lookup(_REGISTRY, name, kind="QP backend", unavailable=_UNAVAILABLE)
     return cls(**settings)
