@@ -36,7 +36,10 @@ PPO_TINY = {
 
 
 def ppo_tiny(algo: str, tmp_path, **kw):
-    return load_config("ppo", {**PPO_TINY, "algo": algo, "logdir": str(tmp_path / algo), **kw})
+    tiny = dict(PPO_TINY)
+    if kw.get("ppo_shield") is False:  # an unshielded run reads no shield field
+        tiny.pop("shield_backend")
+    return load_config("ppo", {**tiny, "algo": algo, "logdir": str(tmp_path / algo), **kw})
 
 
 def collecting(trainer: Trainer) -> list:
