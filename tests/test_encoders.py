@@ -179,8 +179,9 @@ def test_a_tiny_dagger_deepsets_run_reloads_and_evaluates_on_other_m(tmp_path):
     from safe_coverage.experiments.table import rollout_cell
     from safe_coverage.training import CheckpointError, Trainer, load_config, load_trained
 
-    cfg = load_config("fast", {
-        "algo": "dagger", "actor_encoder": "deepsets", "expert": "greedy", "init_random_frames": 0,
+    cfg = load_config("dagger", {
+        "algo": "dagger", "actor_encoder": "deepsets", "init_random_frames": 0,
+        "expert_options": {"horizon": 2, "replan_every": 2},
         "num_envs": 4,
         "frames_per_batch": 64, "total_frames": 128, "batch_size": 32, "updates_per_batch": 2,
         "hidden": 32, "eval_every_frames": 128, "eval_episodes": 2, "checkpoint_every_frames": 128,
